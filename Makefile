@@ -1,0 +1,34 @@
+# Two commands do everything on a fresh machine: `make run` and `make test`.
+
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+# The CPU wheel of this version lies on disk here; an unpinned torch pulls a multi-GB CUDA build.
+TORCH  ?= torch==2.13.0
+APT    := DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends
+
+.PHONY: run test system-deps browser-deps clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH)"
+	$(PY) -m pip install -q -e ".[test]"
+	touch $(STAMP)
+
+# Off-screen MuJoCo rendering needs Mesa's EGL (llvmpipe without a GPU, NVIDIA's driver with one).
+system-deps:
+	@dpkg -s libegl1 libgl1-mesa-dri >/dev/null 2>&1 || { apt-get update -q && $(APT) libegl1 libgl1-mesa-dri; }
+
+# The page tests drive Debian's Chromium headless.
+browser-deps:
+	@command -v chromium >/dev/null 2>&1 || { apt-get update -q && $(APT) chromium; }
+
+run: $(STAMP) system-deps
+	MUJOCO_GL=egl $(PY) -m app run
+
+test: $(STAMP) system-deps browser-deps
+	MUJOCO_GL=egl $(PY) -m pytest
+
+clean:
+	rm -rf $(VENV) data .pytest_cache

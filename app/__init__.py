@@ -1,0 +1,1 @@
+"""Web app: serves clips to participants and stores their labels."""

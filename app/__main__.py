@@ -1,0 +1,103 @@
+"""`python -m app`: migrate, create the demo, serve, or run everything (`make run`)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from app.db import make_engine, make_session_factory
+from app.migrate import upgrade
+from app.services.experiments import ensure_demo
+from app.settings import Settings, get_settings
+
+# How long Ctrl-C waits for the trainer to finish its rollout and save a checkpoint.
+STOP_GRACE_S = 60.0
+
+
+def migrate(settings: Settings) -> None:
+    upgrade(settings.database_url)
+
+
+def demo_links(settings: Settings) -> tuple[str, str]:
+    """Create the demo experiment if missing; return the researcher and participant URLs."""
+    engine = make_engine(settings.database_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    try:
+        demo = ensure_demo(make_session_factory(engine)())
+        return f"{settings.base_url}/", f"{settings.base_url}/p/{demo.participant.token}"
+    finally:
+        engine.dispose()
+
+
+def serve_command(settings: Settings) -> list[str]:
+    return [
+        sys.executable, "-m", "uvicorn", "--factory", "app.main:create_app",
+        "--host", settings.host, "--port", str(settings.port), "--log-level", "warning",
+    ]
+
+
+def run_all(settings: Settings) -> int:
+    """Web app and one trainer worker, until Ctrl-C or until either exits."""
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    migrate(settings)
+    researcher_url, participant_url = demo_links(settings)
+    web = subprocess.Popen(serve_command(settings))
+    trainer = subprocess.Popen([sys.executable, "-m", "trainer"])
+    print(
+        "\nRbRL studio is running.\n"
+        f"  researcher:  {researcher_url}\n"
+        f"  participant: {participant_url}\n"
+        "The first clips appear within about a minute. Ctrl-C stops both processes.\n",
+        flush=True,
+    )
+    children = [web, trainer]
+    code = 0
+    try:
+        while all(child.poll() is None for child in children):
+            time.sleep(0.5)
+        code = next(child.returncode for child in children if child.returncode is not None) or 1
+        print("a process exited; stopping the other", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("\nstopping (the trainer saves a checkpoint first)...", flush=True)
+    finally:
+        _stop(children)
+    return code
+
+
+def _stop(children: list[subprocess.Popen[bytes]]) -> None:
+    for child in children:
+        if child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + STOP_GRACE_S
+    for child in children:
+        try:
+            child.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m app", description=__doc__)
+    parser.add_argument("command", choices=["run", "serve", "migrate", "demo"])
+    args = parser.parse_args(argv)
+    settings = get_settings()
+    if args.command == "migrate":
+        migrate(settings)
+    elif args.command == "demo":
+        migrate(settings)
+        researcher_url, participant_url = demo_links(settings)
+        print(f"researcher:  {researcher_url}\nparticipant: {participant_url}")
+    elif args.command == "serve":
+        migrate(settings)
+        os.execv(sys.executable, serve_command(settings))
+    else:
+        return run_all(settings)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

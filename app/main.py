@@ -1,0 +1,46 @@
+"""The FastAPI application factory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+from fastapi.templating import Jinja2Templates
+from sqlalchemy.exc import OperationalError
+
+from app.db import make_engine, make_session_factory
+from app.errors import ServiceError
+from app.routes import clips, participant, researcher
+from app.settings import Settings, get_settings
+
+FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    app = FastAPI(title="RbRL studio", version="0.1.0")
+    app.state.settings = settings
+    app.state.engine = make_engine(settings.database_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    app.state.session_factory = make_session_factory(app.state.engine)
+    app.state.templates = Jinja2Templates(directory=str(FRONTEND / "templates"))
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
+        return JSONResponse({"detail": exc.message}, status_code=exc.status_code)
+
+    @app.exception_handler(OperationalError)
+    async def _database_unavailable(_request: Request, _exc: OperationalError) -> JSONResponse:
+        # A locked or unreachable database is temporary: tell the client to retry, not a 500.
+        return JSONResponse(
+            {"detail": "the database is busy or unavailable; please retry"},
+            status_code=503,
+            headers={"Retry-After": "1"},
+        )
+
+    app.mount("/static", StaticFiles(directory=str(FRONTEND / "static")), name="static")
+    app.include_router(participant.router)
+    app.include_router(clips.router)
+    app.include_router(researcher.router)
+    return app

@@ -1,0 +1,237 @@
+"""ORM models: the database is the only link between the trainer and the web app.
+
+Data flows one way: the trainer writes segments, clips and queries and reads labels;
+the web app serves queries and writes labels.
+"""
+
+from __future__ import annotations
+
+import enum
+from datetime import datetime, timezone
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """Timezone-aware UTC datetimes on every backend (SQLite has no time zones)."""
+
+    impl = DateTime
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Any) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("naive datetime: pass an aware UTC datetime")
+        return value.astimezone(timezone.utc).replace(tzinfo=None)
+
+    def process_result_value(self, value: datetime | None, dialect: Any) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=timezone.utc)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class FeedbackKind(str, enum.Enum):
+    rating = "rating"
+    preference = "preference"
+
+
+class RunStatus(str, enum.Enum):
+    queued = "queued"
+    running = "running"
+    done = "done"
+    failed = "failed"
+
+
+class QueryStatus(str, enum.Enum):
+    pending = "pending"  # rendered, waiting for a participant
+    served = "served"  # shown to one participant, not yet answered
+    answered = "answered"
+
+
+class Experiment(Base):
+    __tablename__ = "experiment"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    env_id: Mapped[str] = mapped_column(String(100))
+    env_kwargs: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    feedback_kind: Mapped[str] = mapped_column(String(20), default=FeedbackKind.rating.value)
+    n_classes: Mapped[int] = mapped_column(Integer, default=2)
+    class_labels: Mapped[list[str]] = mapped_column(JSON, default=list)
+    # Segment length: seconds of simulated time for people, or steps for synthetic runs.
+    segment_seconds: Mapped[float | None] = mapped_column(Float, nullable=True, default=1.5)
+    segment_steps: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    total_steps: Mapped[int] = mapped_column(Integer, default=4_000_000)
+    queue_size: Mapped[int] = mapped_column(Integer, default=10)
+    retrain_every: Mapped[int] = mapped_column(Integer, default=10)
+    ground_truth_meaningful: Mapped[bool] = mapped_column(Boolean, default=True)
+    # Extra trainer settings (seed, PPO hyperparameters); validated by trainer.config.
+    trainer_config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    archived: Mapped[bool] = mapped_column(Boolean, default=False)
+
+    runs: Mapped[list[Run]] = relationship(back_populates="experiment")
+
+
+class Run(Base):
+    """One trainer run of one experiment condition."""
+
+    __tablename__ = "run"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
+    status: Mapped[str] = mapped_column(String(20), default=RunStatus.queued.value, index=True)
+    worker_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    lease_expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    env_steps: Mapped[int] = mapped_column(Integer, default=0)
+    total_steps: Mapped[int] = mapped_column(Integer)
+    seed: Mapped[int] = mapped_column(Integer, default=0)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+    experiment: Mapped[Experiment] = relationship(back_populates="runs")
+
+
+class Segment(Base):
+    """A stretch of the agent's own behaviour: what it saw, did, and the states to re-render it."""
+
+    __tablename__ = "segment"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
+    env_step: Mapped[int] = mapped_column(Integer)  # run's step count when the segment ended
+    n_steps: Mapped[int] = mapped_column(Integer)
+    # .npy bytes: observations (T, obs_dim), actions (T, act_dim), qpos (T, nq), qvel (T, nv)
+    observations: Mapped[bytes] = mapped_column(LargeBinary)
+    actions: Mapped[bytes] = mapped_column(LargeBinary)
+    qpos: Mapped[bytes] = mapped_column(LargeBinary)
+    qvel: Mapped[bytes] = mapped_column(LargeBinary)
+    true_return: Mapped[float | None] = mapped_column(Float, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Clip(Base):
+    """The encoded video of one segment."""
+
+    __tablename__ = "clip"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    segment_id: Mapped[int] = mapped_column(ForeignKey("segment.id"), index=True)
+    video: Mapped[bytes] = mapped_column(LargeBinary)
+    mime_type: Mapped[str] = mapped_column(String(50), default="video/mp4")
+    fps: Mapped[float] = mapped_column(Float)
+    n_frames: Mapped[int] = mapped_column(Integer)
+    width: Mapped[int] = mapped_column(Integer)
+    height: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    segment: Mapped[Segment] = relationship()
+
+
+class Participant(Base):
+    __tablename__ = "participant"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token: Mapped[str] = mapped_column(String(64), unique=True, index=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
+    # The run whose queries this participant labels now.
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("run.id"), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Query(Base):
+    """What a participant is asked: one clip to rate, or two clips to compare."""
+
+    __tablename__ = "query"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
+    kind: Mapped[str] = mapped_column(String(20))
+    status: Mapped[str] = mapped_column(String(20), default=QueryStatus.pending.value, index=True)
+    clip_a_id: Mapped[int] = mapped_column(ForeignKey("clip.id"))
+    clip_b_id: Mapped[int | None] = mapped_column(ForeignKey("clip.id"), nullable=True)
+    # Selection score when queued (e.g. ensemble disagreement), for analysis.
+    score: Mapped[float | None] = mapped_column(Float, nullable=True)
+    participant_id: Mapped[int | None] = mapped_column(ForeignKey("participant.id"), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    shown_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+    clip_a: Mapped[Clip] = relationship(foreign_keys=[clip_a_id])
+    clip_b: Mapped[Clip | None] = relationship(foreign_keys=[clip_b_id])
+
+
+class Label(Base):
+    """One answer from one participant. Never deleted: an undo only marks it."""
+
+    __tablename__ = "label"
+    __table_args__ = (UniqueConstraint("participant_id", "client_id", name="uq_label_client_id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    client_id: Mapped[str] = mapped_column(String(64))
+    query_id: Mapped[int] = mapped_column(ForeignKey("query.id"), index=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participant.id"), index=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
+    rating: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    preference: Mapped[float | None] = mapped_column(Float, nullable=True)
+    skipped: Mapped[bool] = mapped_column(Boolean, default=False)
+    practice: Mapped[bool] = mapped_column(Boolean, default=False)
+    shown_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # server, when served
+    client_shown_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # client play start
+    answered_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)  # server, when received
+    response_ms: Mapped[float | None] = mapped_column(Float, nullable=True)
+    undone_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True, index=True)
+
+    query: Mapped[Query] = relationship()
+
+
+class Metric(Base):
+    __tablename__ = "metric"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
+    step: Mapped[int] = mapped_column(Integer)
+    name: Mapped[str] = mapped_column(String(100), index=True)
+    value: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Checkpoint(Base):
+    """A saved reward model (and policy) version of a run."""
+
+    __tablename__ = "checkpoint"
+    __table_args__ = (UniqueConstraint("run_id", "version", name="uq_checkpoint_version"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
+    version: Mapped[int] = mapped_column(Integer)
+    path: Mapped[str] = mapped_column(String(500))
+    env_steps: Mapped[int] = mapped_column(Integer)
+    n_labels: Mapped[int] = mapped_column(Integer)
+    # Exactly which labels this reward model was trained on.
+    label_ids: Mapped[list[int]] = mapped_column(JSON, default=list)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

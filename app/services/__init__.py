@@ -1,0 +1,1 @@
+"""Plain service functions: the web routes stay thin over these."""

@@ -1,0 +1,235 @@
+"""The participant JSON API: what the page and scripted raters depend on."""
+
+from __future__ import annotations
+
+import uuid
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.models import Label, Query
+from tests.conftest import CLASSES, Study
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+def label_count(session_factory: sessionmaker[Session]) -> int:
+    with session_factory() as session:
+        return session.scalar(select(func.count(Label.id))) or 0
+
+
+def serve(client: TestClient, token: str) -> dict:
+    response = client.get(f"/api/participant/{token}/next")
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def test_next_serves_a_rating_query_with_its_clip_and_classes(client: TestClient, study: Study) -> None:
+    body = serve(client, study.token)
+    assert body["kind"] == "rating"
+    assert body["query_id"] == study.query_ids[0]
+    assert body["classes"] == CLASSES
+    assert len(body["clips"]) == 1
+    assert body["clips"][0]["url"] == f"/clips/{body['clips'][0]['id']}.mp4"
+    assert body["labels_given"] == 0
+
+
+def test_reload_serves_the_same_query_again(client: TestClient, study: Study) -> None:
+    assert serve(client, study.token)["query_id"] == serve(client, study.token)["query_id"]
+
+
+def test_two_participants_never_get_the_same_query(client: TestClient, study: Study) -> None:
+    assert serve(client, study.token)["query_id"] != serve(client, study.other_token)["query_id"]
+
+
+def test_empty_queue_is_204_with_retry_after(client: TestClient, study: Study) -> None:
+    for _ in study.query_ids:
+        query_id = serve(client, study.token)["query_id"]
+        assert client.post(
+            f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": query_id, "rating": 1}
+        ).status_code == 201
+    response = client.get(f"/api/participant/{study.token}/next")
+    assert response.status_code == 204
+    assert int(response.headers["retry-after"]) > 0
+
+
+def test_unknown_token_is_404_everywhere(client: TestClient, study: Study) -> None:
+    assert client.get("/api/participant/nope/next").status_code == 404
+    r = client.post("/api/participant/nope/labels", json={"id": new_id(), "query_id": study.query_ids[0], "rating": 1})
+    assert r.status_code == 404
+    assert r.json()["detail"] == "unknown participant token"
+    assert client.delete("/api/participant/nope/labels/last").status_code == 404
+    assert client.get("/p/nope").status_code == 404
+
+
+def test_post_rating_stores_it_with_timing(
+    client: TestClient, study: Study, session_factory: sessionmaker[Session]
+) -> None:
+    query = serve(client, study.token)
+    label_id = new_id()
+    r = client.post(
+        f"/api/participant/{study.token}/labels",
+        json={"id": label_id, "query_id": query["query_id"], "rating": 2, "response_ms": 850.0,
+              "client_shown_at": "2026-01-01T12:00:00Z"},
+    )
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert (body["id"], body["rating"], body["skipped"], body["undone"]) == (label_id, 2, False, False)
+    assert body["labels_given"] == 1
+    assert body["response_ms"] == 850.0
+    with session_factory() as session:
+        label = session.scalars(select(Label)).one()
+        assert (label.rating, label.query_id, label.run_id) == (2, query["query_id"], study.run_id)
+        assert label.shown_at is not None and label.answered_at >= label.shown_at
+        assert label.client_shown_at is not None and label.client_shown_at.year == 2026
+        assert session.get(Query, query["query_id"]).status == "answered"
+    # The next query is a different one.
+    assert serve(client, study.token)["query_id"] != query["query_id"]
+
+
+def test_replaying_a_label_id_stores_nothing_new(
+    client: TestClient, study: Study, session_factory: sessionmaker[Session]
+) -> None:
+    query = serve(client, study.token)
+    payload = {"id": new_id(), "query_id": query["query_id"], "rating": 3}
+    first = client.post(f"/api/participant/{study.token}/labels", json=payload)
+    again = client.post(f"/api/participant/{study.token}/labels", json=payload)
+    assert first.status_code == 201 and again.status_code == 200
+    assert again.json()["answered_at"] == first.json()["answered_at"]
+    assert label_count(session_factory) == 1
+
+
+def test_replaying_a_label_id_with_another_value_is_409(
+    client: TestClient, study: Study, session_factory: sessionmaker[Session]
+) -> None:
+    query = serve(client, study.token)
+    payload = {"id": new_id(), "query_id": query["query_id"], "rating": 3}
+    assert client.post(f"/api/participant/{study.token}/labels", json=payload).status_code == 201
+    r = client.post(f"/api/participant/{study.token}/labels", json={**payload, "rating": 0})
+    assert r.status_code == 409
+    assert "different answer" in r.json()["detail"]
+    with session_factory() as session:
+        assert session.scalars(select(Label.rating)).all() == [3]
+
+
+@pytest.mark.parametrize(
+    "rating",
+    [-1, len(CLASSES), 99, "2", 2.0, 2.5, True, None],
+    ids=["negative", "n", "large", "string", "float", "fraction", "bool", "missing"],
+)
+def test_bad_rating_is_422_and_stores_nothing(
+    client: TestClient, study: Study, session_factory: sessionmaker[Session], rating: object
+) -> None:
+    query = serve(client, study.token)
+    r = client.post(
+        f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": query["query_id"], "rating": rating}
+    )
+    assert r.status_code == 422, r.text
+    assert "detail" in r.json()
+    assert label_count(session_factory) == 0
+    with session_factory() as session:
+        assert session.get(Query, query["query_id"]).status == "served"
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"query_id": 1, "rating": 1},  # no id
+        {"id": "short", "query_id": 1, "rating": 1},
+        {"id": "has spaces in it", "query_id": 1, "rating": 1},
+        {"id": "a" * 65, "query_id": 1, "rating": 1},
+        {"id": "abcdefgh", "query_id": "1", "rating": 1},
+        {"id": "abcdefgh", "query_id": 1, "rating": 1, "unexpected": 1},
+        {"id": "abcdefgh", "query_id": 1, "rating": 1, "skip": True},
+    ],
+)
+def test_malformed_label_is_422(
+    client: TestClient, study: Study, session_factory: sessionmaker[Session], body: dict
+) -> None:
+    serve(client, study.token)
+    body = {**body, "query_id": study.query_ids[0]} if isinstance(body.get("query_id"), int) else body
+    assert client.post(f"/api/participant/{study.token}/labels", json=body).status_code == 422
+    assert label_count(session_factory) == 0
+
+
+def test_unknown_query_is_404(client: TestClient, study: Study) -> None:
+    r = client.post(f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": 10**6, "rating": 1})
+    assert r.status_code == 404
+
+
+def test_query_not_served_to_this_participant_is_409(
+    client: TestClient, study: Study, session_factory: sessionmaker[Session]
+) -> None:
+    others = serve(client, study.other_token)["query_id"]
+    r = client.post(f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": others, "rating": 1})
+    assert r.status_code == 409
+    # A query never served to anyone is refused too.
+    unserved = study.query_ids[-1]
+    r = client.post(f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": unserved, "rating": 1})
+    assert r.status_code == 409
+    assert label_count(session_factory) == 0
+
+
+def test_answering_a_query_twice_is_409(client: TestClient, study: Study, session_factory: sessionmaker[Session]) -> None:
+    query_id = serve(client, study.token)["query_id"]
+    url = f"/api/participant/{study.token}/labels"
+    assert client.post(url, json={"id": new_id(), "query_id": query_id, "rating": 1}).status_code == 201
+    r = client.post(url, json={"id": new_id(), "query_id": query_id, "rating": 2})
+    assert r.status_code == 409
+    assert "already answered" in r.json()["detail"]
+    assert label_count(session_factory) == 1
+
+
+def test_skip_is_stored_but_not_counted(client: TestClient, study: Study, session_factory: sessionmaker[Session]) -> None:
+    query_id = serve(client, study.token)["query_id"]
+    r = client.post(f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": query_id, "skip": True})
+    assert r.status_code == 201
+    assert r.json()["skipped"] is True and r.json()["rating"] is None
+    assert r.json()["labels_given"] == 0
+    with session_factory() as session:
+        assert session.scalars(select(Label.skipped)).all() == [True]
+
+
+def test_undo_marks_the_last_label_and_serves_its_query_again(
+    client: TestClient, study: Study, session_factory: sessionmaker[Session]
+) -> None:
+    url = f"/api/participant/{study.token}/labels"
+    first = serve(client, study.token)["query_id"]
+    assert client.post(url, json={"id": new_id(), "query_id": first, "rating": 0}).status_code == 201
+    second = serve(client, study.token)["query_id"]
+    assert client.post(url, json={"id": new_id(), "query_id": second, "rating": 3}).status_code == 201
+
+    r = client.delete(f"/api/participant/{study.token}/labels/last")
+    assert r.status_code == 200
+    assert (r.json()["query_id"], r.json()["rating"], r.json()["undone"]) == (second, 3, True)
+    assert r.json()["labels_given"] == 1
+    # The undone query comes back, and can be answered afresh.
+    assert serve(client, study.token)["query_id"] == second
+    assert client.post(url, json={"id": new_id(), "query_id": second, "rating": 1}).status_code == 201
+    with session_factory() as session:
+        rows = session.execute(select(Label.query_id, Label.rating, Label.undone_at).order_by(Label.id)).all()
+    assert [(q, r) for q, r, _ in rows] == [(first, 0), (second, 3), (second, 1)]
+    assert [u is not None for *_, u in rows] == [False, True, False]
+
+
+def test_undo_with_nothing_to_undo_is_404(client: TestClient, study: Study) -> None:
+    r = client.delete(f"/api/participant/{study.token}/labels/last")
+    assert r.status_code == 404
+    assert r.json() == {"detail": "there is no label to undo"}
+
+
+def test_participant_status(client: TestClient, study: Study) -> None:
+    r = client.get(f"/api/participant/{study.token}")
+    assert r.json() == {"labels_given": 0, "classes": CLASSES, "kind": "rating"}
+
+
+def test_participant_page_renders_the_classes(client: TestClient, study: Study) -> None:
+    r = client.get(f"/p/{study.token}")
+    assert r.status_code == 200
+    assert r.headers["content-type"].startswith("text/html")
+    for label in CLASSES:
+        assert label in r.text

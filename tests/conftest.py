@@ -1,0 +1,155 @@
+"""Shared fixtures: a migrated temporary SQLite database, the app, real rendered clips.
+
+MUJOCO_GL must be set before anything imports mujoco.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import socket  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import uvicorn  # noqa: E402
+from fastapi.testclient import TestClient  # noqa: E402
+from sqlalchemy.orm import Session, sessionmaker  # noqa: E402
+
+from app.db import make_engine, make_session_factory  # noqa: E402
+from app.main import create_app  # noqa: E402
+from app.migrate import upgrade  # noqa: E402
+from app.models import Experiment, Participant, Run  # noqa: E402
+from app.services.experiments import create_participant, create_run  # noqa: E402
+from app.settings import Settings  # noqa: E402
+from trainer import store  # noqa: E402
+from trainer.envs import route_mujoco_warnings  # noqa: E402
+from trainer.render import EncodedClip, RenderConfig, SegmentRenderer  # noqa: E402
+from trainer.segments import SegmentData  # noqa: E402
+
+CLASSES = ["very bad", "bad", "good", "very good"]
+
+route_mujoco_warnings()
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    database_url = f"sqlite:///{tmp_path / 'rbrl.db'}"
+    upgrade(database_url)
+    return Settings(database_url=database_url, data_dir=tmp_path / "data")
+
+
+@pytest.fixture
+def session_factory(settings: Settings) -> Iterator[sessionmaker[Session]]:
+    engine = make_engine(settings.database_url)
+    yield make_session_factory(engine)
+    engine.dispose()
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[TestClient]:
+    app = create_app(settings)
+    with TestClient(app) as test_client:
+        yield test_client
+    app.state.engine.dispose()
+
+
+def record_segment(env_id: str = "HalfCheetah-v5", steps: int = 30, seed: int = 0) -> SegmentData:
+    """A real segment of random behaviour, with the states to re-render it."""
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    rows = []
+    total = 0.0
+    for _ in range(steps):
+        data = env.unwrapped.data  # type: ignore[attr-defined]
+        qpos, qvel = data.qpos.copy(), data.qvel.copy()
+        action = env.action_space.sample()
+        next_obs, reward, *_ = env.step(action)
+        rows.append((obs, action, qpos, qvel))
+        total += float(reward)
+        obs = next_obs
+    env.close()
+    o, a, p, v = (np.stack(x) for x in zip(*rows))
+    return SegmentData(o.astype(np.float32), a.astype(np.float32), p, v, total, env_step=steps)
+
+
+@pytest.fixture(scope="session")
+def real_segment() -> SegmentData:
+    return record_segment()
+
+
+@pytest.fixture(scope="session")
+def real_clip(real_segment: SegmentData) -> EncodedClip:
+    with SegmentRenderer("HalfCheetah-v5", {}, RenderConfig()) as renderer:
+        return renderer.render_clip(real_segment.qpos, real_segment.qvel)
+
+
+@dataclass(frozen=True)
+class Study:
+    experiment_id: int
+    run_id: int
+    token: str
+    other_token: str
+    query_ids: list[int]
+
+
+def add_rating_queries(
+    session: Session, *, run_id: int, segment: SegmentData, clip: EncodedClip, n: int
+) -> list[int]:
+    ids = []
+    for _ in range(n):
+        seg = store.save_segment(session, run_id=run_id, segment=segment)
+        clip_row = store.save_clip(session, segment_id=seg.id, clip=clip)
+        ids.append(store.enqueue_query(session, run_id=run_id, kind="rating", clip_a_id=clip_row.id, score=0.0).id)
+    session.commit()
+    return ids
+
+
+@pytest.fixture
+def study(session_factory: sessionmaker[Session], real_segment: SegmentData, real_clip: EncodedClip) -> Study:
+    """A rating experiment with 4 classes, one run, two participants and 5 queued queries."""
+    with session_factory() as session:
+        experiment = Experiment(
+            name="test", env_id="HalfCheetah-v5", env_kwargs={}, feedback_kind="rating",
+            n_classes=len(CLASSES), class_labels=CLASSES, segment_seconds=1.5, total_steps=10_000,
+        )
+        session.add(experiment)
+        session.flush()
+        run: Run = create_run(session, experiment=experiment)
+        participant: Participant = create_participant(session, experiment=experiment, run=run)
+        other: Participant = create_participant(session, experiment=experiment, run=run)
+        query_ids = add_rating_queries(session, run_id=run.id, segment=real_segment, clip=real_clip, n=5)
+        return Study(experiment.id, run.id, participant.token, other.token, query_ids)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def live_server(settings: Settings) -> Iterator[str]:
+    """The real app under uvicorn on a loopback port, in a thread; yields its base URL."""
+    port = free_port()
+    app = create_app(settings.model_copy(update={"port": port}))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        if time.monotonic() > deadline:
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.05)
+    yield f"http://127.0.0.1:{port}"
+    server.should_exit = True
+    thread.join(timeout=10)
+    app.state.engine.dispose()

@@ -1,0 +1,128 @@
+"""The whole loop on real parts: the trainer worker process renders clips, a scripted rater
+labels them through the HTTP API of the running web app, and the reward model retrains."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import httpx
+import pytest
+import torch
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.models import Checkpoint, Experiment, Label, Metric, Run
+from app.services.experiments import create_participant, create_run
+from app.settings import Settings
+from tests.conftest import CLASSES
+from trainer.reward_model import RewardEnsemble
+
+ROOT = Path(__file__).resolve().parents[2]
+N_LABELS = 10
+
+
+def make_experiment(session_factory: sessionmaker[Session]) -> tuple[int, str]:
+    with session_factory() as session:
+        experiment = Experiment(
+            name="integration", env_id="HalfCheetah-v5", env_kwargs={}, feedback_kind="rating",
+            n_classes=len(CLASSES), class_labels=CLASSES, segment_seconds=1.5, total_steps=16_384,
+            queue_size=4, retrain_every=3,
+            trainer_config={
+                "ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 2},
+                "reward": {"epochs": 10},
+                "retrain_idle_s": 0.5,
+            },
+        )
+        session.add(experiment)
+        session.flush()
+        run = create_run(session, experiment=experiment)
+        participant = create_participant(session, experiment=experiment, run=run)
+        session.commit()
+        return run.id, participant.token
+
+
+def next_query(http: httpx.Client, token: str, deadline: float) -> dict:
+    while time.monotonic() < deadline:
+        r = http.get(f"/api/participant/{token}/next")
+        if r.status_code == 200:
+            return r.json()
+        assert r.status_code == 204
+        time.sleep(0.1)
+    raise AssertionError("no query was served in time")
+
+
+@pytest.mark.slow
+def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
+    settings: Settings, session_factory: sessionmaker[Session], live_server: str
+) -> None:
+    run_id, token = make_experiment(session_factory)
+    env = {**os.environ, "MUJOCO_GL": "egl", "DATABASE_URL": settings.database_url, "DATA_DIR": str(settings.data_dir)}
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "trainer", "--max-runs", "1", "--poll", "0.2"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        undone_label = None
+        with httpx.Client(base_url=live_server, timeout=10) as http:
+            given = 0
+            while given < N_LABELS:
+                query = next_query(http, token, deadline)
+                clip = http.get(query["clips"][0]["url"])
+                assert clip.status_code == 200 and clip.headers["content-type"] == "video/mp4"
+                r = http.post(
+                    f"/api/participant/{token}/labels",
+                    json={"id": uuid.uuid4().hex, "query_id": query["query_id"], "rating": given % len(CLASSES)},
+                )
+                assert r.status_code == 201, r.text
+                given += 1
+                if given == 4 and undone_label is None:
+                    undo = http.delete(f"/api/participant/{token}/labels/last")
+                    assert undo.status_code == 200
+                    undone_label = undo.json()["id"]
+                    given -= 1
+        output, _ = worker.communicate(timeout=max(1.0, deadline - time.monotonic()))
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+            worker.communicate()
+    assert worker.returncode == 0, output
+
+    with session_factory() as session:
+        run = session.get(Run, run_id)
+        assert run is not None and run.status == "done", (run and run.error, output)
+        assert run.env_steps >= 16_384
+        labels = session.scalars(select(Label).where(Label.run_id == run_id)).all()
+        kept = sorted(label.id for label in labels if label.undone_at is None)
+        undone = [label.id for label in labels if label.client_id == undone_label]
+        checkpoints = session.scalars(
+            select(Checkpoint).where(Checkpoint.run_id == run_id).order_by(Checkpoint.version)
+        ).all()
+        labels_used = session.scalars(
+            select(Metric.value).where(Metric.run_id == run_id, Metric.name == "labels_used").order_by(Metric.id)
+        ).all()
+        true_returns = session.scalars(
+            select(Metric.value).where(Metric.run_id == run_id, Metric.name == "true_episode_return")
+        ).all()
+
+    assert len(kept) == N_LABELS and len(undone) == 1
+    # Retrained while the rater labelled, and once more for the last labels.
+    versions = [c.version for c in checkpoints]
+    assert versions == sorted(set(versions)) and len(versions) >= 2
+    final = checkpoints[-1]
+    assert sorted(final.label_ids) == kept
+    assert final.n_labels == N_LABELS
+    assert undone[0] not in final.label_ids
+    assert labels_used[-1] == N_LABELS
+    assert true_returns, "the env's own episode return is logged for evaluation"
+    # The checkpoint on disk is a usable reward model and PPO policy.
+    state = torch.load(Path(final.path) / "reward_model.pt", weights_only=False)
+    assert RewardEnsemble.from_checkpoint_state(state).predict_reward(
+        torch.zeros(2, 17).numpy(), torch.zeros(2, 6).numpy()
+    ).shape == (2,)
+    assert (Path(final.path) / "ppo.zip").is_file()

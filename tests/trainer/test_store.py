@@ -1,0 +1,72 @@
+"""The trainer's database side: claiming runs, leases, which labels train."""
+
+from __future__ import annotations
+
+import uuid
+from datetime import timedelta
+
+from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.models import Run, RunStatus, utcnow
+from trainer import store
+from tests.conftest import Study
+
+
+def test_a_queued_run_is_claimed_by_one_worker_only(session_factory: sessionmaker[Session], study: Study) -> None:
+    with session_factory() as a, session_factory() as b:
+        first = store.claim_run(a, worker_id="a", lease_s=60)
+        second = store.claim_run(b, worker_id="b", lease_s=60)
+    assert first is not None and first.id == study.run_id and first.worker_id == "a"
+    assert second is None
+
+
+def test_an_expired_lease_lets_another_worker_take_the_run(
+    session_factory: sessionmaker[Session], study: Study
+) -> None:
+    with session_factory() as session:
+        assert store.claim_run(session, worker_id="a", lease_s=60) is not None
+        later = utcnow() + timedelta(seconds=61)
+        taken = store.claim_run(session, worker_id="b", lease_s=60, now=later)
+        assert taken is not None and taken.worker_id == "b"
+        # The old worker finds out when it next renews.
+        assert not store.renew_lease(session, run_id=study.run_id, worker_id="a", lease_s=60, env_steps=10)
+        assert store.renew_lease(session, run_id=study.run_id, worker_id="b", lease_s=60, env_steps=10)
+
+
+def test_finished_runs_are_not_claimed(session_factory: sessionmaker[Session], study: Study) -> None:
+    with session_factory() as session:
+        store.claim_run(session, worker_id="a", lease_s=60)
+        store.finish_run(session, run_id=study.run_id, worker_id="a", status=RunStatus.done, env_steps=5)
+        assert session.get(Run, study.run_id, populate_existing=True).env_steps == 5
+        assert store.claim_run(session, worker_id="b", lease_s=60, now=utcnow() + timedelta(days=1)) is None
+
+
+def test_released_run_is_queued_again(session_factory: sessionmaker[Session], study: Study) -> None:
+    with session_factory() as session:
+        store.claim_run(session, worker_id="a", lease_s=60)
+        store.release_run(session, run_id=study.run_id, worker_id="a", env_steps=7)
+        run = session.get(Run, study.run_id, populate_existing=True)
+        assert (run.status, run.worker_id, run.env_steps) == ("queued", None, 7)
+
+
+def test_only_current_real_labels_train(
+    client: TestClient, session_factory: sessionmaker[Session], study: Study, real_segment
+) -> None:
+    url = f"/api/participant/{study.token}/labels"
+    given = []
+    for rating in (0, 3, 2):
+        query_id = client.get(f"/api/participant/{study.token}/next").json()["query_id"]
+        r = client.post(url, json={"id": uuid.uuid4().hex, "query_id": query_id, "rating": rating})
+        given.append(r.json())
+    client.delete(f"/api/participant/{study.token}/labels/last")  # undo the 2
+    query_id = client.get(f"/api/participant/{study.token}/next").json()["query_id"]
+    client.post(url, json={"id": uuid.uuid4().hex, "query_id": query_id, "skip": True})
+
+    with session_factory() as session:
+        labels = store.load_rating_labels(session, run_id=study.run_id)
+        count, newest = store.trainable_label_stats(session, run_id=study.run_id)
+    assert labels.ratings.tolist() == [0, 3]
+    assert labels.observations.shape == (2, 30, 17) and labels.actions.shape == (2, 30, 6)
+    assert labels.observations[0].tolist() == real_segment.observations.tolist()
+    assert count == 2 and newest is not None

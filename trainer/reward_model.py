@@ -1,0 +1,445 @@
+"""Ensemble reward model r̂(s, a), trained on ratings (RbRL) or on preferences (PbRL).
+
+Defaults are those of the authors' code (built on BPref): 3 members, each an MLP of
+3 hidden layers × 256 with LeakyReLU and a tanh output, each with its own Adam (lr 3e-4),
+minibatches of 128 labels.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from trainer.losses import (
+    normalize_returns,
+    preference_loss,
+    rating_boundaries,
+    rating_logits,
+    rating_loss,
+)
+
+# Segments per forward pass when evaluating; bounds memory for large candidate pools.
+_EVAL_CHUNK = 1024
+
+
+@dataclass(frozen=True)
+class RewardModelConfig:
+    """Hyper-parameters of the reward ensemble and its training."""
+
+    n_members: int = 3
+    """Ensemble size; disagreement between members drives query selection."""
+    hidden_size: int = 256
+    """Width of each hidden layer."""
+    n_hidden_layers: int = 3
+    """Number of hidden layers of each member's MLP."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    batch_size: int = 128
+    """Labels (segments or pairs) per minibatch; also the batch rating boundaries are fitted to."""
+    epochs: int = 50
+    """Most epochs over all labels in one retraining round."""
+    target_accuracy: float = 0.97
+    """Stop a round early once training-label accuracy reaches this (as BPref does)."""
+    gamma: float = 1.0
+    """Discount of rewards within a segment return; 1 sums them (the authors' code)."""
+    k: float = 30.0
+    """Sharpness of the rating class probabilities Q."""
+
+
+@dataclass(frozen=True)
+class TrainReport:
+    """Outcome of one retraining round, measured with the ensemble mean on all labels."""
+
+    loss: float
+    accuracy: float
+    n_labels: int
+    epochs: int
+
+
+def _build_member(in_dim: int, config: RewardModelConfig) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    width = in_dim
+    for _ in range(config.n_hidden_layers):
+        layers += [nn.Linear(width, config.hidden_size), nn.LeakyReLU()]
+        width = config.hidden_size
+    # tanh bounds each step's reward to [-1, 1], as in the authors' code.
+    layers += [nn.Linear(width, 1), nn.Tanh()]
+    return nn.Sequential(*layers)
+
+
+class RewardEnsemble(nn.Module):
+    """n_members MLPs r̂(s, a): 3×256 LeakyReLU, tanh output (authors' defaults), each with its own Adam."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        config: RewardModelConfig = RewardModelConfig(),
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.act_dim = act_dim
+        self.config = config
+        self.seed = seed
+        # A private RNG stream for the initial weights: same seed, same model, and the
+        # caller's global torch RNG is left untouched.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.members = nn.ModuleList(
+                _build_member(obs_dim + act_dim, config) for _ in range(config.n_members)
+            )
+        self.optimizers = [torch.optim.Adam(member.parameters(), lr=config.lr) for member in self.members]
+        # Stacked copy of the weights for predict_reward, keyed on the parameters'
+        # storage and in-place version counters (bumped by Adam and load_state_dict).
+        # The parameter list is kept because walking the modules costs more than the
+        # forward pass of a single row.
+        self._parameter_list = list(self.parameters())
+        self._stacked: tuple[tuple[tuple[int, int], ...], list[tuple[Tensor, Tensor]]] | None = None
+
+    # ----------------------------------------------------------------- prediction
+
+    def forward(self, obs: Tensor, act: Tensor) -> Tensor:
+        """Per-member rewards r̂(s, a).
+
+        Args:
+            obs: (..., obs_dim) observations.
+            act: (..., act_dim) actions.
+        Returns:
+            (M, ...) rewards in [-1, 1], one leading row per member.
+        """
+        x = torch.cat([obs, act], dim=-1)
+        return torch.stack([member(x).squeeze(-1) for member in self.members])
+
+    def segment_returns(self, obs: Tensor, act: Tensor) -> Tensor:
+        """Per-member discounted segment returns R̂(σ) = Σ_t γ^(t-1) r̂(s_t, a_t).
+
+        Args:
+            obs: (B, T, obs_dim) observations of B segments of T steps.
+            act: (B, T, act_dim) actions.
+        Returns:
+            (M, B) returns.
+        """
+        return self._discounted(self(obs, act))
+
+    @torch.no_grad()
+    def predict_reward(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """Mean reward over members, for relabelling environment steps.
+
+        Runs all members at once with batched matrix products on stacked weights,
+        which is several times faster than one module call per member for the few
+        rows of a vectorised env step.
+
+        Args:
+            obs: (N, obs_dim) observations.
+            act: (N, act_dim) actions.
+        Returns:
+            (N,) float32 rewards, equal to ``forward(obs, act).mean(0)``.
+        """
+        x = torch.from_numpy(np.concatenate([obs, act], axis=-1).astype(np.float32, copy=False))
+        layers = self._stacked_layers()
+        h = x.expand(len(self.members), *x.shape)  # (M, N, in)
+        for j, (weight, bias) in enumerate(layers):
+            h = torch.baddbmm(bias, h, weight)
+            h = F.leaky_relu(h) if j < len(layers) - 1 else torch.tanh(h)
+        return h.mean(dim=0).squeeze(-1).numpy()
+
+    @torch.no_grad()
+    def member_segment_returns(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """Per-member segment returns, for query selection by disagreement.
+
+        Args:
+            obs: (B, T, obs_dim) observations.
+            act: (B, T, act_dim) actions.
+        Returns:
+            (M, B) float32 returns.
+        """
+        obs_t, act_t = self._segments(obs, act)
+        return self._eval_member_returns(obs_t, act_t).numpy()
+
+    # ------------------------------------------------------------------- training
+
+    def train_ratings(
+        self,
+        obs: np.ndarray,
+        act: np.ndarray,
+        ratings: np.ndarray,
+        n_classes: int,
+        rng: np.random.Generator,
+    ) -> TrainReport:
+        """One retraining round on all rating labels with the RbRL loss.
+
+        Each member goes through the labels in its own random order, in minibatches of
+        ``batch_size``; each minibatch's rating_loss fits boundaries to that minibatch.
+        The round stops after ``epochs`` epochs or once the epoch's training accuracy
+        (ensemble-mean returns as computed during the epoch, boundaries over all labels)
+        reaches ``target_accuracy``.
+
+        Args:
+            obs: (B, T, obs_dim) observations of the rated segments.
+            act: (B, T, act_dim) actions.
+            ratings: (B,) integer classes in [0, n_classes).
+            n_classes: number of rating classes n.
+            rng: source of the shuffles.
+        Returns:
+            loss and accuracy of the ensemble mean on all labels after the round.
+        """
+        obs_t, act_t = self._segments(obs, act)
+        ratings_t = _ratings_tensor(ratings, obs_t.shape[0], n_classes)
+
+        def step(member: nn.Module, idx: Tensor) -> tuple[Tensor, Tensor]:
+            returns = self._discounted(self._member_rewards(member, obs_t[idx], act_t[idx]))
+            return rating_loss(returns, ratings_t[idx], n_classes, self.config.k), returns
+
+        def epoch_accuracy(mean_returns: Tensor) -> float:
+            return _rating_accuracy(mean_returns, ratings_t, n_classes, self.config.k)
+
+        epochs = self._run_round(obs_t.shape[0], step, epoch_accuracy, rng)
+        mean_returns = self._eval_member_returns(obs_t, act_t).mean(dim=0)
+        return TrainReport(
+            loss=float(rating_loss(mean_returns, ratings_t, n_classes, self.config.k)),
+            accuracy=epoch_accuracy(mean_returns),
+            n_labels=int(obs_t.shape[0]),
+            epochs=epochs,
+        )
+
+    def train_preferences(
+        self,
+        obs_a: np.ndarray,
+        act_a: np.ndarray,
+        obs_b: np.ndarray,
+        act_b: np.ndarray,
+        preferences: np.ndarray,
+        rng: np.random.Generator,
+    ) -> TrainReport:
+        """One retraining round on all preference labels with the Bradley–Terry loss.
+
+        Args:
+            obs_a, act_a: (B, T, ·) segments a of the B pairs.
+            obs_b, act_b: (B, T, ·) segments b.
+            preferences: (B,) 0 = a better, 1 = b better, 0.5 = equally good.
+            rng: source of the shuffles.
+        Returns:
+            loss and accuracy (ties ignored) of the ensemble mean on all labels.
+        """
+        obs_a_t, act_a_t = self._segments(obs_a, act_a)
+        obs_b_t, act_b_t = self._segments(obs_b, act_b)
+        if obs_a_t.shape != obs_b_t.shape:
+            raise ValueError(f"segments a and b differ in shape: {tuple(obs_a_t.shape)} vs {tuple(obs_b_t.shape)}")
+        prefs_t = _preferences_tensor(preferences, obs_a_t.shape[0])
+        n_pairs = obs_a_t.shape[0]
+        # Both segments of a pair are stacked into one forward pass.
+        obs_t = torch.cat([obs_a_t, obs_b_t])
+        act_t = torch.cat([act_a_t, act_b_t])
+
+        def step(member: nn.Module, idx: Tensor) -> tuple[Tensor, Tensor]:
+            both = torch.cat([idx, idx + n_pairs])
+            returns = self._discounted(self._member_rewards(member, obs_t[both], act_t[both]))
+            returns_a, returns_b = returns[: len(idx)], returns[len(idx) :]
+            # The "returns" handed back for the epoch accuracy are the margins R̂_a − R̂_b.
+            return preference_loss(returns_a, returns_b, prefs_t[idx]), returns_a - returns_b
+
+        def epoch_accuracy(mean_margins: Tensor) -> float:
+            return _preference_accuracy(mean_margins, prefs_t)
+
+        epochs = self._run_round(n_pairs, step, epoch_accuracy, rng)
+        mean_returns = self._eval_member_returns(obs_t, act_t).mean(dim=0)
+        returns_a, returns_b = mean_returns[:n_pairs], mean_returns[n_pairs:]
+        return TrainReport(
+            loss=float(preference_loss(returns_a, returns_b, prefs_t)),
+            accuracy=epoch_accuracy(returns_a - returns_b),
+            n_labels=int(n_pairs),
+            epochs=epochs,
+        )
+
+    @torch.no_grad()
+    def rating_accuracy(self, obs: np.ndarray, act: np.ndarray, ratings: np.ndarray, n_classes: int) -> float:
+        """Share of segments whose most likely class, argmax_i Q_σ(i), is their rating.
+
+        R̃ and the boundaries are computed over all given labels from the ensemble-mean
+        returns.
+
+        Args:
+            obs: (B, T, obs_dim), act: (B, T, act_dim), ratings: (B,) classes.
+        """
+        obs_t, act_t = self._segments(obs, act)
+        ratings_t = _ratings_tensor(ratings, obs_t.shape[0], n_classes)
+        mean_returns = self._eval_member_returns(obs_t, act_t).mean(dim=0)
+        return _rating_accuracy(mean_returns, ratings_t, n_classes, self.config.k)
+
+    @torch.no_grad()
+    def preference_accuracy(
+        self,
+        obs_a: np.ndarray,
+        act_a: np.ndarray,
+        obs_b: np.ndarray,
+        act_b: np.ndarray,
+        preferences: np.ndarray,
+    ) -> float:
+        """Share of decided pairs (label 0 or 1) whose preferred segment has the higher
+        ensemble-mean return; NaN when every label is 0.5.
+
+        Args:
+            obs_a, act_a, obs_b, act_b: (B, T, ·) the pairs' segments; preferences: (B,).
+        """
+        obs_a_t, act_a_t = self._segments(obs_a, act_a)
+        obs_b_t, act_b_t = self._segments(obs_b, act_b)
+        prefs_t = _preferences_tensor(preferences, obs_a_t.shape[0])
+        returns_a = self._eval_member_returns(obs_a_t, act_a_t).mean(dim=0)
+        returns_b = self._eval_member_returns(obs_b_t, act_b_t).mean(dim=0)
+        return _preference_accuracy(returns_a - returns_b, prefs_t)
+
+    # ---------------------------------------------------------------- checkpoints
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """Everything needed to resume: dims, config, seed, members' weights and each
+        member's Adam state. Deep-copied, so later training does not alter it; plain
+        tensors and Python values, suitable for ``torch.save``."""
+        return {
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "config": dataclasses.asdict(self.config),
+            "seed": self.seed,
+            "members": [copy.deepcopy(member.state_dict()) for member in self.members],
+            "optimizers": [copy.deepcopy(opt.state_dict()) for opt in self.optimizers],
+        }
+
+    @classmethod
+    def from_checkpoint_state(cls, state: dict[str, Any]) -> RewardEnsemble:
+        """Rebuild an ensemble saved by ``checkpoint_state``."""
+        model = cls(
+            obs_dim=state["obs_dim"],
+            act_dim=state["act_dim"],
+            config=RewardModelConfig(**state["config"]),
+            seed=state["seed"],
+        )
+        for member, member_state in zip(model.members, state["members"], strict=True):
+            member.load_state_dict(member_state)
+        for opt, opt_state in zip(model.optimizers, state["optimizers"], strict=True):
+            opt.load_state_dict(copy.deepcopy(opt_state))
+        return model
+
+    # ------------------------------------------------------------------- helpers
+
+    def _run_round(self, n_labels: int, step, epoch_accuracy, rng: np.random.Generator) -> int:
+        """Train every member for up to ``epochs`` epochs; returns the epochs run.
+
+        ``step(member, idx)`` gives the minibatch loss and the per-label values (returns
+        or margins) the member predicted for ``idx`` before its update; these, averaged
+        over members, give the epoch's training accuracy at no extra forward pass.
+        """
+        n_batches = math.ceil(n_labels / self.config.batch_size)
+        epochs_run = 0
+        for _ in range(self.config.epochs):
+            epochs_run += 1
+            epoch_values = torch.zeros(len(self.members), n_labels)
+            for m, (member, opt) in enumerate(zip(self.members, self.optimizers)):
+                # Near-equal minibatches (array_split) avoid a tiny last batch, whose
+                # rating boundaries would be fitted to one or two labels.
+                for idx in np.array_split(rng.permutation(n_labels), n_batches):
+                    idx_t = torch.from_numpy(idx)
+                    loss, values = step(member, idx_t)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                    epoch_values[m, idx_t] = values.detach()
+            if epoch_accuracy(epoch_values.mean(dim=0)) >= self.config.target_accuracy:
+                break
+        return epochs_run
+
+    def _segments(self, obs: np.ndarray, act: np.ndarray) -> tuple[Tensor, Tensor]:
+        """Checked float32 tensors (B, T, obs_dim) and (B, T, act_dim)."""
+        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        act_t = torch.as_tensor(np.asarray(act, dtype=np.float32))
+        if obs_t.ndim != 3 or act_t.ndim != 3 or obs_t.shape[:2] != act_t.shape[:2]:
+            raise ValueError(f"need (B, T, ·) segments, got obs {tuple(obs_t.shape)} and act {tuple(act_t.shape)}")
+        if obs_t.shape[2] != self.obs_dim or act_t.shape[2] != self.act_dim:
+            raise ValueError(
+                f"expected obs_dim {self.obs_dim} and act_dim {self.act_dim}, "
+                f"got {obs_t.shape[2]} and {act_t.shape[2]}"
+            )
+        if obs_t.shape[0] == 0:
+            raise ValueError("need at least one segment")
+        return obs_t, act_t
+
+    def _stacked_layers(self) -> list[tuple[Tensor, Tensor]]:
+        """Per layer: weights (M, in, out) and biases (M, 1, out) of all members."""
+        key = tuple((p.data_ptr(), p._version) for p in self._parameter_list)
+        if self._stacked is None or self._stacked[0] != key:
+            linears = [[layer for layer in member if isinstance(layer, nn.Linear)] for member in self.members]
+            layers = [
+                (
+                    torch.stack([ls[j].weight.detach().T for ls in linears]).contiguous(),
+                    torch.stack([ls[j].bias.detach() for ls in linears]).unsqueeze(1),
+                )
+                for j in range(len(linears[0]))
+            ]
+            self._stacked = (key, layers)
+        return self._stacked[1]
+
+    @staticmethod
+    def _member_rewards(member: nn.Module, obs: Tensor, act: Tensor) -> Tensor:
+        """(B, T, ·) -> (B, T) rewards of one member."""
+        return member(torch.cat([obs, act], dim=-1)).squeeze(-1)
+
+    def _discounted(self, rewards: Tensor) -> Tensor:
+        """(..., T) rewards -> (...) returns Σ_t γ^(t-1) r_t."""
+        if self.config.gamma == 1.0:
+            return rewards.sum(dim=-1)
+        steps = torch.arange(rewards.shape[-1], dtype=rewards.dtype)
+        return (rewards * self.config.gamma**steps).sum(dim=-1)
+
+    @torch.no_grad()
+    def _eval_member_returns(self, obs: Tensor, act: Tensor) -> Tensor:
+        """(B, T, ·) -> (M, B) returns without gradient, in chunks of segments."""
+        chunks = [
+            self.segment_returns(obs[i : i + _EVAL_CHUNK], act[i : i + _EVAL_CHUNK])
+            for i in range(0, obs.shape[0], _EVAL_CHUNK)
+        ]
+        return torch.cat(chunks, dim=1)
+
+
+def _rating_accuracy(returns: Tensor, ratings: Tensor, n_classes: int, k: float) -> float:
+    """(B,) returns, (B,) classes -> share with argmax Q == rating, boundaries over all."""
+    normalized = normalize_returns(returns)
+    boundaries = rating_boundaries(normalized, ratings, n_classes)
+    predicted = rating_logits(normalized, boundaries, k).argmax(dim=-1)
+    return float((predicted == ratings).float().mean())
+
+
+def _preference_accuracy(margins: Tensor, preferences: Tensor) -> float:
+    """(B,) margins R̂_a − R̂_b, (B,) labels -> share of decided pairs ranked right."""
+    decided = preferences != 0.5
+    if not bool(decided.any()):
+        return float("nan")
+    # Labels below 0.5 favour a, so a correct model has a positive margin there.
+    correct = torch.where(preferences[decided] < 0.5, margins[decided] > 0, margins[decided] < 0)
+    return float(correct.float().mean())
+
+
+def _ratings_tensor(ratings: np.ndarray, n_labels: int, n_classes: int) -> Tensor:
+    ratings_arr = np.asarray(ratings)
+    if ratings_arr.shape != (n_labels,):
+        raise ValueError(f"ratings must be ({n_labels},), got {ratings_arr.shape}")
+    if not np.all(ratings_arr == np.round(ratings_arr)):
+        raise ValueError("ratings must be integer classes")
+    if n_classes < 2 or ratings_arr.min() < 0 or ratings_arr.max() >= n_classes:
+        raise ValueError(f"ratings must lie in [0, {n_classes}) with n_classes >= 2")
+    return torch.as_tensor(ratings_arr.astype(np.int64))
+
+
+def _preferences_tensor(preferences: np.ndarray, n_pairs: int) -> Tensor:
+    prefs_t = torch.as_tensor(np.asarray(preferences, dtype=np.float32))
+    if prefs_t.shape != (n_pairs,):
+        raise ValueError(f"preferences must be ({n_pairs},), got {tuple(prefs_t.shape)}")
+    if bool(((prefs_t < 0) | (prefs_t > 1)).any()):
+        raise ValueError("preferences must lie in [0, 1] (0 = a better, 1 = b better, 0.5 = equal)")
+    return prefs_t

@@ -1,0 +1,106 @@
+"""Cutting the agent's own experience into segments to query about."""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from io import BytesIO
+
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+
+@dataclass(frozen=True)
+class SegmentData:
+    """k consecutive steps of one episode.
+
+    observations (k, obs_dim), actions (k, act_dim), qpos (k, nq), qvel (k, nv): the state each
+    action was taken in; true_return: the env's own reward summed, for evaluation only.
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
+    true_return: float
+    env_step: int
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def array_to_bytes(array: np.ndarray) -> bytes:
+    buffer = BytesIO()
+    np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def array_from_bytes(data: bytes) -> np.ndarray:
+    return np.load(BytesIO(data), allow_pickle=False)
+
+
+class SegmentRecorder(VecEnvWrapper):
+    """Records every step and cuts non-overlapping segments of `segment_steps` steps.
+
+    Sits below the learned-reward wrapper, so the rewards it sees are the env's own. Segments
+    never cross an episode boundary. The newest `pool_size` segments are kept as candidates.
+    """
+
+    def __init__(self, venv: VecEnv, *, segment_steps: int, pool_size: int) -> None:
+        super().__init__(venv)
+        self.segment_steps = segment_steps
+        self.pool: deque[SegmentData] = deque(maxlen=pool_size)
+        self.steps_seen = 0
+        self._last_obs: np.ndarray | None = None
+        self._actions: np.ndarray | None = None
+        self._buffers: list[list[tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]]] = [
+            [] for _ in range(venv.num_envs)
+        ]
+
+    def reset(self) -> VecEnvObs:
+        obs = self.venv.reset()
+        self._last_obs = np.asarray(obs)
+        self._buffers = [[] for _ in range(self.num_envs)]
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+        self.venv.step_async(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        assert self._last_obs is not None and self._actions is not None, "step before reset"
+        self.steps_seen += self.num_envs
+        for i in range(self.num_envs):
+            buffer = self._buffers[i]
+            buffer.append(
+                (self._last_obs[i], self._actions[i], float(rewards[i]), infos[i]["qpos"], infos[i]["qvel"])
+            )
+            if len(buffer) == self.segment_steps:
+                self.pool.append(self._cut(buffer))
+                buffer.clear()
+            if dones[i]:
+                buffer.clear()
+        self._last_obs = np.asarray(obs)
+        return obs, rewards, dones, infos
+
+    def _cut(self, buffer: list[tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]]) -> SegmentData:
+        obs, act, rew, qpos, qvel = zip(*buffer)
+        return SegmentData(
+            observations=np.stack(obs).astype(np.float32),
+            actions=np.stack(act).astype(np.float32),
+            qpos=np.stack(qpos),
+            qvel=np.stack(qvel),
+            true_return=float(np.sum(rew)),
+            env_step=self.steps_seen,
+        )
+
+    def take(self, indices: list[int]) -> list[SegmentData]:
+        """Remove and return the pool's segments at `indices`, in that order, so none is queried twice."""
+        segments = list(self.pool)
+        chosen = set(indices)
+        self.pool.clear()
+        self.pool.extend(s for j, s in enumerate(segments) if j not in chosen)
+        return [segments[j] for j in indices]

@@ -1,0 +1,210 @@
+"""The trainer's side of the database: claim runs, write segments/clips/queries, read labels."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+import numpy as np
+from sqlalchemy import func, or_, select, update
+from sqlalchemy.orm import Session, aliased
+
+from app.models import (
+    Checkpoint,
+    Clip,
+    Label,
+    Metric,
+    Query,
+    QueryStatus,
+    Run,
+    RunStatus,
+    Segment,
+    utcnow,
+)
+from trainer.render import EncodedClip
+from trainer.segments import SegmentData, array_from_bytes, array_to_bytes
+
+
+def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime | None = None) -> Run | None:
+    """Atomically take a queued run, or a running one whose worker's lease has expired.
+
+    The conditional UPDATE is the lock: of two workers racing for one run, one updates a row
+    and the other updates none and tries the next candidate.
+    """
+    now = now or utcnow()
+    claimable = or_(
+        Run.status == RunStatus.queued.value,
+        (Run.status == RunStatus.running.value) & (Run.lease_expires_at < now),
+    )
+    for run_id in session.scalars(select(Run.id).where(claimable).order_by(Run.id).limit(20)).all():
+        result = session.execute(
+            update(Run)
+            .where(Run.id == run_id, claimable)
+            .values(
+                status=RunStatus.running.value,
+                worker_id=worker_id,
+                lease_expires_at=now + timedelta(seconds=lease_s),
+                started_at=func.coalesce(Run.started_at, now),
+            )
+        )
+        session.commit()
+        if result.rowcount == 1:
+            return session.get(Run, run_id, populate_existing=True)
+    return None
+
+
+def renew_lease(session: Session, *, run_id: int, worker_id: str, lease_s: float, env_steps: int) -> bool:
+    """Extend this worker's lease and record progress; False if the run is no longer ours."""
+    result = session.execute(
+        update(Run)
+        .where(Run.id == run_id, Run.worker_id == worker_id, Run.status == RunStatus.running.value)
+        .values(lease_expires_at=utcnow() + timedelta(seconds=lease_s), env_steps=env_steps)
+    )
+    session.commit()
+    return result.rowcount == 1
+
+
+def finish_run(
+    session: Session,
+    *,
+    run_id: int,
+    worker_id: str,
+    status: RunStatus,
+    env_steps: int | None = None,
+    error: str | None = None,
+) -> None:
+    values = dict(status=status.value, finished_at=utcnow(), lease_expires_at=None, error=error)
+    if env_steps is not None:
+        values["env_steps"] = env_steps
+    session.execute(update(Run).where(Run.id == run_id, Run.worker_id == worker_id).values(**values))
+    session.commit()
+
+
+def release_run(session: Session, *, run_id: int, worker_id: str, env_steps: int) -> None:
+    """Give a run back to the queue (the worker is stopping); another worker may resume it."""
+    session.execute(
+        update(Run)
+        .where(Run.id == run_id, Run.worker_id == worker_id, Run.status == RunStatus.running.value)
+        .values(status=RunStatus.queued.value, worker_id=None, lease_expires_at=None, env_steps=env_steps)
+    )
+    session.commit()
+
+
+def pending_query_count(session: Session, *, run_id: int) -> int:
+    return session.scalar(
+        select(func.count(Query.id)).where(Query.run_id == run_id, Query.status == QueryStatus.pending.value)
+    ) or 0
+
+
+def save_segment(session: Session, *, run_id: int, segment: SegmentData) -> Segment:
+    row = Segment(
+        run_id=run_id,
+        env_step=segment.env_step,
+        n_steps=segment.n_steps,
+        observations=array_to_bytes(segment.observations),
+        actions=array_to_bytes(segment.actions),
+        qpos=array_to_bytes(segment.qpos),
+        qvel=array_to_bytes(segment.qvel),
+        true_return=segment.true_return,
+    )
+    session.add(row)
+    session.flush()
+    return row
+
+
+def save_clip(session: Session, *, segment_id: int, clip: EncodedClip) -> Clip:
+    row = Clip(
+        segment_id=segment_id,
+        video=clip.video,
+        mime_type=clip.mime_type,
+        fps=clip.fps,
+        n_frames=clip.n_frames,
+        width=clip.width,
+        height=clip.height,
+    )
+    session.add(row)
+    session.flush()
+    return row
+
+
+def enqueue_query(
+    session: Session, *, run_id: int, kind: str, clip_a_id: int, clip_b_id: int | None = None, score: float | None
+) -> Query:
+    query = Query(
+        run_id=run_id, kind=kind, clip_a_id=clip_a_id, clip_b_id=clip_b_id, score=score,
+        status=QueryStatus.pending.value,
+    )
+    session.add(query)
+    session.flush()
+    return query
+
+
+@dataclass(frozen=True)
+class RatingLabels:
+    """All trainable ratings of a run. observations (B, k, obs_dim), actions (B, k, act_dim), ratings (B,)."""
+
+    label_ids: list[int]
+    observations: np.ndarray
+    actions: np.ndarray
+    ratings: np.ndarray
+
+
+def _trainable(run_id: int):  # type: ignore[no-untyped-def]
+    """Labels that train: not undone, not skipped, not practice, with a value."""
+    return (
+        Label.run_id == run_id,
+        Label.undone_at.is_(None),
+        Label.skipped.is_(False),
+        Label.practice.is_(False),
+    )
+
+
+def trainable_label_stats(session: Session, *, run_id: int) -> tuple[int, datetime | None]:
+    """How many labels would train now, and when the newest of them was given."""
+    count, newest = session.execute(
+        select(func.count(Label.id), func.max(Label.answered_at)).where(*_trainable(run_id))
+    ).one()
+    return int(count or 0), newest
+
+
+def load_rating_labels(session: Session, *, run_id: int) -> RatingLabels:
+    clip = aliased(Clip)
+    rows = session.execute(
+        select(Label.id, Label.rating, Segment.observations, Segment.actions)
+        .join(Query, Query.id == Label.query_id)
+        .join(clip, clip.id == Query.clip_a_id)
+        .join(Segment, Segment.id == clip.segment_id)
+        .where(*_trainable(run_id), Label.rating.is_not(None))
+        .order_by(Label.id)
+    ).all()
+    if not rows:
+        return RatingLabels([], np.zeros((0,)), np.zeros((0,)), np.zeros((0,), dtype=np.int64))
+    return RatingLabels(
+        label_ids=[r[0] for r in rows],
+        observations=np.stack([array_from_bytes(r[2]) for r in rows]),
+        actions=np.stack([array_from_bytes(r[3]) for r in rows]),
+        ratings=np.array([r[1] for r in rows], dtype=np.int64),
+    )
+
+
+def log_metrics(session: Session, *, run_id: int, step: int, values: dict[str, float]) -> None:
+    session.add_all(Metric(run_id=run_id, step=step, name=k, value=float(v)) for k, v in values.items())
+    session.commit()
+
+
+def latest_checkpoint(session: Session, *, run_id: int) -> Checkpoint | None:
+    return session.scalar(
+        select(Checkpoint).where(Checkpoint.run_id == run_id).order_by(Checkpoint.version.desc()).limit(1)
+    )
+
+
+def add_checkpoint(
+    session: Session, *, run_id: int, version: int, path: str, env_steps: int, label_ids: list[int]
+) -> Checkpoint:
+    row = Checkpoint(
+        run_id=run_id, version=version, path=path, env_steps=env_steps, n_labels=len(label_ids),
+        label_ids=label_ids,
+    )
+    session.add(row)
+    session.commit()
+    return row

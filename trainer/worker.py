@@ -1,0 +1,328 @@
+"""The trainer worker: claims runs and trains PPO on the learned reward, with people in the loop.
+
+Between PPO rollouts (and only then) the feedback loop:
+  1. retrains the reward ensemble once enough new labels have arrived, and swaps it in;
+  2. tops the run's queue of unlabelled queries up, picked by ensemble disagreement and rendered;
+  3. records progress: the run's step count, metrics, the worker's lease.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from sqlalchemy.orm import Session, sessionmaker
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+
+from app.db import session_scope
+from app.models import Experiment, Run, RunStatus, utcnow
+from trainer import store
+from trainer.config import RunConfig, run_config_from_experiment
+from trainer.envs import env_dt, make_vec_env, obs_act_dims, segment_steps_for
+from trainer.learned_reward import LearnedRewardVecEnv
+from trainer.render import SegmentRenderer
+from trainer.reward_model import RewardEnsemble
+from trainer.segments import SegmentRecorder
+from trainer.selection import rating_disagreement, select_top
+
+log = logging.getLogger(__name__)
+
+
+def default_worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@dataclass
+class _Progress:
+    version: int = 0
+    trained_label_ids: tuple[int, ...] = ()
+    episodes_logged: int = 0
+
+
+class FeedbackLoop:
+    """What happens between rollouts of one run: labels in, reward model out, queries out."""
+
+    def __init__(
+        self,
+        *,
+        session_factory: sessionmaker[Session],
+        run_id: int,
+        worker_id: str,
+        config: RunConfig,
+        ensemble: RewardEnsemble,
+        recorder: SegmentRecorder,
+        reward_env: LearnedRewardVecEnv,
+        renderer: SegmentRenderer,
+        progress: _Progress,
+        stop: threading.Event,
+    ) -> None:
+        self.session_factory = session_factory
+        self.run_id = run_id
+        self.worker_id = worker_id
+        self.config = config
+        self.ensemble = ensemble
+        self.recorder = recorder
+        self.reward_env = reward_env
+        self.renderer = renderer
+        self.progress = progress
+        self.stop = stop
+        self.rng = np.random.default_rng(config.seed)
+        self.lease_lost = False
+
+    def between_rollouts(self, model: PPO) -> None:
+        steps = int(model.num_timesteps)
+        with session_scope(self.session_factory) as session:
+            if not store.renew_lease(
+                session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
+            ):
+                log.warning("run %s: lease lost, stopping", self.run_id)
+                self.lease_lost = True
+                return
+            self._log_progress(session, model, steps)
+            if self._should_retrain(session):
+                self.retrain(session, model, steps)
+            self._top_up_queries(session)
+
+    # -- reward model -------------------------------------------------------------------
+
+    def _should_retrain(self, session: Session) -> bool:
+        count, newest = store.trainable_label_stats(session, run_id=self.run_id)
+        if count == 0:
+            return False
+        trained = len(self.progress.trained_label_ids)
+        if count - trained >= self.config.retrain_every:
+            return True
+        # Fewer than retrain_every new labels, or undos: retrain once they have settled.
+        stale = newest is not None and (utcnow() - newest).total_seconds() >= self.config.retrain_idle_s
+        return stale and self._label_ids_changed(session)
+
+    def _label_ids_changed(self, session: Session) -> bool:
+        labels = store.load_rating_labels(session, run_id=self.run_id)
+        return tuple(labels.label_ids) != self.progress.trained_label_ids
+
+    def retrain(self, session: Session, model: PPO, steps: int) -> bool:
+        """Train the ensemble on every trainable label, save a checkpoint; False if nothing changed."""
+        labels = store.load_rating_labels(session, run_id=self.run_id)
+        if not labels.label_ids or tuple(labels.label_ids) == self.progress.trained_label_ids:
+            return False
+        started = time.perf_counter()
+        report = self.ensemble.train_ratings(
+            labels.observations, labels.actions, labels.ratings, self.config.n_classes, self.rng
+        )
+        self.progress.trained_label_ids = tuple(labels.label_ids)
+        self.progress.version += 1
+        self.save_checkpoint(session, model, steps)
+        store.log_metrics(
+            session,
+            run_id=self.run_id,
+            step=steps,
+            values={
+                "reward_loss": report.loss,
+                "reward_accuracy": report.accuracy,
+                "labels_used": report.n_labels,
+                "reward_train_seconds": time.perf_counter() - started,
+            },
+        )
+        log.info(
+            "run %s: reward model v%d on %d labels: loss %.3f, accuracy %.2f",
+            self.run_id, self.progress.version, report.n_labels, report.loss, report.accuracy,
+        )
+        return True
+
+    def save_checkpoint(self, session: Session, model: PPO, steps: int) -> None:
+        directory = self.config.checkpoint_dir / f"v{self.progress.version:05d}"
+        directory.mkdir(parents=True, exist_ok=True)
+        torch.save(self.ensemble.checkpoint_state(), directory / "reward_model.pt")
+        model.save(directory / "ppo.zip")
+        store.add_checkpoint(
+            session,
+            run_id=self.run_id,
+            version=self.progress.version,
+            path=str(directory),
+            env_steps=steps,
+            label_ids=list(self.progress.trained_label_ids),
+        )
+
+    # -- queries ------------------------------------------------------------------------
+
+    def _top_up_queries(self, session: Session) -> None:
+        needed = self.config.queue_size - store.pending_query_count(session, run_id=self.run_id)
+        if needed <= 0 or len(self.recorder.pool) == 0:
+            return
+        needed = min(needed, len(self.recorder.pool))
+        # Rank the newest candidates: they show the current policy.
+        n_candidates = min(len(self.recorder.pool), needed * self.config.candidates_multiple)
+        offset = len(self.recorder.pool) - n_candidates
+        candidates = list(self.recorder.pool)[offset:]
+        obs = np.stack([s.observations for s in candidates])
+        act = np.stack([s.actions for s in candidates])
+        scores = rating_disagreement(self.ensemble.member_segment_returns(obs, act))
+        chosen = [int(i) for i in select_top(scores, needed)]
+        segments = self.recorder.take([offset + i for i in chosen])
+        for segment, score in zip(segments, scores[chosen]):
+            clip = self.renderer.render_clip(segment.qpos, segment.qvel)
+            row = store.save_segment(session, run_id=self.run_id, segment=segment)
+            clip_row = store.save_clip(session, segment_id=row.id, clip=clip)
+            store.enqueue_query(
+                session, run_id=self.run_id, kind="rating", clip_a_id=clip_row.id, score=float(score)
+            )
+            # Commit each query as soon as it is ready, so a participant can start at once.
+            session.commit()
+
+    # -- metrics ------------------------------------------------------------------------
+
+    def _log_progress(self, session: Session, model: PPO, steps: int) -> None:
+        values: dict[str, float] = {"env_steps": float(steps)}
+        episodes = list(model.ep_info_buffer or [])
+        if episodes:
+            # Monitor sits under the reward swap, so these are the env's own returns.
+            values["true_episode_return"] = float(np.mean([e["r"] for e in episodes]))
+            values["episode_length"] = float(np.mean([e["l"] for e in episodes]))
+        store.log_metrics(session, run_id=self.run_id, step=steps, values=values)
+
+
+class _FeedbackCallback(BaseCallback):
+    def __init__(self, loop: FeedbackLoop) -> None:
+        super().__init__()
+        self.loop = loop
+
+    def _on_step(self) -> bool:
+        return not (self.loop.stop.is_set() or self.loop.lease_lost)
+
+    def _on_rollout_end(self) -> None:
+        self.loop.between_rollouts(self.model)  # type: ignore[arg-type]
+
+
+def train_run(
+    *,
+    session_factory: sessionmaker[Session],
+    run_id: int,
+    worker_id: str,
+    data_dir: Path,
+    stop: threading.Event,
+) -> RunStatus:
+    """Train one claimed run until its total steps (done), a stop request (queued again) or lost lease."""
+    with session_scope(session_factory) as session:
+        run = session.get(Run, run_id)
+        assert run is not None
+        experiment = session.get(Experiment, run.experiment_id)
+        assert experiment is not None
+        if experiment.feedback_kind != "rating":
+            raise NotImplementedError(f"feedback kind {experiment.feedback_kind!r} is not supported yet")
+        dt = env_dt(experiment.env_id, experiment.env_kwargs)
+        steps_per_segment = experiment.segment_steps or segment_steps_for(experiment.segment_seconds or 1.5, dt)
+        config = run_config_from_experiment(experiment, run, segment_steps=steps_per_segment, data_dir=data_dir)
+        checkpoint = store.latest_checkpoint(session, run_id=run_id)
+        resume_from = Path(checkpoint.path) if checkpoint is not None else None
+        progress = _Progress()
+        if checkpoint is not None:
+            progress = _Progress(version=checkpoint.version, trained_label_ids=tuple(checkpoint.label_ids))
+
+    torch.set_num_threads(config.ppo.torch_threads)
+    venv = make_vec_env(config.env_id, config.env_kwargs, seed=config.seed)
+    obs_dim, act_dim = obs_act_dims(venv)
+    recorder = SegmentRecorder(venv, segment_steps=config.segment_steps, pool_size=config.pool_size)
+    if resume_from is not None:
+        ensemble = RewardEnsemble.from_checkpoint_state(torch.load(resume_from / "reward_model.pt", weights_only=False))
+    else:
+        ensemble = RewardEnsemble(obs_dim, act_dim, config.reward, seed=config.seed)
+    reward_env = LearnedRewardVecEnv(recorder, ensemble.predict_reward)
+    ppo = config.ppo
+    if resume_from is not None:
+        model = PPO.load(resume_from / "ppo.zip", env=reward_env, device=ppo.device)
+        log.info("run %s: resumed from checkpoint v%d at %d steps", run_id, progress.version, model.num_timesteps)
+    else:
+        model = PPO(
+            "MlpPolicy",
+            reward_env,
+            n_steps=ppo.n_steps,
+            batch_size=ppo.batch_size,
+            n_epochs=ppo.n_epochs,
+            learning_rate=ppo.learning_rate,
+            gamma=ppo.gamma,
+            gae_lambda=ppo.gae_lambda,
+            clip_range=ppo.clip_range,
+            ent_coef=ppo.ent_coef,
+            seed=config.seed,
+            device=ppo.device,
+            verbose=0,
+        )
+
+    with SegmentRenderer(config.env_id, config.env_kwargs, config.render) as renderer:
+        loop = FeedbackLoop(
+            session_factory=session_factory,
+            run_id=run_id,
+            worker_id=worker_id,
+            config=config,
+            ensemble=ensemble,
+            recorder=recorder,
+            reward_env=reward_env,
+            renderer=renderer,
+            progress=progress,
+            stop=stop,
+        )
+        remaining = config.total_steps - int(model.num_timesteps)
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=_FeedbackCallback(loop), reset_num_timesteps=False)
+        steps = int(model.num_timesteps)
+        with session_scope(session_factory) as session:
+            if loop.lease_lost:
+                return RunStatus.running  # someone else owns it now
+            if stop.is_set() and steps < config.total_steps:
+                # Keep what was learnt so far, so the run resumes here.
+                loop.progress.version += 1
+                loop.save_checkpoint(session, model, steps)
+                store.release_run(session, run_id=run_id, worker_id=worker_id, env_steps=steps)
+                return RunStatus.queued
+            # The last labels count too: the final reward model has seen every label given.
+            if not loop.retrain(session, model, steps):
+                loop.progress.version += 1
+                loop.save_checkpoint(session, model, steps)
+            store.finish_run(session, run_id=run_id, worker_id=worker_id, status=RunStatus.done, env_steps=steps)
+    venv.close()
+    return RunStatus.done
+
+
+def work(
+    *,
+    session_factory: sessionmaker[Session],
+    data_dir: Path,
+    stop: threading.Event,
+    worker_id: str | None = None,
+    poll_s: float = 2.0,
+    max_runs: int | None = None,
+    lease_s: float = 120.0,
+) -> int:
+    """Claim and train runs until stopped (or `max_runs` have ended). Returns runs trained."""
+    worker_id = worker_id or default_worker_id()
+    trained = 0
+    while not stop.is_set() and (max_runs is None or trained < max_runs):
+        with session_scope(session_factory) as session:
+            run = store.claim_run(session, worker_id=worker_id, lease_s=lease_s)
+            run_id = run.id if run is not None else None
+        if run_id is None:
+            stop.wait(poll_s)
+            continue
+        log.info("worker %s: claimed run %s", worker_id, run_id)
+        try:
+            status = train_run(
+                session_factory=session_factory, run_id=run_id, worker_id=worker_id, data_dir=data_dir, stop=stop
+            )
+            log.info("worker %s: run %s ended as %s", worker_id, run_id, status.value)
+        except Exception as exc:
+            log.exception("run %s failed", run_id)
+            with session_scope(session_factory) as session:
+                store.finish_run(
+                    session, run_id=run_id, worker_id=worker_id, status=RunStatus.failed, error=repr(exc)[:2000]
+                )
+        trained += 1
+    return trained
+
