@@ -54,6 +54,8 @@ class Base(DeclarativeBase):
 
 
 class FeedbackKind(str, enum.Enum):
+    """A condition's kind of feedback."""
+
     rating = "rating"
     preference = "preference"
 
@@ -72,25 +74,32 @@ class QueryStatus(str, enum.Enum):
 
 
 class Experiment(Base):
+    """A task (env and instructions) and the feedback conditions people work in."""
+
     __tablename__ = "experiment"
 
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
     env_id: Mapped[str] = mapped_column(String(100))
     env_kwargs: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
-    feedback_kind: Mapped[str] = mapped_column(String(20), default=FeedbackKind.rating.value)
-    n_classes: Mapped[int] = mapped_column(Integer, default=2)
-    class_labels: Mapped[list[str]] = mapped_column(JSON, default=list)
+    instructions: Mapped[str] = mapped_column(Text, default="")  # Markdown
+    # The conditions, e.g. [{"kind": "rating", "n_classes": 2, "class_labels": [...]},
+    # {"kind": "preference"}]; validated by app.conditions.Condition. Each run copies one.
+    conditions: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list)
     # Segment length: seconds of simulated time for people, or steps for synthetic runs.
     segment_seconds: Mapped[float | None] = mapped_column(Float, nullable=True, default=1.5)
     segment_steps: Mapped[int | None] = mapped_column(Integer, nullable=True)
     total_steps: Mapped[int] = mapped_column(Integer, default=4_000_000)
     queue_size: Mapped[int] = mapped_column(Integer, default=10)
     retrain_every: Mapped[int] = mapped_column(Integer, default=10)
+    query_selection: Mapped[str] = mapped_column(String(20), default="disagreement")
+    condition_minutes: Mapped[float] = mapped_column(Float, default=30.0)
+    break_minutes: Mapped[float] = mapped_column(Float, default=10.0)
     ground_truth_meaningful: Mapped[bool] = mapped_column(Boolean, default=True)
     # Extra trainer settings (seed, PPO hyperparameters); validated by trainer.config.
     trainer_config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     archived: Mapped[bool] = mapped_column(Boolean, default=False)
 
     runs: Mapped[list[Run]] = relationship(back_populates="experiment")
@@ -103,6 +112,10 @@ class Run(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
+    # The condition, copied from the experiment when the run is made.
+    feedback_kind: Mapped[str] = mapped_column(String(20))
+    n_classes: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    class_labels: Mapped[list[str]] = mapped_column(JSON, default=list)
     status: Mapped[str] = mapped_column(String(20), default=RunStatus.queued.value, index=True)
     worker_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
     lease_expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
@@ -158,10 +171,31 @@ class Participant(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     token: Mapped[str] = mapped_column(String(64), unique=True, index=True)
+    code: Mapped[str] = mapped_column(String(16), unique=True)  # short, for the researcher to read out
     experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
-    # The run whose queries this participant labels now.
-    run_id: Mapped[int | None] = mapped_column(ForeignKey("run.id"), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    assignments: Mapped[list[Assignment]] = relationship(
+        back_populates="participant", order_by="Assignment.position"
+    )
+
+
+class Assignment(Base):
+    """One participant's turn at one condition: the run they label for, and its time window."""
+
+    __tablename__ = "assignment"
+    __table_args__ = (UniqueConstraint("participant_id", "position", name="uq_assignment_position"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participant.id"), index=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
+    position: Mapped[int] = mapped_column(Integer)  # order in the participant's flow
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    ends_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # None: untimed
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+    participant: Mapped[Participant] = relationship(back_populates="assignments")
+    run: Mapped[Run] = relationship()
 
 
 class Query(Base):
@@ -197,7 +231,8 @@ class Label(Base):
     participant_id: Mapped[int] = mapped_column(ForeignKey("participant.id"), index=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
     rating: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    preference: Mapped[float | None] = mapped_column(Float, nullable=True)
+    preference: Mapped[float | None] = mapped_column(Float, nullable=True)  # 0 first, 1 second, 0.5 equal
+    cant_tell: Mapped[bool] = mapped_column(Boolean, default=False)  # stored, never trained on
     skipped: Mapped[bool] = mapped_column(Boolean, default=False)
     practice: Mapped[bool] = mapped_column(Boolean, default=False)
     shown_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # server, when served

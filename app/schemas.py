@@ -5,7 +5,10 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_validator
+
+# 0 = the first (left) clip is better, 1 = the second (right), 0.5 = equally good.
+PREFERENCE_VALUES = (0.0, 0.5, 1.0)
 
 
 class ClipRef(BaseModel):
@@ -17,9 +20,10 @@ class NextQueryOut(BaseModel):
     query_id: int
     kind: Literal["rating", "preference"]
     clips: list[ClipRef]
-    classes: list[str]
+    classes: list[str]  # rating class labels, worst first; empty for preference queries
     shown_at: datetime
     labels_given: int
+    ends_at: datetime | None  # when the condition's time is up; None when untimed
 
 
 class LabelIn(BaseModel):
@@ -30,15 +34,26 @@ class LabelIn(BaseModel):
     id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
     query_id: StrictInt
     rating: StrictInt | None = None
+    # null means "can't tell" (stored, never trained on); leave the field out for ratings.
+    preference: StrictInt | StrictFloat | None = None
     skip: StrictBool = False
     client_shown_at: datetime | None = None
     response_ms: float | None = Field(default=None, ge=0, le=24 * 3600 * 1000)
+
+    @field_validator("preference")
+    @classmethod
+    def _preference_value(cls, value: float | None) -> float | None:
+        if value is not None and float(value) not in PREFERENCE_VALUES:
+            raise ValueError("preference must be 0 (first better), 1 (second better), 0.5 (equal) or null")
+        return None if value is None else float(value)
 
 
 class LabelOut(BaseModel):
     id: str
     query_id: int
     rating: int | None
+    preference: float | None
+    cant_tell: bool
     skipped: bool
     shown_at: datetime | None
     answered_at: datetime
@@ -50,4 +65,5 @@ class LabelOut(BaseModel):
 class ParticipantOut(BaseModel):
     labels_given: int
     classes: list[str]
-    kind: Literal["rating", "preference"]
+    kind: Literal["rating", "preference"] | None  # None when no condition is open
+    ends_at: datetime | None

@@ -14,6 +14,7 @@ import threading  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
+from datetime import datetime  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
@@ -26,8 +27,9 @@ from sqlalchemy.orm import Session, sessionmaker  # noqa: E402
 from app.db import make_engine, make_session_factory  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.migrate import upgrade  # noqa: E402
-from app.models import Experiment, Participant, Run  # noqa: E402
-from app.services.experiments import create_participant, create_run  # noqa: E402
+from app.conditions import PreferenceCondition, RatingCondition, dump_conditions  # noqa: E402
+from app.models import Experiment, utcnow  # noqa: E402
+from app.services.experiments import assign, create_participant, create_run  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from trainer import store  # noqa: E402
 from trainer.envs import route_mujoco_warnings  # noqa: E402
@@ -113,21 +115,66 @@ def add_rating_queries(
     return ids
 
 
-@pytest.fixture
-def study(session_factory: sessionmaker[Session], real_segment: SegmentData, real_clip: EncodedClip) -> Study:
-    """A rating experiment with 4 classes, one run, two participants and 5 queued queries."""
+def add_preference_queries(
+    session: Session, *, run_id: int, segment: SegmentData, clip: EncodedClip, n: int
+) -> list[int]:
+    ids = []
+    for _ in range(n):
+        clips = []
+        for _side in range(2):
+            seg = store.save_segment(session, run_id=run_id, segment=segment)
+            clips.append(store.save_clip(session, segment_id=seg.id, clip=clip).id)
+        query = store.enqueue_query(
+            session, run_id=run_id, kind="preference", clip_a_id=clips[0], clip_b_id=clips[1], score=0.0
+        )
+        ids.append(query.id)
+    session.commit()
+    return ids
+
+
+def make_study(
+    session_factory: sessionmaker[Session],
+    *,
+    condition: RatingCondition | PreferenceCondition,
+    segment: SegmentData,
+    clip: EncodedClip,
+    n_queries: int = 5,
+    ends_at: datetime | None = None,
+) -> Study:
+    """An experiment with one condition, one run, two participants labelling it, and queued queries."""
     with session_factory() as session:
         experiment = Experiment(
-            name="test", env_id="HalfCheetah-v5", env_kwargs={}, feedback_kind="rating",
-            n_classes=len(CLASSES), class_labels=CLASSES, segment_seconds=1.5, total_steps=10_000,
+            name="test", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
+            segment_seconds=1.5, total_steps=10_000,
         )
         session.add(experiment)
         session.flush()
-        run: Run = create_run(session, experiment=experiment)
-        participant: Participant = create_participant(session, experiment=experiment, run=run)
-        other: Participant = create_participant(session, experiment=experiment, run=run)
-        query_ids = add_rating_queries(session, run_id=run.id, segment=real_segment, clip=real_clip, n=5)
-        return Study(experiment.id, run.id, participant.token, other.token, query_ids)
+        run = create_run(session, experiment=experiment, condition=condition)
+        tokens = []
+        for _ in range(2):
+            participant = create_participant(session, experiment=experiment)
+            assign(session, participant=participant, run=run, position=0, started_at=utcnow(), ends_at=ends_at)
+            tokens.append(participant.token)
+        add = add_rating_queries if condition.kind == "rating" else add_preference_queries
+        query_ids = add(session, run_id=run.id, segment=segment, clip=clip, n=n_queries)
+        return Study(experiment.id, run.id, tokens[0], tokens[1], query_ids)
+
+
+@pytest.fixture
+def study(session_factory: sessionmaker[Session], real_segment: SegmentData, real_clip: EncodedClip) -> Study:
+    """A rating experiment with 4 classes, one run, two participants and 5 queued queries."""
+    return make_study(
+        session_factory, condition=RatingCondition(n_classes=4, class_labels=tuple(CLASSES)),
+        segment=real_segment, clip=real_clip,
+    )
+
+
+@pytest.fixture
+def preference_study(
+    session_factory: sessionmaker[Session], real_segment: SegmentData, real_clip: EncodedClip
+) -> Study:
+    """A preference experiment: one run, two participants and 5 queued two-clip queries."""
+    return make_study(session_factory, condition=PreferenceCondition(), segment=real_segment, clip=real_clip)
 
 
 def free_port() -> int:

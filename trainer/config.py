@@ -11,6 +11,7 @@ from trainer.render import RenderConfig
 from trainer.reward_model import RewardModelConfig
 
 T = TypeVar("T")
+QUERY_SELECTIONS = ("disagreement", "uniform")
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,9 @@ class RunConfig:
     env_id: str
     env_kwargs: dict[str, Any]
     feedback_kind: str
-    n_classes: int
+    """"rating" or "preference": the run's condition."""
+    n_classes: int | None
+    """Rating classes; None for preference runs."""
     segment_steps: int
     """Steps per segment: from the experiment's seconds ÷ env dt, or given directly."""
     total_steps: int
@@ -51,6 +54,8 @@ class RunConfig:
     """...or once the newest untrained label is this old, so a few last labels still count."""
     pool_size: int = 500
     """Newest candidate segments kept in memory for query selection."""
+    query_selection: str = "disagreement"
+    """"disagreement" (ensemble std) or "uniform"."""
     candidates_multiple: int = 5
     """Disagreement is ranked over up to this many × the queries needed."""
     seed: int = 0
@@ -83,11 +88,14 @@ def run_config_from_experiment(
     ppo = _build(PPOConfig, extra.pop("ppo", {}))
     reward = _build(RewardModelConfig, extra.pop("reward", {}))
     render = _build(RenderConfig, extra.pop("render", {}))
+    if experiment.query_selection not in QUERY_SELECTIONS:
+        raise ValueError(f"unknown query selection {experiment.query_selection!r}; use one of {QUERY_SELECTIONS}")
     base = dict(
         env_id=experiment.env_id,
         env_kwargs=dict(experiment.env_kwargs or {}),
-        feedback_kind=experiment.feedback_kind,
-        n_classes=experiment.n_classes,
+        feedback_kind=run.feedback_kind,
+        n_classes=run.n_classes,
+        query_selection=experiment.query_selection,
         segment_steps=segment_steps,
         total_steps=run.total_steps,
         queue_size=experiment.queue_size,

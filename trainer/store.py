@@ -149,13 +149,27 @@ class RatingLabels:
     ratings: np.ndarray
 
 
+@dataclass(frozen=True)
+class PreferenceLabels:
+    """All trainable preferences of a run: pairs (a, b) of segments, each (B, k, dim);
+    preferences (B,) in {0, 0.5, 1}, 1 meaning b is better."""
+
+    label_ids: list[int]
+    observations_a: np.ndarray
+    actions_a: np.ndarray
+    observations_b: np.ndarray
+    actions_b: np.ndarray
+    preferences: np.ndarray
+
+
 def _trainable(run_id: int):  # type: ignore[no-untyped-def]
-    """Labels that train: not undone, not skipped, not practice, with a value."""
+    """Labels that train: not undone, skipped, practice or "can't tell"."""
     return (
         Label.run_id == run_id,
         Label.undone_at.is_(None),
         Label.skipped.is_(False),
         Label.practice.is_(False),
+        Label.cant_tell.is_(False),
     )
 
 
@@ -177,14 +191,45 @@ def load_rating_labels(session: Session, *, run_id: int) -> RatingLabels:
         .where(*_trainable(run_id), Label.rating.is_not(None))
         .order_by(Label.id)
     ).all()
-    if not rows:
-        return RatingLabels([], np.zeros((0,)), np.zeros((0,)), np.zeros((0,), dtype=np.int64))
     return RatingLabels(
         label_ids=[r[0] for r in rows],
-        observations=np.stack([array_from_bytes(r[2]) for r in rows]),
-        actions=np.stack([array_from_bytes(r[3]) for r in rows]),
+        observations=_stack([r[2] for r in rows]),
+        actions=_stack([r[3] for r in rows]),
         ratings=np.array([r[1] for r in rows], dtype=np.int64),
     )
+
+
+def load_preference_labels(session: Session, *, run_id: int) -> PreferenceLabels:
+    clip_a, clip_b = aliased(Clip), aliased(Clip)
+    seg_a, seg_b = aliased(Segment), aliased(Segment)
+    rows = session.execute(
+        select(Label.id, Label.preference, seg_a.observations, seg_a.actions, seg_b.observations, seg_b.actions)
+        .join(Query, Query.id == Label.query_id)
+        .join(clip_a, clip_a.id == Query.clip_a_id)
+        .join(seg_a, seg_a.id == clip_a.segment_id)
+        .join(clip_b, clip_b.id == Query.clip_b_id)
+        .join(seg_b, seg_b.id == clip_b.segment_id)
+        .where(*_trainable(run_id), Label.preference.is_not(None))
+        .order_by(Label.id)
+    ).all()
+    return PreferenceLabels(
+        label_ids=[r[0] for r in rows],
+        observations_a=_stack([r[2] for r in rows]),
+        actions_a=_stack([r[3] for r in rows]),
+        observations_b=_stack([r[4] for r in rows]),
+        actions_b=_stack([r[5] for r in rows]),
+        preferences=np.array([r[1] for r in rows], dtype=np.float32),
+    )
+
+
+def load_labels(session: Session, *, run_id: int, kind: str) -> RatingLabels | PreferenceLabels:
+    if kind == "rating":
+        return load_rating_labels(session, run_id=run_id)
+    return load_preference_labels(session, run_id=run_id)
+
+
+def _stack(blobs: list[bytes]) -> np.ndarray:
+    return np.stack([array_from_bytes(b) for b in blobs]) if blobs else np.zeros((0,), dtype=np.float32)
 
 
 def log_metrics(session: Session, *, run_id: int, step: int, values: dict[str, float]) -> None:

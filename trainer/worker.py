@@ -30,8 +30,8 @@ from trainer.envs import env_dt, make_vec_env, obs_act_dims, segment_steps_for
 from trainer.learned_reward import LearnedRewardVecEnv
 from trainer.render import SegmentRenderer
 from trainer.reward_model import RewardEnsemble
-from trainer.segments import SegmentRecorder
-from trainer.selection import rating_disagreement, select_top
+from trainer.segments import SegmentData, SegmentRecorder
+from trainer.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
 
 log = logging.getLogger(__name__)
 
@@ -105,18 +105,25 @@ class FeedbackLoop:
         return stale and self._label_ids_changed(session)
 
     def _label_ids_changed(self, session: Session) -> bool:
-        labels = store.load_rating_labels(session, run_id=self.run_id)
+        labels = store.load_labels(session, run_id=self.run_id, kind=self.config.feedback_kind)
         return tuple(labels.label_ids) != self.progress.trained_label_ids
 
     def retrain(self, session: Session, model: PPO, steps: int) -> bool:
         """Train the ensemble on every trainable label, save a checkpoint; False if nothing changed."""
-        labels = store.load_rating_labels(session, run_id=self.run_id)
+        labels = store.load_labels(session, run_id=self.run_id, kind=self.config.feedback_kind)
         if not labels.label_ids or tuple(labels.label_ids) == self.progress.trained_label_ids:
             return False
         started = time.perf_counter()
-        report = self.ensemble.train_ratings(
-            labels.observations, labels.actions, labels.ratings, self.config.n_classes, self.rng
-        )
+        if isinstance(labels, store.RatingLabels):
+            assert self.config.n_classes is not None
+            report = self.ensemble.train_ratings(
+                labels.observations, labels.actions, labels.ratings, self.config.n_classes, self.rng
+            )
+        else:
+            report = self.ensemble.train_preferences(
+                labels.observations_a, labels.actions_a, labels.observations_b, labels.actions_b,
+                labels.preferences, self.rng,
+            )
         self.progress.trained_label_ids = tuple(labels.label_ids)
         self.progress.version += 1
         self.save_checkpoint(session, model, steps)
@@ -155,27 +162,71 @@ class FeedbackLoop:
 
     def _top_up_queries(self, session: Session) -> None:
         needed = self.config.queue_size - store.pending_query_count(session, run_id=self.run_id)
-        if needed <= 0 or len(self.recorder.pool) == 0:
+        if needed <= 0:
             return
+        if self.config.feedback_kind == "rating":
+            self._queue_ratings(session, needed)
+        else:
+            self._queue_preferences(session, needed)
+
+    def _newest_candidates(self, n: int) -> tuple[int, list[SegmentData]]:
+        """The newest n segments of the pool (they show the current policy), and their offset."""
+        n = min(n, len(self.recorder.pool))
+        offset = len(self.recorder.pool) - n
+        return offset, list(self.recorder.pool)[offset:]
+
+    def _member_returns(self, segments: list[SegmentData]) -> np.ndarray:
+        obs = np.stack([s.observations for s in segments])
+        act = np.stack([s.actions for s in segments])
+        return self.ensemble.member_segment_returns(obs, act)  # (M, N)
+
+    def _queue_ratings(self, session: Session, needed: int) -> None:
         needed = min(needed, len(self.recorder.pool))
-        # Rank the newest candidates: they show the current policy.
-        n_candidates = min(len(self.recorder.pool), needed * self.config.candidates_multiple)
-        offset = len(self.recorder.pool) - n_candidates
-        candidates = list(self.recorder.pool)[offset:]
-        obs = np.stack([s.observations for s in candidates])
-        act = np.stack([s.actions for s in candidates])
-        scores = rating_disagreement(self.ensemble.member_segment_returns(obs, act))
-        chosen = [int(i) for i in select_top(scores, needed)]
-        segments = self.recorder.take([offset + i for i in chosen])
+        if needed == 0:
+            return
+        offset, candidates = self._newest_candidates(needed * self.config.candidates_multiple)
+        if self.config.query_selection == "uniform":
+            chosen = select_uniform(len(candidates), needed, self.rng)
+            scores = np.zeros(len(candidates))
+        else:
+            scores = rating_disagreement(self._member_returns(candidates))
+            chosen = select_top(scores, needed)
+        segments = self.recorder.take([offset + int(i) for i in chosen])
         for segment, score in zip(segments, scores[chosen]):
-            clip = self.renderer.render_clip(segment.qpos, segment.qvel)
-            row = store.save_segment(session, run_id=self.run_id, segment=segment)
-            clip_row = store.save_clip(session, segment_id=row.id, clip=clip)
-            store.enqueue_query(
-                session, run_id=self.run_id, kind="rating", clip_a_id=clip_row.id, score=float(score)
-            )
+            clip_id = self._store_clip(session, segment)
+            store.enqueue_query(session, run_id=self.run_id, kind="rating", clip_a_id=clip_id, score=float(score))
             # Commit each query as soon as it is ready, so a participant can start at once.
             session.commit()
+
+    def _queue_preferences(self, session: Session, needed: int) -> None:
+        needed = min(needed, len(self.recorder.pool) // 2)
+        if needed == 0:
+            return
+        offset, candidates = self._newest_candidates(2 * needed * self.config.candidates_multiple)
+        # Random disjoint pairs of candidates; disagreement ranks them.
+        order = self.rng.permutation(len(candidates))
+        pairs = order[: len(order) // 2 * 2].reshape(-1, 2)
+        if self.config.query_selection == "uniform":
+            chosen = select_uniform(len(pairs), needed, self.rng)
+            scores = np.zeros(len(pairs))
+        else:
+            returns = self._member_returns(candidates)
+            scores = preference_disagreement(returns[:, pairs[:, 0]], returns[:, pairs[:, 1]])
+            chosen = select_top(scores, needed)
+        flat = [offset + int(j) for i in chosen for j in pairs[i]]
+        segments = self.recorder.take(flat)
+        for k, score in enumerate(scores[chosen]):
+            clip_a = self._store_clip(session, segments[2 * k])
+            clip_b = self._store_clip(session, segments[2 * k + 1])
+            store.enqueue_query(
+                session, run_id=self.run_id, kind="preference", clip_a_id=clip_a, clip_b_id=clip_b, score=float(score)
+            )
+            session.commit()
+
+    def _store_clip(self, session: Session, segment: SegmentData) -> int:
+        clip = self.renderer.render_clip(segment.qpos, segment.qvel)
+        row = store.save_segment(session, run_id=self.run_id, segment=segment)
+        return store.save_clip(session, segment_id=row.id, clip=clip).id
 
     # -- metrics ------------------------------------------------------------------------
 
@@ -215,8 +266,6 @@ def train_run(
         assert run is not None
         experiment = session.get(Experiment, run.experiment_id)
         assert experiment is not None
-        if experiment.feedback_kind != "rating":
-            raise NotImplementedError(f"feedback kind {experiment.feedback_kind!r} is not supported yet")
         dt = env_dt(experiment.env_id, experiment.env_kwargs)
         steps_per_segment = experiment.segment_steps or segment_steps_for(experiment.segment_seconds or 1.5, dt)
         config = run_config_from_experiment(experiment, run, segment_steps=steps_per_segment, data_dir=data_dir)

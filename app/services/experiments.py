@@ -1,17 +1,20 @@
-"""Experiments, runs and participants: creating them and the demo set-up."""
+"""Experiments, runs, participants and their assignments; the demo set-up."""
 
 from __future__ import annotations
 
 import secrets
 from dataclasses import dataclass
+from datetime import datetime
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.models import Experiment, Participant, Run, RunStatus
+from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+from app.models import Assignment, Experiment, Participant, Run, RunStatus, utcnow
 
 DEMO_NAME = "Demo: HalfCheetah, 4 rating classes"
-DEMO_CLASSES = ["very bad", "bad", "good", "very good"]
+# Short codes avoid characters people confuse when reading them out (0/O, 1/I/L).
+_CODE_ALPHABET = "ABCDEFGHJKMNPQRSTUVWXYZ23456789"
 
 
 def new_token() -> str:
@@ -19,9 +22,18 @@ def new_token() -> str:
     return secrets.token_urlsafe(32)
 
 
-def create_run(session: Session, *, experiment: Experiment, seed: int = 0) -> Run:
+def new_code() -> str:
+    return "".join(secrets.choice(_CODE_ALPHABET) for _ in range(8))
+
+
+def create_run(
+    session: Session, *, experiment: Experiment, condition: RatingCondition | PreferenceCondition, seed: int = 0
+) -> Run:
     run = Run(
         experiment_id=experiment.id,
+        feedback_kind=condition.kind,
+        n_classes=condition.n_classes if isinstance(condition, RatingCondition) else None,
+        class_labels=list(condition.class_labels) if isinstance(condition, RatingCondition) else [],
         status=RunStatus.queued.value,
         total_steps=experiment.total_steps,
         seed=seed,
@@ -31,13 +43,28 @@ def create_run(session: Session, *, experiment: Experiment, seed: int = 0) -> Ru
     return run
 
 
-def create_participant(session: Session, *, experiment: Experiment, run: Run | None) -> Participant:
-    participant = Participant(
-        token=new_token(), experiment_id=experiment.id, run_id=run.id if run is not None else None
-    )
+def create_participant(session: Session, *, experiment: Experiment) -> Participant:
+    participant = Participant(token=new_token(), code=new_code(), experiment_id=experiment.id)
     session.add(participant)
     session.flush()
     return participant
+
+
+def assign(
+    session: Session,
+    *,
+    participant: Participant,
+    run: Run,
+    position: int,
+    started_at: datetime | None = None,
+    ends_at: datetime | None = None,
+) -> Assignment:
+    assignment = Assignment(
+        participant_id=participant.id, run_id=run.id, position=position, started_at=started_at, ends_at=ends_at
+    )
+    session.add(assignment)
+    session.flush()
+    return assignment
 
 
 @dataclass(frozen=True)
@@ -48,7 +75,7 @@ class Demo:
 
 
 def ensure_demo(session: Session) -> Demo:
-    """The demo experiment (HalfCheetah-v5, rating, 4 classes) with one run and one participant.
+    """The demo experiment (HalfCheetah-v5, rating, 4 classes), one run, one untimed participant.
 
     Created on first start; later starts return the same rows, so the printed link stays valid.
     """
@@ -58,24 +85,23 @@ def ensure_demo(session: Session) -> Demo:
             name=DEMO_NAME,
             env_id="HalfCheetah-v5",
             env_kwargs={},
-            feedback_kind="rating",
-            n_classes=len(DEMO_CLASSES),
-            class_labels=DEMO_CLASSES,
+            instructions="Rate how well the cheetah runs forward: fast and upright is very good.",
+            conditions=dump_conditions([RatingCondition(n_classes=4)]),
             segment_seconds=1.5,
             total_steps=4_000_000,
-            queue_size=10,
-            retrain_every=10,
             ground_truth_meaningful=True,
         )
         session.add(experiment)
         session.flush()
     run = session.scalar(select(Run).where(Run.experiment_id == experiment.id).order_by(Run.id).limit(1))
     if run is None:
-        run = create_run(session, experiment=experiment)
+        run = create_run(session, experiment=experiment, condition=RatingCondition(n_classes=4))
     participant = session.scalar(
         select(Participant).where(Participant.experiment_id == experiment.id).order_by(Participant.id).limit(1)
     )
     if participant is None:
-        participant = create_participant(session, experiment=experiment, run=run)
+        participant = create_participant(session, experiment=experiment)
+        assign(session, participant=participant, run=run, position=0, started_at=utcnow())
     session.commit()
     return Demo(experiment=experiment, run=run, participant=participant)
+

@@ -10,7 +10,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.errors import Conflict, Invalid, NotFound
-from app.models import Experiment, Label, Participant, Query, QueryStatus
+from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.schemas import LabelIn
 
 # A few tries are enough: each lost race means another participant took a query.
@@ -31,21 +31,42 @@ def get_participant(session: Session, *, token: str) -> Participant:
     return participant
 
 
-def experiment_of(session: Session, participant: Participant) -> Experiment:
-    experiment = session.get(Experiment, participant.experiment_id)
-    assert experiment is not None  # foreign key
-    return experiment
-
-
-def count_labels(session: Session, *, participant: Participant) -> int:
-    """Labels given and not undone, skips excluded."""
+def current_assignment(session: Session, *, participant: Participant) -> Assignment | None:
+    """The condition the participant is in now: started and not finished."""
     return session.scalar(
-        select(func.count(Label.id)).where(
-            Label.participant_id == participant.id,
-            Label.undone_at.is_(None),
-            Label.skipped.is_(False),
+        select(Assignment)
+        .where(
+            Assignment.participant_id == participant.id,
+            Assignment.started_at.is_not(None),
+            Assignment.finished_at.is_(None),
         )
-    ) or 0
+        .order_by(Assignment.position)
+        .limit(1)
+    )
+
+
+def _open_assignment(session: Session, participant: Participant, now: datetime) -> Assignment:
+    """The current assignment if labels are accepted now; Conflict otherwise."""
+    assignment = current_assignment(session, participant=participant)
+    if assignment is None:
+        raise Conflict("no labelling condition is open for this participant")
+    if assignment.ends_at is not None and now >= assignment.ends_at:
+        raise Conflict("time is up for this condition: no more labels are accepted")
+    return assignment
+
+
+def run_of(session: Session, assignment: Assignment) -> Run:
+    run = session.get(Run, assignment.run_id)
+    assert run is not None  # foreign key
+    return run
+
+
+def count_labels(session: Session, *, participant: Participant, run_id: int | None = None) -> int:
+    """Labels given and not undone, skips excluded; for one run if given."""
+    conditions = [Label.participant_id == participant.id, Label.undone_at.is_(None), Label.skipped.is_(False)]
+    if run_id is not None:
+        conditions.append(Label.run_id == run_id)
+    return session.scalar(select(func.count(Label.id)).where(*conditions)) or 0
 
 
 def next_query(session: Session, *, participant: Participant, now: datetime) -> Query | None:
@@ -55,21 +76,24 @@ def next_query(session: Session, *, participant: Participant, now: datetime) -> 
     an undone label's query comes back); otherwise the oldest pending query of their run is
     claimed with a conditional update, so two participants never get the same one.
     """
+    assignment = _open_assignment(session, participant, now)
     served = session.scalar(
         select(Query)
-        .where(Query.participant_id == participant.id, Query.status == QueryStatus.served.value)
+        .where(
+            Query.participant_id == participant.id,
+            Query.run_id == assignment.run_id,
+            Query.status == QueryStatus.served.value,
+        )
         .order_by(Query.shown_at.desc(), Query.id.desc())
         .limit(1)
     )
     if served is not None:
         return served
-    if participant.run_id is None:
-        return None
 
     for _ in range(_CLAIM_ATTEMPTS):
         candidate_id = session.scalar(
             select(Query.id)
-            .where(Query.run_id == participant.run_id, Query.status == QueryStatus.pending.value)
+            .where(Query.run_id == assignment.run_id, Query.status == QueryStatus.pending.value)
             .order_by(Query.id)
             .limit(1)
         )
@@ -86,28 +110,50 @@ def next_query(session: Session, *, participant: Participant, now: datetime) -> 
     return None
 
 
-def _check_value(experiment: Experiment, query: Query, data: LabelIn) -> None:
+def _check_value(run: Run, query: Query, data: LabelIn) -> None:
+    """The answer fits the query's kind and the run's classes, or Invalid."""
+    given = data.model_fields_set
+    if "rating" in given and "preference" in given:
+        raise Invalid("give either rating or preference, not both")
     if data.skip:
-        if data.rating is not None:
-            raise Invalid("a skip carries no rating")
+        if data.rating is not None or data.preference is not None:
+            raise Invalid("a skip carries no rating or preference")
         return
-    if query.kind != "rating":
-        raise Invalid(f"query {query.id} is a {query.kind} query; this API takes ratings only")
-    if data.rating is None:
-        raise Invalid("rating is required (or skip: true)")
-    if not 0 <= data.rating < experiment.n_classes:
-        raise Invalid(f"rating must be an integer in 0..{experiment.n_classes - 1}")
+    if query.kind == "rating":
+        if "preference" in given:
+            raise Invalid(f"query {query.id} is a rating query: send rating, not preference")
+        if data.rating is None:
+            raise Invalid("rating is required (or skip: true)")
+        assert run.n_classes is not None
+        if not 0 <= data.rating < run.n_classes:
+            raise Invalid(f"rating must be an integer in 0..{run.n_classes - 1}")
+    else:
+        if "rating" in given:
+            raise Invalid(f"query {query.id} is a preference query: send preference, not rating")
+        if "preference" not in given:
+            raise Invalid("preference is required: 0, 1, 0.5 or null (can't tell); or skip: true")
 
 
 def _same_answer(label: Label, data: LabelIn) -> bool:
-    return label.query_id == data.query_id and label.rating == data.rating and label.skipped == data.skip
+    cant_tell = "preference" in data.model_fields_set and data.preference is None
+    return (
+        label.query_id == data.query_id
+        and label.rating == data.rating
+        and label.preference == data.preference
+        and label.cant_tell == cant_tell
+        and label.skipped == data.skip
+    )
+
+
+def _find_by_client_id(session: Session, participant: Participant, client_id: str) -> Label | None:
+    return session.scalar(
+        select(Label).where(Label.participant_id == participant.id, Label.client_id == client_id)
+    )
 
 
 def submit_label(session: Session, *, participant: Participant, data: LabelIn, now: datetime) -> SubmitResult:
     """Store one label. Replaying a stored client id returns that label and stores nothing."""
-    existing = session.scalar(
-        select(Label).where(Label.participant_id == participant.id, Label.client_id == data.id)
-    )
+    existing = _find_by_client_id(session, participant, data.id)
     if existing is not None:
         if not _same_answer(existing, data):
             raise Conflict(f"label id {data.id} was already used for a different answer")
@@ -116,10 +162,12 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
     query = session.get(Query, data.query_id)
     if query is None:
         raise NotFound(f"unknown query {data.query_id}")
-    experiment = experiment_of(session, participant)
-    _check_value(experiment, query, data)
     if query.participant_id != participant.id:
         raise Conflict(f"query {query.id} was not served to this participant")
+    assignment = _open_assignment(session, participant, now)
+    if query.run_id != assignment.run_id:
+        raise Conflict(f"query {query.id} belongs to another condition")
+    _check_value(run_of(session, assignment), query, data)
     if query.status != QueryStatus.served.value:
         raise Conflict(f"query {query.id} is already answered")
 
@@ -131,15 +179,17 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
         query_id=query.id,
         participant_id=participant.id,
         run_id=query.run_id,
-        rating=None if data.skip else data.rating,
+        rating=data.rating,
+        preference=data.preference,
+        cant_tell=not data.skip and query.kind == "preference" and data.preference is None,
         skipped=data.skip,
         shown_at=query.shown_at,
         client_shown_at=data.client_shown_at,
         answered_at=now,
         response_ms=response_ms,
     )
-    # The status check and the label insert commit together; the conditional update
-    # makes a concurrent second answer to the same query lose cleanly.
+    # The conditional update and the insert commit together: of two answers racing for one
+    # query, exactly one is stored.
     answered = session.execute(
         update(Query)
         .where(Query.id == query.id, Query.status == QueryStatus.served.value)
@@ -154,19 +204,23 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
             pass
     # Lost a race: another request answered this query first, perhaps a retry of this one.
     session.rollback()
-    stored = session.scalar(
-        select(Label).where(Label.participant_id == participant.id, Label.client_id == data.id)
-    )
+    stored = _find_by_client_id(session, participant, data.id)
     if stored is not None and _same_answer(stored, data):
         return SubmitResult(stored, created=False)
     raise Conflict(f"query {query.id} is already answered")
 
 
 def undo_last_label(session: Session, *, participant: Participant, now: datetime) -> Label:
-    """Mark the participant's last label undone (kept, never trained on) and serve its query again."""
+    """Mark the participant's last label in this condition undone (kept, never trained on)
+    and serve its query again."""
+    assignment = _open_assignment(session, participant, now)
     label = session.scalar(
         select(Label)
-        .where(Label.participant_id == participant.id, Label.undone_at.is_(None))
+        .where(
+            Label.participant_id == participant.id,
+            Label.run_id == assignment.run_id,
+            Label.undone_at.is_(None),
+        )
         .order_by(Label.answered_at.desc(), Label.id.desc())
         .limit(1)
     )

@@ -1,8 +1,8 @@
-"""Baseline schema: experiments, runs, segments, clips, queries, labels, participants, metrics, checkpoints.
+"""Baseline schema: experiments and their runs, participants and assignments, segments, clips, queries, labels, metrics, checkpoints.
 
 Revision ID: 0001
 Revises:
-Create Date: 2026-12-13 07:44:21.072416
+Create Date: 2026-12-13 07:53:17.571729
 """
 
 from __future__ import annotations
@@ -23,23 +23,43 @@ def upgrade() -> None:
     sa.Column('name', sa.String(length=200), nullable=False),
     sa.Column('env_id', sa.String(length=100), nullable=False),
     sa.Column('env_kwargs', sa.JSON(), nullable=False),
-    sa.Column('feedback_kind', sa.String(length=20), nullable=False),
-    sa.Column('n_classes', sa.Integer(), nullable=False),
-    sa.Column('class_labels', sa.JSON(), nullable=False),
+    sa.Column('instructions', sa.Text(), nullable=False),
+    sa.Column('conditions', sa.JSON(), nullable=False),
     sa.Column('segment_seconds', sa.Float(), nullable=True),
     sa.Column('segment_steps', sa.Integer(), nullable=True),
     sa.Column('total_steps', sa.Integer(), nullable=False),
     sa.Column('queue_size', sa.Integer(), nullable=False),
     sa.Column('retrain_every', sa.Integer(), nullable=False),
+    sa.Column('query_selection', sa.String(length=20), nullable=False),
+    sa.Column('condition_minutes', sa.Float(), nullable=False),
+    sa.Column('break_minutes', sa.Float(), nullable=False),
     sa.Column('ground_truth_meaningful', sa.Boolean(), nullable=False),
     sa.Column('trainer_config', sa.JSON(), nullable=False),
     sa.Column('created_at', sa.DateTime(), nullable=False),
+    sa.Column('started_at', sa.DateTime(), nullable=True),
     sa.Column('archived', sa.Boolean(), nullable=False),
     sa.PrimaryKeyConstraint('id')
     )
+    op.create_table('participant',
+    sa.Column('id', sa.Integer(), nullable=False),
+    sa.Column('token', sa.String(length=64), nullable=False),
+    sa.Column('code', sa.String(length=16), nullable=False),
+    sa.Column('experiment_id', sa.Integer(), nullable=False),
+    sa.Column('created_at', sa.DateTime(), nullable=False),
+    sa.ForeignKeyConstraint(['experiment_id'], ['experiment.id'], ),
+    sa.PrimaryKeyConstraint('id'),
+    sa.UniqueConstraint('code')
+    )
+    with op.batch_alter_table('participant', schema=None) as batch_op:
+        batch_op.create_index(batch_op.f('ix_participant_experiment_id'), ['experiment_id'], unique=False)
+        batch_op.create_index(batch_op.f('ix_participant_token'), ['token'], unique=True)
+
     op.create_table('run',
     sa.Column('id', sa.Integer(), nullable=False),
     sa.Column('experiment_id', sa.Integer(), nullable=False),
+    sa.Column('feedback_kind', sa.String(length=20), nullable=False),
+    sa.Column('n_classes', sa.Integer(), nullable=True),
+    sa.Column('class_labels', sa.JSON(), nullable=False),
     sa.Column('status', sa.String(length=20), nullable=False),
     sa.Column('worker_id', sa.String(length=200), nullable=True),
     sa.Column('lease_expires_at', sa.DateTime(), nullable=True),
@@ -56,6 +76,23 @@ def upgrade() -> None:
     with op.batch_alter_table('run', schema=None) as batch_op:
         batch_op.create_index(batch_op.f('ix_run_experiment_id'), ['experiment_id'], unique=False)
         batch_op.create_index(batch_op.f('ix_run_status'), ['status'], unique=False)
+
+    op.create_table('assignment',
+    sa.Column('id', sa.Integer(), nullable=False),
+    sa.Column('participant_id', sa.Integer(), nullable=False),
+    sa.Column('run_id', sa.Integer(), nullable=False),
+    sa.Column('position', sa.Integer(), nullable=False),
+    sa.Column('started_at', sa.DateTime(), nullable=True),
+    sa.Column('ends_at', sa.DateTime(), nullable=True),
+    sa.Column('finished_at', sa.DateTime(), nullable=True),
+    sa.ForeignKeyConstraint(['participant_id'], ['participant.id'], ),
+    sa.ForeignKeyConstraint(['run_id'], ['run.id'], ),
+    sa.PrimaryKeyConstraint('id'),
+    sa.UniqueConstraint('participant_id', 'position', name='uq_assignment_position')
+    )
+    with op.batch_alter_table('assignment', schema=None) as batch_op:
+        batch_op.create_index(batch_op.f('ix_assignment_participant_id'), ['participant_id'], unique=False)
+        batch_op.create_index(batch_op.f('ix_assignment_run_id'), ['run_id'], unique=False)
 
     op.create_table('checkpoint',
     sa.Column('id', sa.Integer(), nullable=False),
@@ -86,20 +123,6 @@ def upgrade() -> None:
     with op.batch_alter_table('metric', schema=None) as batch_op:
         batch_op.create_index(batch_op.f('ix_metric_name'), ['name'], unique=False)
         batch_op.create_index(batch_op.f('ix_metric_run_id'), ['run_id'], unique=False)
-
-    op.create_table('participant',
-    sa.Column('id', sa.Integer(), nullable=False),
-    sa.Column('token', sa.String(length=64), nullable=False),
-    sa.Column('experiment_id', sa.Integer(), nullable=False),
-    sa.Column('run_id', sa.Integer(), nullable=True),
-    sa.Column('created_at', sa.DateTime(), nullable=False),
-    sa.ForeignKeyConstraint(['experiment_id'], ['experiment.id'], ),
-    sa.ForeignKeyConstraint(['run_id'], ['run.id'], ),
-    sa.PrimaryKeyConstraint('id')
-    )
-    with op.batch_alter_table('participant', schema=None) as batch_op:
-        batch_op.create_index(batch_op.f('ix_participant_experiment_id'), ['experiment_id'], unique=False)
-        batch_op.create_index(batch_op.f('ix_participant_token'), ['token'], unique=True)
 
     op.create_table('segment',
     sa.Column('id', sa.Integer(), nullable=False),
@@ -163,6 +186,7 @@ def upgrade() -> None:
     sa.Column('run_id', sa.Integer(), nullable=False),
     sa.Column('rating', sa.Integer(), nullable=True),
     sa.Column('preference', sa.Float(), nullable=True),
+    sa.Column('cant_tell', sa.Boolean(), nullable=False),
     sa.Column('skipped', sa.Boolean(), nullable=False),
     sa.Column('practice', sa.Boolean(), nullable=False),
     sa.Column('shown_at', sa.DateTime(), nullable=True),
@@ -205,11 +229,6 @@ def downgrade() -> None:
         batch_op.drop_index(batch_op.f('ix_segment_run_id'))
 
     op.drop_table('segment')
-    with op.batch_alter_table('participant', schema=None) as batch_op:
-        batch_op.drop_index(batch_op.f('ix_participant_token'))
-        batch_op.drop_index(batch_op.f('ix_participant_experiment_id'))
-
-    op.drop_table('participant')
     with op.batch_alter_table('metric', schema=None) as batch_op:
         batch_op.drop_index(batch_op.f('ix_metric_run_id'))
         batch_op.drop_index(batch_op.f('ix_metric_name'))
@@ -219,9 +238,19 @@ def downgrade() -> None:
         batch_op.drop_index(batch_op.f('ix_checkpoint_run_id'))
 
     op.drop_table('checkpoint')
+    with op.batch_alter_table('assignment', schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f('ix_assignment_run_id'))
+        batch_op.drop_index(batch_op.f('ix_assignment_participant_id'))
+
+    op.drop_table('assignment')
     with op.batch_alter_table('run', schema=None) as batch_op:
         batch_op.drop_index(batch_op.f('ix_run_status'))
         batch_op.drop_index(batch_op.f('ix_run_experiment_id'))
 
     op.drop_table('run')
+    with op.batch_alter_table('participant', schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f('ix_participant_token'))
+        batch_op.drop_index(batch_op.f('ix_participant_experiment_id'))
+
+    op.drop_table('participant')
     op.drop_table('experiment')

@@ -224,7 +224,7 @@ def test_undo_with_nothing_to_undo_is_404(client: TestClient, study: Study) -> N
 
 def test_participant_status(client: TestClient, study: Study) -> None:
     r = client.get(f"/api/participant/{study.token}")
-    assert r.json() == {"labels_given": 0, "classes": CLASSES, "kind": "rating"}
+    assert r.json() == {"labels_given": 0, "classes": CLASSES, "kind": "rating", "ends_at": None}
 
 
 def test_participant_page_renders_the_classes(client: TestClient, study: Study) -> None:
@@ -233,3 +233,28 @@ def test_participant_page_renders_the_classes(client: TestClient, study: Study) 
     assert r.headers["content-type"].startswith("text/html")
     for label in CLASSES:
         assert label in r.text
+
+
+def test_after_the_condition_ends_no_label_is_accepted(
+    client: TestClient, session_factory: sessionmaker[Session], real_segment, real_clip
+) -> None:
+    from datetime import timedelta
+
+    from app.conditions import RatingCondition
+    from app.models import Assignment, utcnow
+    from tests.conftest import make_study
+
+    study = make_study(
+        session_factory, condition=RatingCondition(n_classes=2), segment=real_segment, clip=real_clip,
+        ends_at=utcnow() + timedelta(minutes=30),
+    )
+    query_id = serve(client, study.token)["query_id"]
+    with session_factory() as session:  # the server's clock passes the end
+        for assignment in session.scalars(select(Assignment)):
+            assignment.ends_at = utcnow() - timedelta(seconds=1)
+        session.commit()
+    r = client.post(f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": query_id, "rating": 1})
+    assert r.status_code == 409
+    assert "time is up" in r.json()["detail"]
+    assert client.get(f"/api/participant/{study.token}/next").status_code == 409
+    assert label_count(session_factory) == 0

@@ -16,8 +16,9 @@ import torch
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.models import Checkpoint, Experiment, Label, Metric, Run
-from app.services.experiments import create_participant, create_run
+from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+from app.models import Checkpoint, Experiment, Label, Metric, Run, utcnow
+from app.services.experiments import assign, create_participant, create_run
 from app.settings import Settings
 from tests.conftest import CLASSES
 from trainer.reward_model import RewardEnsemble
@@ -26,11 +27,16 @@ ROOT = Path(__file__).resolve().parents[2]
 N_LABELS = 10
 
 
-def make_experiment(session_factory: sessionmaker[Session]) -> tuple[int, str]:
+def make_experiment(session_factory: sessionmaker[Session], kind: str) -> tuple[int, str]:
     with session_factory() as session:
+        condition = (
+            RatingCondition(n_classes=len(CLASSES), class_labels=tuple(CLASSES))
+            if kind == "rating"
+            else PreferenceCondition()
+        )
         experiment = Experiment(
-            name="integration", env_id="HalfCheetah-v5", env_kwargs={}, feedback_kind="rating",
-            n_classes=len(CLASSES), class_labels=CLASSES, segment_seconds=1.5, total_steps=16_384,
+            name="integration", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
+            segment_seconds=1.5, total_steps=16_384,
             queue_size=4, retrain_every=3,
             trainer_config={
                 "ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 2},
@@ -40,8 +46,9 @@ def make_experiment(session_factory: sessionmaker[Session]) -> tuple[int, str]:
         )
         session.add(experiment)
         session.flush()
-        run = create_run(session, experiment=experiment)
-        participant = create_participant(session, experiment=experiment, run=run)
+        run = create_run(session, experiment=experiment, condition=condition)
+        participant = create_participant(session, experiment=experiment)
+        assign(session, participant=participant, run=run, position=0, started_at=utcnow())
         session.commit()
         return run.id, participant.token
 
@@ -56,11 +63,19 @@ def next_query(http: httpx.Client, token: str, deadline: float) -> dict:
     raise AssertionError("no query was served in time")
 
 
+def answer(kind: str, i: int) -> dict:
+    """The scripted rater's i-th answer: cycles through every value of the condition."""
+    if kind == "rating":
+        return {"rating": i % len(CLASSES)}
+    return {"preference": (0, 1, 0.5)[i % 3]}
+
+
 @pytest.mark.slow
+@pytest.mark.parametrize("kind", ["rating", "preference"])
 def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
-    settings: Settings, session_factory: sessionmaker[Session], live_server: str
+    settings: Settings, session_factory: sessionmaker[Session], live_server: str, kind: str
 ) -> None:
-    run_id, token = make_experiment(session_factory)
+    run_id, token = make_experiment(session_factory, kind)
     env = {**os.environ, "MUJOCO_GL": "egl", "DATABASE_URL": settings.database_url, "DATA_DIR": str(settings.data_dir)}
     worker = subprocess.Popen(
         [sys.executable, "-m", "trainer", "--max-runs", "1", "--poll", "0.2"],
@@ -73,11 +88,14 @@ def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
             given = 0
             while given < N_LABELS:
                 query = next_query(http, token, deadline)
-                clip = http.get(query["clips"][0]["url"])
-                assert clip.status_code == 200 and clip.headers["content-type"] == "video/mp4"
+                assert query["kind"] == kind
+                assert len(query["clips"]) == (1 if kind == "rating" else 2)
+                for ref in query["clips"]:
+                    clip = http.get(ref["url"])
+                    assert clip.status_code == 200 and clip.headers["content-type"] == "video/mp4"
                 r = http.post(
                     f"/api/participant/{token}/labels",
-                    json={"id": uuid.uuid4().hex, "query_id": query["query_id"], "rating": given % len(CLASSES)},
+                    json={"id": uuid.uuid4().hex, "query_id": query["query_id"], **answer(kind, given)},
                 )
                 assert r.status_code == 201, r.text
                 given += 1
