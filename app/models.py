@@ -61,6 +61,7 @@ class FeedbackKind(str, enum.Enum):
 
 
 class RunStatus(str, enum.Enum):
+    waiting = "waiting"  # made for a participant who has not started yet; not claimed
     queued = "queued"
     running = "running"
     done = "done"
@@ -93,8 +94,15 @@ class Experiment(Base):
     queue_size: Mapped[int] = mapped_column(Integer, default=10)
     retrain_every: Mapped[int] = mapped_column(Integer, default=10)
     query_selection: Mapped[str] = mapped_column(String(20), default="disagreement")
+    # "study": consent, samples, practice, timed conditions, questionnaires, break (paper §6).
+    # "open": straight to untimed labelling of one condition (the demo, scripted raters).
+    flow: Mapped[str] = mapped_column(String(20), default="study")
     condition_minutes: Mapped[float] = mapped_column(Float, default=30.0)
     break_minutes: Mapped[float] = mapped_column(Float, default=10.0)
+    practice_queries: Mapped[int] = mapped_column(Integer, default=3)  # 0: no practice round
+    # Questionnaire names (files in app/questionnaires/): after each condition, and at the end.
+    questionnaire_after_condition: Mapped[str | None] = mapped_column(String(100), nullable=True, default="nasa-tlx")
+    questionnaire_final: Mapped[str | None] = mapped_column(String(100), nullable=True, default="comparison")
     ground_truth_meaningful: Mapped[bool] = mapped_column(Boolean, default=True)
     # Extra trainer settings (seed, PPO hyperparameters); validated by trainer.config.
     trainer_config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
@@ -103,6 +111,21 @@ class Experiment(Base):
     archived: Mapped[bool] = mapped_column(Boolean, default=False)
 
     runs: Mapped[list[Run]] = relationship(back_populates="experiment")
+
+
+class SampleVideo(Base):
+    """A video of desired or undesired behaviour shown before labelling starts."""
+
+    __tablename__ = "sample_video"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
+    desired: Mapped[bool] = mapped_column(Boolean)
+    caption: Mapped[str] = mapped_column(String(500), default="")
+    video: Mapped[bytes] = mapped_column(LargeBinary)
+    mime_type: Mapped[str] = mapped_column(String(50), default="video/mp4")
+    segment_id: Mapped[int | None] = mapped_column(ForeignKey("segment.id"), nullable=True)  # if rendered from one
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
 class Run(Base):
@@ -173,6 +196,9 @@ class Participant(Base):
     token: Mapped[str] = mapped_column(String(64), unique=True, index=True)
     code: Mapped[str] = mapped_column(String(16), unique=True)  # short, for the researcher to read out
     experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
+    # Where the participant is in the flow (see app.services.flow) and since when.
+    stage_index: Mapped[int] = mapped_column(Integer, default=0)
+    stage_started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     assignments: Mapped[list[Assignment]] = relationship(
@@ -242,6 +268,42 @@ class Label(Base):
     undone_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True, index=True)
 
     query: Mapped[Query] = relationship()
+
+
+class QuestionnaireResponse(Base):
+    """A participant's answers to one questionnaire, after one condition or at the end."""
+
+    __tablename__ = "questionnaire_response"
+    __table_args__ = (UniqueConstraint("participant_id", "stage_index", name="uq_response_stage"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participant.id"), index=True)
+    questionnaire: Mapped[str] = mapped_column(String(100))
+    stage_index: Mapped[int] = mapped_column(Integer)
+    assignment_id: Mapped[int | None] = mapped_column(ForeignKey("assignment.id"), nullable=True)
+    answers: Mapped[dict[str, Any]] = mapped_column(JSON)  # item id -> answer
+    submitted_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class ResearcherAccount(Base):
+    """A researcher login. The password is stored as a scrypt hash, never in clear."""
+
+    __tablename__ = "researcher_account"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    username: Mapped[str] = mapped_column(String(100), unique=True)
+    password_hash: Mapped[str] = mapped_column(String(500))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class ServerSecret(Base):
+    """Secrets shared by every web process (e.g. the cookie signing key), made on first start."""
+
+    __tablename__ = "server_secret"
+
+    name: Mapped[str] = mapped_column(String(100), primary_key=True)
+    value: Mapped[str] = mapped_column(String(500))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
 class Metric(Base):

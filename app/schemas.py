@@ -24,6 +24,7 @@ class NextQueryOut(BaseModel):
     shown_at: datetime
     labels_given: int
     ends_at: datetime | None  # when the condition's time is up; None when untimed
+    practice: bool = False  # labels given now are practice: stored, never trained on
 
 
 class LabelIn(BaseModel):
@@ -67,3 +68,38 @@ class ParticipantOut(BaseModel):
     classes: list[str]
     kind: Literal["rating", "preference"] | None  # None when no condition is open
     ends_at: datetime | None
+
+
+class ConditionOut(BaseModel):
+    kind: Literal["rating", "preference"]
+    classes: list[str]
+
+
+class StageOut(BaseModel):
+    """Where the participant is in the study, and its timing (server clock)."""
+
+    index: int
+    total: int
+    kind: Literal["consent", "samples", "practice", "condition", "questionnaire", "break", "thanks"]
+    position: int | None  # which condition, for practice/condition/questionnaire
+    questionnaire: str | None
+    started_at: datetime | None
+    ends_at: datetime | None
+    seconds_left: float | None
+    practice_left: int | None
+    condition: ConditionOut | None
+    labels_given: int
+
+
+class AdvanceIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    from_stage: StrictInt
+
+
+class ConsentIn(AdvanceIn):
+    consent: StrictBool
+
+
+class QuestionnaireIn(AdvanceIn):
+    answers: dict[str, StrictInt | str | None] = Field(max_length=200)

@@ -144,7 +144,7 @@ def make_study(
     """An experiment with one condition, one run, two participants labelling it, and queued queries."""
     with session_factory() as session:
         experiment = Experiment(
-            name="test", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
+            name="test", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]), flow="open",
             segment_seconds=1.5, total_steps=10_000,
         )
         session.add(experiment)

@@ -86,6 +86,7 @@ def ensure_demo(session: Session) -> Demo:
             env_id="HalfCheetah-v5",
             env_kwargs={},
             instructions="Rate how well the cheetah runs forward: fast and upright is very good.",
+            flow="open",
             conditions=dump_conditions([RatingCondition(n_classes=4)]),
             segment_seconds=1.5,
             total_steps=4_000_000,

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from app.errors import Conflict, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.schemas import LabelIn
+from app.services.flow import labelling_target
 
 # A few tries are enough: each lost race means another participant took a query.
 _CLAIM_ATTEMPTS = 5
@@ -31,42 +32,23 @@ def get_participant(session: Session, *, token: str) -> Participant:
     return participant
 
 
-def current_assignment(session: Session, *, participant: Participant) -> Assignment | None:
-    """The condition the participant is in now: started and not finished."""
-    return session.scalar(
-        select(Assignment)
-        .where(
-            Assignment.participant_id == participant.id,
-            Assignment.started_at.is_not(None),
-            Assignment.finished_at.is_(None),
-        )
-        .order_by(Assignment.position)
-        .limit(1)
-    )
-
-
-def _open_assignment(session: Session, participant: Participant, now: datetime) -> Assignment:
-    """The current assignment if labels are accepted now; Conflict otherwise."""
-    assignment = current_assignment(session, participant=participant)
-    if assignment is None:
-        raise Conflict("no labelling condition is open for this participant")
-    if assignment.ends_at is not None and now >= assignment.ends_at:
-        raise Conflict("time is up for this condition: no more labels are accepted")
-    return assignment
-
-
-def run_of(session: Session, assignment: Assignment) -> Run:
+def run_for(session: Session, assignment: Assignment) -> Run:
     run = session.get(Run, assignment.run_id)
     assert run is not None  # foreign key
     return run
 
 
-def count_labels(session: Session, *, participant: Participant, run_id: int | None = None) -> int:
-    """Labels given and not undone, skips excluded; for one run if given."""
-    conditions = [Label.participant_id == participant.id, Label.undone_at.is_(None), Label.skipped.is_(False)]
-    if run_id is not None:
-        conditions.append(Label.run_id == run_id)
-    return session.scalar(select(func.count(Label.id)).where(*conditions)) or 0
+def count_labels(session: Session, *, participant: Participant, run_id: int, practice: bool = False) -> int:
+    """Labels this participant gave for one run and did not undo, skips excluded."""
+    return session.scalar(
+        select(func.count(Label.id)).where(
+            Label.participant_id == participant.id,
+            Label.run_id == run_id,
+            Label.practice.is_(practice),
+            Label.undone_at.is_(None),
+            Label.skipped.is_(False),
+        )
+    ) or 0
 
 
 def next_query(session: Session, *, participant: Participant, now: datetime) -> Query | None:
@@ -76,12 +58,12 @@ def next_query(session: Session, *, participant: Participant, now: datetime) -> 
     an undone label's query comes back); otherwise the oldest pending query of their run is
     claimed with a conditional update, so two participants never get the same one.
     """
-    assignment = _open_assignment(session, participant, now)
+    target = labelling_target(session, participant=participant, now=now)
     served = session.scalar(
         select(Query)
         .where(
             Query.participant_id == participant.id,
-            Query.run_id == assignment.run_id,
+            Query.run_id == target.run.id,
             Query.status == QueryStatus.served.value,
         )
         .order_by(Query.shown_at.desc(), Query.id.desc())
@@ -93,7 +75,7 @@ def next_query(session: Session, *, participant: Participant, now: datetime) -> 
     for _ in range(_CLAIM_ATTEMPTS):
         candidate_id = session.scalar(
             select(Query.id)
-            .where(Query.run_id == assignment.run_id, Query.status == QueryStatus.pending.value)
+            .where(Query.run_id == target.run.id, Query.status == QueryStatus.pending.value)
             .order_by(Query.id)
             .limit(1)
         )
@@ -164,10 +146,10 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
         raise NotFound(f"unknown query {data.query_id}")
     if query.participant_id != participant.id:
         raise Conflict(f"query {query.id} was not served to this participant")
-    assignment = _open_assignment(session, participant, now)
-    if query.run_id != assignment.run_id:
+    target = labelling_target(session, participant=participant, now=now)
+    if query.run_id != target.run.id:
         raise Conflict(f"query {query.id} belongs to another condition")
-    _check_value(run_of(session, assignment), query, data)
+    _check_value(target.run, query, data)
     if query.status != QueryStatus.served.value:
         raise Conflict(f"query {query.id} is already answered")
 
@@ -183,6 +165,7 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
         preference=data.preference,
         cant_tell=not data.skip and query.kind == "preference" and data.preference is None,
         skipped=data.skip,
+        practice=target.practice,
         shown_at=query.shown_at,
         client_shown_at=data.client_shown_at,
         answered_at=now,
@@ -213,12 +196,13 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
 def undo_last_label(session: Session, *, participant: Participant, now: datetime) -> Label:
     """Mark the participant's last label in this condition undone (kept, never trained on)
     and serve its query again."""
-    assignment = _open_assignment(session, participant, now)
+    target = labelling_target(session, participant=participant, now=now, for_undo=True)
     label = session.scalar(
         select(Label)
         .where(
             Label.participant_id == participant.id,
-            Label.run_id == assignment.run_id,
+            Label.run_id == target.run.id,
+            Label.practice.is_(target.practice),
             Label.undone_at.is_(None),
         )
         .order_by(Label.answered_at.desc(), Label.id.desc())

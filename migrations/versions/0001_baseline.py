@@ -1,8 +1,9 @@
-"""Baseline schema: experiments and their runs, participants and assignments, segments, clips, queries, labels, metrics, checkpoints.
+"""Baseline schema: experiments, runs, participants, assignments, segments, clips, queries,
+labels, questionnaires, researcher accounts, metrics, checkpoints.
 
 Revision ID: 0001
 Revises:
-Create Date: 2026-12-13 07:53:17.571729
+Create Date: 2026-12-13 07:58:07.866708
 """
 
 from __future__ import annotations
@@ -31,8 +32,12 @@ def upgrade() -> None:
     sa.Column('queue_size', sa.Integer(), nullable=False),
     sa.Column('retrain_every', sa.Integer(), nullable=False),
     sa.Column('query_selection', sa.String(length=20), nullable=False),
+    sa.Column('flow', sa.String(length=20), nullable=False),
     sa.Column('condition_minutes', sa.Float(), nullable=False),
     sa.Column('break_minutes', sa.Float(), nullable=False),
+    sa.Column('practice_queries', sa.Integer(), nullable=False),
+    sa.Column('questionnaire_after_condition', sa.String(length=100), nullable=True),
+    sa.Column('questionnaire_final', sa.String(length=100), nullable=True),
     sa.Column('ground_truth_meaningful', sa.Boolean(), nullable=False),
     sa.Column('trainer_config', sa.JSON(), nullable=False),
     sa.Column('created_at', sa.DateTime(), nullable=False),
@@ -40,11 +45,27 @@ def upgrade() -> None:
     sa.Column('archived', sa.Boolean(), nullable=False),
     sa.PrimaryKeyConstraint('id')
     )
+    op.create_table('researcher_account',
+    sa.Column('id', sa.Integer(), nullable=False),
+    sa.Column('username', sa.String(length=100), nullable=False),
+    sa.Column('password_hash', sa.String(length=500), nullable=False),
+    sa.Column('created_at', sa.DateTime(), nullable=False),
+    sa.PrimaryKeyConstraint('id'),
+    sa.UniqueConstraint('username')
+    )
+    op.create_table('server_secret',
+    sa.Column('name', sa.String(length=100), nullable=False),
+    sa.Column('value', sa.String(length=500), nullable=False),
+    sa.Column('created_at', sa.DateTime(), nullable=False),
+    sa.PrimaryKeyConstraint('name')
+    )
     op.create_table('participant',
     sa.Column('id', sa.Integer(), nullable=False),
     sa.Column('token', sa.String(length=64), nullable=False),
     sa.Column('code', sa.String(length=16), nullable=False),
     sa.Column('experiment_id', sa.Integer(), nullable=False),
+    sa.Column('stage_index', sa.Integer(), nullable=False),
+    sa.Column('stage_started_at', sa.DateTime(), nullable=True),
     sa.Column('created_at', sa.DateTime(), nullable=False),
     sa.ForeignKeyConstraint(['experiment_id'], ['experiment.id'], ),
     sa.PrimaryKeyConstraint('id'),
@@ -157,6 +178,38 @@ def upgrade() -> None:
     with op.batch_alter_table('clip', schema=None) as batch_op:
         batch_op.create_index(batch_op.f('ix_clip_segment_id'), ['segment_id'], unique=False)
 
+    op.create_table('questionnaire_response',
+    sa.Column('id', sa.Integer(), nullable=False),
+    sa.Column('participant_id', sa.Integer(), nullable=False),
+    sa.Column('questionnaire', sa.String(length=100), nullable=False),
+    sa.Column('stage_index', sa.Integer(), nullable=False),
+    sa.Column('assignment_id', sa.Integer(), nullable=True),
+    sa.Column('answers', sa.JSON(), nullable=False),
+    sa.Column('submitted_at', sa.DateTime(), nullable=False),
+    sa.ForeignKeyConstraint(['assignment_id'], ['assignment.id'], ),
+    sa.ForeignKeyConstraint(['participant_id'], ['participant.id'], ),
+    sa.PrimaryKeyConstraint('id'),
+    sa.UniqueConstraint('participant_id', 'stage_index', name='uq_response_stage')
+    )
+    with op.batch_alter_table('questionnaire_response', schema=None) as batch_op:
+        batch_op.create_index(batch_op.f('ix_questionnaire_response_participant_id'), ['participant_id'], unique=False)
+
+    op.create_table('sample_video',
+    sa.Column('id', sa.Integer(), nullable=False),
+    sa.Column('experiment_id', sa.Integer(), nullable=False),
+    sa.Column('desired', sa.Boolean(), nullable=False),
+    sa.Column('caption', sa.String(length=500), nullable=False),
+    sa.Column('video', sa.LargeBinary(), nullable=False),
+    sa.Column('mime_type', sa.String(length=50), nullable=False),
+    sa.Column('segment_id', sa.Integer(), nullable=True),
+    sa.Column('created_at', sa.DateTime(), nullable=False),
+    sa.ForeignKeyConstraint(['experiment_id'], ['experiment.id'], ),
+    sa.ForeignKeyConstraint(['segment_id'], ['segment.id'], ),
+    sa.PrimaryKeyConstraint('id')
+    )
+    with op.batch_alter_table('sample_video', schema=None) as batch_op:
+        batch_op.create_index(batch_op.f('ix_sample_video_experiment_id'), ['experiment_id'], unique=False)
+
     op.create_table('query',
     sa.Column('id', sa.Integer(), nullable=False),
     sa.Column('run_id', sa.Integer(), nullable=False),
@@ -221,6 +274,14 @@ def downgrade() -> None:
         batch_op.drop_index(batch_op.f('ix_query_run_id'))
 
     op.drop_table('query')
+    with op.batch_alter_table('sample_video', schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f('ix_sample_video_experiment_id'))
+
+    op.drop_table('sample_video')
+    with op.batch_alter_table('questionnaire_response', schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f('ix_questionnaire_response_participant_id'))
+
+    op.drop_table('questionnaire_response')
     with op.batch_alter_table('clip', schema=None) as batch_op:
         batch_op.drop_index(batch_op.f('ix_clip_segment_id'))
 
@@ -253,4 +314,6 @@ def downgrade() -> None:
         batch_op.drop_index(batch_op.f('ix_participant_experiment_id'))
 
     op.drop_table('participant')
+    op.drop_table('server_secret')
+    op.drop_table('researcher_account')
     op.drop_table('experiment')

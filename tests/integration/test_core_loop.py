@@ -35,7 +35,7 @@ def make_experiment(session_factory: sessionmaker[Session], kind: str) -> tuple[
             else PreferenceCondition()
         )
         experiment = Experiment(
-            name="integration", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
+            name="integration", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]), flow="open",
             segment_seconds=1.5, total_steps=16_384,
             queue_size=4, retrain_every=3,
             trainer_config={

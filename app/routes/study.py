@@ -1,0 +1,101 @@
+"""The participant's page and their way through a study: consent, sample videos, practice,
+conditions, questionnaires, break, thanks. One URL, /p/{token}, shows whichever stage they are in."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import HTMLResponse
+
+from app import questionnaire as questionnaires
+from app.deps import SessionDep
+from app.errors import NotFound
+from app.markdown import render_markdown
+from app.models import Experiment, SampleVideo, utcnow
+from app.schemas import AdvanceIn, ConsentIn, QuestionnaireIn, StageOut
+from app.services import flow, study
+from app.services.labelling import get_participant
+
+router = APIRouter()
+
+_TEMPLATES = {
+    "consent": "study/consent.html",
+    "samples": "study/samples.html",
+    "practice": "participant.html",
+    "condition": "participant.html",
+    "questionnaire": "study/questionnaire.html",
+    "break": "study/break.html",
+    "thanks": "study/thanks.html",
+}
+
+
+@router.get("/p/{token}", response_class=HTMLResponse, include_in_schema=False)
+def participant_page(token: str, request: Request, db: SessionDep) -> HTMLResponse:
+    participant = get_participant(db, token=token)
+    now = utcnow()
+    flow.start(db, participant=participant, now=now)
+    stage = study.stage_out(db, participant=participant, now=now)
+    experiment = db.get(Experiment, participant.experiment_id)
+    context: dict = {
+        "token": token,
+        "experiment": experiment,
+        "stage": stage,
+        "kind": stage.condition.kind if stage.condition else None,
+        "classes": stage.condition.classes if stage.condition else [],
+        "instructions_html": render_markdown(experiment.instructions if experiment else ""),
+    }
+    if stage.kind == "samples":
+        context["samples"] = study.sample_videos(db, experiment_id=participant.experiment_id)
+    if stage.kind == "questionnaire" and stage.questionnaire:
+        definition = questionnaires.load(stage.questionnaire)
+        names = study.condition_names(db, participant=participant)
+        context["questionnaire"] = definition
+        context["options"] = {
+            item.id: questionnaires.options_for(item, names)
+            for item in definition.items
+            if isinstance(item, questionnaires.ChoiceItem)
+        }
+    return request.app.state.templates.TemplateResponse(request, _TEMPLATES[stage.kind], context)
+
+
+@router.get("/api/participant/{token}/stage", response_model=StageOut)
+def get_stage(token: str, db: SessionDep) -> StageOut:
+    participant = get_participant(db, token=token)
+    return study.stage_out(db, participant=participant, now=utcnow())
+
+
+@router.post("/api/participant/{token}/advance", response_model=StageOut)
+def advance(token: str, body: AdvanceIn, db: SessionDep) -> StageOut:
+    """Move on from a stage whose end the server allows (samples, practice, a finished
+    condition, a finished break). Retrying with the same `from_stage` changes nothing."""
+    participant = get_participant(db, token=token)
+    now = utcnow()
+    flow.advance(db, participant=participant, from_index=body.from_stage, now=now)
+    return study.stage_out(db, participant=participant, now=now)
+
+
+@router.post("/api/participant/{token}/consent", response_model=StageOut)
+def consent(token: str, body: ConsentIn, db: SessionDep) -> StageOut:
+    participant = get_participant(db, token=token)
+    now = utcnow()
+    study.give_consent(db, participant=participant, from_stage=body.from_stage, consent=body.consent, now=now)
+    return study.stage_out(db, participant=participant, now=now)
+
+
+@router.post("/api/participant/{token}/questionnaire", response_model=StageOut)
+def submit_questionnaire(token: str, body: QuestionnaireIn, db: SessionDep) -> StageOut:
+    participant = get_participant(db, token=token)
+    now = utcnow()
+    study.submit_questionnaire(db, participant=participant, from_stage=body.from_stage, answers=body.answers, now=now)
+    return study.stage_out(db, participant=participant, now=now)
+
+
+@router.get("/samples/{sample_id}.mp4", response_class=Response)
+def sample_video(sample_id: int, db: SessionDep) -> Response:
+    sample = db.get(SampleVideo, sample_id)
+    if sample is None:
+        raise NotFound(f"unknown sample video {sample_id}")
+    return Response(
+        content=sample.video,
+        media_type=sample.mime_type,
+        headers={"Accept-Ranges": "none", "Cache-Control": "private, max-age=3600"},
+    )
