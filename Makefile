@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 TORCH  ?= torch==2.13.0
 APT    := DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends
 
-.PHONY: run test system-deps browser-deps clean
+.PHONY: run test system-deps test-deps clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -20,14 +20,15 @@ $(STAMP): pyproject.toml
 system-deps:
 	@dpkg -s libegl1 libgl1-mesa-dri >/dev/null 2>&1 || { apt-get update -q && $(APT) libegl1 libgl1-mesa-dri; }
 
-# The page tests drive Debian's Chromium headless.
-browser-deps:
-	@command -v chromium >/dev/null 2>&1 || { apt-get update -q && $(APT) chromium; }
+# The page tests drive Debian's Chromium headless; the suite runs on PostgreSQL as well as SQLite.
+test-deps:
+	@command -v chromium >/dev/null 2>&1 && dpkg -s postgresql >/dev/null 2>&1 || \
+		{ apt-get update -q && $(APT) chromium postgresql; }
 
 run: $(STAMP) system-deps
 	MUJOCO_GL=egl $(PY) -m app run
 
-test: $(STAMP) system-deps browser-deps
+test: $(STAMP) system-deps test-deps
 	MUJOCO_GL=egl $(PY) -m pytest
 
 clean:

@@ -35,16 +35,44 @@ from trainer import store  # noqa: E402
 from trainer.envs import route_mujoco_warnings  # noqa: E402
 from trainer.render import EncodedClip, RenderConfig, SegmentRenderer  # noqa: E402
 from trainer.segments import SegmentData  # noqa: E402
+from tests.postgres import PostgresServer  # noqa: E402
 
 CLASSES = ["very bad", "bad", "good", "very good"]
 
 route_mujoco_warnings()
 
 
+@pytest.fixture(scope="session")
+def postgres_server() -> Iterator[PostgresServer]:
+    server = PostgresServer(port=free_port())
+    server.start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="session")
+def postgres_template(postgres_server: PostgresServer) -> str:
+    """A database migrated once, copied for each test (much faster than migrating each)."""
+    url = postgres_server.create_database()
+    upgrade(url)
+    return url.rsplit("/", 1)[1]
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def backend(request: pytest.FixtureRequest) -> str:
+    """Every database test runs on both supported engines. A module that needs one only says
+    `pytestmark = pytest.mark.parametrize("backend", ["sqlite"], indirect=True)`."""
+    return str(request.param)
+
+
 @pytest.fixture
-def settings(tmp_path: Path) -> Settings:
-    database_url = f"sqlite:///{tmp_path / 'rbrl.db'}"
-    upgrade(database_url)
+def settings(tmp_path: Path, backend: str, request: pytest.FixtureRequest) -> Settings:
+    if backend == "sqlite":
+        database_url = f"sqlite:///{tmp_path / 'rbrl.db'}"
+        upgrade(database_url)
+    else:
+        template = request.getfixturevalue("postgres_template")
+        database_url = request.getfixturevalue("postgres_server").create_database(template)
     return Settings(database_url=database_url, data_dir=tmp_path / "data")
 
 

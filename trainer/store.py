@@ -6,14 +6,16 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 import numpy as np
-from sqlalchemy import func, or_, select, update
+from sqlalchemy import case, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from app.models import (
+    Assignment,
     Checkpoint,
     Clip,
     Label,
     Metric,
+    Participant,
     Query,
     QueryStatus,
     Run,
@@ -25,9 +27,24 @@ from trainer.render import EncodedClip
 from trainer.segments import SegmentData, array_from_bytes, array_to_bytes
 
 
+def _has_people(run_id_column):  # type: ignore[no-untyped-def]
+    """SQL: someone has started the study and has not finished this run's condition yet."""
+    return (
+        select(Assignment.id)
+        .join(Participant, Participant.id == Assignment.participant_id)
+        .where(
+            Assignment.run_id == run_id_column,
+            Assignment.finished_at.is_(None),
+            Participant.stage_started_at.is_not(None),
+        )
+        .exists()
+    )
+
+
 def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime | None = None) -> Run | None:
     """Atomically take a queued run, or a running one whose worker's lease has expired.
 
+    Runs that people are labelling (or about to) come first: they must have clips ready.
     The conditional UPDATE is the lock: of two workers racing for one run, one updates a row
     and the other updates none and tries the next candidate.
     """
@@ -36,7 +53,16 @@ def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime
         Run.status == RunStatus.queued.value,
         (Run.status == RunStatus.running.value) & (Run.lease_expires_at < now),
     )
-    for run_id in session.scalars(select(Run.id).where(claimable).order_by(Run.id).limit(20)).all():
+    order = (case((_has_people(Run.id), 0), else_=1), Run.id)
+    for _ in range(20):
+        # PostgreSQL: FOR UPDATE SKIP LOCKED lets concurrent workers pass over each other's
+        # candidate; SQLite has one writer and no row locks, so SQLAlchemy leaves it out there.
+        run_id = session.scalar(
+            select(Run.id).where(claimable).order_by(*order).limit(1).with_for_update(skip_locked=True)
+        )
+        if run_id is None:
+            session.commit()
+            return None
         result = session.execute(
             update(Run)
             .where(Run.id == run_id, claimable)
@@ -51,6 +77,19 @@ def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime
         if result.rowcount == 1:
             return session.get(Run, run_id, populate_existing=True)
     return None
+
+
+def should_yield(session: Session, *, run_id: int) -> bool:
+    """True when nobody labels this run any more and a queued run has people waiting for clips.
+
+    The worker then checkpoints and releases its run (it resumes later) and takes the other:
+    with fewer workers than runs, people's time goes first.
+    """
+    if session.scalar(select(_has_people(run_id))):
+        return False
+    return bool(session.scalar(select(
+        select(Run.id).where(Run.status == RunStatus.queued.value, _has_people(Run.id)).exists()
+    )))
 
 
 def renew_lease(session: Session, *, run_id: int, worker_id: str, lease_s: float, env_steps: int) -> bool:

@@ -76,6 +76,7 @@ class FeedbackLoop:
         self.stop = stop
         self.rng = np.random.default_rng(config.seed)
         self.lease_lost = False
+        self.yield_run = False  # set when another run needs this worker more
 
     def between_rollouts(self, model: PPO) -> None:
         steps = int(model.num_timesteps)
@@ -90,6 +91,9 @@ class FeedbackLoop:
             if self._should_retrain(session):
                 self.retrain(session, model, steps)
             self._top_up_queries(session)
+            self.yield_run = store.should_yield(session, run_id=self.run_id)
+            if self.yield_run:
+                log.info("run %s: nobody labels it now and another run has people waiting: yielding", self.run_id)
 
     # -- reward model -------------------------------------------------------------------
 
@@ -246,7 +250,7 @@ class _FeedbackCallback(BaseCallback):
         self.loop = loop
 
     def _on_step(self) -> bool:
-        return not (self.loop.stop.is_set() or self.loop.lease_lost)
+        return not (self.loop.stop.is_set() or self.loop.lease_lost or self.loop.yield_run)
 
     def _on_rollout_end(self) -> None:
         self.loop.between_rollouts(self.model)  # type: ignore[arg-type]
@@ -325,7 +329,7 @@ def train_run(
         with session_scope(session_factory) as session:
             if loop.lease_lost:
                 return RunStatus.running  # someone else owns it now
-            if stop.is_set() and steps < config.total_steps:
+            if (stop.is_set() or loop.yield_run) and steps < config.total_steps:
                 # Keep what was learnt so far, so the run resumes here.
                 loop.progress.version += 1
                 loop.save_checkpoint(session, model, steps)
@@ -350,7 +354,10 @@ def work(
     max_runs: int | None = None,
     lease_s: float = 120.0,
 ) -> int:
-    """Claim and train runs until stopped (or `max_runs` have ended). Returns runs trained."""
+    """Claim and train runs until stopped (or `max_runs` runs have ended, done or failed).
+
+    Returns the number of runs that ended here; runs given back (stop, yield) don't count.
+    """
     worker_id = worker_id or default_worker_id()
     trained = 0
     while not stop.is_set() and (max_runs is None or trained < max_runs):
@@ -368,10 +375,12 @@ def work(
             log.info("worker %s: run %s ended as %s", worker_id, run_id, status.value)
         except Exception as exc:
             log.exception("run %s failed", run_id)
+            status = RunStatus.failed
             with session_scope(session_factory) as session:
                 store.finish_run(
                     session, run_id=run_id, worker_id=worker_id, status=RunStatus.failed, error=repr(exc)[:2000]
                 )
-        trained += 1
+        if status in (RunStatus.done, RunStatus.failed):
+            trained += 1
     return trained
 

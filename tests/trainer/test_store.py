@@ -70,3 +70,60 @@ def test_only_current_real_labels_train(
     assert labels.observations.shape == (2, 30, 17) and labels.actions.shape == (2, 30, 6)
     assert labels.observations[0].tolist() == real_segment.observations.tolist()
     assert count == 2 and newest is not None
+
+
+def _people_study(session_factory: sessionmaker[Session], *, started: bool) -> int:
+    """A study run whose participant has (or has not) started; returns the run id."""
+    from app.conditions import RatingCondition, dump_conditions
+    from app.models import Experiment
+    from app.services.experiments import assign, create_participant, create_run
+
+    with session_factory() as session:
+        experiment = Experiment(name="s", env_id="HalfCheetah-v5", conditions=dump_conditions([RatingCondition(n_classes=2)]))
+        session.add(experiment)
+        session.flush()
+        run = create_run(session, experiment=experiment, condition=RatingCondition(n_classes=2))
+        participant = create_participant(session, experiment=experiment)
+        assign(session, participant=participant, run=run, position=0)
+        if started:
+            participant.stage_started_at = utcnow()
+        session.commit()
+        return run.id
+
+
+def test_runs_with_people_waiting_are_claimed_first(session_factory: sessionmaker[Session]) -> None:
+    idle = _people_study(session_factory, started=False)
+    busy = _people_study(session_factory, started=True)
+    assert idle < busy
+    with session_factory() as session:
+        assert store.claim_run(session, worker_id="a", lease_s=60).id == busy
+        assert store.claim_run(session, worker_id="b", lease_s=60).id == idle
+
+
+def test_a_run_nobody_labels_yields_to_one_people_wait_for(session_factory: sessionmaker[Session]) -> None:
+    idle = _people_study(session_factory, started=False)
+    with session_factory() as session:
+        store.claim_run(session, worker_id="a", lease_s=60)
+        assert not store.should_yield(session, run_id=idle)  # nobody is waiting
+    busy = _people_study(session_factory, started=True)
+    with session_factory() as session:
+        assert store.should_yield(session, run_id=idle)
+        assert not store.should_yield(session, run_id=busy)
+
+
+def test_concurrent_workers_claim_each_run_exactly_once(session_factory: sessionmaker[Session]) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    run_ids = {_people_study(session_factory, started=False) for _ in range(12)}
+
+    def claim_all(worker: str) -> list[int]:
+        claimed = []
+        with session_factory() as session:
+            while (run := store.claim_run(session, worker_id=worker, lease_s=60)) is not None:
+                claimed.append(run.id)
+        return claimed
+
+    with ThreadPoolExecutor(max_workers=6) as pool:
+        results = list(pool.map(claim_all, [f"w{i}" for i in range(6)]))
+    claimed = [run_id for result in results for run_id in result]
+    assert sorted(claimed) == sorted(run_ids)
