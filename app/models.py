@@ -238,7 +238,11 @@ class Query(Base):
     # Selection score when queued (e.g. ensemble disagreement), for analysis.
     score: Mapped[float | None] = mapped_column(Float, nullable=True)
     participant_id: Mapped[int | None] = mapped_column(ForeignKey("participant.id"), nullable=True)
+    # Among the queries served to one participant, the lowest is on screen now and the next
+    # one is preloaded by the page; an undone query goes to the front.
+    serve_order: Mapped[int | None] = mapped_column(Integer, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # Server time when the query came on screen (when it became the participant's current one).
     shown_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
     clip_a: Mapped[Clip] = relationship(foreign_keys=[clip_a_id])

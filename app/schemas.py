@@ -16,12 +16,21 @@ class ClipRef(BaseModel):
     url: str
 
 
+class UpcomingQueryOut(BaseModel):
+    """The query after the current one, served to the same participant so the page can preload it."""
+
+    query_id: int
+    kind: Literal["rating", "preference"]
+    clips: list[ClipRef]
+
+
 class NextQueryOut(BaseModel):
     query_id: int
     kind: Literal["rating", "preference"]
     clips: list[ClipRef]
     classes: list[str]  # rating class labels, worst first; empty for preference queries
     shown_at: datetime
+    upcoming: UpcomingQueryOut | None
     labels_given: int
     ends_at: datetime | None  # when the condition's time is up; None when untimed
     practice: bool = False  # labels given now are practice: stored, never trained on

@@ -2,7 +2,9 @@
 
 Between PPO rollouts (and only then) the feedback loop:
   1. retrains the reward ensemble once enough new labels have arrived, and swaps it in;
-  2. tops the run's queue of unlabelled queries up, picked by ensemble disagreement and rendered;
+  2. tops the run's queue of unlabelled queries up: it picks segments by ensemble
+     disagreement and hands them to the run's clip process (trainer.clip_writer), which
+     renders, encodes and queues them while PPO goes on;
   3. records progress: the run's step count, metrics, the worker's lease.
 """
 
@@ -28,7 +30,7 @@ from trainer import store
 from trainer.config import RunConfig, run_config_from_experiment
 from trainer.envs import env_dt, make_vec_env, obs_act_dims, segment_steps_for
 from trainer.learned_reward import LearnedRewardVecEnv
-from trainer.render import SegmentRenderer
+from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.reward_model import RewardEnsemble
 from trainer.segments import SegmentData, SegmentRecorder
 from trainer.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
@@ -60,7 +62,7 @@ class FeedbackLoop:
         ensemble: RewardEnsemble,
         recorder: SegmentRecorder,
         reward_env: LearnedRewardVecEnv,
-        renderer: SegmentRenderer,
+        clips: ClipWriter,
         progress: _Progress,
         stop: threading.Event,
     ) -> None:
@@ -71,7 +73,7 @@ class FeedbackLoop:
         self.ensemble = ensemble
         self.recorder = recorder
         self.reward_env = reward_env
-        self.renderer = renderer
+        self.clips = clips
         self.progress = progress
         self.stop = stop
         self.rng = np.random.default_rng(config.seed)
@@ -165,7 +167,8 @@ class FeedbackLoop:
     # -- queries ------------------------------------------------------------------------
 
     def _top_up_queries(self, session: Session) -> None:
-        needed = self.config.queue_size - store.pending_query_count(session, run_id=self.run_id)
+        pending = store.pending_query_count(session, run_id=self.run_id)
+        needed = self.config.queue_size - pending - self.clips.in_flight
         if needed <= 0:
             return
         if self.config.feedback_kind == "rating":
@@ -197,10 +200,7 @@ class FeedbackLoop:
             chosen = select_top(scores, needed)
         segments = self.recorder.take([offset + int(i) for i in chosen])
         for segment, score in zip(segments, scores[chosen]):
-            clip_id = self._store_clip(session, segment)
-            store.enqueue_query(session, run_id=self.run_id, kind="rating", clip_a_id=clip_id, score=float(score))
-            # Commit each query as soon as it is ready, so a participant can start at once.
-            session.commit()
+            self.clips.submit(ClipJob("rating", (segment,), float(score)))
 
     def _queue_preferences(self, session: Session, needed: int) -> None:
         needed = min(needed, len(self.recorder.pool) // 2)
@@ -220,17 +220,7 @@ class FeedbackLoop:
         flat = [offset + int(j) for i in chosen for j in pairs[i]]
         segments = self.recorder.take(flat)
         for k, score in enumerate(scores[chosen]):
-            clip_a = self._store_clip(session, segments[2 * k])
-            clip_b = self._store_clip(session, segments[2 * k + 1])
-            store.enqueue_query(
-                session, run_id=self.run_id, kind="preference", clip_a_id=clip_a, clip_b_id=clip_b, score=float(score)
-            )
-            session.commit()
-
-    def _store_clip(self, session: Session, segment: SegmentData) -> int:
-        clip = self.renderer.render_clip(segment.qpos, segment.qvel)
-        row = store.save_segment(session, run_id=self.run_id, segment=segment)
-        return store.save_clip(session, segment_id=row.id, clip=clip).id
+            self.clips.submit(ClipJob("preference", (segments[2 * k], segments[2 * k + 1]), float(score)))
 
     # -- metrics ------------------------------------------------------------------------
 
@@ -266,6 +256,7 @@ def train_run(
 ) -> RunStatus:
     """Train one claimed run until its total steps (done), a stop request (queued again) or lost lease."""
     with session_scope(session_factory) as session:
+        database_url = session.get_bind().url.render_as_string(hide_password=False)
         run = session.get(Run, run_id)
         assert run is not None
         experiment = session.get(Experiment, run.experiment_id)
@@ -309,7 +300,11 @@ def train_run(
             verbose=0,
         )
 
-    with SegmentRenderer(config.env_id, config.env_kwargs, config.render) as renderer:
+    clips = ClipWriter(
+        database_url=database_url, run_id=run_id, env_id=config.env_id, env_kwargs=config.env_kwargs,
+        render=config.render,
+    )
+    with clips:
         loop = FeedbackLoop(
             session_factory=session_factory,
             run_id=run_id,
@@ -318,7 +313,7 @@ def train_run(
             ensemble=ensemble,
             recorder=recorder,
             reward_env=reward_env,
-            renderer=renderer,
+            clips=clips,
             progress=progress,
             stop=stop,
         )

@@ -7,7 +7,7 @@ from fastapi.responses import JSONResponse
 
 from app.deps import SessionDep
 from app.models import Label, Query, utcnow
-from app.schemas import ClipRef, LabelIn, LabelOut, NextQueryOut, ParticipantOut
+from app.schemas import ClipRef, LabelIn, LabelOut, NextQueryOut, ParticipantOut, UpcomingQueryOut
 from app.services import flow, labelling
 
 router = APIRouter()
@@ -30,6 +30,11 @@ def _label_out(label: Label, labels_given: int) -> LabelOut:
         undone=label.undone_at is not None,
         labels_given=labels_given,
     )
+
+
+def _clips(query: Query) -> list[ClipRef]:
+    clip_ids = [query.clip_a_id] + ([query.clip_b_id] if query.clip_b_id is not None else [])
+    return [ClipRef(id=cid, url=f"/clips/{cid}.mp4") for cid in clip_ids]
 
 
 def _labels_given(db: SessionDep, participant, label: Label) -> int:  # type: ignore[no-untyped-def]
@@ -61,16 +66,19 @@ def participant_status(token: str, db: SessionDep) -> ParticipantOut:
 def next_query(token: str, db: SessionDep) -> NextQueryOut | Response:
     participant = labelling.get_participant(db, token=token)
     now = utcnow()
-    query: Query | None = labelling.next_query(db, participant=participant, now=now)
-    if query is None:
+    queries = labelling.next_queries(db, participant=participant, now=now, ahead=1)
+    if not queries:
         return Response(status_code=204, headers={"Retry-After": str(RETRY_AFTER_S)})
+    query = queries[0]
     target = flow.labelling_target(db, participant=participant, now=now, for_undo=True)
-    clip_ids = [query.clip_a_id] + ([query.clip_b_id] if query.clip_b_id is not None else [])
-    assert query.shown_at is not None  # set when served
+    assert query.shown_at is not None  # set when it comes on screen
     return NextQueryOut(
         query_id=query.id,
         kind=query.kind,  # type: ignore[arg-type]
-        clips=[ClipRef(id=cid, url=f"/clips/{cid}.mp4") for cid in clip_ids],
+        clips=_clips(query),
+        upcoming=UpcomingQueryOut(query_id=queries[1].id, kind=queries[1].kind, clips=_clips(queries[1]))  # type: ignore[arg-type]
+        if len(queries) > 1
+        else None,
         classes=target.run.class_labels,
         shown_at=query.shown_at,
         labels_given=labelling.count_labels(
@@ -96,6 +104,15 @@ def post_label(token: str, body: LabelIn, db: SessionDep) -> JSONResponse:
 
 @router.delete("/api/participant/{token}/labels/last", response_model=LabelOut)
 def undo_last_label(token: str, db: SessionDep) -> LabelOut:
+    """Undo the last label of the current stage; its query is served again."""
     participant = labelling.get_participant(db, token=token)
     label = labelling.undo_last_label(db, participant=participant, now=utcnow())
+    return _label_out(label, _labels_given(db, participant, label))
+
+
+@router.delete("/api/participant/{token}/labels/{label_id}", response_model=LabelOut)
+def undo_label(token: str, label_id: str, db: SessionDep) -> LabelOut:
+    """Undo the label with this client id, if it is the last one; repeating it changes nothing."""
+    participant = labelling.get_participant(db, token=token)
+    label = labelling.undo_label(db, participant=participant, client_id=label_id, now=utcnow())
     return _label_out(label, _labels_given(db, participant, label))

@@ -51,28 +51,33 @@ def count_labels(session: Session, *, participant: Participant, run_id: int, pra
     ) or 0
 
 
-def next_query(session: Session, *, participant: Participant, now: datetime) -> Query | None:
-    """The query this participant should see now, or None when nothing is ready.
+def served_queries(session: Session, *, participant: Participant, run_id: int) -> list[Query]:
+    """Queries served to this participant in this run and not answered: the current one first."""
+    return list(
+        session.scalars(
+            select(Query)
+            .where(
+                Query.participant_id == participant.id,
+                Query.run_id == run_id,
+                Query.status == QueryStatus.served.value,
+            )
+            .order_by(Query.serve_order, Query.id)
+        )
+    )
 
-    A query already served to them and unanswered comes first (a reload shows the same clip;
-    an undone label's query comes back); otherwise the oldest pending query of their run is
-    claimed with a conditional update, so two participants never get the same one.
+
+def next_queries(session: Session, *, participant: Participant, now: datetime, ahead: int = 1) -> list[Query]:
+    """The query on screen now, then up to `ahead` more for the page to preload.
+
+    Queries already served to the participant and unanswered come first (a reload shows the
+    same clip; an undone label's query comes back); more are claimed from the run's pending
+    queue with a conditional update, so two participants never get the same one.
+    Empty when nothing is ready.
     """
     target = labelling_target(session, participant=participant, now=now)
-    served = session.scalar(
-        select(Query)
-        .where(
-            Query.participant_id == participant.id,
-            Query.run_id == target.run.id,
-            Query.status == QueryStatus.served.value,
-        )
-        .order_by(Query.shown_at.desc(), Query.id.desc())
-        .limit(1)
-    )
-    if served is not None:
-        return served
-
-    for _ in range(_CLAIM_ATTEMPTS):
+    served = served_queries(session, participant=participant, run_id=target.run.id)
+    attempts = 0
+    while len(served) < 1 + ahead and attempts < _CLAIM_ATTEMPTS:
         candidate_id = session.scalar(
             select(Query.id)
             .where(Query.run_id == target.run.id, Query.status == QueryStatus.pending.value)
@@ -80,16 +85,33 @@ def next_query(session: Session, *, participant: Participant, now: datetime) -> 
             .limit(1)
         )
         if candidate_id is None:
-            return None
+            break
         claimed = session.execute(
             update(Query)
             .where(Query.id == candidate_id, Query.status == QueryStatus.pending.value)
-            .values(status=QueryStatus.served.value, participant_id=participant.id, shown_at=now)
+            .values(
+                status=QueryStatus.served.value,
+                participant_id=participant.id,
+                serve_order=(served[-1].serve_order or 0) + 1 if served else 1,
+                shown_at=None if served else now,
+            )
         )
         session.commit()
         if claimed.rowcount == 1:
-            return session.get(Query, candidate_id, populate_existing=True)
-    return None
+            served.append(session.get(Query, candidate_id, populate_existing=True))  # type: ignore[arg-type]
+        else:
+            attempts += 1  # another participant took it
+    if served and served[0].shown_at is None:
+        served[0].shown_at = now  # the preloaded query comes on screen now
+        session.commit()
+    return served
+
+
+def _promote_next(session: Session, *, participant: Participant, run_id: int, now: datetime) -> None:
+    """After an answer, the preloaded query comes on screen: its shown time starts now."""
+    upcoming = served_queries(session, participant=participant, run_id=run_id)
+    if upcoming and upcoming[0].shown_at is None:
+        upcoming[0].shown_at = now
 
 
 def _check_value(run: Run, query: Query, data: LabelIn) -> None:
@@ -180,6 +202,7 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
     )
     if answered.rowcount == 1:
         session.add(label)
+        _promote_next(session, participant=participant, run_id=query.run_id, now=now)
         try:
             session.commit()
             return SubmitResult(label, created=True)
@@ -193,9 +216,26 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
     raise Conflict(f"query {query.id} is already answered")
 
 
+def _undo(session: Session, *, participant: Participant, label: Label, now: datetime) -> Label:
+    """Mark a label undone (kept, never trained on) and put its query back in front."""
+    if label.undone_at is not None:
+        return label  # a retried undo
+    label.undone_at = now
+    served = served_queries(session, participant=participant, run_id=label.run_id)
+    front = min((q.serve_order or 0 for q in served), default=1) - 1
+    for query in served:
+        query.shown_at = None  # no longer on screen
+    session.execute(
+        update(Query)
+        .where(Query.id == label.query_id)
+        .values(status=QueryStatus.served.value, participant_id=participant.id, serve_order=front, shown_at=now)
+    )
+    session.commit()
+    return label
+
+
 def undo_last_label(session: Session, *, participant: Participant, now: datetime) -> Label:
-    """Mark the participant's last label in this condition undone (kept, never trained on)
-    and serve its query again."""
+    """Undo the participant's last label in the current stage."""
     target = labelling_target(session, participant=participant, now=now, for_undo=True)
     label = session.scalar(
         select(Label)
@@ -210,11 +250,28 @@ def undo_last_label(session: Session, *, participant: Participant, now: datetime
     )
     if label is None:
         raise NotFound("there is no label to undo")
-    label.undone_at = now
-    session.execute(
-        update(Query)
-        .where(Query.id == label.query_id)
-        .values(status=QueryStatus.served.value, participant_id=participant.id, shown_at=now)
+    return _undo(session, participant=participant, label=label, now=now)
+
+
+def undo_label(session: Session, *, participant: Participant, client_id: str, now: datetime) -> Label:
+    """Undo the label with this client id, if it is the last one given (safe to retry)."""
+    label = _find_by_client_id(session, participant, client_id)
+    if label is None:
+        raise NotFound(f"unknown label {client_id}")
+    if label.undone_at is not None:
+        return label
+    target = labelling_target(session, participant=participant, now=now, for_undo=True)
+    last = session.scalar(
+        select(Label.id)
+        .where(
+            Label.participant_id == participant.id,
+            Label.run_id == target.run.id,
+            Label.practice.is_(target.practice),
+            Label.undone_at.is_(None),
+        )
+        .order_by(Label.answered_at.desc(), Label.id.desc())
+        .limit(1)
     )
-    session.commit()
-    return label
+    if last != label.id:
+        raise Conflict("only the last label can be undone")
+    return _undo(session, participant=participant, label=label, now=now)

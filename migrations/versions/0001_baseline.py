@@ -3,7 +3,7 @@ labels, questionnaires, researcher accounts, metrics, checkpoints.
 
 Revision ID: 0001
 Revises:
-Create Date: 2026-12-13 07:58:07.866708
+Create Date: 2026-12-13 08:14:54.230123
 """
 
 from __future__ import annotations
@@ -219,6 +219,7 @@ def upgrade() -> None:
     sa.Column('clip_b_id', sa.Integer(), nullable=True),
     sa.Column('score', sa.Float(), nullable=True),
     sa.Column('participant_id', sa.Integer(), nullable=True),
+    sa.Column('serve_order', sa.Integer(), nullable=True),
     sa.Column('created_at', sa.DateTime(), nullable=False),
     sa.Column('shown_at', sa.DateTime(), nullable=True),
     sa.ForeignKeyConstraint(['clip_a_id'], ['clip.id'], ),

@@ -258,3 +258,43 @@ def test_after_the_condition_ends_no_label_is_accepted(
     assert "time is up" in r.json()["detail"]
     assert client.get(f"/api/participant/{study.token}/next").status_code == 409
     assert label_count(session_factory) == 0
+
+
+def test_next_includes_the_upcoming_query_for_preloading(client: TestClient, study: Study) -> None:
+    first = serve(client, study.token)
+    assert first["upcoming"]["query_id"] == study.query_ids[1]
+    assert first["upcoming"]["clips"][0]["url"].endswith(".mp4")
+    r = client.post(f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": first["query_id"], "rating": 0})
+    second = serve(client, study.token)
+    # The preloaded query is the one shown next, and its shown time starts when it comes on screen.
+    assert second["query_id"] == first["upcoming"]["query_id"]
+    assert second["shown_at"] >= r.json()["answered_at"]
+    # The other participant never gets either of them.
+    other = serve(client, study.other_token)
+    assert {other["query_id"], other["upcoming"]["query_id"]}.isdisjoint({first["query_id"], second["query_id"]})
+
+
+def test_the_upcoming_query_can_not_be_answered_before_it_is_shown(client: TestClient, study: Study) -> None:
+    first = serve(client, study.token)
+    upcoming = first["upcoming"]["query_id"]
+    # Answering out of order is allowed: both were served to this participant.
+    r = client.post(f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": upcoming, "rating": 1})
+    assert r.status_code == 201
+    assert serve(client, study.token)["query_id"] == first["query_id"]
+
+
+def test_undo_by_label_id_is_safe_to_retry(client: TestClient, study: Study, session_factory: sessionmaker[Session]) -> None:
+    url = f"/api/participant/{study.token}/labels"
+    ids = [new_id(), new_id()]
+    for label_id in ids:
+        query_id = serve(client, study.token)["query_id"]
+        assert client.post(url, json={"id": label_id, "query_id": query_id, "rating": 2}).status_code == 201
+    assert client.delete(f"{url}/{ids[0]}").status_code == 409  # not the last one
+    first = client.delete(f"{url}/{ids[1]}")
+    again = client.delete(f"{url}/{ids[1]}")
+    assert first.status_code == again.status_code == 200
+    assert first.json()["undone"] and again.json()["undone"]
+    assert client.delete(f"{url}/{new_id()}").status_code == 404
+    with session_factory() as session:
+        undone = session.scalars(select(Label.client_id).where(Label.undone_at.is_not(None))).all()
+    assert undone == [ids[1]]
