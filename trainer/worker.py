@@ -29,7 +29,7 @@ from app.models import Experiment, Run, RunStatus, utcnow
 from trainer import store
 from trainer.config import RunConfig, run_config_from_experiment
 from trainer.envs import env_dt, make_vec_env, obs_act_dims, segment_steps_for
-from trainer.learned_reward import LearnedRewardVecEnv
+from trainer.learned_reward import LearnedRewardVecEnv, RewardSnapshot
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.reward_model import RewardEnsemble
 from trainer.segments import SegmentData, SegmentRecorder
@@ -132,6 +132,8 @@ class FeedbackLoop:
             )
         self.progress.trained_label_ids = tuple(labels.label_ids)
         self.progress.version += 1
+        # We are between rollouts: the learner sees the new reward from the next step on.
+        self.reward_env.set_reward_fn(RewardSnapshot.from_ensemble(self.ensemble))
         self.save_checkpoint(session, model, steps)
         store.log_metrics(
             session,
@@ -278,7 +280,7 @@ def train_run(
         ensemble = RewardEnsemble.from_checkpoint_state(torch.load(resume_from / "reward_model.pt", weights_only=False))
     else:
         ensemble = RewardEnsemble(obs_dim, act_dim, config.reward, seed=config.seed)
-    reward_env = LearnedRewardVecEnv(recorder, ensemble.predict_reward)
+    reward_env = LearnedRewardVecEnv(recorder, RewardSnapshot.from_ensemble(ensemble))
     ppo = config.ppo
     if resume_from is not None:
         model = PPO.load(resume_from / "ppo.zip", env=reward_env, device=ppo.device)

@@ -62,3 +62,22 @@ def test_ppo_rollout_buffer_holds_only_learned_rewards_and_monitor_the_true_retu
     assert episode["l"] == 1000
     assert episode["r"] != 0.25 * 1000
     venv.close()
+
+
+def test_reward_snapshot_equals_the_ensemble_and_does_not_follow_later_training() -> None:
+    from trainer.learned_reward import RewardSnapshot
+    from trainer.reward_model import RewardEnsemble, RewardModelConfig
+
+    rng = np.random.default_rng(0)
+    ensemble = RewardEnsemble(17, 6, RewardModelConfig(epochs=5), seed=1)
+    obs, act = rng.normal(size=(7, 17)).astype(np.float32), rng.normal(size=(7, 6)).astype(np.float32)
+    snapshot = RewardSnapshot.from_ensemble(ensemble)
+    before = ensemble.predict_reward(obs, act)
+    np.testing.assert_allclose(snapshot(obs, act), before, rtol=1e-5, atol=1e-6)
+    assert snapshot(obs, act).shape == (7,) and snapshot(obs, act).dtype == np.float32
+
+    seg_obs = rng.normal(size=(20, 5, 17)).astype(np.float32)
+    seg_act = rng.normal(size=(20, 5, 6)).astype(np.float32)
+    ensemble.train_ratings(seg_obs, seg_act, rng.integers(0, 2, size=20), 2, rng)
+    assert not np.allclose(ensemble.predict_reward(obs, act), before)
+    np.testing.assert_allclose(snapshot(obs, act), before, rtol=1e-5, atol=1e-6)
