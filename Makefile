@@ -20,10 +20,11 @@ $(STAMP): pyproject.toml
 system-deps:
 	@dpkg -s libegl1 libgl1-mesa-dri >/dev/null 2>&1 || { apt-get update -q && $(APT) libegl1 libgl1-mesa-dri; }
 
-# The page tests drive Debian's Chromium headless; the suite runs on PostgreSQL as well as SQLite.
+# The page tests drive Debian's Chromium headless; the suite runs on PostgreSQL as well as
+# SQLite; docker-compose (the client only) validates docker-compose.yml.
+TEST_APT := chromium postgresql docker-compose
 test-deps:
-	@command -v chromium >/dev/null 2>&1 && dpkg -s postgresql >/dev/null 2>&1 || \
-		{ apt-get update -q && $(APT) chromium postgresql; }
+	@dpkg -s $(TEST_APT) >/dev/null 2>&1 || { apt-get update -q && $(APT) $(TEST_APT); }
 
 run: $(STAMP) system-deps
 	MUJOCO_GL=egl $(PY) -m app run

@@ -1,8 +1,8 @@
 # PostgreSQL, the web app and scalable trainer workers:
 #   docker compose up --scale trainer=4
 # Workers claim runs from the database; checkpoints live on a shared volume so any worker
-# can resume any run.
-name: rbrl
+# can resume any run. Trainer hosts with an NVIDIA GPU render clips on it (EGL on the NVIDIA
+# driver): add -f docker-compose.gpu.yml.
 
 x-app: &app
   build: .
@@ -40,6 +40,11 @@ services:
   web:
     <<: *app
     command: ["python", "-m", "uvicorn", "--factory", "app.main:create_app", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      DATABASE_URL: postgresql+psycopg://rbrl:rbrl@postgres:5432/rbrl
+      DATA_DIR: /data
+      # Set it here or in a .env file; without it, a password is generated and logged once.
+      RESEARCHER_PASSWORD: ${RESEARCHER_PASSWORD:-}
     ports:
       - "8000:8000"
     depends_on:
