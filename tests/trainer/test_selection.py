@@ -1,0 +1,76 @@
+"""Query selection by ensemble disagreement and uniformly at random."""
+
+import numpy as np
+import pytest
+
+from trainer.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
+
+
+def test_rating_disagreement_is_the_std_over_members():
+    member_returns = np.array([[1.0, 2.0, 3.0], [1.0, 4.0, 3.0]])
+    # Column 1: values 2 and 4, mean 3, population std 1.
+    np.testing.assert_allclose(rating_disagreement(member_returns), [0.0, 1.0, 0.0])
+
+
+def test_rating_disagreement_is_zero_when_members_agree():
+    returns = np.random.default_rng(0).normal(size=5)
+    np.testing.assert_array_equal(rating_disagreement(np.stack([returns] * 3)), np.zeros(5))
+
+
+def test_preference_disagreement_is_the_std_of_p_a_better():
+    # Member 0: equal returns -> P = .5. Member 1: R̂_b − R̂_a = ln 3 -> P = 1 / (1 + 3) = .25.
+    a = np.array([[0.0], [0.0]])
+    b = np.array([[0.0], [np.log(3.0)]])
+    np.testing.assert_allclose(preference_disagreement(a, b), [0.125])
+
+
+def test_preference_disagreement_is_zero_when_members_agree():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=4), rng.normal(size=4)
+    disagreement = preference_disagreement(np.stack([a] * 3), np.stack([b] * 3))
+    np.testing.assert_allclose(disagreement, np.zeros(4), atol=1e-12)
+
+
+def test_preference_disagreement_is_finite_for_huge_gaps():
+    a = np.array([[1e6], [-1e6]])
+    b = np.zeros((2, 1))
+    np.testing.assert_allclose(preference_disagreement(a, b), [0.5])
+
+
+def test_select_top_picks_the_segments_members_disagree_on_most():
+    member_returns = np.array(
+        [
+            [0.0, 5.0, 1.0, 2.0, -3.0],
+            [0.0, 1.0, 1.0, 2.5, 3.0],
+            [0.0, 3.0, 1.0, 2.0, 0.0],
+        ]
+    )
+    # Spreads: none, 4 apart, none, .5 apart, 6 apart.
+    picked = select_top(rating_disagreement(member_returns), 2)
+    np.testing.assert_array_equal(picked, [4, 1])
+
+
+def test_select_top_orders_highest_first_and_keeps_ties_in_index_order():
+    np.testing.assert_array_equal(select_top(np.array([0.2, 0.9, 0.5, 0.9, 0.1]), 4), [1, 3, 2, 0])
+
+
+def test_select_top_returns_at_most_all_candidates():
+    np.testing.assert_array_equal(select_top(np.array([1.0, 3.0]), 5), [1, 0])
+    assert select_top(np.array([1.0, 3.0]), 0).shape == (0,)
+    with pytest.raises(ValueError):
+        select_top(np.array([1.0]), -1)
+
+
+def test_select_uniform_draws_distinct_candidates_reproducibly():
+    picked = select_uniform(100, 10, np.random.default_rng(0))
+    assert picked.shape == (10,) and len(set(picked.tolist())) == 10
+    assert np.all((picked >= 0) & (picked < 100))
+    np.testing.assert_array_equal(picked, select_uniform(100, 10, np.random.default_rng(0)))
+    assert sorted(select_uniform(3, 10, np.random.default_rng(0)).tolist()) == [0, 1, 2]
+
+
+def test_select_uniform_covers_the_pool():
+    rng = np.random.default_rng(2)
+    counts = np.bincount(np.concatenate([select_uniform(10, 3, rng) for _ in range(2000)]), minlength=10)
+    # Each candidate is picked with probability 3/10 per draw: 600 expected, std ≈ 20.
+    assert np.all(np.abs(counts - 600) < 100)
