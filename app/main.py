@@ -10,9 +10,10 @@ from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from sqlalchemy.exc import OperationalError
 
+from app import auth
 from app.db import make_engine, make_session_factory
 from app.errors import ServiceError
-from app.routes import clips, participant, researcher
+from app.routes import clips, dashboard, export, participant, researcher, study
 from app.settings import Settings, get_settings
 
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
@@ -25,6 +26,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engine = make_engine(settings.database_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     app.state.session_factory = make_session_factory(app.state.engine)
     app.state.templates = Jinja2Templates(directory=str(FRONTEND / "templates"))
+    auth.install(app)  # researcher login: signing key, account, handlers, csrf_field() in templates
 
     @app.exception_handler(ServiceError)
     async def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
@@ -42,5 +44,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.mount("/static", StaticFiles(directory=str(FRONTEND / "static")), name="static")
     app.include_router(participant.router)
     app.include_router(clips.router)
+    app.include_router(study.router)
     app.include_router(researcher.router)
+    app.include_router(dashboard.router)
+    app.include_router(export.router)
     return app

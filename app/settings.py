@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -24,6 +24,9 @@ class Settings(BaseSettings):
         default=None, description="Base URL printed for people; defaults to http://host:port."
     )
     sqlite_busy_timeout_ms: int = Field(default=5000, description="How long SQLite waits on a lock.")
+    researcher_password: SecretStr | None = Field(
+        default=None, description="The researcher login's password; without it one is generated and printed once."
+    )
 
     @property
     def base_url(self) -> str:

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.main import create_app
-from app.models import Assignment, Experiment, Label, Participant, QuestionnaireResponse, utcnow
+from app.models import Assignment, Experiment, Label, Participant, QuestionnaireResponse
 from app.services import flow
 from app.services.experiments import assign, create_participant, create_run
 from app.settings import Settings

@@ -1,0 +1,379 @@
+"""CSV export: one file per table, or a zip of all, streamed in chunks.
+
+CSV as Python's `csv` module writes it (RFC 4180: comma, double quotes, CRLF), UTF-8 without
+a byte-order mark, one header row. Times are ISO-8601 in UTC with a `Z`, to the microsecond;
+booleans are `true`/`false`; a missing value is an empty field. Rows are read `yield_per`
+rows at a time and each batch is written and sent before the next is read, so an export
+never holds a whole table in memory.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import zipfile
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from itertools import groupby
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, aliased
+
+from app.errors import NotFound
+from app.models import (
+    Assignment,
+    Clip,
+    Experiment,
+    Label,
+    Metric,
+    Participant,
+    Query,
+    QuestionnaireResponse,
+    Run,
+    Segment,
+)
+from app.services.dashboard import condition_name
+
+CHUNK_ROWS = 500
+TABLES = ("labels", "participants", "questionnaires", "runs", "metrics")
+
+
+def format_value(value: Any) -> str:
+    """One CSV field: UTC ISO-8601 times, true/false, JSON for lists and dicts, '' for None."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, datetime):
+        if value.tzinfo is None:
+            raise ValueError("naive datetime in export")
+        return value.astimezone(timezone.utc).isoformat(timespec="microseconds").replace("+00:00", "Z")
+    if isinstance(value, (list, dict)):
+        return json.dumps(value, ensure_ascii=False)
+    return str(value)
+
+
+def _joined(*values: Any) -> str:
+    """Several ids in one field, `a;b`; missing ones left out."""
+    return ";".join(str(v) for v in values if v is not None)
+
+
+@dataclass(frozen=True)
+class _Context:
+    experiment: Experiment
+    runs: dict[int, Run]
+
+
+def _context(session: Session, experiment_id: int) -> _Context:
+    experiment = session.get(Experiment, experiment_id)
+    if experiment is None:
+        raise NotFound(f"unknown experiment {experiment_id}")
+    runs = {r.id: r for r in session.scalars(select(Run).where(Run.experiment_id == experiment_id))}
+    return _Context(experiment, runs)
+
+
+def _stream(session: Session, statement: Any) -> Iterator[Sequence[Any]]:
+    """The statement's rows in batches of CHUNK_ROWS, fetched as they are needed."""
+    result = session.execute(statement.execution_options(yield_per=CHUNK_ROWS))
+    yield from result.partitions()
+
+
+# --- the tables --------------------------------------------------------------------------
+
+
+LABEL_COLUMNS = [
+    "label_id", "client_id", "participant_code", "condition", "feedback_kind", "n_classes", "run_id",
+    "query_id", "query_kind", "query_score", "clip_ids", "segment_ids", "rating", "rating_label",
+    "preference", "cant_tell", "skipped", "practice", "undone_at", "shown_at", "client_shown_at",
+    "answered_at", "response_ms", "true_return_a", "true_return_b",
+]  # fmt: skip
+
+
+def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
+    clip_a, clip_b = aliased(Clip), aliased(Clip)
+    seg_a, seg_b = aliased(Segment), aliased(Segment)
+    statement = (
+        select(
+            Label.id, Label.client_id, Participant.code, Label.run_id, Label.query_id, Query.kind, Query.score,
+            Query.clip_a_id, Query.clip_b_id, clip_a.segment_id, clip_b.segment_id, Label.rating,
+            Label.preference, Label.cant_tell, Label.skipped, Label.practice, Label.undone_at, Label.shown_at,
+            Label.client_shown_at, Label.answered_at, Label.response_ms, seg_a.true_return, seg_b.true_return,
+        )
+        .join(Run, Run.id == Label.run_id)
+        .join(Participant, Participant.id == Label.participant_id)
+        .join(Query, Query.id == Label.query_id)
+        .join(clip_a, clip_a.id == Query.clip_a_id)
+        .join(seg_a, seg_a.id == clip_a.segment_id)
+        .outerjoin(clip_b, clip_b.id == Query.clip_b_id)
+        .outerjoin(seg_b, seg_b.id == clip_b.segment_id)
+        .where(Run.experiment_id == ctx.experiment.id)
+        .order_by(Label.id)
+    )  # fmt: skip
+    meaningful = ctx.experiment.ground_truth_meaningful
+    for batch in _stream(session, statement):
+        rows = []
+        for (label_id, client_id, code, run_id, query_id, kind, score, clip_a_id, clip_b_id, seg_a_id, seg_b_id,
+             rating, preference, cant_tell, skipped, practice, undone_at, shown_at, client_shown_at, answered_at,
+             response_ms, return_a, return_b) in batch:  # fmt: skip
+            run = ctx.runs[run_id]
+            labels = run.class_labels
+            rating_label = labels[rating] if rating is not None and 0 <= rating < len(labels) else None
+            rows.append([
+                label_id, client_id, code, condition_name(run), run.feedback_kind, run.n_classes, run_id,
+                query_id, kind, score, _joined(clip_a_id, clip_b_id), _joined(seg_a_id, seg_b_id), rating,
+                rating_label, preference, cant_tell, skipped, practice, undone_at, shown_at, client_shown_at,
+                answered_at, response_ms, return_a if meaningful else None, return_b if meaningful else None,
+            ])  # fmt: skip
+        yield rows
+
+
+_ASSIGNMENT_FIELDS = ("run_id", "condition", "started_at", "ends_at", "finished_at")
+
+
+def _max_assignments(session: Session, ctx: _Context) -> int:
+    per_participant = (
+        select(func.count(Assignment.id).label("n"))
+        .join(Participant, Participant.id == Assignment.participant_id)
+        .where(Participant.experiment_id == ctx.experiment.id)
+        .group_by(Assignment.participant_id)
+        .subquery()
+    )
+    most = session.scalar(select(func.max(per_participant.c.n))) or 0
+    return max(most, len(ctx.experiment.conditions))
+
+
+def _participant_columns(n: int) -> list[str]:
+    columns = ["participant_code", "created_at", "stage_index", "stage_started_at", "condition_order"]
+    for i in range(1, n + 1):
+        columns += [f"condition_{i}_{name}" for name in _ASSIGNMENT_FIELDS]
+    return columns
+
+
+def _participant_rows(session: Session, ctx: _Context, n: int) -> Iterator[list[list[Any]]]:
+    """One row per participant; their conditions, in order, in columns condition_1_*, condition_2_*..."""
+    statement = (
+        select(
+            Participant.id, Participant.code, Participant.created_at, Participant.stage_index,
+            Participant.stage_started_at, Assignment.run_id, Assignment.started_at, Assignment.ends_at,
+            Assignment.finished_at,
+        )
+        .outerjoin(Assignment, Assignment.participant_id == Participant.id)
+        .where(Participant.experiment_id == ctx.experiment.id)
+        .order_by(Participant.id, Assignment.position)
+    )  # fmt: skip
+    carry: list[Sequence[Any]] = []  # a participant's rows split across two batches
+
+    def row(group: list[Sequence[Any]]) -> list[Any]:
+        _, code, created_at, stage_index, stage_started_at = group[0][:5]
+        assignments = [g for g in group if g[5] is not None]
+        conditions = [condition_name(ctx.runs[g[5]]) for g in assignments]
+        out = [code, created_at, stage_index, stage_started_at, ";".join(conditions)]
+        for i in range(n):
+            if i < len(assignments):
+                run_id, started_at, ends_at, finished_at = assignments[i][5:9]
+                out += [run_id, conditions[i], started_at, ends_at, finished_at]
+            else:
+                out += [None] * len(_ASSIGNMENT_FIELDS)
+        return out
+
+    for batch in _stream(session, statement):
+        groups = [list(g) for _, g in groupby([*carry, *batch], key=lambda r: r[0])]
+        carry = groups.pop()
+        yield [row(g) for g in groups]
+    if carry:
+        yield [row(carry)]
+
+
+QUESTIONNAIRE_COLUMNS = [
+    "participant_code", "questionnaire", "stage_index", "run_id", "condition", "item_id", "answer", "submitted_at",
+]  # fmt: skip
+
+
+def _questionnaire_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
+    """One row per answered item; run and condition of the assignment it follows, if any."""
+    statement = (
+        select(
+            Participant.code, QuestionnaireResponse.questionnaire, QuestionnaireResponse.stage_index,
+            Assignment.run_id, QuestionnaireResponse.answers, QuestionnaireResponse.submitted_at,
+        )
+        .join(Participant, Participant.id == QuestionnaireResponse.participant_id)
+        .outerjoin(Assignment, Assignment.id == QuestionnaireResponse.assignment_id)
+        .where(Participant.experiment_id == ctx.experiment.id)
+        .order_by(QuestionnaireResponse.id)
+    )  # fmt: skip
+    for batch in _stream(session, statement):
+        rows = []
+        for code, questionnaire, stage_index, run_id, answers, submitted_at in batch:
+            condition = condition_name(ctx.runs[run_id]) if run_id in ctx.runs else None
+            for item_id, answer in (answers or {}).items():
+                rows.append([code, questionnaire, stage_index, run_id, condition, item_id, answer, submitted_at])
+        yield rows
+
+
+RUN_COLUMNS = [
+    "run_id", "condition", "feedback_kind", "n_classes", "class_labels", "status", "env_steps", "total_steps",
+    "seed", "created_at", "started_at", "finished_at", "labels", "final_reward_accuracy", "final_reward_loss",
+    "final_true_episode_return", "error",
+]  # fmt: skip
+
+
+def _final_metrics(session: Session, ctx: _Context, names: Sequence[str]) -> dict[tuple[int, str], float]:
+    """Each run's value of each metric at its highest step."""
+    ranked = (
+        select(
+            Metric.run_id, Metric.name, Metric.value,
+            func.row_number()
+            .over(partition_by=[Metric.run_id, Metric.name], order_by=[Metric.step.desc(), Metric.id.desc()])
+            .label("rank"),
+        )
+        .join(Run, Run.id == Metric.run_id)
+        .where(Run.experiment_id == ctx.experiment.id, Metric.name.in_(names))
+        .subquery()
+    )  # fmt: skip
+    rows = session.execute(select(ranked.c.run_id, ranked.c.name, ranked.c.value).where(ranked.c.rank == 1))
+    return {(run_id, name): value for run_id, name, value in rows}
+
+
+def _run_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
+    names = ("reward_accuracy", "reward_loss", "true_episode_return")
+    final = _final_metrics(session, ctx, names)
+    labels = dict(
+        session.execute(
+            select(Label.run_id, func.count(Label.id))
+            .join(Run, Run.id == Label.run_id)
+            .where(
+                Run.experiment_id == ctx.experiment.id,
+                Label.undone_at.is_(None),
+                Label.practice.is_(False),
+                Label.skipped.is_(False),
+            )
+            .group_by(Label.run_id)
+        ).all()
+    )
+    meaningful = ctx.experiment.ground_truth_meaningful
+    rows = []
+    for run in sorted(ctx.runs.values(), key=lambda r: r.id):
+        rows.append([
+            run.id, condition_name(run), run.feedback_kind, run.n_classes, run.class_labels, run.status,
+            run.env_steps, run.total_steps, run.seed, run.created_at, run.started_at, run.finished_at,
+            labels.get(run.id, 0), final.get((run.id, "reward_accuracy")), final.get((run.id, "reward_loss")),
+            final.get((run.id, "true_episode_return")) if meaningful else None, run.error,
+        ])  # fmt: skip
+    yield rows
+
+
+METRIC_COLUMNS = ["run_id", "step", "name", "value", "created_at"]
+
+
+def _metric_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
+    statement = (
+        select(Metric.run_id, Metric.step, Metric.name, Metric.value, Metric.created_at)
+        .join(Run, Run.id == Metric.run_id)
+        .where(Run.experiment_id == ctx.experiment.id)
+        .order_by(Metric.run_id, Metric.step, Metric.id)
+    )
+    for batch in _stream(session, statement):
+        yield [list(r) for r in batch]
+
+
+# --- CSV and zip writers -------------------------------------------------------------------
+
+
+def _table(session: Session, ctx: _Context, table: str) -> tuple[list[str], Iterator[list[list[Any]]]]:
+    if table == "labels":
+        return LABEL_COLUMNS, _label_rows(session, ctx)
+    if table == "participants":
+        n = _max_assignments(session, ctx)
+        return _participant_columns(n), _participant_rows(session, ctx, n)
+    if table == "questionnaires":
+        return QUESTIONNAIRE_COLUMNS, _questionnaire_rows(session, ctx)
+    if table == "runs":
+        return RUN_COLUMNS, _run_rows(session, ctx)
+    if table == "metrics":
+        return METRIC_COLUMNS, _metric_rows(session, ctx)
+    raise NotFound(f"unknown table {table!r}; tables: {', '.join(TABLES)}")
+
+
+def _csv_chunks(header: list[str], batches: Iterable[list[list[Any]]]) -> Iterator[bytes]:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(header)
+    for batch in batches:
+        writer.writerows([format_value(v) for v in row] for row in batch)
+        if buffer.tell():
+            yield buffer.getvalue().encode("utf-8")
+            buffer.seek(0)
+            buffer.truncate()
+    if buffer.tell():
+        yield buffer.getvalue().encode("utf-8")
+
+
+def check_export(session: Session, *, experiment_id: int, table: str | None = None) -> Experiment:
+    """The experiment, or NotFound; and NotFound for an unknown table. Call before streaming."""
+    if table is not None and table not in TABLES:
+        raise NotFound(f"unknown table {table!r}; tables: {', '.join(TABLES)}")
+    return _context(session, experiment_id).experiment
+
+
+def iter_csv(session: Session, *, experiment_id: int, table: str) -> Iterator[bytes]:
+    """One table as UTF-8 CSV, in chunks of about CHUNK_ROWS rows."""
+    ctx = _context(session, experiment_id)
+    header, batches = _table(session, ctx, table)
+    yield from _csv_chunks(header, batches)
+
+
+class _Pipe(io.RawIOBase):
+    """A write-only, non-seekable file whose bytes are collected and handed on by `take`."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._chunks: list[bytes] = []
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data: Any) -> int:
+        self._chunks.append(bytes(data))
+        return len(data)
+
+    def take(self) -> bytes:
+        data = b"".join(self._chunks)
+        self._chunks.clear()
+        return data
+
+
+def iter_zip(
+    session: Session, *, experiment_id: int, now: datetime, tables: Sequence[str] = TABLES
+) -> Iterator[bytes]:
+    """A zip of every table's CSV (`labels.csv`, ...), written and sent as it is made.
+
+    zipfile writes to a non-seekable stream with data descriptors after each member, so no
+    member has to be held in memory or on disk.
+    """
+    ctx = _context(session, experiment_id)
+    pipe = _Pipe()
+    stamp = now.astimezone(timezone.utc).timetuple()[:6]
+    with zipfile.ZipFile(pipe, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for table in tables:
+            info = zipfile.ZipInfo(f"{table}.csv", date_time=stamp)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            header, batches = _table(session, ctx, table)
+            with archive.open(info, "w") as member:
+                for chunk in _csv_chunks(header, batches):
+                    member.write(chunk)
+                    if data := pipe.take():
+                        yield data
+            if data := pipe.take():
+                yield data
+    if data := pipe.take():
+        yield data
+
+
+def filename(experiment: Experiment, what: str, now: datetime) -> str:
+    """`rbrl-experiment-3-labels-20240501T100000Z.csv`: ASCII, sortable, says when."""
+    return f"rbrl-experiment-{experiment.id}-{what}-{now.astimezone(timezone.utc):%Y%m%dT%H%M%SZ}"
+
