@@ -13,7 +13,9 @@ from sqlalchemy.exc import OperationalError
 from app import auth
 from app.db import make_engine, make_session_factory
 from app.errors import ServiceError
+from app.middleware import BodySizeLimit, SecurityHeaders
 from app.routes import clips, dashboard, export, participant, researcher, study
+from app.services.researcher import MAX_SAMPLE_BYTES
 from app.settings import Settings, get_settings
 
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
@@ -41,6 +43,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             headers={"Retry-After": "1"},
         )
 
+    # JSON bodies are small; sample-video uploads are checked again, exactly, by their route.
+    app.add_middleware(
+        BodySizeLimit, default_bytes=256 * 1024, upload_bytes=MAX_SAMPLE_BYTES + 1024 * 1024, upload_path_part="/samples"
+    )
+    app.add_middleware(SecurityHeaders)
     app.mount("/static", StaticFiles(directory=str(FRONTEND / "static")), name="static")
     app.include_router(participant.router)
     app.include_router(clips.router)
