@@ -162,6 +162,8 @@ class Segment(Base):
     run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
     env_step: Mapped[int] = mapped_column(Integer)  # run's step count when the segment ended
     n_steps: Mapped[int] = mapped_column(Integer)
+    # "query": cut from training to ask people about; "final": the finished policy, for researchers.
+    purpose: Mapped[str] = mapped_column(String(20), default="query")
     # .npy bytes: observations (T, obs_dim), actions (T, act_dim), qpos (T, nq), qvel (T, nv)
     observations: Mapped[bytes] = mapped_column(LargeBinary)
     actions: Mapped[bytes] = mapped_column(LargeBinary)

@@ -60,6 +60,8 @@ class RunConfig:
     """Disagreement is ranked over up to this many × the queries needed."""
     seed: int = 0
     checkpoint_dir: Path = Path("./data/checkpoints")
+    final_video_seconds: float = 10.0
+    """Length of the finished policy's video on the researcher's run page."""
     lease_s: float = 120.0
     """A run whose worker has not renewed its lease for this long may be claimed by another."""
     ppo: PPOConfig = field(default_factory=PPOConfig)

@@ -135,9 +135,10 @@ def pending_query_count(session: Session, *, run_id: int) -> int:
     ) or 0
 
 
-def save_segment(session: Session, *, run_id: int, segment: SegmentData) -> Segment:
+def save_segment(session: Session, *, run_id: int, segment: SegmentData, purpose: str = "query") -> Segment:
     row = Segment(
         run_id=run_id,
+        purpose=purpose,
         env_step=segment.env_step,
         n_steps=segment.n_steps,
         observations=array_to_bytes(segment.observations),

@@ -10,14 +10,17 @@ Between PPO rollouts (and only then) the feedback loop:
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 import socket
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 from sqlalchemy.orm import Session, sessionmaker
@@ -28,10 +31,11 @@ from app.db import session_scope
 from app.models import Experiment, Run, RunStatus, utcnow
 from trainer import store
 from trainer.config import RunConfig, run_config_from_experiment
-from trainer.envs import env_dt, make_vec_env, obs_act_dims, segment_steps_for
+from trainer.envs import PhysicsStateInfo, env_dt, make_vec_env, obs_act_dims, segment_steps_for
 from trainer.learned_reward import LearnedRewardVecEnv, RewardSnapshot
 from trainer.clip_writer import ClipJob, ClipWriter
-from trainer.reward_model import RewardEnsemble
+from trainer.render import SegmentRenderer
+from trainer.reward_model import RewardEnsemble, TrainReport
 from trainer.segments import SegmentData, SegmentRecorder
 from trainer.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
 
@@ -40,6 +44,14 @@ log = logging.getLogger(__name__)
 
 def default_worker_id() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@dataclass(frozen=True)
+class _Retrained:
+    ensemble: RewardEnsemble
+    label_ids: tuple[int, ...]
+    report: TrainReport
+    seconds: float
 
 
 @dataclass
@@ -79,6 +91,10 @@ class FeedbackLoop:
         self.rng = np.random.default_rng(config.seed)
         self.lease_lost = False
         self.yield_run = False  # set when another run needs this worker more
+        # Retraining runs in one background thread, on a copy of the ensemble: torch releases
+        # the GIL in its kernels, so PPO keeps stepping while the reward model trains.
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{run_id}")
+        self._retraining: Future[_Retrained] | None = None
 
     def between_rollouts(self, model: PPO) -> None:
         steps = int(model.num_timesteps)
@@ -90,8 +106,9 @@ class FeedbackLoop:
                 self.lease_lost = True
                 return
             self._log_progress(session, model, steps)
-            if self._should_retrain(session):
-                self.retrain(session, model, steps)
+            self.finish_retrain(session, model, steps, wait=False)
+            if self._retraining is None and self._should_retrain(session):
+                self._start_retrain(session)
             self._top_up_queries(session)
             self.yield_run = store.should_yield(session, run_id=self.run_id)
             if self.yield_run:
@@ -114,23 +131,39 @@ class FeedbackLoop:
         labels = store.load_labels(session, run_id=self.run_id, kind=self.config.feedback_kind)
         return tuple(labels.label_ids) != self.progress.trained_label_ids
 
-    def retrain(self, session: Session, model: PPO, steps: int) -> bool:
-        """Train the ensemble on every trainable label, save a checkpoint; False if nothing changed."""
+    def _train_copy(
+        self, labels: store.RatingLabels | store.PreferenceLabels, rng: np.random.Generator
+    ) -> _Retrained:
+        """Train a copy of the ensemble on `labels` (runs in the retraining thread)."""
+        started = time.perf_counter()
+        ensemble = copy.deepcopy(self.ensemble)
+        if isinstance(labels, store.RatingLabels):
+            assert self.config.n_classes is not None
+            report = ensemble.train_ratings(labels.observations, labels.actions, labels.ratings, self.config.n_classes, rng)
+        else:
+            report = ensemble.train_preferences(
+                labels.observations_a, labels.actions_a, labels.observations_b, labels.actions_b, labels.preferences, rng
+            )
+        return _Retrained(ensemble, tuple(labels.label_ids), report, time.perf_counter() - started)
+
+    def _start_retrain(self, session: Session) -> bool:
+        """Start retraining on every trainable label in the background; False if nothing changed."""
+        if self._retraining is not None:
+            return False
         labels = store.load_labels(session, run_id=self.run_id, kind=self.config.feedback_kind)
         if not labels.label_ids or tuple(labels.label_ids) == self.progress.trained_label_ids:
             return False
-        started = time.perf_counter()
-        if isinstance(labels, store.RatingLabels):
-            assert self.config.n_classes is not None
-            report = self.ensemble.train_ratings(
-                labels.observations, labels.actions, labels.ratings, self.config.n_classes, self.rng
-            )
-        else:
-            report = self.ensemble.train_preferences(
-                labels.observations_a, labels.actions_a, labels.observations_b, labels.actions_b,
-                labels.preferences, self.rng,
-            )
-        self.progress.trained_label_ids = tuple(labels.label_ids)
+        # The learner goes on meanwhile; the new weights are swapped in at a later rollout end.
+        self._retraining = self._executor.submit(self._train_copy, labels, self.rng.spawn(1)[0])
+        return True
+
+    def finish_retrain(self, session: Session, model: PPO, steps: int, *, wait: bool) -> bool:
+        """Swap in a finished retraining round and checkpoint it; False if none was ready."""
+        if self._retraining is None or (not wait and not self._retraining.done()):
+            return False
+        done, self._retraining = self._retraining.result(), None
+        self.ensemble = done.ensemble
+        self.progress.trained_label_ids = done.label_ids
         self.progress.version += 1
         # We are between rollouts: the learner sees the new reward from the next step on.
         self.reward_env.set_reward_fn(RewardSnapshot.from_ensemble(self.ensemble))
@@ -140,17 +173,32 @@ class FeedbackLoop:
             run_id=self.run_id,
             step=steps,
             values={
-                "reward_loss": report.loss,
-                "reward_accuracy": report.accuracy,
-                "labels_used": report.n_labels,
-                "reward_train_seconds": time.perf_counter() - started,
+                "reward_loss": done.report.loss,
+                "reward_accuracy": done.report.accuracy,
+                "labels_used": done.report.n_labels,
+                "reward_train_seconds": done.seconds,
             },
         )
         log.info(
-            "run %s: reward model v%d on %d labels: loss %.3f, accuracy %.2f",
-            self.run_id, self.progress.version, report.n_labels, report.loss, report.accuracy,
+            "run %s: reward model v%d on %d labels: loss %.3f, accuracy %.2f (%.1f s)",
+            self.run_id, self.progress.version, done.report.n_labels, done.report.loss, done.report.accuracy,
+            done.seconds,
         )
         return True
+
+    def retrain(self, session: Session, model: PPO, steps: int) -> bool:
+        """Finish any round in progress, then train on every label given until now, and wait.
+
+        For the end of a run, so the final reward model has seen every label. False if
+        there was nothing new to train on.
+        """
+        changed = self.finish_retrain(session, model, steps, wait=True)
+        if self._start_retrain(session):
+            changed = self.finish_retrain(session, model, steps, wait=True)
+        return changed
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
 
     def save_checkpoint(self, session: Session, model: PPO, steps: int) -> None:
         directory = self.config.checkpoint_dir / f"v{self.progress.version:05d}"
@@ -248,6 +296,37 @@ class _FeedbackCallback(BaseCallback):
         self.loop.between_rollouts(self.model)  # type: ignore[arg-type]
 
 
+def record_policy(model: PPO, config: RunConfig, *, seconds: float) -> SegmentData:
+    """A deterministic rollout of the policy from a fresh episode, with the states to render it."""
+    env = PhysicsStateInfo(gym.make(config.env_id, **config.env_kwargs))
+    obs, _ = env.reset(seed=config.seed + 10_000)
+    steps = segment_steps_for(seconds, float(env.unwrapped.dt))  # type: ignore[attr-defined]
+    rows = []
+    for _ in range(steps):
+        action, _ = model.predict(obs, deterministic=True)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        rows.append((obs, action, reward, info["qpos"], info["qvel"]))
+        obs = next_obs
+        if terminated or truncated:
+            break
+    env.close()
+    o, a, r, p, v = zip(*rows)
+    return SegmentData(
+        np.stack(o).astype(np.float32), np.stack(a).astype(np.float32), np.stack(p), np.stack(v),
+        true_return=float(np.sum(r)), env_step=int(model.num_timesteps),
+    )
+
+
+def store_final_video(session: Session, *, run_id: int, model: PPO, config: RunConfig, steps: int) -> None:
+    """Render what the finished policy does, so researchers can judge tasks without a true reward."""
+    segment = record_policy(model, config, seconds=config.final_video_seconds)
+    with SegmentRenderer(config.env_id, config.env_kwargs, config.render) as renderer:
+        clip = renderer.render_clip(segment.qpos, segment.qvel)
+    row = store.save_segment(session, run_id=run_id, segment=segment, purpose="final")
+    store.save_clip(session, segment_id=row.id, clip=clip)
+    session.commit()
+
+
 def train_run(
     *,
     session_factory: sessionmaker[Session],
@@ -319,25 +398,35 @@ def train_run(
             progress=progress,
             stop=stop,
         )
-        remaining = config.total_steps - int(model.num_timesteps)
-        if remaining > 0:
-            model.learn(total_timesteps=remaining, callback=_FeedbackCallback(loop), reset_num_timesteps=False)
-        steps = int(model.num_timesteps)
-        with session_scope(session_factory) as session:
-            if loop.lease_lost:
-                return RunStatus.running  # someone else owns it now
-            if (stop.is_set() or loop.yield_run) and steps < config.total_steps:
-                # Keep what was learnt so far, so the run resumes here.
+        try:
+            return _learn_and_finish(loop, model, config)
+        finally:
+            loop.close()
+            venv.close()
+
+
+def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunStatus:
+    """Learn to the run's total steps, or until stopped; then checkpoint and hand the run on."""
+    remaining = config.total_steps - int(model.num_timesteps)
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, callback=_FeedbackCallback(loop), reset_num_timesteps=False)
+    steps = int(model.num_timesteps)
+    with session_scope(loop.session_factory) as session:
+        if loop.lease_lost:
+            return RunStatus.running  # someone else owns it now
+        if (loop.stop.is_set() or loop.yield_run) and steps < config.total_steps:
+            # Keep what was learnt so far, so the run resumes here.
+            if not loop.finish_retrain(session, model, steps, wait=True):
                 loop.progress.version += 1
                 loop.save_checkpoint(session, model, steps)
-                store.release_run(session, run_id=run_id, worker_id=worker_id, env_steps=steps)
-                return RunStatus.queued
-            # The last labels count too: the final reward model has seen every label given.
-            if not loop.retrain(session, model, steps):
-                loop.progress.version += 1
-                loop.save_checkpoint(session, model, steps)
-            store.finish_run(session, run_id=run_id, worker_id=worker_id, status=RunStatus.done, env_steps=steps)
-    venv.close()
+            store.release_run(session, run_id=loop.run_id, worker_id=loop.worker_id, env_steps=steps)
+            return RunStatus.queued
+        # The last labels count too: the final reward model has seen every label given.
+        if not loop.retrain(session, model, steps):
+            loop.progress.version += 1
+            loop.save_checkpoint(session, model, steps)
+        store_final_video(session, run_id=loop.run_id, model=model, config=config, steps=steps)
+        store.finish_run(session, run_id=loop.run_id, worker_id=loop.worker_id, status=RunStatus.done, env_steps=steps)
     return RunStatus.done
 
 

@@ -398,7 +398,8 @@ def metric_versions(session: Session, run_ids: Sequence[int]) -> dict[int, str]:
 
 
 def latest_clip_ids(session: Session, run_ids: Sequence[int]) -> dict[int, int]:
-    """The newest stored clip of each run (by clip id), without loading any video."""
+    """The newest stored clip of each run (by clip id), without loading any video: for a
+    finished run, the trainer's video of its final policy."""
     if not run_ids:
         return {}
     rows = session.execute(

@@ -3,7 +3,7 @@ labels, questionnaires, researcher accounts, metrics, checkpoints.
 
 Revision ID: 0001
 Revises:
-Create Date: 2026-12-13 08:14:54.230123
+Create Date: 2026-12-13 08:31:52.408113
 """
 
 from __future__ import annotations
@@ -150,6 +150,7 @@ def upgrade() -> None:
     sa.Column('run_id', sa.Integer(), nullable=False),
     sa.Column('env_step', sa.Integer(), nullable=False),
     sa.Column('n_steps', sa.Integer(), nullable=False),
+    sa.Column('purpose', sa.String(length=20), nullable=False),
     sa.Column('observations', sa.LargeBinary(), nullable=False),
     sa.Column('actions', sa.LargeBinary(), nullable=False),
     sa.Column('qpos', sa.LargeBinary(), nullable=False),

@@ -17,7 +17,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.models import Checkpoint, Experiment, Label, Metric, Run, utcnow
+from app.models import Checkpoint, Clip, Experiment, Label, Metric, Run, Segment, utcnow
 from app.services.experiments import assign, create_participant, create_run
 from app.settings import Settings
 from tests.conftest import CLASSES
@@ -144,3 +144,9 @@ def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
         torch.zeros(2, 17).numpy(), torch.zeros(2, 6).numpy()
     ).shape == (2,)
     assert (Path(final.path) / "ppo.zip").is_file()
+    # The finished policy's video, for the researcher's run page.
+    with session_factory() as session:
+        (video,) = session.execute(
+            select(Clip.n_frames, Clip.fps).join(Segment).where(Segment.run_id == run_id, Segment.purpose == "final")
+        ).all()
+    assert video.n_frames > 1 and video.fps == 20
