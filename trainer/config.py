@@ -11,7 +11,7 @@ from trainer.render import RenderConfig
 from trainer.reward_model import RewardModelConfig
 
 T = TypeVar("T")
-QUERY_SELECTIONS = ("disagreement", "uniform")
+QUERY_SELECTIONS = ("disagreement", "entropy", "uniform")
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,8 @@ class RunConfig:
     pool_size: int = 500
     """Newest candidate segments kept in memory for query selection."""
     query_selection: str = "disagreement"
-    """"disagreement" (ensemble std) or "uniform"."""
+    """"disagreement" (std over members), "entropy" (of the mean predicted class or preference
+    distribution) or "uniform"."""
     candidates_multiple: int = 5
     """Disagreement is ranked over up to this many × the queries needed."""
     seed: int = 0

@@ -92,8 +92,10 @@ def rating_probabilities(normalized: Tensor, boundaries: Tensor, k: float = 30.0
     return torch.softmax(rating_logits(normalized, boundaries, k), dim=-1)
 
 
-def rating_loss(returns: Tensor, ratings: Tensor, n_classes: int, k: float = 30.0) -> Tensor:
-    """RbRL loss: mean over the batch of −log Q_σ(c_σ).
+def rating_loss(
+    returns: Tensor, ratings: Tensor, n_classes: int, k: float = 30.0, weights: Tensor | None = None
+) -> Tensor:
+    """RbRL loss: mean over the batch of −log Q_σ(c_σ) (weighted mean if `weights` given).
 
     Normalisation and boundaries use this batch only; the gradient flows through the
     normalisation but not the (detached) boundaries. Finite for a batch of one,
@@ -104,13 +106,17 @@ def rating_loss(returns: Tensor, ratings: Tensor, n_classes: int, k: float = 30.
         ratings: (B,) integer classes in [0, n_classes).
         n_classes: number of rating classes n.
         k: sharpness of Q.
+        weights: optional (B,) per-label weights, e.g. inverse class frequencies.
     Returns:
         scalar loss.
     """
     normalized = normalize_returns(returns)
     boundaries = rating_boundaries(normalized, ratings, n_classes)
     logits = rating_logits(normalized, boundaries, k)
-    return F.cross_entropy(logits, ratings.long())
+    if weights is None:
+        return F.cross_entropy(logits, ratings.long())
+    per_label = F.cross_entropy(logits, ratings.long(), reduction="none")
+    return (per_label * weights).sum() / weights.sum()
 
 
 def preference_probabilities(returns_a: Tensor, returns_b: Tensor) -> Tensor:

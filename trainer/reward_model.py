@@ -53,6 +53,10 @@ class RewardModelConfig:
     """Discount of rewards within a segment return; 1 sums them (the authors' code)."""
     k: float = 30.0
     """Sharpness of the rating class probabilities Q."""
+    class_balance: str = "none"
+    """Against skewed ratings (the paper's open problem): "none", "inverse_frequency" (weight
+    each label's loss by 1 / its class's share) or "balanced_sampling" (draw minibatches with
+    every class equally likely)."""
 
 
 @dataclass(frozen=True)
@@ -63,6 +67,16 @@ class TrainReport:
     accuracy: float
     n_labels: int
     epochs: int
+
+
+CLASS_BALANCE = ("none", "inverse_frequency", "balanced_sampling")
+
+
+def class_weights(ratings: np.ndarray, n_classes: int) -> np.ndarray:
+    """(B,) weight per label: 1 / (share of its class × classes present); mean weight 1."""
+    counts = np.bincount(ratings, minlength=n_classes).astype(np.float64)
+    present = np.count_nonzero(counts)
+    return (len(ratings) / (present * counts[ratings])).astype(np.float32)
 
 
 def _build_member(in_dim: int, config: RewardModelConfig) -> nn.Sequential:
@@ -87,6 +101,8 @@ class RewardEnsemble(nn.Module):
         seed: int = 0,
     ) -> None:
         super().__init__()
+        if config.class_balance not in CLASS_BALANCE:
+            raise ValueError(f"class_balance must be one of {CLASS_BALANCE}, got {config.class_balance!r}")
         self.obs_dim = obs_dim
         self.act_dim = act_dim
         self.config = config
@@ -196,15 +212,20 @@ class RewardEnsemble(nn.Module):
         """
         obs_t, act_t = self._segments(obs, act)
         ratings_t = _ratings_tensor(ratings, obs_t.shape[0], n_classes)
+        balance = self.config.class_balance
+        weights = class_weights(ratings_t.numpy(), n_classes)
+        weights_t = torch.from_numpy(weights) if balance == "inverse_frequency" else None
+        sampling = weights / weights.sum() if balance == "balanced_sampling" else None
 
         def step(member: nn.Module, idx: Tensor) -> tuple[Tensor, Tensor]:
             returns = self._discounted(self._member_rewards(member, obs_t[idx], act_t[idx]))
-            return rating_loss(returns, ratings_t[idx], n_classes, self.config.k), returns
+            batch_weights = weights_t[idx] if weights_t is not None else None
+            return rating_loss(returns, ratings_t[idx], n_classes, self.config.k, batch_weights), returns
 
         def epoch_accuracy(mean_returns: Tensor) -> float:
             return _rating_accuracy(mean_returns, ratings_t, n_classes, self.config.k)
 
-        epochs = self._run_round(obs_t.shape[0], step, epoch_accuracy, rng)
+        epochs = self._run_round(obs_t.shape[0], step, epoch_accuracy, rng, sampling=sampling)
         mean_returns = self._eval_member_returns(obs_t, act_t).mean(dim=0)
         return TrainReport(
             loss=float(rating_loss(mean_returns, ratings_t, n_classes, self.config.k)),
@@ -339,8 +360,12 @@ class RewardEnsemble(nn.Module):
         step: Callable[[nn.Module, Tensor], tuple[Tensor, Tensor]],
         epoch_accuracy: Callable[[Tensor], float],
         rng: np.random.Generator,
+        sampling: np.ndarray | None = None,
     ) -> int:
         """Train every member for up to ``epochs`` epochs; returns the epochs run.
+
+        ``sampling``, if given, is a (n_labels,) probability per label: each epoch then draws
+        n_labels labels with replacement from it instead of a permutation.
 
         ``step(member, idx)`` gives the minibatch loss and the per-label values (returns
         or margins) the member predicted for ``idx`` before its update; these, averaged
@@ -354,7 +379,10 @@ class RewardEnsemble(nn.Module):
             for m, (member, opt) in enumerate(zip(self.members, self.optimizers)):
                 # Near-equal minibatches (array_split) avoid a tiny last batch, whose
                 # rating boundaries would be fitted to one or two labels.
-                for idx in np.array_split(rng.permutation(n_labels), n_batches):
+                order = (
+                    rng.permutation(n_labels) if sampling is None else rng.choice(n_labels, n_labels, p=sampling)
+                )
+                for idx in np.array_split(order, n_batches):
                     idx_t = torch.from_numpy(idx)
                     loss, values = step(member, idx_t)
                     opt.zero_grad(set_to_none=True)

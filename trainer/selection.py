@@ -71,3 +71,60 @@ def select_uniform(n_candidates: int, n: int, rng: np.random.Generator) -> np.nd
     if n < 0 or n_candidates < 0:
         raise ValueError(f"n and n_candidates must be non-negative, got {n}, {n_candidates}")
     return rng.choice(n_candidates, size=min(n, n_candidates), replace=False).astype(np.int64)
+
+
+def preference_entropy(member_returns_a: np.ndarray, member_returns_b: np.ndarray) -> np.ndarray:
+    """Entropy of the ensemble-mean P(a ≻ b): highest where the model can't tell the pair apart.
+
+    Args:
+        member_returns_a, member_returns_b: (M, N) predicted returns of each pair's segments.
+    Returns:
+        (N,) entropy in nats, in [0, log 2].
+    """
+    a = np.asarray(member_returns_a, dtype=np.float64)
+    b = np.asarray(member_returns_b, dtype=np.float64)
+    p = (1.0 / (1.0 + np.exp(-(a - b)))).mean(axis=0)
+    return _entropy(np.stack([p, 1.0 - p], axis=-1))
+
+
+def rating_entropy(
+    member_returns: np.ndarray,
+    labelled_member_returns: np.ndarray,
+    ratings: np.ndarray,
+    n_classes: int,
+    k: float = 30.0,
+) -> np.ndarray:
+    """Entropy of the ensemble-mean class distribution Q over candidates.
+
+    Each member normalises the candidates' returns together with the labelled segments' and
+    places the class boundaries from the labels, as the rating loss does.
+
+    Args:
+        member_returns: (M, N) predicted returns of the candidates.
+        labelled_member_returns: (M, L) predicted returns of the labelled segments (L ≥ 1).
+        ratings: (L,) their classes.
+        n_classes: number of rating classes n.
+        k: sharpness of Q.
+    Returns:
+        (N,) entropy in nats, in [0, log n].
+    """
+    import torch
+
+    from trainer.losses import normalize_returns, rating_boundaries, rating_probabilities
+
+    candidates = torch.as_tensor(np.asarray(member_returns, dtype=np.float64))
+    labelled = torch.as_tensor(np.asarray(labelled_member_returns, dtype=np.float64))
+    ratings_t = torch.as_tensor(np.asarray(ratings, dtype=np.int64))
+    n = candidates.shape[1]
+    q = torch.zeros(n, n_classes, dtype=torch.float64)
+    for m in range(candidates.shape[0]):
+        normalized = normalize_returns(torch.cat([labelled[m], candidates[m]]))
+        boundaries = rating_boundaries(normalized[: labelled.shape[1]], ratings_t, n_classes)
+        q += rating_probabilities(normalized[labelled.shape[1] :], boundaries, k)
+    return _entropy((q / candidates.shape[0]).numpy())
+
+
+def _entropy(p: np.ndarray) -> np.ndarray:
+    """(..., C) probabilities -> (...) entropy in nats."""
+    p = np.clip(p, 1e-12, 1.0)
+    return -(p * np.log(p)).sum(axis=-1)

@@ -37,7 +37,14 @@ from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.render import SegmentRenderer
 from trainer.reward_model import RewardEnsemble, TrainReport
 from trainer.segments import SegmentData, SegmentRecorder
-from trainer.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
+from trainer.selection import (
+    preference_disagreement,
+    preference_entropy,
+    rating_disagreement,
+    rating_entropy,
+    select_top,
+    select_uniform,
+)
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +56,7 @@ def default_worker_id() -> str:
 @dataclass(frozen=True)
 class _Retrained:
     ensemble: RewardEnsemble
-    label_ids: tuple[int, ...]
+    labels: store.RatingLabels | store.PreferenceLabels
     report: TrainReport
     seconds: float
 
@@ -95,6 +102,8 @@ class FeedbackLoop:
         # the GIL in its kernels, so PPO keeps stepping while the reward model trains.
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{run_id}")
         self._retraining: Future[_Retrained] | None = None
+        # The labels the current ensemble was trained on (entropy selection needs them).
+        self.labelled: store.RatingLabels | store.PreferenceLabels | None = None
 
     def between_rollouts(self, model: PPO) -> None:
         steps = int(model.num_timesteps)
@@ -144,7 +153,7 @@ class FeedbackLoop:
             report = ensemble.train_preferences(
                 labels.observations_a, labels.actions_a, labels.observations_b, labels.actions_b, labels.preferences, rng
             )
-        return _Retrained(ensemble, tuple(labels.label_ids), report, time.perf_counter() - started)
+        return _Retrained(ensemble, labels, report, time.perf_counter() - started)
 
     def _start_retrain(self, session: Session) -> bool:
         """Start retraining on every trainable label in the background; False if nothing changed."""
@@ -163,7 +172,8 @@ class FeedbackLoop:
             return False
         done, self._retraining = self._retraining.result(), None
         self.ensemble = done.ensemble
-        self.progress.trained_label_ids = done.label_ids
+        self.progress.trained_label_ids = tuple(done.labels.label_ids)
+        self.labelled = done.labels
         self.progress.version += 1
         # We are between rollouts: the learner sees the new reward from the next step on.
         self.reward_env.set_reward_fn(RewardSnapshot.from_ensemble(self.ensemble))
@@ -242,11 +252,18 @@ class FeedbackLoop:
         if needed == 0:
             return
         offset, candidates = self._newest_candidates(needed * self.config.candidates_multiple)
-        if self.config.query_selection == "uniform":
+        selection = self.config.query_selection
+        if selection == "uniform":
             chosen = select_uniform(len(candidates), needed, self.rng)
             scores = np.zeros(len(candidates))
         else:
-            scores = rating_disagreement(self._member_returns(candidates))
+            returns = self._member_returns(candidates)
+            if selection == "entropy" and isinstance(self.labelled, store.RatingLabels):
+                labelled = self.ensemble.member_segment_returns(self.labelled.observations, self.labelled.actions)
+                assert self.config.n_classes is not None
+                scores = rating_entropy(returns, labelled, self.labelled.ratings, self.config.n_classes, self.ensemble.config.k)
+            else:  # disagreement, and entropy before the first labels have placed any boundaries
+                scores = rating_disagreement(returns)
             chosen = select_top(scores, needed)
         segments = self.recorder.take([offset + int(i) for i in chosen])
         for segment, score in zip(segments, scores[chosen]):
@@ -265,7 +282,8 @@ class FeedbackLoop:
             scores = np.zeros(len(pairs))
         else:
             returns = self._member_returns(candidates)
-            scores = preference_disagreement(returns[:, pairs[:, 0]], returns[:, pairs[:, 1]])
+            score = preference_entropy if self.config.query_selection == "entropy" else preference_disagreement
+            scores = score(returns[:, pairs[:, 0]], returns[:, pairs[:, 1]])
             chosen = select_top(scores, needed)
         flat = [offset + int(j) for i in chosen for j in pairs[i]]
         segments = self.recorder.take(flat)

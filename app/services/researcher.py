@@ -95,7 +95,7 @@ class ExperimentIn(BaseModel):
     total_steps: int = Field(default=4_000_000, ge=1_000, le=1_000_000_000)
     queue_size: int = Field(default=10, ge=1, le=1_000)
     retrain_every: int = Field(default=10, ge=1, le=100_000)
-    query_selection: Literal["disagreement", "uniform"] = "disagreement"
+    query_selection: Literal["disagreement", "entropy", "uniform"] = "disagreement"
     ground_truth_meaningful: bool = True
     flow: Literal["study", "open"] = "study"
 

@@ -145,7 +145,7 @@ def test_default_class_labels_when_left_empty(
         ({"name": "  "}, "name", "at least 1 character"),
         ({"condition_minutes": "0"}, "condition_minutes", "greater than 0"),
         ({"total_steps": "lots"}, "total_steps", "valid integer"),
-        ({"query_selection": "random"}, "query_selection", "'disagreement' or 'uniform'"),
+        ({"query_selection": "random"}, "query_selection", "'disagreement', 'entropy' or 'uniform'"),
         ({"flow": "other"}, "flow", "'study' or 'open'"),
     ],
 )

@@ -38,6 +38,8 @@ def make_experiment(session_factory: sessionmaker[Session], kind: str) -> tuple[
             name="integration", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]), flow="open",
             segment_seconds=1.5, total_steps=16_384,
             queue_size=4, retrain_every=3,
+            # Each selection rule in the real loop: disagreement for ratings, entropy for preferences.
+            query_selection="disagreement" if kind == "rating" else "entropy",
             trainer_config={
                 "ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 2},
                 "reward": {"epochs": 10},

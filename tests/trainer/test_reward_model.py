@@ -246,3 +246,45 @@ def test_checkpoint_state_is_a_snapshot():
     model.train_ratings(obs, act, rate(true, 2), 2, np.random.default_rng(0))
     restored = RewardEnsemble.from_checkpoint_state(state)
     np.testing.assert_array_equal(restored.member_segment_returns(obs, act), snapshot)
+
+
+def test_class_weights_are_inverse_frequencies_with_mean_one() -> None:
+    from trainer.reward_model import class_weights
+
+    w = class_weights(np.array([0, 0, 0, 1]), n_classes=3)  # class 2 empty
+    # 4 labels, 2 classes present: class 0 -> 4/(2*3), class 1 -> 4/(2*1)
+    np.testing.assert_allclose(w, [2 / 3, 2 / 3, 2 / 3, 2.0])
+    assert w.mean() == pytest.approx(1.0)
+
+
+def test_weighted_rating_loss_is_the_weighted_mean_of_per_label_losses() -> None:
+    import torch
+
+    from trainer.losses import rating_loss
+
+    returns = torch.tensor([0.0, 1.0, 2.0, 3.0], dtype=torch.float64)
+    ratings = torch.tensor([0, 0, 1, 1])
+    each = [float(rating_loss(returns, ratings, 2, weights=torch.eye(4, dtype=torch.float64)[i])) for i in range(4)]
+    weights = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)
+    expected = sum(w * e for w, e in zip(weights.tolist(), each)) / 10.0
+    assert float(rating_loss(returns, ratings, 2, weights=weights)) == pytest.approx(expected)
+    assert float(rating_loss(returns, ratings, 2, weights=torch.ones(4, dtype=torch.float64))) == pytest.approx(
+        float(rating_loss(returns, ratings, 2))
+    )
+
+
+@pytest.mark.parametrize("balance", ["inverse_frequency", "balanced_sampling"])
+def test_class_balance_options_train_on_skewed_ratings(balance: str) -> None:
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(60, 5, 3)).astype(np.float32)
+    act = rng.normal(size=(60, 5, 2)).astype(np.float32)
+    true = obs[..., 0].sum(axis=1)
+    ratings = (true > np.quantile(true, 0.9)).astype(np.int64)  # 90% in class 0
+    model = RewardEnsemble(3, 2, RewardModelConfig(epochs=30, hidden_size=32, class_balance=balance), seed=0)
+    report = model.train_ratings(obs, act, ratings, 2, rng)
+    assert np.isfinite(report.loss) and report.accuracy > 0.8
+
+
+def test_unknown_class_balance_is_refused() -> None:
+    with pytest.raises(ValueError, match="class_balance"):
+        RewardEnsemble(3, 2, RewardModelConfig(class_balance="oversample"))

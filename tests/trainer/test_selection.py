@@ -74,3 +74,26 @@ def test_select_uniform_covers_the_pool():
     counts = np.bincount(np.concatenate([select_uniform(10, 3, rng) for _ in range(2000)]), minlength=10)
     # Each candidate is picked with probability 3/10 per draw: 600 expected, std ≈ 20.
     assert np.all(np.abs(counts - 600) < 100)
+
+
+def test_preference_entropy_is_highest_for_pairs_the_model_cannot_tell_apart() -> None:
+    from trainer.selection import preference_entropy
+
+    a = np.array([[0.0, 5.0, 1.0], [0.0, 5.0, -1.0]])
+    b = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    h = preference_entropy(a, b)
+    assert h[0] == pytest.approx(np.log(2))  # P = 0.5 for every member
+    assert h[1] < 0.1  # every member sure a is better
+    # Members that disagree (P 0.73 vs 0.27) average to 0.5: maximal entropy too.
+    assert h[2] == pytest.approx(np.log(2))
+
+
+def test_rating_entropy_is_highest_between_class_boundaries() -> None:
+    from trainer.selection import rating_entropy
+
+    labelled = np.array([[0.0, 1.0, 9.0, 10.0]])  # two classes: 0, 0, 1, 1
+    ratings = np.array([0, 0, 1, 1])
+    candidates = np.array([[0.5, 5.0, 9.5]])  # deep in class 0, on the boundary, deep in class 1
+    h = rating_entropy(candidates, labelled, ratings, n_classes=2, k=30.0)
+    assert h[1] > h[0] and h[1] > h[2]
+    assert h[1] == pytest.approx(np.log(2), abs=1e-6)
