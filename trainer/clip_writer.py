@@ -62,6 +62,11 @@ def write_job(session: Any, renderer: Any, run_id: int, job: ClipJob) -> int:
 
 
 def _serve(target: _Target, jobs: mp.Queue, done: mp.Queue) -> None:  # pragma: no cover - child process
+    import signal
+
+    # Ctrl-C reaches the whole process group; the parent stops this process with a sentinel
+    # once the jobs already submitted are written, so it ignores the signal itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     import trainer  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
     from app.db import make_engine, make_session_factory
     from trainer.envs import route_mujoco_warnings
