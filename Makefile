@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 TORCH  ?= torch==2.13.0
 APT    := DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends
 
-.PHONY: run test system-deps test-deps clean
+.PHONY: run test system-deps test-deps clean bench bench-learning bench-load
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -31,6 +31,18 @@ run: $(STAMP) system-deps
 
 test: $(STAMP) system-deps test-deps
 	MUJOCO_GL=egl $(PY) -m pytest
+
+# Benchmarks print each figure beside its baseline, measured in the same run.
+bench: $(STAMP) system-deps
+	MUJOCO_GL=egl $(PY) -m benchmarks.trainer
+	MUJOCO_GL=egl $(PY) -m benchmarks.clips
+	MUJOCO_GL=egl $(PY) -m benchmarks.reward_model
+
+bench-learning: $(STAMP) system-deps
+	MUJOCO_GL=egl $(PY) -m benchmarks.learning
+
+bench-load: $(STAMP) system-deps
+	MUJOCO_GL=egl $(PY) -m benchmarks.load
 
 clean:
 	rm -rf $(VENV) data .pytest_cache
