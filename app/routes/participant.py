@@ -66,11 +66,10 @@ def participant_status(token: str, db: SessionDep) -> ParticipantOut:
 def next_query(token: str, db: SessionDep) -> NextQueryOut | Response:
     participant = labelling.get_participant(db, token=token)
     now = utcnow()
-    queries = labelling.next_queries(db, participant=participant, now=now, ahead=1)
+    target, queries = labelling.next_queries(db, participant=participant, now=now, ahead=1)
     if not queries:
         return Response(status_code=204, headers={"Retry-After": str(RETRY_AFTER_S)})
     query = queries[0]
-    target = flow.labelling_target(db, participant=participant, now=now, for_undo=True)
     assert query.shown_at is not None  # set when it comes on screen
     return NextQueryOut(
         query_id=query.id,

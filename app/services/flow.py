@@ -169,6 +169,8 @@ def advance(session: Session, *, participant: Participant, from_index: int, now:
         raise Conflict(f"the participant is at stage {participant.stage_index}, not {from_index}")
     state = current_state(session, participant=participant)
     _may_leave(state, now)
+    if from_index + 1 >= len(stages_of(session, participant)):
+        raise Conflict("this is the last stage")
     enter_stage(session, participant=participant, index=from_index + 1, now=now)
     return current_state(session, participant=participant)
 

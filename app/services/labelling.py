@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 from app.errors import Conflict, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.schemas import LabelIn
-from app.services.flow import labelling_target
+from app.services.flow import LabellingTarget, labelling_target
 
 # A few tries are enough: each lost race means another participant took a query.
 _CLAIM_ATTEMPTS = 5
@@ -66,8 +66,10 @@ def served_queries(session: Session, *, participant: Participant, run_id: int) -
     )
 
 
-def next_queries(session: Session, *, participant: Participant, now: datetime, ahead: int = 1) -> list[Query]:
-    """The query on screen now, then up to `ahead` more for the page to preload.
+def next_queries(
+    session: Session, *, participant: Participant, now: datetime, ahead: int = 1
+) -> tuple[LabellingTarget, list[Query]]:
+    """Where labels go now, and the query on screen now, then up to `ahead` more for the page to preload.
 
     Queries already served to the participant and unanswered come first (a reload shows the
     same clip; an undone label's query comes back); more are claimed from the run's pending
@@ -104,7 +106,7 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
     if served and served[0].shown_at is None:
         served[0].shown_at = now  # the preloaded query comes on screen now
         session.commit()
-    return served
+    return target, served
 
 
 def _promote_next(session: Session, *, participant: Participant, run_id: int, now: datetime) -> None:

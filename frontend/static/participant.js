@@ -1,20 +1,31 @@
-/* The participant's rating page: one clip at a time, one label per key press or tap.
+/* The participant's labelling page: rate one clip, or compare two, one label per key press or tap.
  *
- * Input: #rater's data-api (this participant's API base URL) and the buttons' data-rating /
- * data-key attributes, all written by participant.html. Everything else comes from the API.
+ * Input: #rater's data-* attributes (API base URL, kind, stage index and kind, time left,
+ * practice labels left) and the answer buttons' data-rating / data-preference / data-keys,
+ * all written by participant.html. Everything else comes from the API.
  *
- * Showing clips: two stacked <video> elements take turns. The visible one plays the current
- * clip; the next clip is loaded into the hidden one and the two swap as soon as its first frame
- * is decoded, so a clip never appears half-loaded and the old clip stays on screen until then.
- * The API serves one query at a time (the next one exists only once the current one is
- * answered), so a label is POSTed, then `next` is fetched, then its clip is loaded into the
- * hidden element and swapped in. The clip that was just replaced stays in the hidden element,
- * which makes Undo (whose query comes back next) instant.
+ * Preloading. `GET next` answers the query on screen and the `upcoming` one, which the server
+ * has already served to this participant and makes current once the current one is answered.
+ * Each screen holds three stacked <video> players; one "set" is one player per screen (two
+ * for a preference pair). The set on screen plays the current query, a second set loads the
+ * upcoming query while it plays, and the third keeps the query before (an Undo brings it back
+ * at once). On a label the upcoming set is swapped in at once, before anything is sent; the
+ * label is then POSTed and `next` fetched in the background, which names the new upcoming
+ * query to preload. The server's answer is the truth: if its current query is not the one on
+ * screen (an undo, a lost race, another tab), the page shows the server's.
  *
- * Labels are never lost: each carries a client-made id, is kept in localStorage until the
- * server has it, and is re-sent with the same id after network errors and 5xx (the server
- * stores a replayed id once). One action runs at a time: keys pressed while a label is being
- * sent are ignored, except Undo, which waits its turn.
+ * Labels are never lost: each carries a client-made id and goes into an outbox kept in
+ * localStorage until the server has it; it is re-sent with the same id after network errors
+ * and 5xx (the server stores a replayed id once), also on the next visit, and with keepalive
+ * so closing the tab does not cancel it. Undo is `DELETE labels/{id}`, safe to repeat, so it is
+ * queued and retried the same way. The outbox is sent in order, one request at a time.
+ *
+ * One action at a time: a query is answered at most once; while the next clip is not on
+ * screen yet, keys are ignored (Undo excepted, which is queued).
+ *
+ * Stages: in practice, a banner counts the practice labels left and "Practice done" offers
+ * Start; in a timed condition a countdown runs from the server's seconds-left (re-synced
+ * every 30 s) and "Time is up" offers Continue. Both POST /advance and reload the page.
  */
 
 const RETRY_MIN_MS = 500;
@@ -23,7 +34,16 @@ const REQUEST_TIMEOUT_MS = 15000;
 const CLIP_TIMEOUT_MS = 15000;
 const CLIP_ATTEMPTS = 3;
 const DEFAULT_POLL_MS = 2000;
+const UPCOMING_POLL_MS = 4000; // ask again for an upcoming query when the server had none
+const STAGE_SYNC_MS = 30000;
+const ADVANCE_RETRY_MS = 400;
+const ADVANCE_EARLY_TRIES = 8; // "still running" answers tolerated (clocks differ slightly)
+const ADVANCE_ATTEMPTS = 6; // network errors and 5xx before the Continue / Start button comes back
+const DRIFT_S = 0.1; // the two clips of a pair are re-aligned when further apart than this
 const MAX_RESPONSE_MS = 24 * 3600 * 1000; // the API's upper bound
+const HISTORY_SIZE = 50;
+
+const HAVE_FUTURE_DATA = 3;
 
 class HttpError extends Error {
   constructor(status, detail) {
@@ -34,6 +54,10 @@ class HttpError extends Error {
 
 const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 const backoff = (delay) => Math.min(delay * 2, RETRY_MAX_MS);
+const retryable = (status) => status >= 500 || status === 429 || status === 408;
+const isTimeUp = (detail) => /time is up/i.test(detail);
+const isPracticeOver = (detail) => /practice round is finished/i.test(detail);
+const isStillRunning = (detail) => /still running/i.test(detail);
 
 /** A label id matching ^[A-Za-z0-9_-]{8,64}$. randomUUID needs a secure context; plain
  * http on a LAN address is not one, so fall back to getRandomValues there. */
@@ -68,26 +92,34 @@ async function errorDetail(response) {
   return `HTTP ${response.status}`;
 }
 
-const retryable = (status) => status >= 500 || status === 429 || status === 408;
+/** "m:ss" (or "h:mm:ss") for a number of whole seconds. */
+function clock(seconds) {
+  const s = Math.max(0, Math.floor(seconds));
+  const h = Math.floor(s / 3600);
+  const m = Math.floor((s % 3600) / 60);
+  const rest = String(s % 60).padStart(2, "0");
+  return h > 0 ? `${h}:${String(m).padStart(2, "0")}:${rest}` : `${m}:${rest}`;
+}
 
-/** The one pending label, kept across reloads until the server confirms it. */
-class Outbox {
-  constructor(key) {
+/** One value kept in localStorage as JSON; storage may be disabled or full. */
+class Stored {
+  constructor(key, fallback) {
     this.key = key;
+    this.fallback = fallback;
   }
   load() {
     try {
       const raw = localStorage.getItem(this.key);
-      return raw ? JSON.parse(raw) : null;
+      return raw ? JSON.parse(raw) : this.fallback;
     } catch {
-      return null;
+      return this.fallback;
     }
   }
-  save(body) {
+  save(value) {
     try {
-      localStorage.setItem(this.key, JSON.stringify(body));
+      localStorage.setItem(this.key, JSON.stringify(value));
     } catch {
-      // storage disabled or full: the retry loop in memory still holds the label
+      // the copy in memory still holds it
     }
   }
   clear() {
@@ -99,158 +131,418 @@ class Outbox {
   }
 }
 
-class Rater {
+const queryKey = (query) => `${query.query_id}|${query.clips.map((c) => c.url).join("|")}`;
+
+/** One player per screen, loaded with one query's clip(s). */
+class ClipSet {
+  constructor(videos) {
+    this.videos = videos;
+    this.query = null;
+    this.key = "";
+    this.ready = false;
+    this.failed = false;
+    this.promise = null;
+    this.seq = 0;
+    this.usedAt = 0; // for least-recently-used reuse
+  }
+
+  holds(query) {
+    return this.query !== null && this.key === queryKey(query);
+  }
+
+  /** Load `query`'s clips until every player can play; resolves true when they can. */
+  load(query) {
+    if (this.holds(query) && this.promise && !this.failed) return this.promise;
+    const seq = ++this.seq;
+    this.query = query;
+    this.key = queryKey(query);
+    this.ready = false;
+    this.failed = false;
+    this.usedAt = performance.now();
+    this.videos.forEach((video) => {
+      video.dataset.queryId = String(query.query_id);
+      delete video.dataset.preloaded;
+    });
+    this.promise = (async () => {
+      for (let attempt = 1, delay = RETRY_MIN_MS; attempt <= CLIP_ATTEMPTS; attempt++, delay = backoff(delay)) {
+        const ok = await Promise.all(this.videos.map((video, i) => loadVideo(video, query.clips[i].url, attempt > 1)));
+        if (seq !== this.seq) return false;
+        if (ok.every(Boolean)) {
+          this.ready = true;
+          this.videos.forEach((video) => {
+            video.dataset.preloaded = "true";
+          });
+          return true;
+        }
+        if (attempt < CLIP_ATTEMPTS) await sleep(delay);
+        if (seq !== this.seq) return false;
+      }
+      this.failed = true;
+      return false;
+    })();
+    return this.promise;
+  }
+
+  /** Every player has data to play from (true of a preloaded set). */
+  get playable() {
+    return this.ready && this.videos.every((v) => v.readyState >= HAVE_FUTURE_DATA && !v.error);
+  }
+}
+
+/** Load `url` into a paused player; true once it can play (readyState >= HAVE_FUTURE_DATA). */
+function loadVideo(video, url, reload) {
+  if (!reload && video.getAttribute("src") === url && video.readyState >= HAVE_FUTURE_DATA && !video.error) {
+    return Promise.resolve(true);
+  }
+  return new Promise((resolve) => {
+    const done = (ok) => {
+      clearTimeout(timer);
+      video.removeEventListener("canplay", onReady);
+      video.removeEventListener("error", onError);
+      resolve(ok);
+    };
+    const onReady = () => done(true);
+    const onError = () => done(false);
+    const timer = setTimeout(() => done(false), CLIP_TIMEOUT_MS);
+    video.addEventListener("canplay", onReady);
+    video.addEventListener("error", onError);
+    video.pause();
+    video.src = url;
+    video.load();
+  });
+}
+
+class Labeller {
   constructor(root) {
     this.root = root;
     this.api = root.dataset.api;
+    this.kind = root.dataset.kind === "preference" ? "preference" : "rating";
+    this.stageIndex = Number(root.dataset.stage);
+    this.practice = root.dataset.stageKind === "practice";
+    this.practiceLeft = this.practice ? Number(root.dataset.practiceLeft || 0) : null;
+
     this.stage = root.querySelector("#stage");
-    [this.front, this.back] = root.querySelectorAll("video.clip");
     this.overlayText = root.querySelector(".stage-overlay-text");
     this.counter = root.querySelector("#counter");
+    this.countdown = root.querySelector("#countdown");
+    this.practiceCount = root.querySelector("#practice-left");
     this.status = root.querySelector("#status");
     this.problem = root.querySelector("#problem");
-    this.rateButtons = [...root.querySelectorAll("button.rate")];
+    this.done = root.querySelector("#done");
+    this.doneTitle = root.querySelector("#done-title");
+    this.doneText = root.querySelector("#done-text");
+    this.doneButton = root.querySelector("#done-button");
+    this.answerButtons = [...root.querySelectorAll("button.answer")];
     this.undoButton = root.querySelector("#undo");
     this.skipButton = root.querySelector("#skip");
-    this.outbox = new Outbox(`rbrl:pending-label:${this.api}`);
 
-    this.phase = "loading"; // loading | ready | saving | undoing | waiting | error
-    this.query = null; // {id, url, shownAtIso, playStart}
-    this.busy = false; // an action is running
-    this.undoQueued = false;
+    // Three sets of players: set i is the i-th <video> of every screen.
+    const screens = [...root.querySelectorAll("#stage .screen")];
+    const perScreen = screens.map((screen) => [...screen.querySelectorAll("video.clip")]);
+    this.sets = perScreen[0].map((_, i) => new ClipSet(perScreen.map((videos) => videos[i])));
+    this.front = null; // the set on screen
+
+    const suffix = `${this.api}:${this.stageIndex}`;
+    this.outboxStore = new Stored(`rbrl:outbox:${suffix}`, []);
+    this.historyStore = new Stored(`rbrl:labels:${suffix}`, []);
+    this.outbox = []; // {type: "label", body, name} | {type: "undo", id} | {type: "undo-last"}
+    this.history = []; // labels given and not undone, oldest first: {id, query}
+
+    this.phase = "loading"; // loading | ready | waiting | practice-done | time-up | stale | error
+    this.current = null; // {query, set, shown, shownAtIso, playStart}
+    this.upcoming = null; // {query, set}
+    this.version = 0; // bumped by every local action; a `next` answer older than it is stale
+    this.syncing = false;
+    this.syncAgain = false;
     this.pollTimer = 0;
+    this.deadline = null; // performance.now() when time is up, for a timed condition
+    this.lastSecondShown = null;
+    this.advancing = false;
     this.problemSticky = false;
-    this.statusTransient = true; // the status line says "loading…"-like things to replace
+    this.statusTransient = true;
     this.counterSet = false;
-    this.fatal = false; // a broken link or an unsupported study: nothing more to do here
+    this.fatal = false;
 
-    this.keys = new Map();
-    const n = this.rateButtons.length;
-    this.rateButtons.forEach((button, i) => {
-      const rating = Number(button.dataset.rating);
-      if (button.dataset.key) this.keys.set(button.dataset.key, rating);
-      // 0 = worst .. 1 = best; style.css turns it into the button's colour.
-      button.style.setProperty("--grade", n > 1 ? String(i / (n - 1)) : "0.5");
-      button.addEventListener("click", () => this.answer(rating, button));
+    this.keys = new Map(); // key -> button
+    const n = this.answerButtons.length;
+    this.answerButtons.forEach((button, i) => {
+      if (this.kind === "rating") {
+        // 0 = worst .. 1 = best; style.css turns it into the button's colour.
+        button.style.setProperty("--grade", n > 1 ? String(i / (n - 1)) : "0.5");
+      }
+      this.bindKeys(button);
+      button.addEventListener("click", (event) => this.onButton(event, () => this.answer(button)));
     });
-    this.skipButton.addEventListener("click", () => this.answer(null, this.skipButton));
-    this.undoButton.addEventListener("click", () => this.requestUndo());
+    this.bindKeys(this.skipButton);
+    this.skipButton.addEventListener("click", (event) => this.onButton(event, () => this.answer(this.skipButton)));
+    this.undoButton.addEventListener("click", (event) => this.onButton(event, () => this.requestUndo()));
+    this.doneButton.addEventListener("click", () => this.onDoneButton());
     document.addEventListener("keydown", (event) => this.onKey(event));
     document.addEventListener("visibilitychange", () => {
-      // Poll at once when the participant comes back to a waiting page.
-      if (!document.hidden && this.phase === "waiting" && !this.busy) this.run(() => this.loadNext());
+      if (!document.hidden) this.kick(); // e.g. poll at once when coming back to a waiting page
     });
+    window.addEventListener("online", () => this.kick());
 
-    for (const video of [this.front, this.back]) {
-      video.muted = true;
-      video.addEventListener("playing", () => this.onPlaying(video));
-      // A tap on a paused clip (autoplay refused, e.g. data saver) starts it.
-      video.addEventListener("click", () => {
-        if (video.paused) video.play().catch(() => {});
-      });
+    for (const set of this.sets) {
+      for (const video of set.videos) {
+        video.muted = true;
+        video.addEventListener("playing", () => this.onPlaying(video));
+        video.addEventListener("timeupdate", () => this.keepInSync(video));
+        // A tap on a paused clip (autoplay refused, e.g. data saver) starts it (both of a pair).
+        video.addEventListener("click", () => {
+          if (this.front && this.front.videos.includes(video) && video.paused) this.play(this.front);
+        });
+      }
     }
-    this.back.autoplay = false;
+  }
+
+  bindKeys(button) {
+    for (const key of (button.dataset.keys || "").split(/\s+/)) {
+      if (key) this.keys.set(key === "Space" ? " " : key, button);
+    }
   }
 
   start() {
+    this.outbox = this.outboxStore.load().filter((item) => item && (item.type === "label" || item.type === "undo"));
+    this.history = this.historyStore.load().filter((item) => item && item.id && item.query);
+    this.adoptOldOutbox();
+    this.forgetOtherStages();
+    this.startCountdown();
     this.refreshCounter();
-    this.run(async () => {
-      const pending = this.outbox.load();
-      if (pending && pending.id && pending.query_id !== undefined) {
-        this.say("Sending your last answer…", true);
-        await this.submit(pending, null);
-      }
-      await this.loadNext();
-    });
-  }
-
-  // --- actions -----------------------------------------------------------------------------
-
-  /** Run one action at a time; an Undo requested meanwhile runs after it. */
-  async run(task) {
-    this.busy = true;
-    this.clearPoll();
+    if (this.practice && this.practiceLeft <= 0) this.showPracticeDone();
+    if (this.outbox.length) this.say("Sending your last answers…", true);
     this.render();
-    try {
-      await task();
-    } catch (err) {
-      console.error(err);
-      this.showProblem("Something went wrong. Please reload the page; your answers are kept.", true);
-      this.phase = "error";
-    } finally {
-      this.busy = false;
-      this.render();
+    this.kick();
+  }
+
+  /** A label left by the page's earlier version, which kept one under another key. */
+  adoptOldOutbox() {
+    const old = new Stored(`rbrl:pending-label:${this.api}`, null);
+    const body = old.load();
+    if (body && body.id && body.query_id !== undefined && !this.outbox.some((i) => i.body && i.body.id === body.id)) {
+      this.outbox.unshift({ type: "label", body, name: null });
+      this.saveOutbox();
     }
-    if (this.undoQueued && this.phase !== "error") {
-      this.undoQueued = false;
-      this.run(() => this.undo());
+    old.clear();
+  }
+
+  /** Outboxes and histories of this participant's other stages can never be sent or undone now. */
+  forgetOtherStages() {
+    try {
+      const mine = new Set([this.outboxStore.key, this.historyStore.key]);
+      const prefixes = [`rbrl:outbox:${this.api}:`, `rbrl:labels:${this.api}:`];
+      for (let i = localStorage.length - 1; i >= 0; i--) {
+        const key = localStorage.key(i);
+        if (key && !mine.has(key) && prefixes.some((p) => key.startsWith(p))) localStorage.removeItem(key);
+      }
+    } catch {
+      // storage disabled
     }
   }
 
-  /** Rate the current clip (`rating` = class index) or skip it (`rating` = null). */
-  answer(rating, button) {
-    if (this.busy || this.phase !== "ready" || !this.query) return; // never twice for one query
+  // --- answers -----------------------------------------------------------------------------
+
+  canAnswer() {
+    return this.phase === "ready" && this.current !== null && this.current.shown && !this.fatal;
+  }
+
+  /** The label body a button gives for the current query. */
+  value(button) {
+    if (button === this.skipButton) return { skip: true };
+    if (button.dataset.rating !== undefined) return { rating: Number(button.dataset.rating) };
+    const p = button.dataset.preference;
+    return { preference: p === "cant-tell" ? null : Number(p) }; // null is sent: "can't tell"
+  }
+
+  /** Answer the current query with `button`'s value, show the upcoming one at once. */
+  answer(button) {
+    if (!this.canAnswer()) return; // never twice for one query, nothing while the next is loading
     const pressedAt = performance.now();
-    const query = this.query;
-    const body = { id: newLabelId(), query_id: query.id };
-    if (rating === null) body.skip = true;
-    else body.rating = rating;
-    if (query.playStart !== null) {
-      const ms = Math.round((pressedAt - query.playStart) * 10) / 10;
-      body.client_shown_at = query.shownAtIso;
+    const current = this.current;
+    const body = { id: newLabelId(), query_id: current.query.query_id, ...this.value(button) };
+    if (current.playStart !== null) {
+      const ms = Math.round((pressedAt - current.playStart) * 10) / 10;
+      body.client_shown_at = current.shownAtIso;
       if (ms >= 0 && ms <= MAX_RESPONSE_MS) body.response_ms = ms;
     }
+    const name = button === this.skipButton ? null : button.querySelector(".answer-label")?.textContent.trim() || null;
     this.clearProblem(true);
-    if (button) button.classList.add("is-chosen");
-    this.run(async () => {
-      this.phase = "saving";
-      this.render();
-      const name = rating === null ? null : this.rateButtons[rating]?.querySelector(".rate-label")?.textContent;
-      await this.submit(body, name);
-      await this.loadNext();
-    });
+    this.flash(button);
+    this.enqueue({ type: "label", body, name });
+    const { query_id, kind, clips } = current.query;
+    this.history.push({ id: body.id, query: { query_id, kind, clips } });
+    if (this.history.length > HISTORY_SIZE) this.history.splice(0, this.history.length - HISTORY_SIZE);
+    this.historyStore.save(this.history);
+    this.current = null;
+
+    if (this.practice) {
+      this.setPracticeLeft(this.practiceLeft - 1);
+      if (this.practiceLeft <= 0) {
+        this.showPracticeDone();
+        this.kick();
+        return;
+      }
+    }
+    const upcoming = this.upcoming;
+    this.upcoming = null;
+    if (upcoming) this.activate(upcoming.query); // instant when it is preloaded
+    else this.showLoading();
+    this.kick();
   }
 
   requestUndo() {
-    if (this.fatal) return;
-    if (this.busy) {
-      this.undoQueued = true;
-      this.say("Undo will follow in a moment…");
+    if (this.fatal || this.phase === "time-up" || this.phase === "stale") return;
+    this.clearProblem(true);
+    this.flash(this.undoButton);
+    const last = this.history.pop();
+    this.historyStore.save(this.history);
+    if (!last) {
+      // Nothing given on this page (e.g. storage was cleared): undo whatever the server has last.
+      this.enqueue({ type: "undo-last" });
+      this.current = null;
+      this.upcoming = null;
+      this.showLoading("Undoing…");
+      this.kick();
       return;
     }
-    this.run(() => this.undo());
+    this.enqueue({ type: "undo", id: last.id });
+    if (this.practice) this.setPracticeLeft(this.practiceLeft + 1);
+    // As the server will have it: the undone query in front, the one on screen after it.
+    const previous = this.current;
+    this.upcoming = previous ? { query: previous.query, set: previous.set } : null;
+    this.current = null;
+    this.activate(last.query);
+    this.kick();
   }
 
-  /** POST a label until the server has it; a 4xx drops it with a message. */
-  async submit(body, name) {
-    this.outbox.save(body);
+  enqueue(item) {
+    this.version++;
+    this.outbox.push(item);
+    this.saveOutbox();
+    this.render();
+  }
+
+  saveOutbox() {
+    // "undo-last" is not safe to repeat after a reload: it stays in memory only.
+    const lasting = this.outbox.filter((item) => item.type !== "undo-last");
+    if (lasting.length) this.outboxStore.save(lasting);
+    else this.outboxStore.clear();
+  }
+
+  // --- background sync ---------------------------------------------------------------------
+
+  /** Send the outbox in order, then ask the server what to show; one loop at a time. */
+  async kick() {
+    if (this.syncing) {
+      this.syncAgain = true;
+      return;
+    }
+    this.syncing = true;
+    this.clearPoll();
     try {
-      const label = await this.postLabel(body);
-      this.setCounter(label && label.labels_given);
-      if (name !== null) this.say(body.skip ? "Skipped." : `Saved “${name}”.`);
+      for (;;) {
+        this.syncAgain = false;
+        let sent = false;
+        while (this.outbox.length && !this.fatal) {
+          await this.sendFirst();
+          sent = true;
+          this.render();
+        }
+        if (this.fatal || this.phase === "time-up" || this.phase === "stale") break;
+        if (this.practice && sent) await this.refreshPractice();
+        const version = this.version;
+        const result = await this.fetchNext(version);
+        if (result === null || version !== this.version || this.outbox.length) continue; // superseded
+        this.handleNext(result);
+        if (!this.syncAgain) break;
+      }
+    } catch (err) {
+      console.error(err);
+      this.showProblem("Something went wrong. Please reload the page; your answers are kept.", true);
+    } finally {
+      this.syncing = false;
+      this.render();
+    }
+  }
+
+  /** Send the first outbox item until the server has answered it; then drop it. */
+  async sendFirst() {
+    const item = this.outbox[0];
+    // Dropped only once answered: if anything else goes wrong it stays, also in storage.
+    if (item.type === "label") await this.sendLabel(item);
+    else await this.sendUndo(item);
+    if (this.outbox[0] === item) this.outbox.shift();
+    this.saveOutbox();
+  }
+
+  async sendLabel(item) {
+    let label;
+    try {
+      label = await this.request("POST", "/labels", item.body, {
+        network: "Connection problem — your answer is kept and will be sent again…",
+        busy: "The server is busy — your answer is kept and will be sent again…",
+      });
     } catch (err) {
       if (!(err instanceof HttpError)) throw err;
-      this.showProblem(`Your answer was not stored: ${err.message}.`, true);
+      this.forget(item.body.id); // the practice count is re-read from the server after this
+      if (isTimeUp(err.message)) this.showTimeUp();
+      else if (isPracticeOver(err.message)) this.showPracticeDone();
+      else this.showProblem(`Your answer was not stored: ${err.message}.`, true);
+      return;
     }
-    this.outbox.clear();
+    this.setCounter(label && label.labels_given);
+    if (item.body.skip) this.say("Skipped.");
+    else if (item.name) this.say(`Saved “${item.name}”.`);
   }
 
-  async postLabel(body) {
-    for (let delay = RETRY_MIN_MS, attempt = 1; ; delay = backoff(delay), attempt++) {
+  async sendUndo(item) {
+    const path = item.type === "undo" ? `/labels/${encodeURIComponent(item.id)}` : "/labels/last";
+    let label;
+    try {
+      // DELETE labels/{id} is safe to repeat; DELETE labels/last is not, so it is sent once.
+      label = await this.request("DELETE", path, undefined, {
+        network: "Connection problem — your undo will be sent again…",
+        busy: "The server is busy — your undo will be sent again…",
+        once: item.type !== "undo",
+      });
+    } catch (err) {
+      if (err instanceof HttpError) {
+        if (isTimeUp(err.message)) this.showTimeUp();
+        else if (err.status === 404) this.say("There is nothing to undo.");
+        else this.showProblem(`Could not undo: ${err.message}.`, true);
+        return;
+      }
+      if (item.type === "undo") throw err;
+      this.showProblem("Could not undo because of a connection problem. Press Undo to try again.", true);
+      return;
+    }
+    this.setCounter(label && label.labels_given);
+    if (this.practice && item.type === "undo-last") this.setPracticeLeft(this.practiceLeft + 1);
+    const what = this.kind === "preference" ? "Compare these clips again." : "Rate this clip again.";
+    this.say(label && label.skipped ? "Skip undone. Here is that clip again." : `Undone. ${what}`);
+  }
+
+  /**
+   * One request until the server answers it: network errors and 5xx are retried with the same
+   * body (unless `once`); a 2xx resolves with its JSON body, any other status throws HttpError.
+   */
+  async request(method, path, body, messages = {}) {
+    for (let delay = RETRY_MIN_MS; ; delay = backoff(delay)) {
       let response;
       try {
-        response = await this.send("POST", "/labels", body);
-      } catch {
-        this.showProblem("Connection problem — your answer is kept and will be sent again…");
+        response = await this.send(method, path, body);
+      } catch (err) {
+        if (messages.once) throw err;
+        this.showProblem(messages.network || "Connection problem — trying again…");
         await sleep(delay);
         continue;
       }
       if (response.ok) {
         this.clearProblem();
-        return response.json().catch(() => null); // 201 new, 200 a replay of this id
+        return response.json().catch(() => null);
       }
-      if (retryable(response.status)) {
-        this.showProblem("The server is busy — your answer is kept and will be sent again…");
+      if (retryable(response.status) && !(messages.once && response.status >= 500)) {
+        this.showProblem(messages.busy || "The server is busy — trying again…");
         await sleep(retryAfterMs(response, delay));
         continue;
       }
@@ -258,187 +550,238 @@ class Rater {
     }
   }
 
-  /** DELETE the last label. Not retried by itself: a repeated DELETE would undo two labels. */
-  async undo() {
-    this.phase = "undoing";
-    this.clearProblem(true);
-    this.render();
-    let response = null;
-    try {
-      response = await this.send("DELETE", "/labels/last");
-    } catch {
-      this.showProblem("Could not undo because of a connection problem. Press Undo to try again.", true);
-    }
-    if (response && response.ok) {
-      const label = await response.json().catch(() => null);
-      this.setCounter(label && label.labels_given);
-      this.say(label && label.skipped ? "Skip undone. Here is that clip again." : "Undone. Rate this clip again.");
-    } else if (response && response.status === 404) {
-      this.say("There is nothing to undo.");
-    } else if (response) {
-      this.showProblem(`Could not undo: ${await errorDetail(response)}.`, true);
-    }
-    await this.loadNext(); // shows the undone query, or stays on the current one
-  }
-
-  /** Ask for the query to show; show it, or wait when none is ready. */
-  async loadNext() {
+  /** The server's `next` answer; null when a local action made the question stale. */
+  async fetchNext(version) {
     for (let delay = RETRY_MIN_MS; ; delay = backoff(delay)) {
+      if (version !== this.version) return null;
       let response;
       try {
         response = await this.send("GET", "/next");
       } catch {
+        if (version !== this.version) return null;
         this.showProblem("Connection problem — trying again…");
         await sleep(delay);
         continue;
       }
       if (response.status === 204) {
         this.clearProblem();
-        this.showWaiting(retryAfterMs(response, DEFAULT_POLL_MS));
-        return;
+        return { status: 204, retryMs: retryAfterMs(response, DEFAULT_POLL_MS) };
       }
       if (response.ok) {
-        let query;
         try {
-          query = await response.json();
+          const body = await response.json();
+          this.clearProblem();
+          return { status: 200, body };
         } catch {
           await sleep(delay);
           continue;
         }
-        this.clearProblem();
-        await this.show(query);
-        return;
       }
       if (retryable(response.status)) {
         this.showProblem("The server is busy — trying again…");
         await sleep(retryAfterMs(response, delay));
         continue;
       }
-      const detail = await errorDetail(response);
-      this.fail(response.status === 404 ? `This link does not work (${detail}).` : `Cannot load a clip: ${detail}.`);
-      return;
+      return { status: response.status, detail: await errorDetail(response) };
     }
   }
 
-  fail(message) {
-    this.fatal = true;
-    this.phase = "error";
-    this.query = null;
-    this.setQueryId("");
-    this.stage.classList.add("is-empty");
-    this.overlayText.textContent = "";
-    this.showProblem(message, true);
-    this.say("");
+  handleNext(result) {
+    if (this.phase === "time-up" || this.phase === "stale" || this.fatal) return; // decided meanwhile
+    if (result.status === 200) {
+      this.reconcile(result.body);
+    } else if (result.status === 204) {
+      this.showWaiting(result.retryMs);
+    } else if (result.status === 409 && isTimeUp(result.detail)) {
+      this.showTimeUp();
+    } else if (result.status === 409 && isPracticeOver(result.detail)) {
+      this.setPracticeLeft(0);
+      this.showPracticeDone();
+    } else if (result.status === 409) {
+      this.showStale();
+    } else if (result.status === 404) {
+      this.fail(`This link does not work (${result.detail}).`);
+    } else {
+      this.fail(`Cannot load a clip: ${result.detail}.`);
+    }
   }
 
-  // --- clips -------------------------------------------------------------------------------
-
-  async show(next) {
+  /** Make the page show what the server says: its current query, and preload its upcoming one. */
+  reconcile(next) {
     this.setCounter(next.labels_given);
-    if (next.kind !== "rating" || !Array.isArray(next.clips) || next.clips.length === 0) {
-      this.fail("This page can only show clips to rate, and this study asks something else.");
+    if (!this.valid(next) || (next.upcoming && !this.valid(next.upcoming))) {
+      this.fail(
+        this.kind === "preference"
+          ? "This page shows pairs of clips, and this study asks something else. Please reload the page."
+          : "This page shows clips to rate, and this study asks something else. Please reload the page.",
+      );
       return;
     }
-    const url = next.clips[0].url;
-    if (this.query && this.query.id === next.query_id && this.query.url === url) {
-      this.phase = "ready"; // the same query again: keep it playing as it is
+    if (typeof next.practice === "boolean" && next.practice !== this.practice) {
+      this.showStale(); // the stage moved on elsewhere
       return;
     }
-    this.phase = "loading";
+    const current = this.current;
+    if (!current || queryKey(current.query) !== queryKey(next)) {
+      this.activate(next);
+    } else if (current.shown) {
+      this.phase = "ready";
+    }
+    const up = next.upcoming;
+    if (!up) {
+      this.upcoming = null;
+      if (this.phase === "ready") this.schedulePoll(UPCOMING_POLL_MS);
+    } else if (!this.upcoming || queryKey(this.upcoming.query) !== queryKey(up)) {
+      this.preload(up);
+    }
     this.render();
-    const loaded = await this.prepare(this.back, url);
-    this.swap(next.query_id, url);
-    if (!loaded) this.showProblem("This clip could not be loaded. Press S to skip it.", true);
   }
 
-  /** Load `url` into the hidden element until its first frame is decoded; true when it is. */
-  async prepare(video, url) {
-    if (video.dataset.clipUrl === url && video.readyState >= HTMLMediaElement.HAVE_CURRENT_DATA && !video.error) {
-      return true; // already there, e.g. the clip an Undo brings back
-    }
-    for (let attempt = 1, delay = RETRY_MIN_MS; attempt <= CLIP_ATTEMPTS; attempt++, delay = backoff(delay)) {
-      video.dataset.clipUrl = url;
-      if (await this.loadInto(video, url)) return true;
-      if (attempt < CLIP_ATTEMPTS) await sleep(delay);
-    }
-    return false;
+  valid(query) {
+    const clips = this.kind === "preference" ? 2 : 1;
+    return query.kind === this.kind && Array.isArray(query.clips) && query.clips.length === clips;
   }
 
-  loadInto(video, url) {
-    return new Promise((resolve) => {
-      const done = (ok) => {
-        clearTimeout(timer);
-        video.removeEventListener("loadeddata", onData);
-        video.removeEventListener("error", onError);
-        resolve(ok);
-      };
-      const onData = () => done(true);
-      const onError = () => done(false);
-      const timer = setTimeout(() => done(false), CLIP_TIMEOUT_MS);
-      video.addEventListener("loadeddata", onData);
-      video.addEventListener("error", onError);
-      video.autoplay = false;
-      video.src = url;
-      video.load();
+  preload(query) {
+    const set = this.freeSet(query, [this.front, this.current && this.current.set]);
+    this.upcoming = { query, set };
+    set.load(query).then(() => this.render());
+  }
+
+  /** A set holding `query` already, else the least recently used one not in `exclude`. */
+  freeSet(query, exclude) {
+    const holding = this.sets.find((s) => s.holds(query));
+    if (holding) return holding;
+    const candidates = this.sets.filter((s) => !exclude.includes(s));
+    return candidates.sort((a, b) => a.usedAt - b.usedAt)[0];
+  }
+
+  // --- showing clips -----------------------------------------------------------------------
+
+  /** Make `query` the current one: on screen at once when its set is preloaded, else once loaded. */
+  activate(query) {
+    const set = this.freeSet(query, [this.front, this.upcoming && this.upcoming.set]);
+    if (this.upcoming && this.upcoming.set === set) this.upcoming = null; // it becomes current
+    const entry = { query, set, shown: false, shownAtIso: null, playStart: null };
+    this.current = entry;
+    if (set.holds(query) && set.playable) {
+      this.present(entry, true);
+      return;
+    }
+    this.showLoading();
+    set.load(query).then((ok) => {
+      if (this.current !== entry || entry.shown) return;
+      if (this.phase !== "loading" && this.phase !== "waiting") return; // e.g. time is up meanwhile
+      this.present(entry, false);
+      if (!ok) this.showProblem("This clip could not be loaded. Press S to skip it.", true);
     });
   }
 
-  /** Make the hidden element, which holds `url`, the visible one and start it. */
-  swap(queryId, url) {
-    const incoming = this.back;
-    const outgoing = this.front;
-    this.front = incoming;
-    this.back = outgoing;
-
-    outgoing.pause();
-    outgoing.autoplay = false;
-    outgoing.classList.remove("is-active");
-    outgoing.setAttribute("aria-hidden", "true");
-    outgoing.removeAttribute("aria-label");
-    delete outgoing.dataset.queryId;
-
-    this.query = { id: queryId, url, shownAtIso: null, playStart: null };
-    incoming.classList.add("is-active");
-    incoming.removeAttribute("aria-hidden");
-    incoming.setAttribute("aria-label", "Clip of the robot to rate");
-    incoming.autoplay = true;
-    this.setQueryId(String(queryId));
-    if (incoming.currentTime !== 0) incoming.currentTime = 0;
-    incoming.play().catch(() => {
-      if (!incoming.error && this.front === incoming) this.say("Tap the clip to play it.");
+  /** Put `entry`'s set on screen and start it. */
+  present(entry, preloaded) {
+    const set = entry.set;
+    for (const other of this.sets) {
+      if (other !== set) this.hideSet(other);
+    }
+    this.front = set;
+    set.usedAt = performance.now();
+    const labels = this.kind === "preference" ? ["Left clip", "Right clip"] : ["Clip of the robot to rate"];
+    set.videos.forEach((video, i) => {
+      video.classList.add("is-active");
+      video.removeAttribute("aria-hidden");
+      video.setAttribute("aria-label", labels[i]);
+      video.dataset.queryId = String(entry.query.query_id);
     });
-    if (this.statusTransient) this.say("Rate this clip.");
-
+    entry.shown = true;
+    this.stage.dataset.queryId = String(entry.query.query_id);
+    this.stage.dataset.preloaded = String(preloaded);
     this.stage.classList.remove("is-empty");
-    for (const button of this.root.querySelectorAll(".is-chosen")) button.classList.remove("is-chosen");
+    this.overlayText.textContent = "";
+    this.play(set);
+    if (this.statusTransient) {
+      this.say(this.kind === "preference" ? "Watch both clips, then choose." : "Rate this clip.");
+    }
+    this.unflash();
     this.phase = "ready";
+    this.render();
+  }
+
+  hideSet(set) {
+    for (const video of set.videos) {
+      video.pause();
+      video.classList.remove("is-active");
+      video.setAttribute("aria-hidden", "true");
+      video.removeAttribute("aria-label");
+    }
+  }
+
+  /** Start a set's players together from the beginning. */
+  play(set) {
+    for (const video of set.videos) {
+      if (video.currentTime !== 0) video.currentTime = 0;
+    }
+    for (const video of set.videos) {
+      video.play().catch(() => {
+        if (!video.error && this.front === set) this.say("Tap the clip to play it.");
+      });
+    }
+  }
+
+  /** The right clip of a pair follows the left one. */
+  keepInSync(video) {
+    const set = this.front;
+    if (!set || set.videos.length < 2 || video !== set.videos[0]) return;
+    const [lead, follower] = set.videos;
+    if (lead.paused || lead.seeking || follower.seeking) return;
+    if (follower.paused && !lead.paused) follower.play().catch(() => {});
+    const drift = Math.abs(follower.currentTime - lead.currentTime);
+    const duration = Math.min(lead.duration, follower.duration);
+    // Just after one of them looped the two read far apart for a moment; that is no drift.
+    if (drift > DRIFT_S && (!Number.isFinite(duration) || drift < duration - DRIFT_S)) {
+      follower.currentTime = Math.min(lead.currentTime, follower.duration || lead.currentTime);
+    }
   }
 
   /** The moment a clip starts playing is when the participant first sees it move. */
   onPlaying(video) {
-    const query = this.query;
-    if (video !== this.front || !query || query.playStart !== null) return;
-    query.playStart = performance.now();
-    query.shownAtIso = new Date().toISOString();
+    const current = this.current;
+    if (!current || !current.shown || !current.set.videos.includes(video) || current.playStart !== null) return;
+    current.playStart = performance.now();
+    current.shownAtIso = new Date().toISOString();
+  }
+
+  /** The answered clip stays on screen, dimmed, until the next one can play. */
+  showLoading(text) {
+    this.phase = "loading";
+    if (text) this.say(text, true);
+    this.render();
   }
 
   showWaiting(pollMs) {
-    this.query = null;
-    this.setQueryId("");
-    this.front.pause();
-    this.stage.classList.add("is-empty");
-    this.overlayText.textContent = "Preparing the next clip…";
+    this.current = null;
+    this.blank("Preparing the next clip…");
     this.say("Preparing the next clip…", true);
-    for (const button of this.root.querySelectorAll(".is-chosen")) button.classList.remove("is-chosen");
     this.phase = "waiting";
     this.schedulePoll(pollMs);
+    this.render();
+  }
+
+  /** Nothing on screen: the overlay shows `text`. */
+  blank(text) {
+    if (this.front) this.hideSet(this.front);
+    this.front = null;
+    this.stage.dataset.queryId = "";
+    this.stage.dataset.preloaded = "";
+    this.stage.classList.add("is-empty");
+    this.overlayText.textContent = text;
+    this.unflash();
   }
 
   schedulePoll(ms) {
     this.clearPoll();
     this.pollTimer = setTimeout(() => {
       this.pollTimer = 0;
-      if (!this.busy) this.run(() => this.loadNext());
+      this.kick();
     }, ms);
   }
 
@@ -447,7 +790,219 @@ class Rater {
     this.pollTimer = 0;
   }
 
+  // --- stages: practice done, time is up ---------------------------------------------------
+
+  setPracticeLeft(value) {
+    if (!this.practice) return;
+    this.practiceLeft = Math.max(0, value);
+    if (this.practiceCount) this.practiceCount.textContent = String(this.practiceLeft);
+  }
+
+  /** Practice labels left, by the server (a refused label or undo makes the count differ). */
+  async refreshPractice() {
+    const stage = await this.fetchStage();
+    if (!stage) return;
+    if (stage.index !== this.stageIndex) {
+      this.showStale();
+      return;
+    }
+    if (typeof stage.practice_left === "number") this.setPracticeLeft(stage.practice_left);
+  }
+
+  showPracticeDone() {
+    if (this.phase === "practice-done") return;
+    this.current = null;
+    this.blank("");
+    this.phase = "practice-done";
+    this.showDone(
+      "Practice done",
+      "Well done! Press Start when you are ready for the real round: from then on, your labels teach the robot.",
+      "Start",
+    );
+    this.say("Practice done. Press Start to begin.");
+    this.render();
+  }
+
+  showTimeUp() {
+    if (this.phase === "time-up") return;
+    this.deadline = performance.now();
+    this.renderCountdown();
+    this.current = null;
+    this.upcoming = null;
+    this.blank("");
+    this.phase = "time-up";
+    this.clearPoll();
+    this.showDone("Time is up", "Thank you! This part is over. Press Continue to go on.", "Continue");
+    this.say("Time is up.");
+    this.render();
+  }
+
+  /** The study moved on elsewhere (another tab, the researcher): the page must be reloaded. */
+  showStale() {
+    if (this.phase === "stale") return;
+    this.current = null;
+    this.upcoming = null;
+    this.blank("");
+    this.phase = "stale";
+    this.clearPoll();
+    this.showDone("This part is over", "Press Continue to go on.", "Continue");
+    this.render();
+  }
+
+  showDone(title, text, button) {
+    this.doneTitle.textContent = title;
+    this.doneText.textContent = text;
+    this.doneButton.textContent = button;
+    this.doneButton.setAttribute("aria-disabled", "false");
+    this.done.hidden = false;
+  }
+
+  onDoneButton() {
+    if (this.advancing) return;
+    if (this.phase === "stale") {
+      window.location.reload();
+      return;
+    }
+    if (this.phase === "practice-done" || this.phase === "time-up") this.advance();
+  }
+
+  /** Leave this stage: send what is pending, POST advance, reload (the server shows what is next). */
+  async advance() {
+    this.advancing = true;
+    const label = this.doneButton.textContent;
+    this.doneButton.setAttribute("aria-disabled", "true");
+    this.doneButton.textContent = "Please wait…";
+    this.clearProblem(true);
+    try {
+      while (this.outbox.length || this.syncing) {
+        if (!this.syncing) this.kick(); // what is pending goes first, or it would be refused
+        await sleep(100);
+      }
+      if (this.phase !== "practice-done" && this.phase !== "time-up") return; // an undo came back
+      for (let early = 0, failures = 0, delay = RETRY_MIN_MS; ; ) {
+        let response;
+        try {
+          response = await this.send("POST", "/advance", { from_stage: this.stageIndex });
+        } catch {
+          response = null;
+        }
+        if (response && response.ok) {
+          window.location.reload();
+          return;
+        }
+        if (!response || retryable(response.status)) {
+          // Safe to repeat (the server ignores a second advance from the same stage), but not
+          // for ever: after a few tries the participant gets the button back.
+          if (++failures >= ADVANCE_ATTEMPTS) {
+            this.showProblem(`Could not continue (${response ? `HTTP ${response.status}` : "no connection"}). Please try again.`, true);
+            return;
+          }
+          this.showProblem(response ? "The server is busy — trying again…" : "Connection problem — trying again…");
+          await sleep(response ? retryAfterMs(response, delay) : delay);
+          delay = backoff(delay);
+          continue;
+        }
+        const detail = await errorDetail(response);
+        if (response.status === 409 && isStillRunning(detail) && ++early < ADVANCE_EARLY_TRIES) {
+          await sleep(ADVANCE_RETRY_MS); // the server's clock is a little behind ours
+          continue;
+        }
+        if (response.status === 409 && isStillRunning(detail)) {
+          await this.resumeIfRunning();
+          return;
+        }
+        window.location.reload(); // e.g. already moved on: the server shows where they are
+        return;
+      }
+    } finally {
+      this.advancing = false;
+      if (!this.done.hidden) {
+        this.doneButton.textContent = label;
+        this.doneButton.setAttribute("aria-disabled", "false");
+      }
+    }
+  }
+
+  /** The server says the condition still runs after all: back to labelling until it ends. */
+  async resumeIfRunning() {
+    const stage = await this.fetchStage();
+    if (!stage || typeof stage.seconds_left !== "number" || stage.seconds_left <= 0) {
+      this.showProblem("The server has not ended this part yet. Please try again in a moment.", true);
+      return;
+    }
+    this.deadline = performance.now() + stage.seconds_left * 1000;
+    this.done.hidden = true;
+    this.phase = "loading";
+    this.tick();
+    this.kick();
+  }
+
+  // --- countdown -----------------------------------------------------------------------------
+
+  startCountdown() {
+    const secondsLeft = this.root.dataset.secondsLeft;
+    if (secondsLeft === undefined || !this.countdown) return;
+    this.deadline = performance.now() + Number(secondsLeft) * 1000;
+    this.tick();
+    setInterval(() => this.syncClock(), STAGE_SYNC_MS);
+  }
+
+  tick() {
+    if (this.deadline === null) return;
+    clearTimeout(this.tickTimer);
+    const left = (this.deadline - performance.now()) / 1000;
+    this.renderCountdown();
+    if (left <= 0) {
+      this.showTimeUp();
+      return;
+    }
+    // Wake up just after the next whole second.
+    this.tickTimer = setTimeout(() => this.tick(), Math.min(1000, (left % 1) * 1000 + 20));
+  }
+
+  renderCountdown() {
+    if (!this.countdown || this.deadline === null) return;
+    const left = Math.max(0, Math.ceil((this.deadline - performance.now()) / 1000));
+    if (left === this.lastSecondShown) return;
+    this.lastSecondShown = left;
+    this.countdown.textContent = clock(left);
+    this.root.querySelector("#countdown-box")?.classList.toggle("is-low", left <= 60);
+    if (left === 60) this.say("One minute left.");
+  }
+
+  /** Re-sync the countdown with the server's clock. */
+  async syncClock() {
+    if (this.phase === "time-up" || this.phase === "stale" || this.fatal) return;
+    const sentAt = performance.now();
+    const stage = await this.fetchStage();
+    if (!stage) return;
+    if (stage.index !== this.stageIndex) {
+      this.showStale();
+      return;
+    }
+    if (typeof stage.seconds_left === "number" && this.phase !== "time-up") {
+      const midway = (sentAt + performance.now()) / 2;
+      this.deadline = midway + stage.seconds_left * 1000;
+      this.tick();
+    }
+  }
+
+  async fetchStage() {
+    try {
+      const response = await this.send("GET", "/stage");
+      return response.ok ? await response.json() : null;
+    } catch {
+      return null;
+    }
+  }
+
   // --- input -------------------------------------------------------------------------------
+
+  /** A click or tap. A pointer click leaves no focus behind, so a later Space is not a click. */
+  onButton(event, action) {
+    if (event.detail > 0 && event.currentTarget instanceof HTMLElement) event.currentTarget.blur();
+    action();
+  }
 
   onKey(event) {
     if (event.defaultPrevented || event.altKey || event.ctrlKey || event.metaKey || event.isComposing) return;
@@ -455,19 +1010,33 @@ class Rater {
     if (target instanceof HTMLElement && (target.isContentEditable || /^(INPUT|TEXTAREA|SELECT)$/.test(target.tagName))) {
       return;
     }
+    // A focused button keeps its own Space and Enter (keyboard users activate it that way).
+    if (target instanceof HTMLButtonElement && (event.key === " " || event.key === "Enter")) return;
     if (event.key === "Backspace") {
       event.preventDefault();
       if (!event.repeat) this.requestUndo();
       return;
     }
-    const rating = this.keys.get(event.key);
-    if (rating !== undefined) {
+    if (event.key === "Enter" && !this.done.hidden) {
       event.preventDefault();
-      if (!event.repeat) this.answer(rating, this.rateButtons[rating]);
-    } else if (event.key === "s" || event.key === "S") {
-      event.preventDefault();
-      if (!event.repeat) this.answer(null, this.skipButton);
+      if (!event.repeat) this.onDoneButton(); // Start / Continue
+      return;
     }
+    const button = this.keys.get(event.key);
+    if (!button) return;
+    event.preventDefault();
+    if (!event.repeat) this.answer(button);
+  }
+
+  flash(button) {
+    this.unflash();
+    if (button) button.classList.add("is-chosen");
+    clearTimeout(this.flashTimer);
+    this.flashTimer = setTimeout(() => this.unflash(), 180);
+  }
+
+  unflash() {
+    for (const button of this.root.querySelectorAll(".is-chosen")) button.classList.remove("is-chosen");
   }
 
   // --- network -----------------------------------------------------------------------------
@@ -484,8 +1053,8 @@ class Rater {
         body: body === undefined ? undefined : JSON.stringify(body),
         cache: "no-store",
         credentials: "same-origin",
-        // A label still reaches the server when the tab is closed right after the key press.
-        keepalive: method === "POST",
+        // A label (or undo) still reaches the server when the tab is closed right after it.
+        keepalive: method === "POST" || method === "DELETE",
         signal: controller.signal,
       });
     } finally {
@@ -508,15 +1077,31 @@ class Rater {
 
   // --- view --------------------------------------------------------------------------------
 
+  fail(message) {
+    this.fatal = true;
+    this.phase = "error";
+    this.current = null;
+    this.upcoming = null;
+    this.clearPoll();
+    this.blank("");
+    this.showProblem(message, true);
+    this.say("");
+    this.render();
+  }
+
+  /** Forget a label the server refused: it cannot be undone. */
+  forget(id) {
+    const i = this.history.findIndex((h) => h.id === id);
+    if (i >= 0) {
+      this.history.splice(i, 1);
+      this.historyStore.save(this.history);
+    }
+  }
+
   setCounter(value) {
     if (typeof value !== "number") return;
     this.counterSet = true;
     this.counter.textContent = String(value);
-  }
-
-  setQueryId(id) {
-    this.stage.dataset.queryId = id;
-    if (id) this.front.dataset.queryId = id;
   }
 
   /** The polite live status line. A transient text is replaced once a clip shows. */
@@ -541,15 +1126,21 @@ class Rater {
   }
 
   render() {
-    const canAnswer = !this.busy && this.phase === "ready" && this.query !== null;
+    const canAnswer = this.canAnswer();
     this.root.dataset.state = this.phase;
-    this.stage.classList.toggle("is-busy", this.busy && this.phase !== "waiting");
-    for (const button of [...this.rateButtons, this.skipButton]) {
+    this.root.dataset.pending = String(this.outbox.length);
+    const upcoming = this.upcoming && this.upcoming.set.holds(this.upcoming.query) ? this.upcoming : null;
+    this.stage.dataset.upcomingId = upcoming ? String(upcoming.query.query_id) : "";
+    this.stage.dataset.upcomingReady = String(Boolean(upcoming && upcoming.set.playable));
+    this.stage.classList.toggle("is-busy", this.phase === "loading" && this.front !== null);
+    if (this.phase !== "practice-done" && this.phase !== "time-up" && this.phase !== "stale") this.done.hidden = true;
+    for (const button of [...this.answerButtons, this.skipButton]) {
       button.setAttribute("aria-disabled", String(!canAnswer));
     }
-    this.undoButton.setAttribute("aria-disabled", String(this.fatal));
+    const noUndo = this.fatal || this.phase === "time-up" || this.phase === "stale";
+    this.undoButton.setAttribute("aria-disabled", String(noUndo));
   }
 }
 
 const root = document.getElementById("rater");
-if (root) new Rater(root).start();
+if (root) new Labeller(root).start();

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.main import create_app
-from app.models import Assignment, Experiment, Label, Participant, QuestionnaireResponse
+from app.models import Assignment, Experiment, Label, Participant, QuestionnaireResponse, utcnow
 from app.services import flow
 from app.services.experiments import assign, create_participant, create_run
 from app.settings import Settings
@@ -193,3 +193,14 @@ def test_unknown_token_and_malformed_bodies(client: TestClient, session_factory,
     assert client.post(f"/api/participant/{token}/advance", json={"from_stage": "0"}).status_code == 422
     assert client.post(f"/api/participant/{token}/consent", json={"from_stage": 0}).status_code == 422
     assert client.get("/samples/12345.mp4").status_code == 404
+
+
+def test_advancing_past_a_timed_open_condition_is_refused(
+    client: TestClient, session_factory: sessionmaker[Session], real_segment, real_clip
+) -> None:
+    from tests.conftest import make_study
+
+    study = make_study(session_factory, condition=RatingCondition(n_classes=2), segment=real_segment,
+                       clip=real_clip, ends_at=utcnow() - timedelta(seconds=1))
+    r = advance(client, study.token, 0)
+    assert r.status_code == 409 and r.json()["detail"] == "this is the last stage"

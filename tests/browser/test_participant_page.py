@@ -1,7 +1,10 @@
-"""The participant's page in a real headless Chromium against the real app.
+"""The participant's rating page in a real headless Chromium against the real app.
 
 Every page is served with the strict Content-Security-Policy the app will get (no inline
 script or style), and any console error or page error fails the test.
+
+The helpers here (browser, open_page, Rater, labels_of) are shared by the other browser test
+modules.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ import json
 import shutil
 import uuid
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +30,7 @@ from trainer.segments import SegmentData
 pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Page, Route, expect, sync_playwright  # noqa: E402
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -42,18 +46,29 @@ CSP = (
     "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; media-src 'self'; "
     "connect-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
 )
-SCREENSHOT = Path("/tmp/participant.png")
+SCREENSHOTS = Path("/tmp")
 TIMEOUT_MS = 15_000
+DESKTOP = {"width": 1280, "height": 800}
+PHONE = {"width": 390, "height": 844}
 
-# True once the visible clip is decoded and moving, and its query is `expected` (when given)
+# True once every visible clip is decoded and moving, and the query is `expected` (when given)
 # and not `previous`.
 PLAYING_JS = """({previous, expected}) => {
     const stage = document.querySelector('#stage');
-    const video = stage && stage.querySelector('video.is-active');
+    const videos = stage ? [...stage.querySelectorAll('video.is-active')] : [];
     const id = stage && stage.dataset.queryId;
-    return !!video && !!id && id !== previous && (expected === '' || id === expected)
-        && video.dataset.queryId === id
-        && video.readyState >= 3 && video.videoWidth > 0 && !video.paused && video.currentTime > 0;
+    return videos.length > 0 && !!id && id !== previous && (expected === '' || id === expected)
+        && videos.every((v) => v.dataset.queryId === id && v.readyState >= 3 && v.videoWidth > 0
+                               && !v.paused && v.currentTime > 0);
+}"""
+
+# The hidden players holding the upcoming query, and whether each can play already.
+UPCOMING_JS = """() => {
+    const stage = document.querySelector('#stage');
+    const id = stage.dataset.upcomingId;
+    const videos = [...stage.querySelectorAll('video.clip')]
+        .filter((v) => id && v.dataset.queryId === id && !v.classList.contains('is-active'));
+    return {id, ready: videos.map((v) => v.readyState >= 3 && !v.error)};
 }"""
 
 
@@ -88,10 +103,22 @@ class Rater:
         return self.query_id()
 
     def wait_query(self, query_id: int) -> None:
-        """Wait for the clip of this query to play."""
+        """Wait for the clip(s) of this query to play."""
         self.page.wait_for_function(
             PLAYING_JS, arg={"previous": "", "expected": str(query_id)}, timeout=TIMEOUT_MS
         )
+
+    def wait_upcoming(self) -> int:
+        """Wait until the upcoming query is loaded in the hidden players; its query id."""
+        self.page.wait_for_function(
+            f"() => {{ const u = ({UPCOMING_JS})(); return !!u.id && u.ready.length > 0 && u.ready.every(Boolean); }}",
+            timeout=TIMEOUT_MS,
+        )
+        return int(self.page.get_attribute("#stage", "data-upcoming-id") or 0)
+
+    def wait_sent(self) -> None:
+        """Wait until the page has nothing left to send (every label and undo has an answer)."""
+        expect(self.page.locator("#rater")).to_have_attribute("data-pending", "0", timeout=TIMEOUT_MS)
 
     def query_id(self) -> int:
         return int(self.page.get_attribute("#stage", "data-query-id") or 0)
@@ -99,13 +126,17 @@ class Rater:
     def counter(self) -> str:
         return self.page.inner_text("#counter")
 
+    def ignore_errors(self, *fragments: str) -> None:
+        self.errors[:] = [e for e in self.errors if not any(f in e for f in fragments)]
 
-@pytest.fixture
-def rater(browser: Browser, live_server: str, study: Study) -> Iterator[Rater]:
-    context = browser.new_context(viewport={"width": 1280, "height": 800}, base_url=live_server)
+
+@contextmanager
+def open_page(browser: Browser, base_url: str, token: str, viewport: dict | None = None, **options) -> Iterator[Rater]:
+    """A fresh browser context for one participant, with the CSP and error checks."""
+    context = browser.new_context(viewport=viewport or DESKTOP, base_url=base_url, **options)
     page = context.new_page()
     page.set_default_timeout(TIMEOUT_MS)
-    result = Rater(page, live_server, study.token)
+    result = Rater(page, base_url, token)
 
     def with_csp(route: Route) -> None:
         response = route.fetch()
@@ -114,10 +145,18 @@ def rater(browser: Browser, live_server: str, study: Study) -> Iterator[Rater]:
     page.route("**/p/*", with_csp)
     page.on("console", lambda m: result.errors.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda e: result.errors.append(str(e)))
-    yield result
-    page.unroute_all(behavior="ignoreErrors")
-    context.close()
+    try:
+        yield result
+    finally:
+        page.unroute_all(behavior="ignoreErrors")
+        context.close()
     assert result.errors == []
+
+
+@pytest.fixture
+def rater(browser: Browser, live_server: str, study: Study) -> Iterator[Rater]:
+    with open_page(browser, live_server, study.token) as result:
+        yield result
 
 
 def labels_of(session_factory: sessionmaker[Session], token: str) -> list[Label]:
@@ -138,6 +177,14 @@ def answer_by_api(base_url: str, token: str, n: int) -> None:
             assert http.post(f"/api/participant/{token}/labels", json=body).status_code == 201
 
 
+def assert_controls_on_screen(page: Page, height: int) -> None:
+    """Every answer button, Undo and Skip are on screen without scrolling, and large enough to tap."""
+    buttons = page.locator("#rater button.answer, #undo, #skip")
+    for i in range(buttons.count()):
+        b = buttons.nth(i).bounding_box()
+        assert b is not None and b["y"] >= 0 and b["y"] + b["height"] <= height and b["height"] >= 44, b
+
+
 def test_page_plays_the_clip_and_shows_one_button_per_class(rater: Rater, study: Study) -> None:
     page = rater.open().page
     assert rater.wait_playing() == study.query_ids[0]
@@ -155,19 +202,33 @@ def test_page_plays_the_clip_and_shows_one_button_per_class(rater: Rater, study:
     expect(page.get_by_role("button", name="Skip")).to_be_visible()
     expect(page.get_by_role("status")).to_be_attached()
     expect(page.locator("#counter")).to_have_text("0")
+    # The demo's condition is untimed, and not practice: no countdown, no banner.
+    expect(page.locator("#countdown")).to_have_count(0)
+    expect(page.locator("#practice-banner")).to_have_count(0)
 
     # Large and centred: the clip fills most of the viewport's height and sits mid-page.
     box = page.locator("#stage").bounding_box()
     assert box is not None and box["width"] == pytest.approx(box["height"], abs=1)
-    assert box["height"] >= 0.5 * 800
-    assert abs(box["x"] + box["width"] / 2 - 640) < 2
-    # Every button is on screen without scrolling.
-    for locator in [buttons.nth(i) for i in range(len(CLASSES))] + [page.locator("#undo"), page.locator("#skip")]:
-        b = locator.bounding_box()
-        assert b is not None and b["y"] + b["height"] <= 800 and b["height"] >= 44
+    assert box["height"] >= 0.5 * DESKTOP["height"]
+    assert abs(box["x"] + box["width"] / 2 - DESKTOP["width"] / 2) < 2
+    assert_controls_on_screen(page, DESKTOP["height"])
 
     page.wait_for_timeout(300)  # a frame further into the clip
-    page.screenshot(path=str(SCREENSHOT))
+    page.screenshot(path=str(SCREENSHOTS / "participant-rating.png"))
+
+
+def test_rating_page_fits_a_phone(browser: Browser, live_server: str, study: Study) -> None:
+    with open_page(browser, live_server, study.token, PHONE, is_mobile=True, has_touch=True) as rater:
+        page = rater.open().page
+        rater.wait_playing()
+        box = page.locator("#stage").bounding_box()
+        assert box is not None and box["width"] == pytest.approx(box["height"], abs=1)
+        assert box["width"] >= 0.8 * PHONE["width"]
+        assert_controls_on_screen(page, PHONE["height"])
+        page.tap("#rater button.rate >> nth=1")  # a tap rates too
+        rater.wait_playing(previous=study.query_ids[0])
+        page.wait_for_timeout(300)
+        page.screenshot(path=str(SCREENSHOTS / "participant-rating-phone.png"))
 
 
 def test_key_rates_the_shown_clip_and_the_next_one_plays(
@@ -181,6 +242,7 @@ def test_key_rates_the_shown_clip_and_the_next_one_plays(
     second = rater.wait_playing(previous=first)
 
     assert second != first
+    rater.wait_sent()
     (label,) = labels_of(session_factory, study.token)
     assert (label.query_id, label.rating, label.skipped, label.undone_at) == (first, 2, False, None)
     assert label.client_shown_at is not None
@@ -188,6 +250,40 @@ def test_key_rates_the_shown_clip_and_the_next_one_plays(
     assert 8 <= len(label.client_id) <= 64
     expect(page.locator("#counter")).to_have_text("1")
     expect(page.get_by_role("status")).to_contain_text("good")
+
+
+def test_the_next_clip_is_preloaded_and_shown_before_the_label_is_sent(
+    rater: Rater, study: Study, session_factory: sessionmaker[Session]
+) -> None:
+    page = rater.open().page
+    first = rater.wait_playing()
+    upcoming = rater.wait_upcoming()
+    assert upcoming == study.query_ids[1]
+
+    held: list[Route] = []
+    page.route("**/api/participant/*/labels", lambda route: held.append(route))
+    page.keyboard.press("2")
+    # Swapped in at once, from the hidden player that had it loaded, while the POST still waits.
+    expect(page.locator("#stage")).to_have_attribute("data-query-id", str(upcoming))
+    expect(page.locator("#stage")).to_have_attribute("data-preloaded", "true")
+    rater.wait_query(upcoming)
+    expect(page.locator("button.rate").first).to_have_attribute("aria-disabled", "false")
+    page.wait_for_timeout(200)
+    assert len(held) == 1 and json.loads(held[0].request.post_data or "{}")["query_id"] == first
+    assert labels_of(session_factory, study.token) == []
+    expect(page.locator("#rater")).to_have_attribute("data-pending", "1")
+
+    page.unroute("**/api/participant/*/labels")
+    held[0].continue_()
+    rater.wait_sent()
+    assert [(x.query_id, x.rating) for x in labels_of(session_factory, study.token)] == [(first, 1)]
+    # In the background the page learnt the next upcoming query and preloads it.
+    assert rater.wait_upcoming() == study.query_ids[2]
+    page.keyboard.press("4")
+    rater.wait_query(study.query_ids[2])
+    expect(page.locator("#stage")).to_have_attribute("data-preloaded", "true")
+    rater.wait_sent()
+    expect(page.locator("#counter")).to_have_text("2")
 
 
 def test_backspace_undoes_the_last_label_and_the_clip_comes_back(
@@ -199,19 +295,55 @@ def test_backspace_undoes_the_last_label_and_the_clip_comes_back(
     second = rater.wait_playing(previous=first)
     expect(page.locator("#counter")).to_have_text("1")
 
+    deletes: list[str] = []
+    page.on("request", lambda r: deletes.append(r.url) if r.method == "DELETE" else None)
     page.keyboard.press("Backspace")
     rater.wait_query(first)
-    (label,) = labels_of(session_factory, study.token)
-    assert label.query_id == first and label.undone_at is not None
     expect(page.locator("#counter")).to_have_text("0")
     expect(page.get_by_role("status")).to_contain_text("Undone")
+    rater.wait_sent()
+    (label,) = labels_of(session_factory, study.token)
+    assert label.query_id == first and label.undone_at is not None
+    assert [url.rsplit("/", 1)[1] for url in deletes] == [label.client_id]  # undone by its id
 
     # Re-rated, then the clip that was on screen before the undo comes back.
     page.keyboard.press("1")
     rater.wait_query(second)
+    rater.wait_sent()
     labels = labels_of(session_factory, study.token)
     assert [(x.query_id, x.rating, x.undone_at is None) for x in labels] == [(first, 2, False), (first, 0, True)]
     expect(page.locator("#counter")).to_have_text("1")
+
+
+def test_an_undo_lost_on_the_network_is_retried(
+    rater: Rater, study: Study, session_factory: sessionmaker[Session]
+) -> None:
+    page = rater.open().page
+    first = rater.wait_playing()
+    page.keyboard.press("2")
+    rater.wait_playing(previous=first)
+    rater.wait_sent()
+
+    tries: list[str] = []
+
+    def flaky(route: Route) -> None:
+        tries.append(route.request.url)
+        if len(tries) == 1:
+            route.fetch()  # the server undoes it, but the answer never arrives
+            route.abort("connectionreset")
+        else:
+            route.continue_()
+
+    page.route("**/api/participant/*/labels/*", flaky)
+    page.keyboard.press("Backspace")
+    rater.wait_query(first)
+    rater.wait_sent()
+    assert len(tries) == 2 and tries[0] == tries[1]
+    (label,) = labels_of(session_factory, study.token)
+    assert label.undone_at is not None
+    expect(page.locator("#counter")).to_have_text("0")
+    expect(page.locator("#problem")).to_be_hidden()
+    rater.ignore_errors("ERR_CONNECTION_RESET")
 
 
 def test_mouse_click_rates_and_s_skips(rater: Rater, study: Study, session_factory: sessionmaker[Session]) -> None:
@@ -224,6 +356,7 @@ def test_mouse_click_rates_and_s_skips(rater: Rater, study: Study, session_facto
     page.get_by_role("button", name="Skip").click()
     fourth = rater.wait_playing(previous=third)
 
+    rater.wait_sent()
     labels = labels_of(session_factory, study.token)
     assert [(x.query_id, x.rating, x.skipped) for x in labels] == [
         (first, 0, False), (second, None, True), (third, None, True)
@@ -233,6 +366,7 @@ def test_mouse_click_rates_and_s_skips(rater: Rater, study: Study, session_facto
 
     page.get_by_role("button", name="Undo").click()  # the mouse undoes too: the last skip
     rater.wait_query(third)
+    rater.wait_sent()
     assert labels_of(session_factory, study.token)[-1].undone_at is not None
 
 
@@ -248,6 +382,7 @@ def test_empty_queue_says_preparing_and_recovers(
     page = rater.open().page
     last = rater.wait_playing()
     assert last == study.query_ids[-1]
+    expect(page.locator("#stage")).to_have_attribute("data-upcoming-id", "")
 
     page.keyboard.press("2")
     expect(page.get_by_role("status")).to_have_text("Preparing the next clip…")
@@ -266,26 +401,32 @@ def test_empty_queue_says_preparing_and_recovers(
     assert len(labels_of(session_factory, study.token)) == len(study.query_ids)
 
 
-def test_keys_while_a_label_is_in_flight_do_not_submit_twice(
+def test_keys_while_a_label_is_in_flight_never_answer_a_query_twice(
     rater: Rater, study: Study, session_factory: sessionmaker[Session]
 ) -> None:
     page = rater.open().page
-
-    def slow(route: Route) -> None:
-        page.wait_for_timeout(600)
-        route.continue_()
-
     first = rater.wait_playing()
-    page.route("**/api/participant/*/labels", slow)
+    second = rater.wait_upcoming()
+    held: list[Route] = []
+    page.route("**/api/participant/*/labels", lambda route: held.append(route))
+
+    # The first key answers the first clip and brings the preloaded second one; the next key
+    # answers that. Nothing more is known until the server answers, so the rest is ignored.
     for key in ["3", "3", "1", "s"]:
         page.keyboard.press(key)
     # force: a real click now, without waiting for the button to be enabled again.
     page.get_by_role("button", name="very good").click(force=True)
-    second = rater.wait_playing(previous=first)
-    page.unroute("**/api/participant/*/labels")
+    expect(page.locator("#rater")).to_have_attribute("data-state", "loading")
     page.wait_for_timeout(300)
-    assert [(x.query_id, x.rating) for x in labels_of(session_factory, study.token)] == [(first, 2)]
-    assert rater.query_id() == second
+    assert len(held) == 1  # sent one at a time, in order
+    page.unroute("**/api/participant/*/labels")
+    held[0].continue_()
+
+    third = rater.wait_playing(previous=second)
+    rater.wait_sent()
+    assert [(x.query_id, x.rating) for x in labels_of(session_factory, study.token)] == [(first, 2), (second, 2)]
+    assert third not in (first, second)
+    expect(page.locator("#counter")).to_have_text("2")
 
 
 def test_lost_response_and_503_are_retried_with_the_same_id(
@@ -308,13 +449,14 @@ def test_lost_response_and_503_are_retried_with_the_same_id(
     page.route("**/api/participant/*/labels", flaky)
     page.keyboard.press("4")
     rater.wait_playing(previous=first)
+    rater.wait_sent()
 
     assert len(bodies) == 3 and len({b["id"] for b in bodies}) == 1
     (label,) = labels_of(session_factory, study.token)
     assert (label.query_id, label.rating, label.client_id) == (first, 3, bodies[0]["id"])
     expect(page.locator("#counter")).to_have_text("1")
     expect(page.locator("#problem")).to_be_hidden()
-    rater.errors[:] = [e for e in rater.errors if "503" not in e and "ERR_CONNECTION_RESET" not in e]
+    rater.ignore_errors("503", "ERR_CONNECTION_RESET")
 
 
 def test_a_label_pending_when_the_page_closes_is_sent_on_the_next_visit(
@@ -325,15 +467,32 @@ def test_a_label_pending_when_the_page_closes_is_sent_on_the_next_visit(
     page.route("**/api/participant/*/labels", lambda route: route.abort("internetdisconnected"))
     page.keyboard.press("2")
     expect(page.locator("#problem")).to_contain_text("your answer is kept")
+    rater.wait_playing(previous=first)  # the next clip shows meanwhile
     assert labels_of(session_factory, study.token) == []
 
     page.unroute("**/api/participant/*/labels")
     page.reload()
     rater.wait_playing(previous=first)
+    rater.wait_sent()
     (label,) = labels_of(session_factory, study.token)
     assert (label.query_id, label.rating) == (first, 1)
     expect(page.locator("#counter")).to_have_text("1")
-    rater.errors[:] = [e for e in rater.errors if "ERR_INTERNET_DISCONNECTED" not in e]
+    rater.ignore_errors("ERR_INTERNET_DISCONNECTED")
+
+
+def test_undo_works_after_a_reload(rater: Rater, study: Study, session_factory: sessionmaker[Session]) -> None:
+    page = rater.open().page
+    first = rater.wait_playing()
+    page.keyboard.press("2")
+    rater.wait_playing(previous=first)
+    rater.wait_sent()
+    page.reload()
+    rater.wait_playing(previous=first)
+    page.keyboard.press("Backspace")
+    rater.wait_query(first)
+    rater.wait_sent()
+    (label,) = labels_of(session_factory, study.token)
+    assert label.undone_at is not None
 
 
 def test_a_rejected_label_shows_why_and_the_page_moves_on(
@@ -347,5 +506,26 @@ def test_a_rejected_label_shows_why_and_the_page_moves_on(
     expect(page.get_by_role("alert")).to_contain_text("not stored")
     expect(page.get_by_role("alert")).to_contain_text("already answered")
     rater.wait_playing(previous=first)
+    rater.wait_sent()
     assert [x.rating for x in labels_of(session_factory, study.token)] == [1]
-    rater.errors[:] = [e for e in rater.errors if "409" not in e]
+    rater.ignore_errors("409")
+
+
+def test_the_page_follows_the_server_when_it_shows_another_query(
+    rater: Rater, study: Study, live_server: str, session_factory: sessionmaker[Session]
+) -> None:
+    page = rater.open().page
+    first = rater.wait_playing()
+    second = rater.wait_upcoming()
+    # Another tab (here: the API) answers the preloaded query behind the page's back.
+    with httpx.Client(base_url=live_server) as http:
+        body = {"id": uuid.uuid4().hex, "query_id": second, "rating": 3}
+        assert http.post(f"/api/participant/{study.token}/labels", json=body).status_code == 201
+    # Rating the first clip brings the preloaded second one on screen at once; the server's
+    # next answer names a third as current, and the page shows that one.
+    page.keyboard.press("1")
+    third = rater.wait_playing(previous=second)
+    rater.wait_sent()
+    assert third not in (first, second)
+    labels = labels_of(session_factory, study.token)
+    assert sorted((x.query_id, x.rating) for x in labels) == sorted([(second, 3), (first, 0)])
