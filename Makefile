@@ -37,6 +37,7 @@ bench: $(STAMP) system-deps
 	MUJOCO_GL=egl $(PY) -m benchmarks.trainer
 	MUJOCO_GL=egl $(PY) -m benchmarks.clips
 	MUJOCO_GL=egl $(PY) -m benchmarks.reward_model
+	MUJOCO_GL=egl $(PY) -m benchmarks.next_clip
 
 bench-learning: $(STAMP) system-deps
 	MUJOCO_GL=egl $(PY) -m benchmarks.learning
