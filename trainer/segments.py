@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 from io import BytesIO
+from pathlib import Path
 
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
@@ -104,3 +105,33 @@ class SegmentRecorder(VecEnvWrapper):
         self.pool.clear()
         self.pool.extend(s for j, s in enumerate(segments) if j not in chosen)
         return [segments[j] for j in indices]
+
+
+def save_pool(path: Path, segments: list[SegmentData]) -> None:
+    """Write candidate segments (all of one length) to an .npz file."""
+    if not segments:
+        np.savez(path, n=np.array(0))
+        return
+    np.savez(
+        path,
+        n=np.array(len(segments)),
+        observations=np.stack([s.observations for s in segments]),
+        actions=np.stack([s.actions for s in segments]),
+        qpos=np.stack([s.qpos for s in segments]),
+        qvel=np.stack([s.qvel for s in segments]),
+        true_return=np.array([s.true_return for s in segments]),
+        env_step=np.array([s.env_step for s in segments]),
+    )
+
+
+def load_pool(path: Path) -> list[SegmentData]:
+    with np.load(path, allow_pickle=False) as data:
+        if int(data["n"]) == 0:
+            return []
+        return [
+            SegmentData(
+                data["observations"][i], data["actions"][i], data["qpos"][i], data["qvel"][i],
+                float(data["true_return"][i]), int(data["env_step"][i]),
+            )
+            for i in range(int(data["n"]))
+        ]

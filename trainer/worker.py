@@ -11,6 +11,7 @@ Between PPO rollouts (and only then) the feedback loop:
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import os
 import socket
@@ -36,7 +37,7 @@ from trainer.learned_reward import LearnedRewardVecEnv, RewardSnapshot
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.render import SegmentRenderer
 from trainer.reward_model import RewardEnsemble, TrainReport
-from trainer.segments import SegmentData, SegmentRecorder
+from trainer.segments import SegmentData, SegmentRecorder, load_pool, save_pool
 from trainer.selection import (
     preference_disagreement,
     preference_entropy,
@@ -214,7 +215,11 @@ class FeedbackLoop:
         directory = self.config.checkpoint_dir / f"v{self.progress.version:05d}"
         directory.mkdir(parents=True, exist_ok=True)
         torch.save(self.ensemble.checkpoint_state(), directory / "reward_model.pt")
-        model.save(directory / "ppo.zip")
+        model.save(directory / "ppo.zip")  # policy, its optimizer and the step count
+        # What else a resumed run needs to go on as if never stopped.
+        save_pool(directory / "pool.npz", list(self.recorder.pool))
+        (directory / "rng.json").write_text(json.dumps(self.rng.bit_generator.state))
+        torch.save(torch.get_rng_state(), directory / "torch_rng.pt")
         store.add_checkpoint(
             session,
             run_id=self.run_id,
@@ -381,6 +386,8 @@ def train_run(
     ppo = config.ppo
     if resume_from is not None:
         model = PPO.load(resume_from / "ppo.zip", env=reward_env, device=ppo.device)
+        recorder.pool.extend(load_pool(resume_from / "pool.npz"))
+        torch.set_rng_state(torch.load(resume_from / "torch_rng.pt"))
         log.info("run %s: resumed from checkpoint v%d at %d steps", run_id, progress.version, model.num_timesteps)
     else:
         model = PPO(
@@ -416,6 +423,8 @@ def train_run(
             progress=progress,
             stop=stop,
         )
+        if resume_from is not None:
+            loop.rng.bit_generator.state = json.loads((resume_from / "rng.json").read_text())
         try:
             return _learn_and_finish(loop, model, config)
         finally:

@@ -69,3 +69,18 @@ def test_pool_is_bounded_and_take_removes() -> None:
 def test_array_bytes_round_trip() -> None:
     array = np.arange(12, dtype=np.float32).reshape(3, 4)
     np.testing.assert_array_equal(array_from_bytes(array_to_bytes(array)), array)
+
+
+def test_pool_round_trips_through_a_file(tmp_path) -> None:
+    from trainer.segments import load_pool, save_pool
+
+    recorder = run_recorder(steps=60, segment_steps=20)
+    save_pool(tmp_path / "pool.npz", list(recorder.pool))
+    loaded = load_pool(tmp_path / "pool.npz")
+    assert [s.env_step for s in loaded] == [s.env_step for s in recorder.pool]
+    for a, b in zip(loaded, recorder.pool):
+        np.testing.assert_array_equal(a.qpos, b.qpos)
+        assert a.true_return == b.true_return
+    save_pool(tmp_path / "empty.npz", [])
+    assert load_pool(tmp_path / "empty.npz") == []
+    recorder.close()
