@@ -18,7 +18,7 @@ from app import auth
 from app.auth import ResearcherCsrfDep, ResearcherDep
 from app.conditions import MAX_CLASSES, parse_conditions
 from app.deps import SessionDep
-from app.errors import Conflict, ServiceError
+from app.errors import Conflict, Invalid, ServiceError
 from app.markdown import render_markdown
 from app.models import Experiment, ResearcherAccount, utcnow
 from app.services import overview
@@ -290,6 +290,25 @@ def upload_sample(
     try:
         service.add_sample(
             db, experiment=experiment, video=data, desired=form.get("desired") == "desired",
+            caption=str(form.get("caption") or ""),
+        )
+    except ServiceError as exc:
+        db.rollback()
+        return _experiment_page(request, db, experiment, error=exc.message, status_code=exc.status_code)
+    return _redirect(f"/experiments/{experiment_id}?notice=sample-added#samples")
+
+
+@router.post("/experiments/{experiment_id}/samples/from-clip", include_in_schema=False)
+def sample_from_clip(
+    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: FormDep
+) -> Response:
+    experiment = service.get_experiment(db, experiment_id)
+    raw = str(form.get("clip_id") or "").strip()
+    try:
+        if not raw.isdigit():
+            raise Invalid("the clip id is a whole number")
+        service.add_sample_from_clip(
+            db, experiment=experiment, clip_id=int(raw), desired=form.get("desired") == "desired",
             caption=str(form.get("caption") or ""),
         )
     except ServiceError as exc:

@@ -24,7 +24,7 @@ from app.conditions import (
     parse_conditions,
 )
 from app.errors import Conflict, Invalid, NotFound
-from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus, SampleVideo
+from app.models import Assignment, Clip, Experiment, Label, Participant, Run, RunStatus, SampleVideo
 from app.services.experiments import assign, create_participant, create_run
 
 AnyCondition = RatingCondition | PreferenceCondition
@@ -410,6 +410,19 @@ def add_sample(
         mime_type="video/mp4",
     )
     session.add(sample)
+    session.commit()
+    return sample
+
+
+def add_sample_from_clip(
+    session: Session, *, experiment: Experiment, clip_id: int, desired: bool, caption: str
+) -> SampleVideo:
+    """Use a clip the trainer rendered from a stored segment as a sample video (commits)."""
+    clip = session.get(Clip, clip_id)
+    if clip is None:
+        raise NotFound(f"there is no clip {clip_id}")
+    sample = add_sample(session, experiment=experiment, video=clip.video, desired=desired, caption=caption)
+    sample.segment_id = clip.segment_id
     session.commit()
     return sample
 

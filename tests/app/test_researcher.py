@@ -591,3 +591,29 @@ def test_api_lists_experiments(researcher_client: TestClient) -> None:  # noqa: 
     experiment_id = create(researcher_client)
     listed = researcher_client.get("/api/researcher/experiments").json()
     assert [(e["id"], e["name"], e["archived"]) for e in listed] == [(experiment_id, "Hopper backflip", False)]
+
+
+def test_a_rendered_clip_becomes_a_sample_video(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], study  # noqa: F811
+) -> None:
+    from app.models import Clip
+
+    experiment_id = create(researcher_client)
+    with session_factory() as session:
+        clip = session.scalars(select(Clip).order_by(Clip.id)).first()
+        clip_id, segment_id, video = clip.id, clip.segment_id, clip.video
+    token = page_csrf(researcher_client, f"/experiments/{experiment_id}")
+    response = researcher_client.post(
+        f"/experiments/{experiment_id}/samples/from-clip",
+        data={"csrf_token": token, "clip_id": str(clip_id), "desired": "undesired", "caption": "falls over"},
+        follow_redirects=False,
+    )
+    assert response.status_code == 303
+    with session_factory() as session:
+        sample = session.scalars(select(SampleVideo)).one()
+        assert (sample.desired, sample.caption, sample.segment_id, sample.video) == (False, "falls over", segment_id, video)
+    for bad in ("999999", "abc", ""):
+        r = researcher_client.post(f"/experiments/{experiment_id}/samples/from-clip",
+                                   data={"csrf_token": token, "clip_id": bad, "desired": "desired"})
+        assert r.status_code in (404, 422)
+    assert count(session_factory, SampleVideo) == 1
