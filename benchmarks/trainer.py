@@ -34,11 +34,11 @@ ROOT = Path(__file__).resolve().parent.parent
 def _plain_ppo(steps: int, seed: int) -> float:
     """Env steps/s of SB3 PPO on the true reward, rollout end to rollout end."""
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
     from trainer.config import PPOConfig
     from trainer.envs import make_vec_env
+    from trainer.ppo import make_ppo
 
     class Clock(BaseCallback):
         def __init__(self) -> None:
@@ -54,11 +54,7 @@ def _plain_ppo(steps: int, seed: int) -> float:
     ppo = PPOConfig()
     torch.set_num_threads(ppo.torch_threads)
     venv = make_vec_env("HalfCheetah-v5", {}, seed=seed)
-    model = PPO(
-        "MlpPolicy", venv, n_steps=ppo.n_steps, batch_size=ppo.batch_size, n_epochs=ppo.n_epochs,
-        learning_rate=ppo.learning_rate, gamma=ppo.gamma, gae_lambda=ppo.gae_lambda, clip_range=ppo.clip_range,
-        ent_coef=ppo.ent_coef, seed=seed, device=ppo.device, verbose=0,
-    )
+    model = make_ppo(venv, ppo, seed=seed)
     clock = Clock()
     model.learn(total_timesteps=steps, callback=clock)
     venv.close()
@@ -101,12 +97,11 @@ def _learned(steps: int, seed: int, pace: float) -> tuple[float, int, int]:
     from app.conditions import RatingCondition, dump_conditions
     from app.db import make_engine, make_session_factory
     from app.migrate import upgrade
-    from app.models import Clip, Experiment, Label, Metric
+    from app.models import Clip, Experiment, Label, Metric, utcnow
     from app.services.experiments import assign, create_participant, create_run
-    from app.models import utcnow
-    from trainer.worker import default_worker_id, train_run
-    from trainer import store
     from tests.conftest import free_port
+    from trainer import store
+    from trainer.worker import default_worker_id, train_run
 
     with tempfile.TemporaryDirectory(prefix="rbrl-bench-") as tmp:
         url = f"sqlite:///{tmp}/bench.db"

@@ -31,10 +31,17 @@ from stable_baselines3.common.callbacks import BaseCallback
 from app.db import session_scope
 from app.models import Experiment, Run, RunStatus, utcnow
 from trainer import store
-from trainer.config import RunConfig, run_config_from_experiment
-from trainer.envs import PhysicsStateInfo, env_dt, make_vec_env, obs_act_dims, segment_steps_for
-from trainer.learned_reward import LearnedRewardVecEnv, RewardSnapshot
 from trainer.clip_writer import ClipJob, ClipWriter
+from trainer.config import RunConfig, run_config_from_experiment
+from trainer.envs import (
+    PhysicsStateInfo,
+    env_dt,
+    make_vec_env,
+    obs_act_dims,
+    segment_steps_for,
+)
+from trainer.learned_reward import LearnedRewardVecEnv, RewardSnapshot
+from trainer.ppo import make_ppo
 from trainer.render import SegmentRenderer
 from trainer.reward_model import RewardEnsemble, TrainReport
 from trainer.segments import SegmentData, SegmentRecorder, load_pool, save_pool
@@ -390,21 +397,7 @@ def train_run(
         torch.set_rng_state(torch.load(resume_from / "torch_rng.pt"))
         log.info("run %s: resumed from checkpoint v%d at %d steps", run_id, progress.version, model.num_timesteps)
     else:
-        model = PPO(
-            "MlpPolicy",
-            reward_env,
-            n_steps=ppo.n_steps,
-            batch_size=ppo.batch_size,
-            n_epochs=ppo.n_epochs,
-            learning_rate=ppo.learning_rate,
-            gamma=ppo.gamma,
-            gae_lambda=ppo.gae_lambda,
-            clip_range=ppo.clip_range,
-            ent_coef=ppo.ent_coef,
-            seed=config.seed,
-            device=ppo.device,
-            verbose=0,
-        )
+        model = make_ppo(reward_env, ppo, seed=config.seed)
 
     clips = ClipWriter(
         database_url=database_url, run_id=run_id, env_id=config.env_id, env_kwargs=config.env_kwargs,
