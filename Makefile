@@ -5,6 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 # The CPU wheel of this version lies on disk here; an unpinned torch pulls a multi-GB CUDA build.
 TORCH  ?= torch==2.13.0
+WORKERS ?= 1
 APT    := DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends
 
 .PHONY: run test system-deps test-deps clean bench bench-learning bench-load
@@ -27,7 +28,7 @@ test-deps:
 	@dpkg -s $(TEST_APT) >/dev/null 2>&1 || { apt-get update -q && $(APT) $(TEST_APT); }
 
 run: $(STAMP) system-deps
-	MUJOCO_GL=egl $(PY) -m app run
+	MUJOCO_GL=egl $(PY) -m app run --workers $(WORKERS)
 
 test: $(STAMP) system-deps test-deps
 	MUJOCO_GL=egl $(PY) -m pytest

@@ -39,27 +39,28 @@ def serve_command(settings: Settings) -> list[str]:
     ]
 
 
-def run_all(settings: Settings) -> int:
-    """Web app and one trainer worker, until Ctrl-C or until either exits."""
+def run_all(settings: Settings, *, workers: int = 1) -> int:
+    """Web app and `workers` trainer workers, until Ctrl-C or until any of them exits."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     migrate(settings)
     researcher_url, participant_url = demo_links(settings)
     web = subprocess.Popen(serve_command(settings))
-    trainer = subprocess.Popen([sys.executable, "-m", "trainer"])
+    trainers = [subprocess.Popen([sys.executable, "-m", "trainer"]) for _ in range(workers)]
     print(
         "\nRbRL studio is running.\n"
         f"  researcher:  {researcher_url}\n"
         f"  participant: {participant_url}\n"
-        "The first clips appear within about a minute. Ctrl-C stops both processes.\n",
+        f"{workers} trainer worker(s). The first clips appear within about a minute. Ctrl-C stops everything.\n"
+        "On the first start the web app prints the researcher's password once (or set RESEARCHER_PASSWORD).\n",
         flush=True,
     )
-    children = [web, trainer]
+    children = [web, *trainers]
     code = 0
     try:
         while all(child.poll() is None for child in children):
             time.sleep(0.5)
         code = next(child.returncode for child in children if child.returncode is not None) or 1
-        print("a process exited; stopping the other", file=sys.stderr)
+        print("a process exited; stopping the others", file=sys.stderr)
     except KeyboardInterrupt:
         print("\nstopping (the trainer saves a checkpoint first)...", flush=True)
     finally:
@@ -83,6 +84,7 @@ def _stop(children: list[subprocess.Popen[bytes]]) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m app", description=__doc__)
     parser.add_argument("command", choices=["run", "serve", "migrate", "demo"])
+    parser.add_argument("--workers", type=int, default=1, help="trainer workers for `run` (one run each at a time)")
     args = parser.parse_args(argv)
     settings = get_settings()
     if args.command == "migrate":
@@ -95,7 +97,9 @@ def main(argv: list[str] | None = None) -> int:
         migrate(settings)
         os.execv(sys.executable, serve_command(settings))
     else:
-        return run_all(settings)
+        if args.workers < 1:
+            parser.error("--workers must be at least 1")
+        return run_all(settings, workers=args.workers)
     return 0
 
 
