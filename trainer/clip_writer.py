@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import queue
 from dataclasses import dataclass
 from typing import Any
@@ -75,8 +76,17 @@ def _serve(target: _Target, jobs: mp.Queue, done: mp.Queue) -> None:  # pragma: 
     route_mujoco_warnings()
     engine = make_engine(target.database_url)
     factory = make_session_factory(engine)
+    parent = os.getppid()
     with SegmentRenderer(target.env_id, target.env_kwargs, target.render) as renderer:
-        while (job := jobs.get()) is not _STOP:
+        while True:
+            try:
+                job = jobs.get(timeout=1.0)
+            except queue.Empty:
+                if os.getppid() != parent:
+                    break  # the worker died (kill -9): don't linger as an orphan
+                continue
+            if job is _STOP:
+                break
             try:
                 with factory() as session:
                     done.put(("ok", write_job(session, renderer, target.run_id, job)))
