@@ -8,7 +8,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import DataError, OperationalError
 
 from app import auth
 from app.db import make_engine, make_session_factory
@@ -33,6 +33,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(ServiceError)
     async def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": exc.message}, status_code=exc.status_code)
+
+    @app.exception_handler(DataError)
+    async def _out_of_range(_request: Request, _exc: DataError) -> JSONResponse:
+        # E.g. an id beyond PostgreSQL's integer range in a URL: bad input, not a server error.
+        return JSONResponse({"detail": "a value in the request is out of range"}, status_code=422)
 
     @app.exception_handler(OperationalError)
     async def _database_unavailable(_request: Request, _exc: OperationalError) -> JSONResponse:

@@ -9,14 +9,51 @@
   const api = root.dataset.api;
   const fromStage = Number(root.dataset.stage);
   const problem = document.getElementById("problem");
+  const advanceButton = document.querySelector("[data-advance]");
+  const consent = document.getElementById("consent-form");
+  const questionnaire = document.getElementById("questionnaire-form");
+  const ATTEMPTS = 5;
+  let busy = false;
+
+  const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 
   function showProblem(message) {
     problem.textContent = message;
     problem.hidden = false;
   }
 
-  async function post(path, body) {
-    for (let attempt = 0; attempt < 5; attempt += 1) {
+  function hideProblem() {
+    problem.hidden = true;
+    problem.textContent = "";
+  }
+
+  // Retry-After is seconds or an HTTP date; wait at least a moment and at most half a minute.
+  function retryAfterMs(response) {
+    const header = response.headers.get("Retry-After");
+    let seconds = Number(header);
+    if (header === null || header.trim() === "" || Number.isNaN(seconds)) {
+      const date = Date.parse(header || "");
+      seconds = Number.isNaN(date) ? 1 : (date - Date.now()) / 1000;
+    }
+    return Math.min(30, Math.max(0, seconds)) * 1000;
+  }
+
+  // The buttons that send: inert (but still focusable) while a request is out.
+  function setBusy(value) {
+    busy = value;
+    for (const button of root.querySelectorAll("button[type=submit], [data-advance]")) {
+      if (value) button.setAttribute("aria-disabled", "true");
+      else button.removeAttribute("aria-disabled");
+    }
+    root.setAttribute("aria-busy", String(value));
+  }
+
+  // POST `body` (with from_stage) to `path`. On success the page reloads; otherwise this
+  // resolves to {status, detail} (status 0: the server could not be reached). Network errors
+  // and 503 are retried; so is a 409 whose detail matches `retryConflict` (the server's clock
+  // a moment behind the page's countdown).
+  async function post(path, body, { retryConflict = null } = {}) {
+    for (let attempt = 0; attempt < ATTEMPTS; attempt += 1) {
       let response;
       try {
         response = await fetch(api + path, {
@@ -25,70 +62,249 @@
           body: JSON.stringify({ from_stage: fromStage, ...body }),
         });
       } catch (error) {
-        await new Promise((r) => setTimeout(r, 1000 * (attempt + 1)));
+        if (attempt < ATTEMPTS - 1) {
+          showProblem("The connection dropped. Trying again…");
+          await sleep(1000 * (attempt + 1));
+        }
         continue;
       }
       if (response.ok) {
         window.location.reload();
-        return;
+        return null;
       }
       if (response.status === 503) {
-        const wait = Number(response.headers.get("Retry-After") || 1);
-        await new Promise((r) => setTimeout(r, wait * 1000));
+        if (attempt < ATTEMPTS - 1) await sleep(retryAfterMs(response));
         continue;
       }
       const data = await response.json().catch(() => ({}));
-      showProblem(typeof data.detail === "string" ? data.detail : "That did not work; please check your answers.");
-      return;
+      const detail = typeof data.detail === "string" ? data.detail : "";
+      if (retryConflict && response.status === 409 && retryConflict.test(detail) && attempt < ATTEMPTS - 1) {
+        await sleep(1000);
+        continue;
+      }
+      return { status: response.status, detail };
     }
-    showProblem("The server cannot be reached. Please wait a moment and try again.");
+    return { status: 0, detail: "" };
   }
 
-  for (const button of document.querySelectorAll("[data-advance]")) {
-    button.addEventListener("click", () => post("/advance", {}));
+  // Send, and say what went wrong if it did not work. `onRejected` may handle a 4xx itself
+  // (it returns true then).
+  async function send(path, body, { retryConflict = null, onRejected = null, refocus = null } = {}) {
+    if (busy) return;
+    setBusy(true);
+    hideProblem();
+    const failure = await post(path, body, { retryConflict });
+    if (failure === null) return; // reloading
+    setBusy(false);
+    if (failure.status === 0) {
+      showProblem("The server cannot be reached. Please wait a moment and try again.");
+    } else if (failure.status === 409 && /participant is at stage/.test(failure.detail)) {
+      // Another tab moved on: show where the participant is now.
+      showProblem("This page is out of date. Loading the current step…");
+      setTimeout(() => window.location.reload(), 1500);
+      return;
+    } else if (onRejected && onRejected(failure)) {
+      return; // it said what is wrong, and where
+    } else {
+      showProblem(failure.detail || "That did not work; please check your answers.");
+    }
+    if (refocus) refocus.focus();
   }
 
-  const consent = document.getElementById("consent-form");
-  if (consent) {
-    consent.addEventListener("submit", (event) => {
-      event.preventDefault();
-      post("/consent", { consent: consent.elements.consent.checked });
+  if (advanceButton) {
+    advanceButton.addEventListener("click", () => {
+      if (advanceButton.disabled) return;
+      const options = { refocus: advanceButton };
+      if (root.dataset.kind === "break") options.retryConflict = /not over yet/;
+      send("/advance", {}, options);
     });
   }
 
-  const questionnaire = document.getElementById("questionnaire-form");
-  if (questionnaire) {
-    questionnaire.addEventListener("submit", (event) => {
+  // Enter moves on (Start, Continue) unless the focus is on a control with its own Enter.
+  document.addEventListener("keydown", (event) => {
+    if (event.key !== "Enter" || event.defaultPrevented || event.isComposing) return;
+    if (event.ctrlKey || event.metaKey || event.altKey || event.shiftKey) return;
+    const target = event.target instanceof Element ? event.target : null;
+    const inConsent = consent && target && consent.contains(target);
+    if (inConsent && target.matches("input[type=checkbox]")) {
       event.preventDefault();
-      const answers = {};
-      for (const fieldset of questionnaire.querySelectorAll("fieldset[data-item]")) {
-        const id = fieldset.dataset.item;
-        if (fieldset.dataset.kind === "text") {
-          answers[id] = fieldset.querySelector("textarea").value;
-        } else {
-          const checked = fieldset.querySelector("input:checked");
-          if (!checked) continue;
-          answers[id] = fieldset.dataset.kind === "likert" ? Number(checked.value) : checked.value;
-        }
+      if (!event.repeat) consent.querySelector("button[type=submit]").click(); // with the form's checks
+      return;
+    }
+    if (target && target.closest("a, button, input, select, textarea, summary, [contenteditable]")) return;
+    if (advanceButton) {
+      event.preventDefault();
+      if (!event.repeat && !advanceButton.disabled) advanceButton.click();
+    } else if (consent) {
+      event.preventDefault();
+      if (!event.repeat) consent.querySelector("button[type=submit]").click();
+    }
+  });
+
+  if (consent) {
+    consent.addEventListener("submit", (event) => {
+      event.preventDefault();
+      send("/consent", { consent: consent.elements.consent.checked }, {
+        refocus: consent.querySelector("button[type=submit]"),
+      });
+    });
+  }
+
+  if (questionnaire) setUpQuestionnaire(questionnaire);
+
+  function setUpQuestionnaire(form) {
+    const items = [...form.querySelectorAll("fieldset[data-item]")];
+    const byId = new Map(items.map((item) => [item.dataset.item, item]));
+    let missingShown = false; // the problem line lists missing answers (and is kept up to date)
+
+    const promptOf = (item) => item.querySelector(".item-prompt-text").textContent.trim();
+    const numberOf = (item) => items.indexOf(item) + 1;
+
+    function value(item) {
+      if (item.dataset.kind === "text") return item.querySelector("textarea").value;
+      const checked = item.querySelector("input:checked");
+      if (!checked) return null;
+      return item.dataset.kind === "likert" ? Number(checked.value) : checked.value;
+    }
+
+    function isAnswered(item) {
+      const answer = value(item);
+      return answer !== null && String(answer).trim() !== "";
+    }
+
+    function mark(item, message) {
+      const error = item.querySelector(".item-error");
+      error.textContent = message;
+      error.hidden = false;
+      item.classList.add("is-missing");
+      item.setAttribute("aria-describedby", error.id);
+      for (const input of item.querySelectorAll("input, textarea")) input.setAttribute("aria-invalid", "true");
+    }
+
+    function unmark(item) {
+      const error = item.querySelector(".item-error");
+      error.hidden = true;
+      error.textContent = "";
+      item.classList.remove("is-missing");
+      item.removeAttribute("aria-describedby");
+      for (const input of item.querySelectorAll("[aria-invalid]")) input.removeAttribute("aria-invalid");
+    }
+
+    function focusItem(item) {
+      const target = item.querySelector("input:checked") || item.querySelector("input, textarea");
+      const reduce = window.matchMedia("(prefers-reduced-motion: reduce)").matches;
+      item.scrollIntoView({ block: "center", behavior: reduce ? "auto" : "smooth" });
+      if (target) target.focus({ preventScroll: true });
+    }
+
+    function describeMissing(missing) {
+      const named = missing.map((item) => `${numberOf(item)}. “${promptOf(item)}”`);
+      if (missing.length === 1) return `Please answer question ${named[0]}`;
+      return `Please answer these ${missing.length} questions: ${named.join("; ")}`;
+    }
+
+    const messageFor = (item) =>
+      item.dataset.kind === "text" ? "Please write an answer here." : "Please choose an answer.";
+
+    // Answering a marked item clears its mark, and the list of what is still missing follows.
+    form.addEventListener("input", (event) => {
+      const item = event.target instanceof Element ? event.target.closest("fieldset[data-item]") : null;
+      if (!item || !item.classList.contains("is-missing") || !isAnswered(item)) return;
+      unmark(item);
+      if (!missingShown) return;
+      const still = items.filter((i) => i.classList.contains("is-missing"));
+      if (still.length === 0) {
+        missingShown = false;
+        hideProblem();
+      } else {
+        problem.textContent = describeMissing(still);
       }
-      post("/questionnaire", { answers });
+    });
+
+    // The server's own checks: "item_id: what is wrong; other_id: …".
+    function onRejected(failure) {
+      if (failure.status !== 422) return false;
+      const marked = [];
+      for (const part of failure.detail.split("; ")) {
+        const match = /^([a-z0-9_]+): (.+)$/.exec(part);
+        const item = match && byId.get(match[1]);
+        if (!item) continue;
+        mark(item, /answer is required/.test(match[2]) ? messageFor(item) : `Please check this answer: ${match[2]}.`);
+        marked.push(item);
+      }
+      if (marked.length === 0) return false;
+      missingShown = true;
+      showProblem(describeMissing(marked));
+      focusItem(marked[0]);
+      return true;
+    }
+
+    form.addEventListener("submit", (event) => {
+      event.preventDefault();
+      if (busy) return;
+      items.forEach(unmark);
+      const missing = items.filter((item) => "required" in item.dataset && !isAnswered(item));
+      if (missing.length > 0) {
+        for (const item of missing) mark(item, messageFor(item));
+        missingShown = true;
+        showProblem(describeMissing(missing));
+        focusItem(missing[0]);
+        return;
+      }
+      missingShown = false;
+      const answers = {};
+      for (const item of items) {
+        const answer = value(item);
+        if (answer !== null) answers[item.dataset.item] = answer;
+      }
+      send("/questionnaire", { answers }, { onRejected, refocus: form.querySelector("button[type=submit]") });
     });
   }
 
   // Countdown from the server's seconds-left (not the browser's clock).
   const countdown = document.getElementById("countdown");
-  if (countdown && root.dataset.secondsLeft !== undefined) {
-    const endsAt = performance.now() + Number(root.dataset.secondsLeft) * 1000;
-    const button = document.querySelector("[data-advance]");
-    const tick = () => {
-      const left = Math.max(0, Math.round((endsAt - performance.now()) / 1000));
-      countdown.textContent = `${Math.floor(left / 60)}:${String(left % 60).padStart(2, "0")}`;
-      if (left === 0) {
-        if (button) button.disabled = false;
-        return;
+  let endsAt = null;
+  let timer = null;
+  const tick = () => {
+    clearTimeout(timer);
+    const left = Math.max(0, Math.ceil((endsAt - performance.now()) / 1000));
+    countdown.textContent = `${Math.floor(left / 60)}:${String(left % 60).padStart(2, "0")}`;
+    if (left === 0) {
+      root.classList.add("is-over");
+      const status = document.getElementById("break-status");
+      if (status) status.textContent = "The break is over. Continue when you are ready.";
+      if (advanceButton) {
+        advanceButton.disabled = false;
+        if (document.activeElement === document.body) advanceButton.focus({ preventScroll: true });
       }
-      setTimeout(tick, 500);
-    };
+      return;
+    }
+    // Next at the turn of the second.
+    timer = setTimeout(tick, Math.min(500, ((endsAt - performance.now()) % 1000) + 20));
+  };
+  if (countdown && root.dataset.secondsLeft !== undefined) {
+    endsAt = performance.now() + Number(root.dataset.secondsLeft) * 1000;
     tick();
   }
+
+  // Shown again after a while (another tab, a phone asleep): the participant may have moved on
+  // elsewhere, and the page's clock may have drifted from the server's, so ask the server. Not
+  // on a questionnaire, where a reload would lose the answers given so far.
+  document.addEventListener("visibilitychange", async () => {
+    if (document.visibilityState !== "visible" || busy || questionnaire) return;
+    let stage;
+    try {
+      const response = await fetch(`${api}/stage`, { headers: { Accept: "application/json" } });
+      if (!response.ok) return;
+      stage = await response.json();
+    } catch (error) {
+      return; // offline: keep going by the page's clock
+    }
+    if (stage.index !== fromStage) {
+      window.location.reload();
+    } else if (endsAt !== null && typeof stage.seconds_left === "number" && !root.classList.contains("is-over")) {
+      endsAt = performance.now() + stage.seconds_left * 1000;
+      tick();
+    }
+  });
 })();

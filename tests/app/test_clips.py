@@ -67,3 +67,10 @@ def test_parse_range(header: str | None, expected: ByteRange | None) -> None:
 def test_parse_range_unsatisfiable(header: str) -> None:
     with pytest.raises(RangeNotSatisfiable):
         parse_range(header, 100)
+
+
+@pytest.mark.parametrize("path", ["/clips/99999999999999999.mp4", "/samples/99999999999999999.mp4"])
+def test_ids_beyond_the_database_range_are_4xx(client: TestClient, study: Study, path: str) -> None:
+    r = client.get(path)
+    assert r.status_code in (404, 422)
+    assert r.headers["content-type"] == "application/json"

@@ -431,10 +431,10 @@ def test_experiment_dashboard_page_shows_numbers_and_plots(researcher_client: Te
     assert "très bien" in feedback  # text stays text
 
 
-def test_run_page_shows_the_latest_clip_of_a_finished_run(researcher_client: TestClient, board: Board) -> None:
+def test_run_page_shows_the_final_policy_video_of_a_finished_run(researcher_client: TestClient, board: Board) -> None:
     html = researcher_client.get(f"/runs/{board.rating_run}").text
     assert f'src="/clips/{board.latest_clip}.mp4"' in html
-    assert "latest clip" in html
+    assert "finished policy" in html
     assert len(_plot_urls(html)) == 3
     running = researcher_client.get(f"/runs/{board.preference_run}")
     assert running.status_code == 200

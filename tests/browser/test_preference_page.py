@@ -8,13 +8,12 @@ from collections.abc import Iterator
 import pytest
 from sqlalchemy.orm import Session, sessionmaker
 
-from tests.browser.test_participant_page import (
+from tests.browser.conftest import (
     DESKTOP,
     PHONE,
     SCREENSHOTS,
     Rater,
     assert_controls_on_screen,
-    browser,  # noqa: F401  (the module-scoped fixture)
     labels_of,
     open_page,
 )
@@ -39,7 +38,7 @@ POSITIONS_JS = """() => {
 
 
 @pytest.fixture
-def pair_rater(browser: Browser, live_server: str, preference_study: Study) -> Iterator[Rater]:  # noqa: F811
+def pair_rater(browser: Browser, live_server: str, preference_study: Study) -> Iterator[Rater]:
     with open_page(browser, live_server, preference_study.token) as result:
         yield result
 
@@ -173,7 +172,7 @@ def test_cant_tell_is_sent_as_an_explicit_null(pair_rater: Rater, preference_stu
 
 
 def test_a_pair_can_be_labelled_by_touch_alone_on_a_phone(
-    browser: Browser, live_server: str, preference_study: Study, session_factory: sessionmaker[Session]  # noqa: F811
+    browser: Browser, live_server: str, preference_study: Study, session_factory: sessionmaker[Session]
 ) -> None:
     with open_page(browser, live_server, preference_study.token, PHONE, is_mobile=True, has_touch=True) as rater:
         page = rater.open().page

@@ -15,12 +15,11 @@ from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.models import Experiment, Participant
 from app.services.experiments import assign, create_participant, create_run
 from tests.app.test_flow import shift_clock
-from tests.browser.test_participant_page import (
+from tests.browser.conftest import (
     PHONE,
     SCREENSHOTS,
     TIMEOUT_MS,
     assert_controls_on_screen,
-    browser,  # noqa: F401  (the module-scoped fixture)
     labels_of,
     open_page,
 )
@@ -80,7 +79,7 @@ def stage_index(session_factory: sessionmaker[Session], token: str) -> int:
 
 
 def test_practice_round_shows_a_banner_and_start_moves_on_to_the_condition(
-    browser: Browser,  # noqa: F811
+    browser: Browser,
     live_server: str,
     session_factory: sessionmaker[Session],
     real_segment,
@@ -129,7 +128,7 @@ def test_practice_round_shows_a_banner_and_start_moves_on_to_the_condition(
 
 
 def test_when_the_server_says_time_is_up_keys_store_nothing_and_continue_moves_on(
-    browser: Browser,  # noqa: F811
+    browser: Browser,
     live_server: str,
     session_factory: sessionmaker[Session],
     real_segment,
@@ -165,7 +164,7 @@ def test_when_the_server_says_time_is_up_keys_store_nothing_and_continue_moves_o
 
 
 def test_the_countdown_runs_out_by_itself(
-    browser: Browser,  # noqa: F811
+    browser: Browser,
     live_server: str,
     session_factory: sessionmaker[Session],
     real_segment,
@@ -203,7 +202,7 @@ def test_the_countdown_runs_out_by_itself(
 
 
 def test_a_preference_practice_round_fits_a_phone(
-    browser: Browser,  # noqa: F811
+    browser: Browser,
     live_server: str,
     session_factory: sessionmaker[Session],
     real_segment,

@@ -46,10 +46,14 @@ def test_the_clip_process_exits_when_its_worker_is_killed(settings: Settings, st
     script = textwrap.dedent(f"""
         import sys, time
         sys.path.insert(0, {str(os.getcwd())!r})
-        from trainer.clip_writer import ClipWriter
+        from tests.conftest import record_segment
+        from trainer.clip_writer import ClipJob, ClipWriter
         from trainer.render import RenderConfig
         clips = ClipWriter(database_url={settings.database_url!r}, run_id={study.run_id}, env_id="HalfCheetah-v5",
                            env_kwargs={{}}, render=RenderConfig())
+        clips.submit(ClipJob("rating", (record_segment(),), 0.0))
+        while clips.in_flight:  # the clip process is up and serving
+            time.sleep(0.1)
         print(clips._process.pid, flush=True)
         time.sleep(600)
     """)
@@ -57,8 +61,7 @@ def test_the_clip_process_exits_when_its_worker_is_killed(settings: Settings, st
     child = int(worker.stdout.readline())
     os.kill(worker.pid, signal.SIGKILL)
     worker.wait()
-    # It notices within a second of being ready; starting (imports, a GL context) may take a while.
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 30  # it looks for its parent every second
     while time.monotonic() < deadline:
         try:
             os.kill(child, 0)
