@@ -20,10 +20,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import Label, Participant
 
-try:
-    from playwright.sync_api import Browser, Page, Route, expect, sync_playwright
-except ImportError:  # the test modules skip themselves (pytest.importorskip)
-    sync_playwright = None
+from playwright.sync_api import Browser, Page, Route, expect, sync_playwright
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -67,10 +64,8 @@ UPCOMING_JS = """() => {
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Browser]:
-    if sync_playwright is None:
-        pytest.skip("playwright is not installed")
     if shutil.which(CHROMIUM) is None:
-        pytest.skip(f"no Chromium at {CHROMIUM}")
+        pytest.fail(f"no Chromium at {CHROMIUM}: `make test` installs Debian's chromium")
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         yield browser

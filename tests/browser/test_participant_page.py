@@ -30,7 +30,6 @@ from tests.conftest import CLASSES, Study, add_rating_queries
 from trainer.render import EncodedClip
 from trainer.segments import SegmentData
 
-pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Route, expect  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]

@@ -21,7 +21,6 @@ from tests.conftest import Study, add_preference_queries
 from trainer.render import EncodedClip
 from trainer.segments import SegmentData
 
-pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Route, expect  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]

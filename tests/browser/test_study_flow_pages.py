@@ -20,7 +20,6 @@ from tests.app.test_flow import NASA_TLX, shift_clock
 from tests.browser.conftest import DESKTOP, PHONE, SCREENSHOTS, open_page
 from tests.conftest import CLASSES, add_preference_queries, add_rating_queries
 
-pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Page, Route, expect  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]

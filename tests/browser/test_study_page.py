@@ -25,7 +25,6 @@ from tests.browser.conftest import (
 )
 from tests.conftest import CLASSES, add_preference_queries, add_rating_queries
 
-pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import Browser, Route, expect  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
