@@ -42,23 +42,29 @@ _X264_CRF = 23
 class RenderConfig:
     """How clips are rendered.
 
+    The defaults are chosen so a clip renders and encodes at least 5x faster than real
+    time on one CPU core through llvmpipe (docs/benchmarks.md, "Clip pipeline"; one frame
+    of each setting is in docs/render-settings/): no shadows and no multisampling. On a
+    GPU host, or for nicer clips at about half the speed, set e.g. shadow_size=1024 and
+    msaa_samples=4 in an experiment's trainer_config "render" section.
+
     ``shadow_size`` is the shadow-map side in pixels (0 turns shadows off); on
     llvmpipe shadows dominate the cost (HalfCheetah 256x256, one renderer: about
     50 frames/s at 1024, 33 at 2048, 13 at MuJoCo's default 4096, 125 with none).
 
-    ``msaa_samples`` defaults to 4: thin limbs alias and shimmer badly in motion
-    without it, and 4x costs about 1.6x per frame on llvmpipe (82 -> 50 frames/s
-    at 256x256 with 1024 shadows). llvmpipe gives the same image for 2, 4 and 8
-    (it appears to support 4x only); 0 turns multisampling off.
+    ``msaa_samples``: thin limbs alias and shimmer in motion without it, and 4x costs
+    about 1.6x per frame on llvmpipe (82 -> 50 frames/s at 256x256 with 1024 shadows).
+    llvmpipe gives the same image for 2, 4 and 8 (it appears to support 4x only); 0
+    turns multisampling off.
 
     Width and height must be even: H.264 in yuv420p subsamples chroma by 2.
     """
 
     width: int = 256
     height: int = 256
-    shadow_size: int = 1024
+    shadow_size: int = 0
     reflections: bool = False
-    msaa_samples: int = 4
+    msaa_samples: int = 0
     max_fps: float = 30.0
 
     def __post_init__(self) -> None:
@@ -134,7 +140,8 @@ def encode_mp4(frames: np.ndarray, fps: float) -> bytes:
             codec="libx264",
             quality=None,  # we pass -crf ourselves
             macro_block_size=1,  # sizes are even already; never let imageio rescale
-            output_params=["-crf", str(_X264_CRF), "-movflags", "+faststart"],
+            # veryfast: 0.6x the encoding time of x264's default preset for +8% bytes.
+            output_params=["-preset", "veryfast", "-crf", str(_X264_CRF), "-movflags", "+faststart"],
         )
         writer.send(None)  # start ffmpeg
         try:
