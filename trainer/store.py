@@ -221,6 +221,14 @@ def trainable_label_stats(session: Session, *, run_id: int) -> tuple[int, dateti
     return int(count or 0), newest
 
 
+def trainable_label_ids(session: Session, *, run_id: int, kind: str) -> list[int]:
+    """The ids `load_labels` would return, without loading any segment."""
+    value = Label.rating if kind == "rating" else Label.preference
+    return list(
+        session.scalars(select(Label.id).where(*_trainable(run_id), value.is_not(None)).order_by(Label.id))
+    )
+
+
 def load_rating_labels(session: Session, *, run_id: int) -> RatingLabels:
     clip = aliased(Clip)
     rows = session.execute(

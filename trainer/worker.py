@@ -145,8 +145,8 @@ class FeedbackLoop:
         return stale and self._label_ids_changed(session)
 
     def _label_ids_changed(self, session: Session) -> bool:
-        labels = store.load_labels(session, run_id=self.run_id, kind=self.config.feedback_kind)
-        return tuple(labels.label_ids) != self.progress.trained_label_ids
+        ids = store.trainable_label_ids(session, run_id=self.run_id, kind=self.config.feedback_kind)
+        return tuple(ids) != self.progress.trained_label_ids
 
     def _train_copy(
         self, labels: store.RatingLabels | store.PreferenceLabels, rng: np.random.Generator

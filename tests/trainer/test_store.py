@@ -67,6 +67,8 @@ def test_only_current_real_labels_train(
         labels = store.load_rating_labels(session, run_id=study.run_id)
         count, newest = store.trainable_label_stats(session, run_id=study.run_id)
     assert labels.ratings.tolist() == [0, 3]
+    with session_factory() as session:
+        assert store.trainable_label_ids(session, run_id=study.run_id, kind="rating") == labels.label_ids
     assert labels.observations.shape == (2, 30, 17) and labels.actions.shape == (2, 30, 6)
     assert labels.observations[0].tolist() == real_segment.observations.tolist()
     assert count == 2 and newest is not None
