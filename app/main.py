@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+from contextlib import nullcontext
 from pathlib import Path
 
 from fastapi import FastAPI, Request
@@ -27,6 +29,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.engine = make_engine(settings.database_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     app.state.session_factory = make_session_factory(app.state.engine)
+    # One writer at a time on SQLite (see app.deps.get_writer_db); PostgreSQL needs no turns.
+    app.state.writer_lock = threading.Lock() if app.state.engine.dialect.name == "sqlite" else nullcontext()
     app.state.templates = Jinja2Templates(directory=str(FRONTEND / "templates"))
     auth.install(app)  # researcher login: signing key, account, handlers, csrf_field() in templates
 

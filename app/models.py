@@ -16,6 +16,7 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     LargeBinary,
     String,
@@ -230,6 +231,11 @@ class Query(Base):
     """What a participant is asked: one clip to rate, or two clips to compare."""
 
     __tablename__ = "query"
+    __table_args__ = (
+        # The hot lookups: a run's pending queue, and what is served to one participant.
+        Index("ix_query_run_status", "run_id", "status"),
+        Index("ix_query_participant_status", "participant_id", "status"),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 
-from app.deps import SessionDep
+from app.deps import SessionDep, WriterSessionDep
 from app.models import Label, Query, utcnow
 from app.schemas import ClipRef, LabelIn, LabelOut, NextQueryOut, ParticipantOut, UpcomingQueryOut
 from app.services import flow, labelling
@@ -63,7 +63,7 @@ def participant_status(token: str, db: SessionDep) -> ParticipantOut:
     response_model=NextQueryOut,
     responses={204: {"description": "Nothing ready yet; ask again after Retry-After seconds."}},
 )
-def next_query(token: str, db: SessionDep) -> NextQueryOut | Response:
+def next_query(token: str, db: WriterSessionDep) -> NextQueryOut | Response:
     participant = labelling.get_participant(db, token=token)
     now = utcnow()
     target, queries = labelling.next_queries(db, participant=participant, now=now, ahead=1)
@@ -94,7 +94,7 @@ def next_query(token: str, db: SessionDep) -> NextQueryOut | Response:
     status_code=201,
     responses={200: {"description": "Replay of a stored label id: the stored label, nothing new stored."}},
 )
-def post_label(token: str, body: LabelIn, db: SessionDep) -> JSONResponse:
+def post_label(token: str, body: LabelIn, db: WriterSessionDep) -> JSONResponse:
     participant = labelling.get_participant(db, token=token)
     result = labelling.submit_label(db, participant=participant, data=body, now=utcnow())
     out = _label_out(result.label, _labels_given(db, participant, result.label))
@@ -102,7 +102,7 @@ def post_label(token: str, body: LabelIn, db: SessionDep) -> JSONResponse:
 
 
 @router.delete("/api/participant/{token}/labels/last", response_model=LabelOut)
-def undo_last_label(token: str, db: SessionDep) -> LabelOut:
+def undo_last_label(token: str, db: WriterSessionDep) -> LabelOut:
     """Undo the last label of the current stage; its query is served again."""
     participant = labelling.get_participant(db, token=token)
     label = labelling.undo_last_label(db, participant=participant, now=utcnow())
@@ -110,7 +110,7 @@ def undo_last_label(token: str, db: SessionDep) -> LabelOut:
 
 
 @router.delete("/api/participant/{token}/labels/{label_id}", response_model=LabelOut)
-def undo_label(token: str, label_id: str, db: SessionDep) -> LabelOut:
+def undo_label(token: str, label_id: str, db: WriterSessionDep) -> LabelOut:
     """Undo the label with this client id, if it is the last one; repeating it changes nothing."""
     participant = labelling.get_participant(db, token=token)
     label = labelling.undo_label(db, participant=participant, client_id=label_id, now=utcnow())

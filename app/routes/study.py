@@ -7,7 +7,7 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import HTMLResponse
 
 from app import questionnaire as questionnaires
-from app.deps import SessionDep
+from app.deps import SessionDep, WriterSessionDep
 from app.errors import NotFound
 from app.markdown import render_markdown
 from app.models import Experiment, SampleVideo, utcnow
@@ -29,7 +29,7 @@ _TEMPLATES = {
 
 
 @router.get("/p/{token}", response_class=HTMLResponse, include_in_schema=False)
-def participant_page(token: str, request: Request, db: SessionDep) -> HTMLResponse:
+def participant_page(token: str, request: Request, db: WriterSessionDep) -> HTMLResponse:
     participant = get_participant(db, token=token)
     now = utcnow()
     flow.start(db, participant=participant, now=now)
@@ -64,7 +64,7 @@ def get_stage(token: str, db: SessionDep) -> StageOut:
 
 
 @router.post("/api/participant/{token}/advance", response_model=StageOut)
-def advance(token: str, body: AdvanceIn, db: SessionDep) -> StageOut:
+def advance(token: str, body: AdvanceIn, db: WriterSessionDep) -> StageOut:
     """Move on from a stage whose end the server allows (samples, practice, a finished
     condition, a finished break). Retrying with the same `from_stage` changes nothing."""
     participant = get_participant(db, token=token)
@@ -74,7 +74,7 @@ def advance(token: str, body: AdvanceIn, db: SessionDep) -> StageOut:
 
 
 @router.post("/api/participant/{token}/consent", response_model=StageOut)
-def consent(token: str, body: ConsentIn, db: SessionDep) -> StageOut:
+def consent(token: str, body: ConsentIn, db: WriterSessionDep) -> StageOut:
     participant = get_participant(db, token=token)
     now = utcnow()
     study.give_consent(db, participant=participant, from_stage=body.from_stage, consent=body.consent, now=now)
@@ -82,7 +82,7 @@ def consent(token: str, body: ConsentIn, db: SessionDep) -> StageOut:
 
 
 @router.post("/api/participant/{token}/questionnaire", response_model=StageOut)
-def submit_questionnaire(token: str, body: QuestionnaireIn, db: SessionDep) -> StageOut:
+def submit_questionnaire(token: str, body: QuestionnaireIn, db: WriterSessionDep) -> StageOut:
     participant = get_participant(db, token=token)
     now = utcnow()
     study.submit_questionnaire(db, participant=participant, from_stage=body.from_stage, answers=body.answers, now=now)

@@ -3,7 +3,7 @@ labels, questionnaires, researcher accounts, metrics, checkpoints.
 
 Revision ID: 0001
 Revises:
-Create Date: 2026-12-13 08:31:52.408113
+Create Date: 2026-12-13 09:45:33.901554
 """
 
 from __future__ import annotations
@@ -230,7 +230,9 @@ def upgrade() -> None:
     sa.PrimaryKeyConstraint('id')
     )
     with op.batch_alter_table('query', schema=None) as batch_op:
+        batch_op.create_index('ix_query_participant_status', ['participant_id', 'status'], unique=False)
         batch_op.create_index(batch_op.f('ix_query_run_id'), ['run_id'], unique=False)
+        batch_op.create_index('ix_query_run_status', ['run_id', 'status'], unique=False)
         batch_op.create_index(batch_op.f('ix_query_status'), ['status'], unique=False)
 
     op.create_table('label',
@@ -273,7 +275,9 @@ def downgrade() -> None:
     op.drop_table('label')
     with op.batch_alter_table('query', schema=None) as batch_op:
         batch_op.drop_index(batch_op.f('ix_query_status'))
+        batch_op.drop_index('ix_query_run_status')
         batch_op.drop_index(batch_op.f('ix_query_run_id'))
+        batch_op.drop_index('ix_query_participant_status')
 
     op.drop_table('query')
     with op.batch_alter_table('sample_video', schema=None) as batch_op:
