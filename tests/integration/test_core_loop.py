@@ -84,9 +84,9 @@ def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     try:
-        deadline = time.monotonic() + 240
+        deadline = time.monotonic() + 600  # generous: a shared 2-core machine can be slow
         undone_label = None
-        with httpx.Client(base_url=live_server, timeout=10) as http:
+        with httpx.Client(base_url=live_server, timeout=30) as http:
             given = 0
             while given < N_LABELS:
                 query = next_query(http, token, deadline)
