@@ -38,10 +38,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": exc.message}, status_code=exc.status_code)
 
-    @app.exception_handler(DataError)
-    async def _out_of_range(_request: Request, _exc: DataError) -> JSONResponse:
-        # E.g. an id beyond PostgreSQL's integer range in a URL: bad input, not a server error.
+    async def _out_of_range(_request: Request, _exc: Exception) -> JSONResponse:
+        # An id beyond the database's integer range in a URL (PostgreSQL: DataError, SQLite's
+        # driver: OverflowError) is bad input, not a server error.
         return JSONResponse({"detail": "a value in the request is out of range"}, status_code=422)
+
+    app.add_exception_handler(DataError, _out_of_range)
+    app.add_exception_handler(OverflowError, _out_of_range)
 
     @app.exception_handler(OperationalError)
     async def _database_unavailable(_request: Request, _exc: OperationalError) -> JSONResponse:

@@ -69,7 +69,11 @@ def test_parse_range_unsatisfiable(header: str) -> None:
         parse_range(header, 100)
 
 
-@pytest.mark.parametrize("path", ["/clips/99999999999999999.mp4", "/samples/99999999999999999.mp4"])
+@pytest.mark.parametrize(
+    "path",
+    ["/clips/99999999999999999.mp4", "/samples/99999999999999999.mp4", "/clips/-9223372036854775809.mp4",
+     "/samples/99999999999999999999999.mp4"],
+)
 def test_ids_beyond_the_database_range_are_4xx(client: TestClient, study: Study, path: str) -> None:
     r = client.get(path)
     assert r.status_code in (404, 422)
