@@ -5,6 +5,7 @@
     python -m app.cli participants add 1 -n 20
     python -m app.cli participants list 1
     python -m app.cli runs list
+    python -m app.cli export 1 --out study-1/
 """
 
 from __future__ import annotations
@@ -72,6 +73,21 @@ def participants_list(settings: Settings, session, args: argparse.Namespace) -> 
     return 0
 
 
+def export(settings: Settings, session, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
+    """Every table as a CSV file in a folder, streamed as the web export is."""
+    from app.services import export as export_service
+
+    export_service.check_export(session, experiment_id=args.experiment)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for table in export_service.TABLES:
+        with (out / f"{table}.csv").open("wb") as f:
+            for chunk in export_service.iter_csv(session, experiment_id=args.experiment, table=table):
+                f.write(chunk)
+        print(out / f"{table}.csv")
+    return 0
+
+
 def runs_list(settings: Settings, session, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
     _print_rows([
         {"id": r.id, "experiment": r.experiment_id, "condition": r.feedback_kind, "status": r.status,
@@ -101,6 +117,11 @@ def _parser() -> argparse.ArgumentParser:
     plist = participants.add_parser("list")
     plist.add_argument("experiment", type=int)
     plist.set_defaults(handler=participants_list)
+
+    exporter = groups.add_parser("export", help="write every table of an experiment as CSV files")
+    exporter.add_argument("experiment", type=int)
+    exporter.add_argument("--out", required=True, help="folder to write labels.csv, participants.csv, ...")
+    exporter.set_defaults(handler=export)
 
     runs = groups.add_parser("runs").add_subparsers(dest="command", required=True)
     runs.add_parser("list").set_defaults(handler=runs_list)

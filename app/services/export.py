@@ -56,6 +56,16 @@ def format_value(value: Any) -> str:
     return str(value)
 
 
+_FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def escape_free_text(value: Any) -> Any:
+    """Participant free text that a spreadsheet would run as a formula gets a leading '."""
+    if isinstance(value, str) and value.startswith(_FORMULA_STARTS):
+        return "'" + value
+    return value
+
+
 def _joined(*values: Any) -> str:
     """Several ids in one field, `a;b`; missing ones left out."""
     return ";".join(str(v) for v in values if v is not None)
@@ -209,7 +219,9 @@ def _questionnaire_rows(session: Session, ctx: _Context) -> Iterator[list[list[A
         for code, questionnaire, stage_index, run_id, answers, submitted_at in batch:
             condition = condition_name(ctx.runs[run_id]) if run_id in ctx.runs else None
             for item_id, answer in (answers or {}).items():
-                rows.append([code, questionnaire, stage_index, run_id, condition, item_id, answer, submitted_at])
+                rows.append(
+                    [code, questionnaire, stage_index, run_id, condition, item_id, escape_free_text(answer), submitted_at]
+                )
         yield rows
 
 

@@ -90,3 +90,13 @@ def test_a_bad_experiment_file_is_refused_and_stores_nothing(
 def test_unknown_experiment_is_a_clear_error(env: Settings, capsys: pytest.CaptureFixture[str]) -> None:
     code, _, err = run_cli(capsys, "participants", "add", "999", "-n", "2")
     assert code == 2 and err.startswith("error:")
+
+
+def test_export_writes_every_table_as_the_web_export_does(
+    env: Settings, study, researcher_client, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, _ = run_cli(capsys, "export", str(study.experiment_id), "--out", str(tmp_path / "csv"))
+    assert code == 0
+    for table in ("labels", "participants", "questionnaires", "runs", "metrics"):
+        web = researcher_client.get(f"/experiments/{study.experiment_id}/export/{table}.csv")
+        assert (tmp_path / "csv" / f"{table}.csv").read_bytes() == web.content

@@ -354,3 +354,14 @@ def test_export_refuses_anonymous_requests(client: TestClient, ids: Ids, path: s
     assert page.status_code == 303 and page.headers["location"].startswith("/login")
     api = client.get(url, headers={"Accept": "application/json"}, follow_redirects=False)
     assert api.status_code == 401
+
+
+@pytest.mark.parametrize(
+    ("text", "exported"),
+    [("=HYPERLINK(\"x\")", "'=HYPERLINK(\"x\")"), ("+1", "'+1"), ("-2", "'-2"), ("@SUM(A1)", "'@SUM(A1)"),
+     ("fine", "fine"), (7, 7)],
+)
+def test_free_text_that_looks_like_a_formula_is_escaped(text: object, exported: object) -> None:
+    from app.services.export import escape_free_text
+
+    assert escape_free_text(text) == exported
