@@ -158,6 +158,7 @@ class FeedbackRound:
     class_counts: tuple[int, ...]
     """Ratings: how many of all labels so far are in each class. Preferences: (a, b, equal)."""
     train_s: float
+    """Seconds the round took: selection, labels, retraining and the Spearman check."""
 
 
 @dataclass

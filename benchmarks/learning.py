@@ -1,0 +1,762 @@
+"""The learning benchmark: RbRL vs PbRL with synthetic teachers, against PPO on the true reward.
+
+    python -m benchmarks.learning [--quick] [--envs ...] [--seeds 3] [--steps N] [--jobs 2]
+
+The paper's synthetic experiment (White et al. 2024, §5) sized for a 2-core machine: for each
+env, RbRL with n ∈ {2, 3, 4, 5, 6} rating classes and PbRL, all with the same label budget and
+feedback schedule (a preference label is one pair) and the same PPO steps and hyperparameters,
+plus PPO on the env's own reward as the ceiling; several seeds each. Runs go to `--jobs`
+processes with one torch thread each (trainer.synthetic.run_synthetic does one run).
+
+Writes, under `--out` (default docs/):
+  learning-runs.csv    ground-truth episode return vs env steps, one row per rollout per run;
+  learning-rounds.csv  one row per feedback round (labels, reward-model accuracy, class counts);
+  learning-<env>.png   mean ± standard error over seeds per condition;
+and the `## Learning` section of `--markdown` (default docs/benchmarks.md), between the
+`<!-- learning:start -->` and `<!-- learning:end -->` markers; text between
+`<!-- learning-notes:start -->` and `<!-- learning-notes:end -->` in it is kept.
+
+`--quick` is a smoke size (one env, two conditions, one seed, a few thousand steps) that writes
+under data/learning-quick/ unless `--out` says otherwise, and no markdown unless asked.
+`--replot` rebuilds the figures and table from an existing learning-runs.csv.
+"""
+
+from __future__ import annotations
+
+import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
+
+import argparse
+import concurrent.futures as futures
+import csv
+import dataclasses
+import json
+import math
+import multiprocessing
+import os
+import platform
+import shlex
+import sys
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_ENVS = ("HalfCheetah-v5", "Walker2d-v5")
+DEFAULT_CLASSES = (2, 3, 4, 5, 6)
+# The paper's Walker (DeepMind Control) never ends an episode early. Walker2d-v5 by default ends
+# one when the walker falls; with a learned reward that leaks the task through the episode length
+# and, since segments never cross an episode's end, the reward model would never see a fall.
+# `--terminate` keeps the envs' own termination.
+NO_TERMINATION = {"Walker2d-v5": {"terminate_when_unhealthy": False}, "Hopper-v5": {"terminate_when_unhealthy": False}}
+SECTION_START, SECTION_END = "<!-- learning:start -->", "<!-- learning:end -->"
+NOTES_START, NOTES_END = "<!-- learning-notes:start -->", "<!-- learning-notes:end -->"
+
+RUN_FIELDS = (
+    "env", "condition", "seed", "env_steps", "true_return", "episodes", "true_return_last100",
+    "labels_used", "queries_asked", "reward_accuracy", "reward_spearman", "wall_s",
+)
+ROUND_FIELDS = (
+    "env", "condition", "seed", "env_steps", "queries", "labels", "labels_total", "reward_loss",
+    "reward_accuracy", "reward_epochs", "reward_spearman", "class_counts", "train_s",
+)
+
+
+@dataclass(frozen=True)
+class Size:
+    """How big a benchmark is; every condition gets the same."""
+
+    envs: tuple[str, ...]
+    classes: tuple[int, ...]
+    preference: bool
+    ceiling: bool
+    seeds: int
+    steps: int
+    label_budget: int
+    labels_per_round: int
+    first_feedback: int
+    feedback_every: int
+    n_envs: int
+    reward_epochs: int
+    final_rollouts: int
+    """Final return = episode-weighted mean over this many last rollouts in which episodes ended."""
+
+
+# Sized from measurements on the 2-core machine (docs/benchmarks.md, "Learning"): 42 runs in
+# about 50 minutes with two jobs while other work shared the machine.
+DEFAULT_SIZE = Size(
+    envs=DEFAULT_ENVS, classes=DEFAULT_CLASSES, preference=True, ceiling=True, seeds=3, steps=30_720,
+    label_budget=100, labels_per_round=50, first_feedback=4096, feedback_every=10_240, n_envs=4,
+    reward_epochs=20, final_rollouts=2,
+)
+QUICK_SIZE = Size(
+    envs=("HalfCheetah-v5",), classes=(4,), preference=True, ceiling=False, seeds=1, steps=4096,
+    label_budget=20, labels_per_round=10, first_feedback=2048, feedback_every=2048, n_envs=4,
+    reward_epochs=20, final_rollouts=1,
+)
+
+
+def condition_label(condition: str) -> str:
+    if condition.startswith("rating-n"):
+        rest = condition[len("rating-n"):]
+        n, _, option = rest.partition("+")
+        return f"RbRL n={n}" + (f" ({option})" if option else "")
+    return {"preference": "PbRL", "true-reward": "PPO, true reward"}.get(condition, condition)
+
+
+def build_configs(size: Size, *, terminate: bool, seed0: int = 0, reward_options: Sequence[str] = ()) -> list[Any]:
+    """Every run of the benchmark, seed-major (all conditions of seed 0 first), PbRL first."""
+    from trainer.reward_model import RewardModelConfig
+    from trainer.synthetic import SyntheticConfig
+
+    reward = RewardModelConfig(epochs=size.reward_epochs)
+    overrides = [_parse_override(option) for option in reward_options]
+    configs = []
+    for seed in range(seed0, seed0 + size.seeds):
+        for env_id in size.envs:
+            kwargs = {} if terminate else dict(NO_TERMINATION.get(env_id, {}))
+            common = dict(
+                env_id=env_id, env_kwargs=kwargs, total_steps=size.steps, label_budget=size.label_budget,
+                labels_per_round=size.labels_per_round, first_feedback_steps=size.first_feedback,
+                feedback_every=size.feedback_every, n_envs=size.n_envs, seed=seed, reward=reward,
+            )
+            if size.preference:
+                configs.append(SyntheticConfig(feedback="preference", **common))
+            for n in size.classes:
+                configs.append(SyntheticConfig(feedback="rating", n_classes=n, **common))
+            for key, value in overrides:
+                for n in size.classes:
+                    options = dataclasses.replace(reward, **{key: value})
+                    configs.append(SyntheticConfig(feedback="rating", n_classes=n, **{**common, "reward": options}))
+            if size.ceiling:
+                configs.append(SyntheticConfig(feedback="true-reward", **common))
+    return configs
+
+
+def _parse_override(option: str) -> tuple[str, Any]:
+    from trainer.reward_model import RewardModelConfig
+
+    key, sep, raw = option.partition("=")
+    names = {f.name for f in dataclasses.fields(RewardModelConfig)}
+    if not sep or key not in names:
+        raise SystemExit(f"--reward-option needs FIELD=VALUE with FIELD one of {sorted(names)}, got {option!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key, value
+
+
+def condition_of(config: Any) -> str:
+    """The config's condition, with any reward-model option that differs from the benchmark's."""
+    name = config.condition
+    if config.feedback == "rating":
+        from trainer.reward_model import RewardModelConfig
+
+        base = dataclasses.asdict(RewardModelConfig(epochs=config.reward.epochs))
+        changed = [f"{k}={v}" for k, v in dataclasses.asdict(config.reward).items() if base[k] != v]
+        if changed:
+            name += "+" + ",".join(changed)
+    return name
+
+
+# ---------------------------------------------------------------------------------------------
+# Running
+
+
+def run_one(config: Any) -> dict[str, Any]:
+    """One run (in a worker process): its rollout rows and rounds as plain dicts."""
+    import torch
+
+    from trainer.synthetic import run_synthetic
+
+    torch.set_num_threads(1)
+    result = run_synthetic(config, np.random.default_rng(1_000 + config.seed))
+    key = {"env": config.env_id, "condition": condition_of(config), "seed": config.seed}
+    rows = [{**key, **dataclasses.asdict(row)} for row in result.rows]
+    rounds = [
+        {
+            **key,
+            "env_steps": r.env_steps,
+            "queries": r.queries,
+            "labels": r.labels,
+            "labels_total": r.labels_total,
+            "reward_loss": r.report.loss if r.report else math.nan,
+            "reward_accuracy": r.report.accuracy if r.report else math.nan,
+            "reward_epochs": r.report.epochs if r.report else 0,
+            "reward_spearman": r.reward_spearman,
+            "class_counts": " ".join(str(c) for c in r.class_counts),
+            "train_s": r.train_s,
+        }
+        for r in result.rounds
+    ]
+    return {**key, "rows": rows, "rounds": rounds, "wall_s": result.wall_s}
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_all(
+    configs: Sequence[Any], *, jobs: int, on_done: Callable[[dict[str, Any], int, int], None] | None = None
+) -> list[dict[str, Any]]:
+    """All runs on `jobs` processes (in this process when jobs == 1), in config order."""
+    results: list[dict[str, Any] | None] = [None] * len(configs)
+    if jobs <= 1:
+        for i, config in enumerate(configs):
+            results[i] = run_one(config)
+            if on_done:
+                on_done(results[i], sum(r is not None for r in results), len(configs))
+    else:
+        # Children inherit these before they import numpy or torch: one thread each.
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+        context = multiprocessing.get_context("spawn")
+        with futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_worker_init) as pool:
+            pending = {pool.submit(run_one, config): i for i, config in enumerate(configs)}
+            for future in futures.as_completed(pending):
+                i = pending[future]
+                results[i] = future.result()
+                if on_done:
+                    on_done(results[i], sum(r is not None for r in results), len(configs))
+    return [r for r in results if r is not None]
+
+
+# ---------------------------------------------------------------------------------------------
+# Files
+
+
+def write_rows(path: Path, rows: Iterable[dict[str, Any]], fields: Sequence[str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(fields), lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: _fmt(row[k]) for k in fields})
+    tmp.replace(path)
+
+
+def _fmt(value: Any) -> Any:
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.6g}"
+    return value
+
+
+def _key(row: dict[str, Any]) -> tuple[str, str, int]:
+    return (row["env"], row["condition"], int(row["seed"]))
+
+
+def read_rounds(path: Path) -> list[dict[str, Any]]:
+    """learning-rounds.csv rows as strings (written back unchanged by --merge)."""
+    with path.open(newline="") as f:
+        return [dict(row) for row in csv.DictReader(f)]
+
+
+def read_runs(path: Path) -> list[dict[str, Any]]:
+    """learning-runs.csv back into runs: {env, condition, seed, rows, wall_s}."""
+    runs: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
+    with path.open(newline="") as f:
+        for raw in csv.DictReader(f):
+            row: dict[str, Any] = dict(raw)
+            row["seed"] = int(row["seed"])
+            for k in ("env_steps", "episodes", "labels_used", "queries_asked"):
+                row[k] = int(row[k])
+            for k in ("true_return", "true_return_last100", "reward_accuracy", "reward_spearman", "wall_s"):
+                row[k] = float(row[k]) if row[k] != "" else math.nan
+            runs[(row["env"], row["condition"], row["seed"])].append(row)
+    return [
+        {"env": e, "condition": c, "seed": s, "rows": rows, "wall_s": rows[-1]["wall_s"], "rounds": []}
+        for (e, c, s), rows in runs.items()
+    ]
+
+
+# ---------------------------------------------------------------------------------------------
+# Summaries
+
+
+def final_return(rows: Sequence[dict[str, Any]], last: int) -> float:
+    """Episode-weighted mean true return over the last `last` rollouts in which episodes ended."""
+    with_episodes = [r for r in rows if r["episodes"] > 0 and not math.isnan(r["true_return"])]
+    tail = with_episodes[-last:]
+    if not tail:
+        return math.nan
+    weights = np.array([r["episodes"] for r in tail], dtype=float)
+    return float(np.average([r["true_return"] for r in tail], weights=weights))
+
+
+def _largest_class_share(run: dict[str, Any]) -> float:
+    """Share of a rating run's labels in its most frequent class, after its last round."""
+    rounds = run.get("rounds") or []
+    if not rounds:
+        return math.nan
+    counts = [int(c) for c in str(rounds[-1]["class_counts"]).split()]
+    return max(counts) / sum(counts) if sum(counts) else math.nan
+
+
+def _first_return(rows: Sequence[dict[str, Any]]) -> float:
+    first = next((r for r in rows if r["episodes"] > 0 and not math.isnan(r["true_return"])), None)
+    return first["true_return"] if first else math.nan
+
+
+def _mean_se(values: Sequence[float]) -> tuple[float, float]:
+    array = np.array([v for v in values if not math.isnan(v)], dtype=float)
+    if array.size == 0:
+        return math.nan, math.nan
+    se = float(array.std(ddof=1) / math.sqrt(array.size)) if array.size > 1 else math.nan
+    return float(array.mean()), se
+
+
+def _condition_order(condition: str) -> tuple[int, int, str]:
+    if condition.startswith("rating-n"):
+        n = int(condition[len("rating-n"):].split("+")[0])
+        return (0, n, condition)
+    return (1 if condition == "preference" else 2, 0, condition)
+
+
+def summarize(runs: Sequence[dict[str, Any]], *, last: int) -> list[dict[str, Any]]:
+    """One row per (env, condition): final return mean ± SE over seeds, vs the ceiling."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for run in runs:
+        groups[(run["env"], run["condition"])].append(run)
+    start: dict[str, float] = {}
+    for env in {e for e, _ in groups}:
+        # The first episodes of a run come from the (nearly) untrained policy: the common start.
+        firsts = [_first_return(r["rows"]) for r in runs if r["env"] == env]
+        start[env] = _mean_se(firsts)[0]
+    summary = []
+    for (env, condition), members in groups.items():
+        finals = [final_return(r["rows"], last) for r in members]
+        mean, se = _mean_se(finals)
+        last_rows = [r["rows"][-1] for r in members]
+        summary.append(
+            {
+                "env": env,
+                "condition": condition,
+                "seeds": len(members),
+                "final_mean": mean,
+                "final_se": se,
+                "finals": finals,
+                "labels_used": float(np.mean([r["labels_used"] for r in last_rows])),
+                "queries_asked": float(np.mean([r["queries_asked"] for r in last_rows])),
+                "reward_accuracy": _mean_se([r["reward_accuracy"] for r in last_rows])[0],
+                "reward_spearman": _mean_se([r["reward_spearman"] for r in last_rows])[0],
+                "reward_spearman_se": _mean_se([r["reward_spearman"] for r in last_rows])[1],
+                "largest_class": _mean_se([_largest_class_share(r) for r in members])[0]
+                if condition.startswith("rating-n")
+                else math.nan,
+                "wall_s": float(np.mean([r["wall_s"] for r in members])),
+                "steps": int(max(r["rows"][-1]["env_steps"] for r in members)),
+                "start": start[env],
+            }
+        )
+    for row in summary:
+        ceiling = next((s for s in summary if s["env"] == row["env"] and s["condition"] == "true-reward"), None)
+        c, c_se = (ceiling["final_mean"], ceiling["final_se"]) if ceiling else (math.nan, math.nan)
+        gap = c - row["start"]
+        # Only a ceiling that clearly learnt (above the start by two standard errors) is a yardstick.
+        row["ceiling_learnt"] = bool(gap > 2 * (c_se if not math.isnan(c_se) else 0.0) and gap > 0)
+        row["fraction"] = row["final_mean"] / c if row["ceiling_learnt"] and c > 0 else math.nan
+        row["normalized"] = (row["final_mean"] - row["start"]) / gap if row["ceiling_learnt"] else math.nan
+    summary.sort(key=lambda s: (s["env"], _condition_order(s["condition"])))
+    return summary
+
+
+def learning_curves(runs: Sequence[dict[str, Any]], bin_steps: int) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+    """Per (env, condition): bin centres, mean and SE over seeds of each run's binned return.
+
+    A run's value in a bin is the episode-weighted mean return of the episodes that ended in it.
+    """
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for run in runs:
+        groups[(run["env"], run["condition"])].append(run)
+    curves = {}
+    for key, members in groups.items():
+        n_bins = max(math.ceil(max(r["rows"][-1]["env_steps"] for r in members) / bin_steps), 1)
+        per_run = np.full((len(members), n_bins), np.nan)
+        for i, run in enumerate(members):
+            sums, counts = np.zeros(n_bins), np.zeros(n_bins)
+            for row in run["rows"]:
+                if row["episodes"] > 0 and not math.isnan(row["true_return"]):
+                    b = min((row["env_steps"] - 1) // bin_steps, n_bins - 1)
+                    sums[b] += row["true_return"] * row["episodes"]
+                    counts[b] += row["episodes"]
+            per_run[i] = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+        valid = np.isfinite(per_run)
+        n = valid.sum(axis=0)
+        mean = np.where(n > 0, np.nansum(per_run, axis=0) / np.maximum(n, 1), np.nan)
+        with np.errstate(invalid="ignore"):
+            sd = np.array([np.nanstd(per_run[:, b], ddof=1) if n[b] > 1 else np.nan for b in range(n_bins)])
+        se = sd / np.sqrt(np.maximum(n, 1))
+        centres = (np.arange(n_bins) + 0.5) * bin_steps
+        curves[key] = (centres, mean, se, len(members))
+    return curves
+
+
+def plot(runs: Sequence[dict[str, Any]], out_dir: Path, *, bin_steps: int) -> list[Path]:
+    """learning-<env>.png per env: mean ± SE over seeds of the ground-truth return."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = learning_curves(runs, bin_steps)
+    paths = []
+    for env in sorted({env for env, _ in curves}):
+        conditions = sorted((c for e, c in curves if e == env), key=_condition_order)
+        # Variants of one n (reward-model options) share its colour, dash-dotted.
+        ratings = sorted({c.split("+")[0] for c in conditions if c.startswith("rating-n")}, key=_condition_order)
+        cmap = plt.get_cmap("viridis")
+        fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+        for condition in conditions:
+            x, mean, se, n_runs = curves[(env, condition)]
+            if condition.startswith("rating-n"):
+                shade = ratings.index(condition.split("+")[0]) / max(len(ratings) - 1, 1)
+                style = dict(color=cmap(0.05 + 0.85 * shade), lw=1.6, ls="-." if "+" in condition else "-")
+            elif condition == "preference":
+                style = dict(color="#d62728", lw=2.2, ls="--")
+            else:
+                style = dict(color="0.35", lw=2.0, ls=":")
+            ok = np.isfinite(mean)
+            ax.plot(x[ok], mean[ok], label=f"{condition_label(condition)} ({n_runs})", **style)
+            band = ok & np.isfinite(se)
+            ax.fill_between(x[band], (mean - se)[band], (mean + se)[band], color=style["color"], alpha=0.15, lw=0)
+        ax.set_title(f"{env}: ground-truth episode return (mean ± s.e. over seeds)")
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("true episode return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, ncol=2, loc="best")
+        fig.tight_layout()
+        path = out_dir / f"learning-{env}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+# ---------------------------------------------------------------------------------------------
+# Markdown
+
+
+def machine_info() -> dict[str, Any]:
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import torch
+
+        gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+        torch_version = torch.__version__
+    except Exception:  # pragma: no cover - torch is a dependency
+        gpu, torch_version = "unknown", "unknown"
+    return {"cpu": cpu, "cores": os.cpu_count(), "gpu": gpu, "python": platform.python_version(), "torch": torch_version}
+
+
+def _pct(value: float) -> str:
+    return "–" if value is None or math.isnan(value) else f"{100 * value:.0f}%"
+
+
+def _pm(mean: float, se: float, digits: int = 0) -> str:
+    """"mean ± se", or "mean" alone (one seed), or "–" (no value)."""
+    if mean is None or math.isnan(mean):
+        return "–"
+    return _num(mean, digits) + (f" ± {_num(se, digits)}" if se is not None and not math.isnan(se) else "")
+
+
+def _num(value: float, digits: int = 0) -> str:
+    return "–" if value is None or math.isnan(value) else f"{value:,.{digits}f}"
+
+
+def markdown_section(
+    summary: Sequence[dict[str, Any]],
+    *,
+    commands: Sequence[str],
+    size: Size | None,
+    machine: dict[str, Any],
+    images: Sequence[Path],
+    markdown_path: Path,
+    notes: str,
+    jobs: int,
+    terminate: bool,
+) -> str:
+    lines = [SECTION_START, ""]
+    lines += [
+        "The paper's synthetic experiment (§5), sized for a 2-core machine: RbRL with n rating classes and "
+        "PbRL, each labelled by an oracle teacher (`trainer.teachers`: ratings bin the true segment return over "
+        "`DEFAULT_RANGES`; preferences pick the larger true return), with the same label budget and feedback "
+        "schedule (a preference label is one pair of 50-step segments) and the same PPO steps and "
+        "hyperparameters, against PPO on the env's own reward (the ceiling). Queries are chosen by ensemble "
+        "disagreement over a candidate pool 5× the queries needed (`trainer.synthetic.run_synthetic`).",
+        "",
+        "Commands that produced the files (with their wall time and the machine's 1-minute load average "
+        "while they ran; later ones added runs with `--merge`):",
+        "",
+        "```",
+        *commands,
+        "```",
+        "",
+    ]
+    if size is not None:
+        lines += [
+            f"- Size: {', '.join(size.envs)}; {size.seeds} seeds; {size.steps:,} PPO env steps per run "
+            f"({size.n_envs} envs × {2048 // size.n_envs} steps per 2,048-step rollout, otherwise "
+            "`trainer.config.PPOConfig`: SB3's MuJoCo defaults); "
+            f"label budget {size.label_budget} ({size.labels_per_round} per round, first round at "
+            f"{size.first_feedback:,} steps, then every {size.feedback_every:,}); reward ensemble "
+            f"`RewardModelConfig` defaults but at most {size.reward_epochs} epochs per round. "
+            "The paper trains 4 M steps with 1,000–2,000 labels: this is a small fraction of that.",
+        ]
+    if not terminate:
+        lines.append(
+            "- Walker2d-v5 runs with `terminate_when_unhealthy=False` (fixed 1,000-step episodes, like the "
+            "paper's DeepMind Control Walker): the true return still pays the healthy bonus only while upright."
+        )
+    lines += [
+        f"- Final return: episode-weighted mean ground-truth return over each run's last rollouts with episodes, "
+        "then mean ± standard error over seeds. *Fraction of ceiling* is final ÷ the true-reward PPO's final; "
+        "*normalized* is (final − start) ÷ (ceiling − start), start being the mean return of the first episodes "
+        "of all the env's runs (the untrained policy), which is fairer where returns are negative. Reward-model accuracy is on the training labels "
+        "after the last round; *largest class* is the share of a rating run's labels in its most frequent "
+        "class (class imbalance); Spearman (mean ± s.e. over seeds) is predicted vs true return of up to 500 "
+        "unlabelled pool segments after the last round: held-out reward-model quality.",
+        f"- Machine: {machine['cpu']}, {machine['cores']} cores, GPU: {machine['gpu']}; Python {machine['python']}, "
+        f"torch {machine['torch']}; {jobs} job(s) in parallel, 1 torch thread each; other work shared the "
+        "machine (see the load averages above).",
+        "",
+    ]
+    for env in sorted({s["env"] for s in summary}):
+        lines += [
+            f"### {env}",
+            "",
+            "| condition | seeds | final return | fraction of ceiling | normalized | labels used | "
+            "largest class | reward acc. | Spearman | wall time / run |",
+            "| :--- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        ]
+        for s in (s for s in summary if s["env"] == env):
+            lines.append(
+                f"| {condition_label(s['condition'])} | {s['seeds']} | {_pm(s['final_mean'], s['final_se'])} "
+                f"| {_num(s['fraction'], 2)} | {_num(s['normalized'], 2)} | {_num(s['labels_used'])} "
+                f"| {_pct(s['largest_class'])} | {_num(s['reward_accuracy'], 2)} "
+                f"| {_pm(s['reward_spearman'], s['reward_spearman_se'], 2)} | {_num(s['wall_s'])} s |"
+            )
+        ceiling = next((s for s in summary if s["env"] == env and s["condition"] == "true-reward"), None)
+        if ceiling is not None and not ceiling["ceiling_learnt"]:
+            lines += [
+                "",
+                f"PPO on the true reward ended at {_num(ceiling['final_mean'])} ± {_num(ceiling['final_se'])} from a "
+                f"start of {_num(ceiling['start'])}: not clearly above it (two standard errors), so no fraction of "
+                "the ceiling is given.",
+            ]
+        lines.append("")
+        image = next((p for p in images if p.name == f"learning-{env}.png"), None)
+        if image is not None:
+            rel = os.path.relpath(image, markdown_path.parent)
+            lines += [f"![{env} learning curves]({rel})", ""]
+    lines += [NOTES_START, notes.strip("\n"), NOTES_END, "", SECTION_END]
+    return "\n".join(lines) + "\n"
+
+
+def existing_commands(path: Path | None) -> list[str]:
+    """The command lines in the code block of the existing section (for --merge and --replot)."""
+    if path is None or not path.exists():
+        return []
+    text = path.read_text()
+    start, end = text.find(SECTION_START), text.find(SECTION_END)
+    if start < 0 or end < start:
+        return []
+    body = text[start:end].split("```")
+    return [line for line in body[1].splitlines() if line.strip()] if len(body) >= 3 else []
+
+
+def existing_notes(path: Path) -> str:
+    if not path.exists():
+        return ""
+    text = path.read_text()
+    start, end = text.find(NOTES_START), text.find(NOTES_END)
+    if start < 0 or end < start:
+        return ""
+    return text[start + len(NOTES_START) : end].strip("\n")
+
+
+def update_markdown(path: Path, section: str) -> None:
+    """Replace what lies between the learning markers (or append `## Learning` and them).
+
+    The `## Learning` heading stays outside the markers, so a tool that rewrites another
+    `## ` section up to the next heading never takes the start marker with it. Nothing else
+    in the file changes.
+    """
+    text = path.read_text() if path.exists() else "# Benchmarks\n"
+    start, end = text.find(SECTION_START), text.find(SECTION_END)
+    if start >= 0 and end > start:
+        text = text[:start] + section.rstrip("\n") + text[end + len(SECTION_END) :]
+    else:
+        text = text.rstrip("\n") + "\n\n## Learning\n\n" + section
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text if text.endswith("\n") else text + "\n")
+    tmp.replace(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.learning", description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="smoke size: one env, two conditions, one seed")
+    p.add_argument("--envs", nargs="+", help=f"default {' '.join(DEFAULT_ENVS)}")
+    p.add_argument("--classes", nargs="+", type=int, help="RbRL rating classes n (default 2 3 4 5 6)")
+    p.add_argument("--seeds", type=int, help="seeds per condition (default 3)")
+    p.add_argument("--seed0", type=int, default=0, help="first seed")
+    p.add_argument("--steps", type=int, help="PPO env steps per run")
+    p.add_argument("--budget", type=int, help="label budget per run (queries; a pair counts one)")
+    p.add_argument("--per-round", type=int, help="queries per feedback round")
+    p.add_argument("--feedback-every", type=int, help="env steps between feedback rounds")
+    p.add_argument("--first-feedback", type=int, help="env steps before the first round")
+    p.add_argument("--n-envs", type=int, help="env copies per run (a rollout stays 2,048 steps)")
+    p.add_argument("--reward-epochs", type=int, help="most reward-model epochs per round")
+    p.add_argument("--no-preference", action="store_true", help="leave PbRL out")
+    p.add_argument("--no-ceiling", action="store_true", help="leave PPO on the true reward out")
+    p.add_argument(
+        "--reward-option", action="append", default=[], metavar="FIELD=VALUE",
+        help="also run every RbRL condition with this RewardModelConfig field changed (repeatable)",
+    )
+    p.add_argument("--terminate", action="store_true", help="keep Walker2d/Hopper's own early termination")
+    p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2, the cores here)")
+    p.add_argument("--out", type=Path, help="where the CSVs and PNGs go (default docs/, or data/learning-quick)")
+    p.add_argument("--markdown", type=Path, help="file whose Learning section to write (default docs/benchmarks.md)")
+    p.add_argument("--no-markdown", action="store_true")
+    p.add_argument("--replot", action="store_true", help="rebuild figures and table from --out's learning-runs.csv")
+    p.add_argument(
+        "--merge", action="store_true",
+        help="keep the runs already in --out's CSVs and run only those missing (resume, or add conditions)",
+    )
+    return p.parse_args(argv)
+
+
+def size_from_args(args: argparse.Namespace) -> Size:
+    base = QUICK_SIZE if args.quick else DEFAULT_SIZE
+    changes = {
+        "envs": tuple(args.envs) if args.envs else None,
+        "classes": tuple(args.classes) if args.classes else None,
+        "seeds": args.seeds,
+        "steps": args.steps,
+        "label_budget": args.budget,
+        "labels_per_round": args.per_round,
+        "feedback_every": args.feedback_every,
+        "first_feedback": args.first_feedback,
+        "n_envs": args.n_envs,
+        "reward_epochs": args.reward_epochs,
+    }
+    size = dataclasses.replace(base, **{k: v for k, v in changes.items() if v is not None})
+    if args.no_preference:
+        size = dataclasses.replace(size, preference=False)
+    if args.no_ceiling:
+        size = dataclasses.replace(size, ceiling=False)
+    return size
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    size = size_from_args(args)
+    out = args.out or (ROOT / "data" / "learning-quick" if args.quick else ROOT / "docs")
+    markdown = None if args.no_markdown else (args.markdown or (None if args.quick else ROOT / "docs" / "benchmarks.md"))
+    command = "python -m benchmarks.learning" + "".join(
+        " " + shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
+    )
+    runs_csv, rounds_csv = out / "learning-runs.csv", out / "learning-rounds.csv"
+    loads: list[float] = [os.getloadavg()[0]]
+    started = time.perf_counter()
+    total_s: float | None = None
+
+    previous = existing_commands(markdown)
+    if args.replot:
+        runs = read_runs(runs_csv)
+        rounds = read_rounds(rounds_csv) if rounds_csv.exists() else []
+        for run in runs:
+            run["rounds"] = [r for r in rounds if _key(r) == _key(run)]
+        commands = previous or [command]
+    else:
+        from trainer.envs import route_mujoco_warnings
+
+        route_mujoco_warnings()
+        configs = build_configs(size, terminate=args.terminate, seed0=args.seed0, reward_options=args.reward_option)
+        kept: list[dict[str, Any]] = []
+        if args.merge and runs_csv.exists():
+            kept = read_runs(runs_csv)
+            kept_rounds = read_rounds(rounds_csv) if rounds_csv.exists() else []
+            for run in kept:
+                run["rounds"] = [r for r in kept_rounds if _key(r) == _key(run)]
+            have = {_key(run) for run in kept}
+            configs = [c for c in configs if (c.env_id, condition_of(c), c.seed) not in have]
+        print(f"{len(configs)} runs on {args.jobs} job(s), {len(kept)} kept; writing {runs_csv}", flush=True)
+        done: list[dict[str, Any]] = list(kept)
+        sampling = threading.Event()
+
+        def sample_load() -> None:
+            while not sampling.wait(30.0):
+                loads.append(os.getloadavg()[0])
+
+        threading.Thread(target=sample_load, daemon=True).start()
+
+        def on_done(result: dict[str, Any], n_done: int, n_total: int) -> None:
+            done.append(result)
+            loads.append(os.getloadavg()[0])
+            write_rows(runs_csv, (row for r in done for row in r["rows"]), RUN_FIELDS)
+            write_rows(rounds_csv, (row for r in done for row in r["rounds"]), ROUND_FIELDS)
+            final = final_return(result["rows"], size.final_rollouts)
+            print(
+                f"[{n_done}/{n_total}] {time.perf_counter() - started:7.0f}s {result['env']} {result['condition']} "
+                f"seed {result['seed']}: final return {final:.1f}, labels {result['rows'][-1]['labels_used']}, "
+                f"{result['wall_s']:.0f}s, load {loads[-1]:.1f}",
+                flush=True,
+            )
+
+        try:
+            runs = kept + run_all(configs, jobs=args.jobs, on_done=on_done)
+        finally:
+            sampling.set()
+        write_rows(runs_csv, (row for r in runs for row in r["rows"]), RUN_FIELDS)
+        write_rows(rounds_csv, (row for r in runs for row in r["rounds"]), ROUND_FIELDS)
+        total_s = time.perf_counter() - started
+        note = (
+            f"# {total_s / 60:.1f} min wall, {len(configs)} runs; load {min(loads):.1f}–{max(loads):.1f} "
+            f"(mean {np.mean(loads):.1f})"
+        )
+        commands = [*(previous if args.merge else []), f"{command}  {note}"]
+
+    bin_steps = max(2048, (size.steps // 12) // 2048 * 2048)
+    images = plot(runs, out, bin_steps=bin_steps)
+    summary = summarize(runs, last=size.final_rollouts)
+    for s in summary:
+        print(
+            f"{s['env']:16s} {condition_label(s['condition']):18s} final {s['final_mean']:8.1f} ± {s['final_se']:6.1f}"
+            f"  ×ceiling {s['fraction']:.2f}  normalized {s['normalized']:.2f}  labels {s['labels_used']:.0f}"
+            f"  acc {s['reward_accuracy']:.2f}  spearman {s['reward_spearman']:.2f}  {s['wall_s']:.0f}s/run"
+        )
+    if markdown is not None:
+        section = markdown_section(
+            summary, commands=commands, size=size, machine=machine_info(), images=images, markdown_path=markdown, notes=existing_notes(markdown), jobs=args.jobs,
+            terminate=args.terminate,
+        )
+        update_markdown(markdown, section)
+        print(f"wrote the Learning section of {markdown}")
+    print(f"wrote {runs_csv}, {rounds_csv} and {', '.join(str(p) for p in images)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""The learning benchmark in --quick mode writes a well-formed CSV, PNG and markdown section
+(no timing assertions: what the numbers are goes in docs/benchmarks.md, not in tests)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from benchmarks import learning
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("learning")
+    markdown = out / "benchmarks.md"
+    # Another section of the file must survive the rewrite untouched.
+    markdown.write_text("# Benchmarks\n\n## Clip pipeline\n\nkept as it is\n")
+    assert learning.main(["--quick", "--jobs", "1", "--out", str(out), "--markdown", str(markdown)]) == 0
+    return out
+
+
+def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        return list(reader.fieldnames or []), list(reader)
+
+
+def test_runs_csv_has_the_header_and_rows_per_condition(quick: Path) -> None:
+    header, rows = read_csv(quick / "learning-runs.csv")
+    assert header == list(learning.RUN_FIELDS)
+    size = learning.QUICK_SIZE
+    rollouts = size.steps // 2048
+    by_condition: dict[str, list[dict[str, str]]] = {}
+    for row in rows:
+        by_condition.setdefault(row["condition"], []).append(row)
+    assert set(by_condition) == {"preference", f"rating-n{size.classes[0]}"}
+    for condition, runs in by_condition.items():
+        assert [int(r["env_steps"]) for r in runs] == [2048 * (i + 1) for i in range(rollouts)], condition
+        assert all(r["env"] == "HalfCheetah-v5" and r["seed"] == "0" for r in runs)
+        labels = [int(r["labels_used"]) for r in runs]
+        assert labels == sorted(labels) and 0 < labels[-1] <= size.label_budget
+        # Ground truth: at least one rollout saw episodes end, with a finite true return.
+        returns = [float(r["true_return"]) for r in runs if int(r["episodes"]) > 0]
+        assert returns and all(math.isfinite(x) for x in returns)
+        assert all(0.0 <= float(r["reward_accuracy"]) <= 1.0 for r in runs)
+
+
+def test_rounds_csv_records_every_feedback_round(quick: Path) -> None:
+    header, rows = read_csv(quick / "learning-rounds.csv")
+    assert header == list(learning.ROUND_FIELDS)
+    for condition in ("preference", f"rating-n{learning.QUICK_SIZE.classes[0]}"):
+        rounds = [r for r in rows if r["condition"] == condition]
+        assert len(rounds) >= 2
+        totals = [int(r["labels_total"]) for r in rounds]
+        assert totals == sorted(totals) and totals[-1] <= learning.QUICK_SIZE.label_budget
+        counts = [int(c) for c in rounds[-1]["class_counts"].split()]
+        assert sum(counts) == totals[-1]
+
+
+def test_reward_model_quality_is_reported(quick: Path) -> None:
+    # Spearman of predicted vs true returns over unlabelled pool segments, after each round
+    # (that it exceeds 0.5 after a few rounds is checked in tests/trainer/test_synthetic.py).
+    _, rows = read_csv(quick / "learning-rounds.csv")
+    assert rows and all(-1.0 <= float(r["reward_spearman"]) <= 1.0 for r in rows)
+    assert all(0.0 <= float(r["reward_accuracy"]) <= 1.0 and int(r["reward_epochs"]) >= 1 for r in rows)
+
+
+def test_png_is_a_real_image(quick: Path) -> None:
+    image = iio.imread(quick / "learning-HalfCheetah-v5.png")
+    assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 200
+    assert np.asarray(image).std() > 0  # not blank
+
+
+def test_markdown_section_replaces_only_its_own_part(quick: Path) -> None:
+    text = (quick / "benchmarks.md").read_text()
+    assert "## Clip pipeline\n\nkept as it is\n" in text
+    assert text.count(learning.SECTION_START) == 1 and text.count(learning.SECTION_END) == 1
+    assert text.index("## Learning") < text.index(learning.SECTION_START)
+    body = text[text.index(learning.SECTION_START) : text.index(learning.SECTION_END)]
+    assert "python -m benchmarks.learning --quick" in body
+    table = [line for line in body.splitlines() if line.startswith("|")]
+    assert table[0].startswith("| condition |") and len(table) == 2 + 2  # header, rule, 2 conditions
+    assert all(line.count("|") == table[0].count("|") for line in table)
+    assert "nan" not in body.lower()
+    assert "![HalfCheetah-v5 learning curves](learning-HalfCheetah-v5.png)" in body
+    # A second run keeps the notes written between the notes markers and stays single.
+    notes = f"{learning.NOTES_START}\nmy notes\n{learning.NOTES_END}"
+    (quick / "benchmarks.md").write_text(text.replace(f"{learning.NOTES_START}\n\n{learning.NOTES_END}", notes))
+    assert learning.main(["--replot", "--quick", "--out", str(quick), "--markdown", str(quick / "benchmarks.md")]) == 0
+    again = (quick / "benchmarks.md").read_text()
+    assert "my notes" in again and again.count("## Learning") == 1 and "kept as it is" in again
+
+
+def test_summary_final_return_and_ceiling_fraction() -> None:
+    rows = [
+        {"env_steps": 2048, "true_return": -100.0, "episodes": 2},
+        {"env_steps": 4096, "true_return": math.nan, "episodes": 0},
+        {"env_steps": 6144, "true_return": 50.0, "episodes": 1},
+        {"env_steps": 8192, "true_return": 80.0, "episodes": 3},
+    ]
+    # Episode-weighted over the last two rollouts with episodes: (50·1 + 80·3) / 4.
+    assert learning.final_return(rows, 2) == pytest.approx(72.5)
+
+    def run(condition: str, seed: int, final: float) -> dict:
+        rows = [
+            {"env_steps": 2048, "true_return": -100.0, "episodes": 1, "labels_used": 0, "queries_asked": 0,
+             "reward_accuracy": math.nan, "reward_spearman": math.nan, "wall_s": 1.0},
+            {"env_steps": 4096, "true_return": final, "episodes": 1, "labels_used": 10, "queries_asked": 10,
+             "reward_accuracy": 0.9, "reward_spearman": 0.8, "wall_s": 2.0},
+        ]
+        return {"env": "E", "condition": condition, "seed": seed, "rows": rows, "wall_s": 2.0}
+
+    runs = [run("true-reward", 0, 300.0), run("true-reward", 1, 500.0), run("rating-n2", 0, 100.0), run("rating-n2", 1, 300.0)]
+    summary = {s["condition"]: s for s in learning.summarize(runs, last=1)}
+    assert summary["true-reward"]["final_mean"] == pytest.approx(400.0)
+    assert summary["true-reward"]["final_se"] == pytest.approx(100.0)  # std 141.4 / √2
+    assert summary["rating-n2"]["fraction"] == pytest.approx(0.5)
+    # Start −100 (first rollouts): (200 − (−100)) / (400 − (−100)).
+    assert summary["rating-n2"]["normalized"] == pytest.approx(0.6)
+    assert [s["condition"] for s in learning.summarize(runs, last=1)] == ["rating-n2", "true-reward"]
