@@ -11,11 +11,18 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 
-def make_engine(database_url: str, *, sqlite_busy_timeout_ms: int = 5000) -> Engine:
-    """Create an engine; SQLite gets WAL, a busy timeout and foreign keys."""
+def make_engine(
+    database_url: str, *, sqlite_busy_timeout_ms: int = 5000, lock_timeout_ms: int | None = None
+) -> Engine:
+    """Create an engine; SQLite gets WAL, a busy timeout and foreign keys.
+
+    `lock_timeout_ms` (PostgreSQL): give up waiting for a row or table lock after this long,
+    so a web request behind a lock fails fast (503) instead of hanging.
+    """
     url = make_url(database_url)
     if url.get_backend_name() != "sqlite":
-        return create_engine(url, pool_pre_ping=True)
+        connect_args = {"options": f"-c lock_timeout={int(lock_timeout_ms)}"} if lock_timeout_ms else {}
+        return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
 
     if url.database and url.database != ":memory:":
         Path(url.database).parent.mkdir(parents=True, exist_ok=True)

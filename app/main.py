@@ -27,7 +27,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     app = FastAPI(title="RbRL studio", version="0.1.0")
     app.state.settings = settings
-    app.state.engine = make_engine(settings.database_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    app.state.engine = make_engine(
+        settings.database_url,
+        sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+        lock_timeout_ms=settings.sqlite_busy_timeout_ms,
+    )
     app.state.session_factory = make_session_factory(app.state.engine)
     # One writer at a time on SQLite (see app.deps.get_writer_db); PostgreSQL needs no turns.
     app.state.writer_lock = threading.Lock() if app.state.engine.dialect.name == "sqlite" else nullcontext()

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import datetime, timezone
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_validator
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_validator
 
 # 0 = the first (left) clip is better, 1 = the second (right), 0.5 = equally good.
 PREFERENCE_VALUES = (0.0, 0.5, 1.0)
@@ -47,8 +47,18 @@ class LabelIn(BaseModel):
     # null means "can't tell" (stored, never trained on); leave the field out for ratings.
     preference: StrictInt | StrictFloat | None = None
     skip: StrictBool = False
-    client_shown_at: datetime | None = None
+    client_shown_at: AwareDatetime | None = None  # with a time zone, or it can't be placed in UTC
     response_ms: float | None = Field(default=None, ge=0, le=24 * 3600 * 1000)
+
+    @field_validator("client_shown_at")
+    @classmethod
+    def _utc(cls, value: datetime | None) -> datetime | None:
+        if value is None:
+            return None
+        try:
+            return value.astimezone(timezone.utc)
+        except OverflowError:
+            raise ValueError("client_shown_at is out of range") from None
 
     @field_validator("preference")
     @classmethod

@@ -23,7 +23,10 @@ class Settings(BaseSettings):
     public_url: str | None = Field(
         default=None, description="Base URL printed for people; defaults to http://host:port."
     )
-    sqlite_busy_timeout_ms: int = Field(default=5000, description="How long SQLite waits on a lock.")
+    sqlite_busy_timeout_ms: int = Field(
+        default=5000,
+        description="How long a web request waits on a database lock: SQLite busy timeout, PostgreSQL lock_timeout.",
+    )
     researcher_password: SecretStr | None = Field(
         default=None, description="The researcher login's password; without it one is generated and printed once."
     )

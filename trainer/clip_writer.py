@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
-import os
 import queue
 from dataclasses import dataclass
 from typing import Any
@@ -68,6 +67,8 @@ def _serve(target: _Target, jobs: mp.Queue, done: mp.Queue) -> None:  # pragma: 
     # Ctrl-C reaches the whole process group; the parent stops this process with a sentinel
     # once the jobs already submitted are written, so it ignores the signal itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Taken first: a parent that dies during our start-up is still noticed below.
+    parent = mp.parent_process()
     import trainer  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
     from app.db import make_engine, make_session_factory
     from trainer.envs import route_mujoco_warnings
@@ -76,13 +77,12 @@ def _serve(target: _Target, jobs: mp.Queue, done: mp.Queue) -> None:  # pragma: 
     route_mujoco_warnings()
     engine = make_engine(target.database_url)
     factory = make_session_factory(engine)
-    parent = os.getppid()
     with SegmentRenderer(target.env_id, target.env_kwargs, target.render) as renderer:
         while True:
             try:
                 job = jobs.get(timeout=1.0)
             except queue.Empty:
-                if os.getppid() != parent:
+                if parent is None or not parent.is_alive():
                     break  # the worker died (kill -9): don't linger as an orphan
                 continue
             if job is _STOP:

@@ -1,0 +1,701 @@
+"""Faults on real processes: `kill -9` of the web server and of a trainer worker, a restart in
+the middle of a timed condition, and a locked or unreachable database.
+
+The server and workers are real subprocesses (tests/integration/processes.py) killed with
+SIGKILL; the participant is a scripted rater talking HTTP on loopback, with client-generated
+label ids that it retries, unchanged, after a connection error, as the participant page does.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import sqlite3
+import threading
+import time
+import uuid
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import httpx
+import pytest
+import sqlalchemy as sa
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+from app.main import create_app
+from app.models import (
+    Assignment,
+    Checkpoint,
+    Experiment,
+    Label,
+    Metric,
+    Participant,
+    Run,
+    utcnow,
+)
+from app.services.experiments import assign, create_participant, create_run
+from app.settings import Settings
+from tests.conftest import CLASSES, Study, add_rating_queries, free_port, make_study
+from tests.integration.processes import (
+    Process,
+    Server,
+    cmdline,
+    descendants,
+    is_running,
+    start_server,
+    start_worker,
+    wait_for,
+)
+
+# --- a scripted rater that survives server restarts ----------------------------------------------
+
+
+@dataclass
+class Rater:
+    """Labels as fast as it can: GET next, POST a label with a fresh client id; on a connection
+    error or a 503 it retries the same request (the same label id and answer) until it gets an
+    answer. Anything else than 200/201 for a label, or 200/204 for next, is recorded as unexpected."""
+
+    base_url: str
+    token: str
+    n_labels: int
+    deadline: float
+    stop: threading.Event = field(default_factory=threading.Event)
+    undo_at: int | None = None  # undo the label with this index (0-based) right after giving it
+    skip_at: int | None = None  # send a skip as this label
+    sent: dict[str, dict] = field(default_factory=dict)  # label id -> body, in the order sent
+    acked: dict[str, int] = field(default_factory=dict)  # label id -> status of the 2xx that answered it
+    undone: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+    posting: threading.Event = field(default_factory=threading.Event)  # set while a label POST is out
+    transport_errors: int = 0
+    retried_503: int = 0
+    error: BaseException | None = None
+
+    def _request(self, http: httpx.Client, method: str, path: str, **kwargs) -> httpx.Response | None:  # type: ignore[no-untyped-def]
+        while not self.stop.is_set():
+            if time.monotonic() > self.deadline:
+                raise TimeoutError(f"rater: {method} {path} got no answer before the deadline")
+            try:
+                response = http.request(method, path, **kwargs)
+            except httpx.TransportError:
+                self.transport_errors += 1
+                time.sleep(0.05)
+                continue
+            if response.status_code == 503:
+                self.retried_503 += 1
+                time.sleep(0.1)
+                continue
+            return response
+        return None
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            self.error = exc
+
+    def _run(self) -> None:
+        api = f"/api/participant/{self.token}"
+        with httpx.Client(base_url=self.base_url, timeout=10) as http:
+            while len(self.acked) < self.n_labels and not self.stop.is_set():
+                r = self._request(http, "GET", f"{api}/next")
+                if r is None:
+                    return
+                if r.status_code == 204:
+                    time.sleep(0.1)
+                    continue
+                if r.status_code != 200:
+                    self.unexpected.append(f"GET next: {r.status_code} {r.text[:300]}")
+                    return
+                i = len(self.acked)
+                label_id = uuid.uuid4().hex
+                body: dict = {"id": label_id, "query_id": r.json()["query_id"]}
+                body.update({"skip": True} if i == self.skip_at else {"rating": i % len(CLASSES)})
+                self.sent[label_id] = body
+                self.posting.set()
+                try:
+                    r = self._request(http, "POST", f"{api}/labels", json=body)
+                finally:
+                    self.posting.clear()
+                if r is None:
+                    return
+                if r.status_code not in (200, 201) or r.json().get("id") != label_id:
+                    self.unexpected.append(f"POST label {label_id}: {r.status_code} {r.text[:300]}")
+                    return
+                self.acked[label_id] = r.status_code
+                if i == self.undo_at:
+                    undo = self._request(http, "DELETE", f"{api}/labels/{label_id}")
+                    if undo is None:
+                        return
+                    if undo.status_code != 200 or not undo.json()["undone"]:
+                        self.unexpected.append(f"undo {label_id}: {undo.status_code} {undo.text[:300]}")
+                        return
+                    self.undone.append(label_id)
+
+
+def start_rater(rater: Rater) -> threading.Thread:
+    thread = threading.Thread(target=rater.run, name="rater", daemon=True)
+    thread.start()
+    return thread
+
+
+def check_rater(rater: Rater, thread: threading.Thread, timeout_s: float) -> None:
+    thread.join(timeout=timeout_s)
+    assert not thread.is_alive(), "the rater did not finish in time"
+    assert rater.error is None, repr(rater.error)
+    assert not rater.unexpected, rater.unexpected
+
+
+def labels_of(session_factory: sessionmaker[Session], token: str) -> list[Label]:
+    with session_factory() as session:
+        participant = session.scalars(select(Participant).where(Participant.token == token)).one()
+        return list(session.scalars(select(Label).where(Label.participant_id == participant.id).order_by(Label.id)))
+
+
+# --- 1. kill -9 of the web server while labels are being posted ---------------------------------
+
+N_LABELS = 120
+KILL_AFTER = (30, 75)  # acknowledged labels before each kill
+
+
+@pytest.mark.slow
+def test_every_acknowledged_label_survives_kill9_of_the_server_exactly_once(
+    settings: Settings, session_factory: sessionmaker[Session], real_segment, real_clip, tmp_path: Path
+) -> None:
+    study = make_study(
+        session_factory, condition=RatingCondition(n_classes=len(CLASSES), class_labels=tuple(CLASSES)),
+        segment=real_segment, clip=real_clip, n_queries=N_LABELS + 5,
+    )
+    port = free_port()
+    servers: list[Server] = []
+
+    def serve() -> Server:
+        server = start_server(database_url=settings.database_url, data_dir=settings.data_dir, port=port,
+                              log_path=tmp_path / f"server-{len(servers)}.log")
+        servers.append(server)
+        return server
+
+    try:
+        server = serve()
+        rater = Rater(server.base_url, study.token, N_LABELS, deadline=time.monotonic() + 240)
+        thread = start_rater(rater)
+        for kill_after in KILL_AFTER:
+            wait_for(lambda k=kill_after: len(rater.acked) >= k or rater.error or rater.unexpected,
+                     timeout_s=120, interval_s=0.01, what=f"{kill_after} labels acknowledged")
+            assert rater.error is None and not rater.unexpected, (rater.error, rater.unexpected)
+            # Kill while a label is on its way (before, during or after the server handles it).
+            rater.posting.wait(timeout=10)
+            server.kill9()
+            time.sleep(0.5)  # the rater meets a dead server for a while
+            server = serve()
+        check_rater(rater, thread, timeout_s=240)
+    finally:
+        for server in servers:
+            server.cleanup()
+
+    # The kills really hit the rater: it saw broken connections and retried through them.
+    assert rater.transport_errors >= len(KILL_AFTER), rater.transport_errors
+    assert len(rater.acked) == N_LABELS == len(rater.sent)
+    replays = sum(1 for status in rater.acked.values() if status == 200)
+    print(f"transport errors {rater.transport_errors}, labels stored before a kill and acknowledged "
+          f"on retry as replays: {replays}")
+
+    labels = labels_of(session_factory, study.token)
+    stored = Counter(label.client_id for label in labels)
+    assert [cid for cid, n in stored.items() if n > 1] == [], "a label was stored twice"
+    missing = set(rater.acked) - set(stored)
+    assert not missing, f"{len(missing)} acknowledged labels are not in the database"
+    assert set(stored) <= set(rater.sent), "the database holds labels nobody sent"
+    # Every label sent was retried until acknowledged, so stored == acknowledged, one each.
+    assert len(labels) == len(set(rater.acked))
+    # ...with the answer that was sent (a retry after the restart did not change it), and no
+    # query answered twice.
+    for label in labels:
+        assert label.query_id == rater.sent[label.client_id]["query_id"]
+        assert label.rating == rater.sent[label.client_id]["rating"]
+    assert len({label.query_id for label in labels}) == len(labels)
+    with session_factory() as session:
+        # What the participant is told (labels_given) matches what is stored.
+        assert session.scalar(select(func.count(Label.id)).where(Label.run_id == study.run_id)) == N_LABELS
+
+
+@pytest.mark.slow
+def test_a_label_stored_as_the_server_dies_is_acknowledged_once_on_retry(
+    settings: Settings, session_factory: sessionmaker[Session], study: Study, tmp_path: Path
+) -> None:
+    """The worst moment for a kill: the label is committed but its answer never reaches the
+    participant. The page retries the same id on the restarted server: 200, the stored label,
+    nothing stored twice; the same id with another answer is refused."""
+    port = free_port()
+    servers: list[Server] = []
+
+    def serve() -> Server:
+        servers.append(start_server(database_url=settings.database_url, data_dir=settings.data_dir, port=port,
+                                    log_path=tmp_path / f"server-{len(servers)}.log"))
+        return servers[-1]
+
+    api = f"/api/participant/{study.token}"
+    try:
+        server = serve()
+        with httpx.Client(base_url=server.base_url, timeout=20) as http:
+            query_id = http.get(f"{api}/next").json()["query_id"]
+        body = {"id": uuid.uuid4().hex, "query_id": query_id, "rating": 3}
+        payload = json.dumps(body).encode()
+        # Send the POST and never read its answer, as if the connection broke on the way back.
+        with socket.create_connection(("127.0.0.1", port), timeout=20) as raw:
+            raw.sendall(
+                f"POST {api}/labels HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+                f"Content-Length: {len(payload)}\r\n\r\n".encode() + payload
+            )
+            wait_for(lambda: [lb for lb in labels_of(session_factory, study.token) if lb.client_id == body["id"]],
+                     timeout_s=30, interval_s=0.02, what="the label to be committed")
+            server.kill9()
+        server = serve()
+        with httpx.Client(base_url=server.base_url, timeout=20) as http:
+            retry = http.post(f"{api}/labels", json=body)
+            assert retry.status_code == 200, retry.text  # a replay: the stored label, nothing new
+            assert retry.json()["id"] == body["id"] and retry.json()["labels_given"] == 1
+            changed = http.post(f"{api}/labels", json={**body, "rating": 0})
+            assert changed.status_code == 409, changed.text
+            # The participant goes on with the next query.
+            nxt = http.get(f"{api}/next").json()
+            assert nxt["query_id"] != query_id and nxt["labels_given"] == 1
+    finally:
+        for s in servers:
+            s.cleanup()
+    labels = labels_of(session_factory, study.token)
+    assert [(label.client_id, label.rating) for label in labels] == [(body["id"], 3)]
+
+
+# --- 2. kill -9 of a trainer worker mid-run; another worker resumes it ------------------------------
+
+N_STEPS = 512
+TOTAL_STEPS = 8 * 1024
+LEASE_S = 12.0  # longer than a rollout plus a retrain on a busy 2-core machine
+KILL_AT_CHECKPOINT = 2  # kill the first worker right after it wrote this many checkpoints
+MAX_TRAINER_LABELS = 60
+
+
+def make_trainer_experiment(session_factory: sessionmaker[Session]) -> tuple[int, str]:
+    condition = RatingCondition(n_classes=len(CLASSES), class_labels=tuple(CLASSES))
+    with session_factory() as session:
+        experiment = Experiment(
+            name="faults", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
+            flow="open", segment_seconds=1.5, total_steps=TOTAL_STEPS, queue_size=4, retrain_every=2,
+            trainer_config={
+                "ppo": {"n_steps": N_STEPS, "batch_size": 128, "n_epochs": 2},
+                "reward": {"epochs": 5},
+                "retrain_idle_s": 0.5,
+                "lease_s": LEASE_S,
+            },
+        )
+        session.add(experiment)
+        session.flush()
+        run = create_run(session, experiment=experiment, condition=condition)
+        participant = create_participant(session, experiment=experiment)
+        assign(session, participant=participant, run=run, position=0, started_at=utcnow())
+        session.commit()
+        return run.id, participant.token
+
+
+@dataclass
+class RunSample:
+    at: datetime
+    status: str
+    worker_id: str | None
+    env_steps: int
+    lease_expires_at: datetime | None
+    checkpoints: int
+
+
+def sample_run(session_factory: sessionmaker[Session], run_id: int) -> RunSample:
+    with session_factory() as session:
+        run = session.get(Run, run_id)
+        assert run is not None
+        n = session.scalar(select(func.count(Checkpoint.id)).where(Checkpoint.run_id == run_id)) or 0
+        return RunSample(utcnow(), run.status, run.worker_id, run.env_steps, run.lease_expires_at, n)
+
+
+@pytest.mark.slow
+def test_a_killed_workers_run_is_resumed_by_another_from_its_checkpoint(
+    settings: Settings, session_factory: sessionmaker[Session], tmp_path: Path
+) -> None:
+    run_id, token = make_trainer_experiment(session_factory)
+    url, data_dir = settings.database_url, settings.data_dir
+    samples: list[RunSample] = []
+
+    def sample() -> RunSample:
+        samples.append(sample_run(session_factory, run_id))
+        return samples[-1]
+
+    procs: list[Process] = []
+    try:
+        server = start_server(database_url=url, data_dir=data_dir, port=free_port(), log_path=tmp_path / "server.log")
+        procs.append(server)
+        first = start_worker(database_url=url, data_dir=data_dir, worker_id="w1", log_path=tmp_path / "w1.log")
+        procs.append(first)
+        rater = Rater(server.base_url, token, MAX_TRAINER_LABELS, deadline=time.monotonic() + 420,
+                      undo_at=3, skip_at=5)
+        thread = start_rater(rater)
+        wait_for(lambda: sample().worker_id == "w1", timeout_s=120, what="w1 to claim the run")
+        # The second worker waits beside the first: it must not take a run whose lease is live.
+        second = start_worker(database_url=url, data_dir=data_dir, worker_id="w2", log_path=tmp_path / "w2.log")
+        procs.append(second)
+
+        def ready_to_kill() -> bool:
+            s = sample()
+            assert s.worker_id == "w1", f"w2 took the run from a live w1: {s}\n{first.output()}"
+            assert first.alive(), first.output()
+            return s.checkpoints >= KILL_AT_CHECKPOINT
+
+        wait_for(ready_to_kill, timeout_s=240, interval_s=0.05, what=f"{KILL_AT_CHECKPOINT} checkpoints from w1")
+        first.kill9()
+        killed = sample()
+        with session_factory() as session:
+            resume_from = session.scalars(
+                select(Checkpoint).where(Checkpoint.run_id == run_id).order_by(Checkpoint.version.desc()).limit(1)
+            ).one()
+            w1_steps = list(session.scalars(
+                select(Metric.value).where(Metric.run_id == run_id, Metric.name == "env_steps").order_by(Metric.id)
+            ))
+        assert killed.status == "running" and killed.lease_expires_at is not None
+        max_before = killed.env_steps
+        assert resume_from.env_steps > 0
+
+        def claimed_by_second() -> bool:
+            s = sample()
+            if s.worker_id == "w2":
+                return True
+            assert s.at < killed.lease_expires_at + timedelta(seconds=60), "nobody reclaimed the run"
+            return False
+
+        wait_for(claimed_by_second, timeout_s=120, interval_s=0.05, what="w2 to reclaim the run")
+        claimed_at = next(s.at for s in samples if s.worker_id == "w2")
+        # ...and not before the dead worker's lease had expired (sampling is every 50 ms).
+        assert claimed_at >= killed.lease_expires_at - timedelta(seconds=0.5), (claimed_at, killed.lease_expires_at)
+
+        # Label until the run is close to its end, so that no label can arrive after its final retrain.
+        def near_the_end() -> bool:
+            s = sample()
+            return s.status != "running" or s.env_steps >= TOTAL_STEPS - 3 * N_STEPS or not thread.is_alive()
+
+        wait_for(near_the_end, timeout_s=300, interval_s=0.2, what="the run to near its end")
+        rater.stop.set()
+        check_rater(rater, thread, timeout_s=30)
+        assert second.wait(timeout_s=240) == 0, second.output()
+        sample()
+    finally:
+        for proc in procs:
+            proc.cleanup()
+
+    with session_factory() as session:
+        run = session.get(Run, run_id)
+        assert run is not None
+        assert run.status == "done", (run.status, run.error, second.output())
+        assert run.worker_id == "w2" and run.env_steps >= TOTAL_STEPS
+        checkpoints = list(session.scalars(
+            select(Checkpoint).where(Checkpoint.run_id == run_id).order_by(Checkpoint.version)
+        ))
+        steps = list(session.scalars(
+            select(Metric.value).where(Metric.run_id == run_id, Metric.name == "env_steps").order_by(Metric.id)
+        ))
+        labels = list(session.scalars(select(Label).where(Label.run_id == run_id).order_by(Label.id)))
+
+    # Every checkpoint version once, in order: w2 went on from w1's numbering, it did not start over.
+    assert [c.version for c in checkpoints] == list(range(1, len(checkpoints) + 1))
+    assert len(checkpoints) > resume_from.version
+
+    # The step count goes back at most to the checkpoint the run resumed from: never further
+    # back than the steps since w1's last checkpoint (one checkpoint interval).
+    since_checkpoint = max_before - resume_from.env_steps
+    after = steps[len(w1_steps):]
+    assert after, "w2 logged no progress"
+    assert min(after) >= resume_from.env_steps, (resume_from.env_steps, after[:3])
+    assert max_before - min(after) <= since_checkpoint
+    after_samples = [s.env_steps for s in samples if s.at >= claimed_at]
+    assert min(after_samples) >= resume_from.env_steps
+    for series in (w1_steps, after):  # each worker's own count only goes forward
+        assert series == sorted(series)
+
+    # No label lost, none trained on twice: the final reward model saw exactly the trainable labels.
+    given = set(rater.acked)
+    assert given == {label.client_id for label in labels}
+    undone = set(rater.undone)
+    skipped = {cid for cid, body in rater.sent.items() if body.get("skip")}
+    assert undone and skipped
+    trainable = sorted(label.id for label in labels if label.client_id not in undone | skipped)
+    final = checkpoints[-1]
+    assert sorted(final.label_ids) == trainable, (final.label_ids, trainable)
+    assert final.n_labels == len(trainable)
+    for checkpoint in checkpoints:
+        assert len(set(checkpoint.label_ids)) == len(checkpoint.label_ids)
+    # w2 trained on labels given after the kill, as well as the ones w1 had seen.
+    assert set(resume_from.label_ids) < set(final.label_ids)
+
+
+ORPHAN_GRACE_S = 60.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
+def test_a_worker_killed_while_its_clip_process_starts_leaves_no_orphan(
+    settings: Settings, session_factory: sessionmaker[Session], tmp_path: Path
+) -> None:
+    """A worker killed with SIGKILL must not leave its clip-rendering child behind, holding a
+    database connection and a GL context forever, even when it dies while the child is still
+    starting up (importing, opening its renderer)."""
+    run_id, _token = make_trainer_experiment(session_factory)
+    worker = start_worker(database_url=settings.database_url, data_dir=settings.data_dir, worker_id="w1",
+                          log_path=tmp_path / "w1.log")
+    try:
+        wait_for(lambda: sample_run(session_factory, run_id).worker_id == "w1", timeout_s=120,
+                 what="the worker to claim the run")
+        # The clip process is a multiprocessing "spawn" child of the worker: kill as it appears.
+        clip_processes = wait_for(
+            lambda: [pid for pid in descendants(worker.pid) if "multiprocessing.spawn" in cmdline(pid)],
+            timeout_s=120, interval_s=0.05, what="the clip process to start",
+        )
+        children = descendants(worker.pid)
+        assert all(is_running(pid) for pid in clip_processes)
+        worker.kill9()
+        deadline = time.monotonic() + ORPHAN_GRACE_S
+        while time.monotonic() < deadline and any(is_running(pid) for pid in children):
+            time.sleep(0.2)
+        left = {pid: cmdline(pid)[:120] for pid in children if is_running(pid)}
+        assert not left, f"processes of the killed worker still run {ORPHAN_GRACE_S:.0f} s later: {left}"
+    finally:
+        worker.cleanup()
+
+
+# --- 3. a restart in the middle of a participant's timed condition -------------------------------
+
+CONDITION_MINUTES = 10.0
+
+
+def make_timed_participant(session_factory: sessionmaker[Session], real_segment, real_clip) -> tuple[str, int]:
+    """consent, samples, condition (rating, 10 minutes), questionnaire, condition (preference), ..."""
+    conditions = [RatingCondition(n_classes=len(CLASSES), class_labels=tuple(CLASSES)), PreferenceCondition()]
+    with session_factory() as session:
+        experiment = Experiment(
+            name="timed", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions(conditions),
+            flow="study", practice_queries=0, condition_minutes=CONDITION_MINUTES, break_minutes=0,
+            questionnaire_after_condition="nasa-tlx", questionnaire_final=None,
+        )
+        session.add(experiment)
+        session.flush()
+        participant = create_participant(session, experiment=experiment)
+        runs = []
+        for position, condition in enumerate(conditions):
+            run = create_run(session, experiment=experiment, condition=condition)
+            assign(session, participant=participant, run=run, position=position)
+            runs.append(run)
+        add_rating_queries(session, run_id=runs[0].id, segment=real_segment, clip=real_clip, n=6)
+        session.commit()
+        return participant.token, runs[0].id
+
+
+def timed_get(http: httpx.Client, path: str) -> tuple[httpx.Response, float, float, datetime, datetime]:
+    """The response, and the monotonic and wall-clock times just before and just after it."""
+    t0, w0 = time.monotonic(), datetime.now(UTC)
+    r = http.get(path)
+    return r, t0, time.monotonic(), w0, datetime.now(UTC)
+
+
+def post_label(http: httpx.Client, token: str, rating: int) -> httpx.Response:
+    query = http.get(f"/api/participant/{token}/next")
+    assert query.status_code == 200, query.text
+    assert query.json()["practice"] is False
+    return http.post(f"/api/participant/{token}/labels",
+                     json={"id": uuid.uuid4().hex, "query_id": query.json()["query_id"], "rating": rating})
+
+
+@pytest.mark.slow
+def test_a_timed_condition_goes_on_after_a_server_kill_with_the_right_timer(
+    settings: Settings, session_factory: sessionmaker[Session], real_segment, real_clip, tmp_path: Path
+) -> None:
+    token, run_id = make_timed_participant(session_factory, real_segment, real_clip)
+    port = free_port()
+    servers: list[Server] = []
+
+    def serve() -> Server:
+        servers.append(start_server(database_url=settings.database_url, data_dir=settings.data_dir, port=port,
+                                    log_path=tmp_path / f"server-{len(servers)}.log"))
+        return servers[-1]
+
+    api = f"/api/participant/{token}"
+    try:
+        server = serve()
+        with httpx.Client(base_url=server.base_url, timeout=20) as http:
+            assert http.get(f"/p/{token}").status_code == 200
+            assert http.post(f"{api}/consent", json={"from_stage": 0, "consent": True}).json()["kind"] == "samples"
+            s = http.post(f"{api}/advance", json={"from_stage": 1}).json()
+            assert (s["kind"], s["index"], s["condition"]["kind"]) == ("condition", 2, "rating")
+            assert post_label(http, token, 1).status_code == 201
+            before, b0, b1, _, _ = timed_get(http, f"{api}/stage")
+        assert before.status_code == 200
+        before_stage = before.json()
+
+        server.kill9()
+        time.sleep(3.0)  # the participant waits on a dead server
+        server = serve()
+
+        with httpx.Client(base_url=server.base_url, timeout=20) as http:
+            after, a0, a1, wall0, wall1 = timed_get(http, f"{api}/stage")
+            assert after.status_code == 200, after.text
+            after_stage = after.json()
+            # Same stage, same stored start and end; one label given so far.
+            for key in ("index", "kind", "position", "started_at", "ends_at", "condition", "total"):
+                assert after_stage[key] == before_stage[key], key
+            assert after_stage["labels_given"] == 1
+            # The timer went on while the server was down: seconds_left fell by the wall time
+            # between the two requests (within the requests' own durations), not reset.
+            fell = before_stage["seconds_left"] - after_stage["seconds_left"]
+            assert (a0 - b1) - 0.25 <= fell <= (a1 - b0) + 0.25, (fell, a0 - b1, a1 - b0)
+            assert fell >= 3.0
+            ends_at = datetime.fromisoformat(after_stage["ends_at"])
+            assert (ends_at - wall1).total_seconds() - 0.25 <= after_stage["seconds_left"] \
+                <= (ends_at - wall0).total_seconds() + 0.25
+
+            # A reload of the page does not restart the timer either.
+            assert http.get(f"/p/{token}").status_code == 200
+            assert http.get(f"{api}/stage").json()["ends_at"] == before_stage["ends_at"]
+
+            # Labels still post, and count; the condition is still running.
+            r = post_label(http, token, 2)
+            assert r.status_code == 201, r.text
+            assert r.json()["labels_given"] == 2
+            assert http.post(f"{api}/advance", json={"from_stage": 2}).status_code == 409
+
+            # The restarted server ends the condition at the stored end time: move it to just ahead.
+            with session_factory() as session:
+                participant = session.scalars(select(Participant).where(Participant.token == token)).one()
+                assignment = session.scalars(
+                    select(Assignment).where(Assignment.participant_id == participant.id, Assignment.position == 0)
+                ).one()
+                assert assignment.started_at is not None and assignment.ends_at is not None
+                assert assignment.ends_at == ends_at
+                assert assignment.ends_at - assignment.started_at == timedelta(minutes=CONDITION_MINUTES)
+                assignment.ends_at = utcnow() + timedelta(seconds=1.5)
+                session.commit()
+            time.sleep(2.0)
+            query = http.get(f"{api}/next")
+            assert query.status_code == 409 and "time is up" in query.json()["detail"]
+            s = http.post(f"{api}/advance", json={"from_stage": 2})
+            assert s.status_code == 200 and s.json()["kind"] == "questionnaire", s.text
+    finally:
+        for server in servers:
+            server.cleanup()
+
+    with session_factory() as session:
+        labels = list(session.scalars(select(Label).where(Label.run_id == run_id)))
+    assert len(labels) == 2 and not any(label.practice for label in labels)
+
+
+# --- 4. the database locked or unavailable: 503 with Retry-After, never a 500 ------------------------
+
+
+def assert_clear_503(r: httpx.Response) -> None:
+    assert r.status_code == 503, (r.status_code, r.text[:500])
+    assert r.headers["content-type"].startswith("application/json")
+    assert int(r.headers["retry-after"]) >= 1
+    detail = r.json()["detail"]
+    assert isinstance(detail, str) and detail
+    assert "Traceback" not in r.text and "sqlalchemy" not in r.text.lower() and "psycopg" not in r.text.lower()
+
+
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
+def test_a_locked_sqlite_database_gives_503_and_retry_after_then_the_retry_succeeds(
+    settings: Settings, session_factory: sessionmaker[Session], study: Study
+) -> None:
+    app = create_app(settings.model_copy(update={"sqlite_busy_timeout_ms": 200}))
+    path = make_url(settings.database_url).database
+    assert path
+    with TestClient(app, raise_server_exceptions=False) as client:
+        api = f"/api/participant/{study.token}"
+        query_id = client.get(f"{api}/next").json()["query_id"]
+        body = {"id": uuid.uuid4().hex, "query_id": query_id, "rating": 2}
+
+        locker = sqlite3.connect(path, isolation_level=None, timeout=0)
+        try:
+            locker.execute("BEGIN EXCLUSIVE")
+            started = time.monotonic()
+            r = client.post(f"{api}/labels", json=body)
+            assert_clear_503(r)
+            assert time.monotonic() - started < 5, "the short busy timeout was not applied"
+            # Reads go on in WAL mode: the participant still sees where they are.
+            assert client.get(f"{api}/stage").status_code == 200
+            assert locker.execute("SELECT count(*) FROM label").fetchone() == (0,)
+        finally:
+            locker.execute("ROLLBACK")
+            locker.close()
+
+        retry = client.post(f"{api}/labels", json=body)
+        assert retry.status_code == 201, retry.text
+        assert client.post(f"{api}/labels", json=body).status_code == 200  # a second retry stores nothing
+    app.state.engine.dispose()
+    with session_factory() as session:
+        assert [label.client_id for label in session.scalars(select(Label))] == [body["id"]]
+
+
+def test_an_unreachable_postgresql_server_gives_503_not_500() -> None:
+    url = f"postgresql+psycopg://postgres@127.0.0.1:{free_port()}/nowhere"
+    app = create_app(Settings(database_url=url))
+    with TestClient(app, raise_server_exceptions=False) as client:
+        body = {"id": uuid.uuid4().hex, "query_id": 1, "rating": 0}
+        for method, path, kwargs in [
+            ("GET", "/api/participant/some-token/stage", {}),
+            ("GET", "/api/participant/some-token/next", {}),
+            ("POST", "/api/participant/some-token/labels", {"json": body}),
+            ("GET", "/clips/1.mp4", {}),
+            # With a session cookie to check, the researcher API needs the database too.
+            ("GET", "/api/researcher/experiments", {"headers": {"cookie": "rbrl_session=e30.bm9wZQ"}}),
+        ]:
+            started = time.monotonic()
+            assert_clear_503(client.request(method, path, **kwargs))
+            assert time.monotonic() - started < 10
+        # Without a cookie there is nothing to look up: a plain 401, database or not.
+        assert client.get("/api/researcher/experiments").status_code == 401
+    app.state.engine.dispose()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["postgresql"], indirect=True)
+def test_a_locked_postgresql_table_gives_503_not_a_request_that_hangs(
+    settings: Settings, session_factory: sessionmaker[Session], study: Study
+) -> None:
+    """The PostgreSQL twin of SQLite's busy timeout: a write blocked by another transaction's
+    lock gives up after a bounded time with 503, instead of hanging for as long as the lock is held."""
+    hold_s, answer_within_s = 25.0, 15.0
+    app = create_app(settings)
+    locker = sa.create_engine(settings.database_url)
+    with TestClient(app, raise_server_exceptions=False) as client:
+        api = f"/api/participant/{study.token}"
+        query_id = client.get(f"{api}/next").json()["query_id"]
+        body = {"id": uuid.uuid4().hex, "query_id": query_id, "rating": 2}
+        connection = locker.connect()
+        transaction = connection.begin()
+        # Blocks writes to the queries (as a long trainer transaction or a migration would), not reads.
+        connection.execute(sa.text("LOCK TABLE query IN EXCLUSIVE MODE"))
+        release = threading.Timer(hold_s, transaction.rollback)
+        release.start()
+        try:
+            started = time.monotonic()
+            r = client.post(f"{api}/labels", json=body)
+            took = time.monotonic() - started
+        finally:
+            release.cancel()
+            if transaction.is_active:
+                transaction.rollback()
+            connection.close()
+        assert took < answer_within_s, f"the request hung {took:.1f} s behind the lock (answered {r.status_code})"
+        assert_clear_503(r)
+        assert client.post(f"{api}/labels", json=body).status_code == 201
+    app.state.engine.dispose()
+    locker.dispose()
