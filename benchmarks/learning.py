@@ -18,7 +18,10 @@ and the `## Learning` section of `--markdown` (default docs/benchmarks.md), betw
 
 `--quick` is a smoke size (one env, two conditions, one seed, a few thousand steps) that writes
 under data/learning-quick/ unless `--out` says otherwise, and no markdown unless asked.
-`--replot` rebuilds the figures and table from an existing learning-runs.csv.
+`--replot` rebuilds the figures and table from an existing learning-runs.csv; `--merge` keeps
+the runs already there and runs only the missing ones (to resume, or to add conditions such as
+`--reward-option class_balance=inverse_frequency`, which reruns each RbRL n with that
+RewardModelConfig field changed).
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -87,8 +90,9 @@ class Size:
     """Final return = episode-weighted mean over this many last rollouts in which episodes ended."""
 
 
-# Sized from measurements on the 2-core machine (docs/benchmarks.md, "Learning"): 42 runs in
-# about 50 minutes with two jobs while other work shared the machine.
+# Sized from measurements on the 2-core machine (docs/benchmarks.md, "Learning"): PPO there ran
+# 100–700 env steps/s per job depending on the neighbours' load, and retraining the ensemble on
+# 100 labels took 10–80 s; 42 runs took 52 minutes with two jobs. Far smaller than the paper.
 DEFAULT_SIZE = Size(
     envs=DEFAULT_ENVS, classes=DEFAULT_CLASSES, preference=True, ceiling=True, seeds=3, steps=30_720,
     label_budget=100, labels_per_round=50, first_feedback=4096, feedback_every=10_240, n_envs=4,
@@ -401,44 +405,56 @@ def learning_curves(runs: Sequence[dict[str, Any]], bin_steps: int) -> dict[tupl
 
 
 def plot(runs: Sequence[dict[str, Any]], out_dir: Path, *, bin_steps: int) -> list[Path]:
-    """learning-<env>.png per env: mean ± SE over seeds of the ground-truth return."""
+    """learning-<env>.png per env: mean ± SE over seeds of the ground-truth return.
+
+    Runs with a reward-model option (conditions "rating-n4+...") go to a second figure,
+    learning-<env>-options.png, beside the plain runs of the same n.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     curves = learning_curves(runs, bin_steps)
+    cmap = plt.get_cmap("viridis")
     paths = []
     for env in sorted({env for env, _ in curves}):
         conditions = sorted((c for e, c in curves if e == env), key=_condition_order)
-        # Variants of one n (reward-model options) share its colour, dash-dotted.
         ratings = sorted({c.split("+")[0] for c in conditions if c.startswith("rating-n")}, key=_condition_order)
-        cmap = plt.get_cmap("viridis")
-        fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
-        for condition in conditions:
-            x, mean, se, n_runs = curves[(env, condition)]
-            if condition.startswith("rating-n"):
-                shade = ratings.index(condition.split("+")[0]) / max(len(ratings) - 1, 1)
-                style = dict(color=cmap(0.05 + 0.85 * shade), lw=1.6, ls="-." if "+" in condition else "-")
-            elif condition == "preference":
-                style = dict(color="#d62728", lw=2.2, ls="--")
-            else:
-                style = dict(color="0.35", lw=2.0, ls=":")
-            ok = np.isfinite(mean)
-            ax.plot(x[ok], mean[ok], label=f"{condition_label(condition)} ({n_runs})", **style)
-            band = ok & np.isfinite(se)
-            ax.fill_between(x[band], (mean - se)[band], (mean + se)[band], color=style["color"], alpha=0.15, lw=0)
-        ax.set_title(f"{env}: ground-truth episode return (mean ± s.e. over seeds)")
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("true episode return")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, ncol=2, loc="best")
-        fig.tight_layout()
-        path = out_dir / f"learning-{env}.png"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path)
-        plt.close(fig)
-        paths.append(path)
+        options = sorted({c.split("+", 1)[1] for c in conditions if "+" in c})
+        figures = [("", [c for c in conditions if "+" not in c])]
+        if options:
+            with_options = {c.split("+")[0] for c in conditions if "+" in c}
+            figures.append(("-options", [c for c in conditions if c.split("+")[0] in with_options]))
+        for suffix, shown in figures:
+            fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+            for condition in shown:
+                x, mean, se, n_runs = curves[(env, condition)]
+                if condition.startswith("rating-n"):
+                    shade = ratings.index(condition.split("+")[0]) / max(len(ratings) - 1, 1)
+                    variant = condition.split("+", 1)[1] if "+" in condition else None
+                    ls = ["-.", ":", (0, (5, 1))][options.index(variant) % 3] if variant else "-"
+                    style = dict(color=cmap(0.05 + 0.85 * shade), lw=1.6, ls=ls)
+                elif condition == "preference":
+                    style = dict(color="#d62728", lw=2.2, ls="--")
+                else:
+                    style = dict(color="0.35", lw=2.0, ls=":")
+                ok = np.isfinite(mean)
+                ax.plot(x[ok], mean[ok], label=f"{condition_label(condition)} ({n_runs})", **style)
+                band = ok & np.isfinite(se)
+                ax.fill_between(x[band], (mean - se)[band], (mean + se)[band], color=style["color"], alpha=0.15, lw=0)
+            title = "reward-model options" if suffix else "ground-truth episode return"
+            ax.set_title(f"{env}: {title} (mean ± s.e. over seeds)", fontsize=10)
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel("true episode return")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7 if suffix else 8, ncol=2 if not suffix else 1, loc="best")
+            fig.tight_layout()
+            path = out_dir / f"learning-{env}{suffix}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fig.savefig(path)
+            plt.close(fig)
+            paths.append(path)
     return paths
 
 
@@ -525,7 +541,9 @@ def markdown_section(
             "paper's DeepMind Control Walker): the true return still pays the healthy bonus only while upright."
         )
     lines += [
-        f"- Final return: episode-weighted mean ground-truth return over each run's last rollouts with episodes, "
+        "- Final return: episode-weighted mean ground-truth return over each run's last "
+        + (f"{size.final_rollouts} " if size is not None else "")
+        + "rollouts in which episodes ended, "
         "then mean ± standard error over seeds. *Fraction of ceiling* is final ÷ the true-reward PPO's final; "
         "*normalized* is (final − start) ÷ (ceiling − start), start being the mean return of the first episodes "
         "of all the env's runs (the untrained policy), which is fairer where returns are negative. Reward-model accuracy is on the training labels "
@@ -561,10 +579,10 @@ def markdown_section(
                 "the ceiling is given.",
             ]
         lines.append("")
-        image = next((p for p in images if p.name == f"learning-{env}.png"), None)
-        if image is not None:
+        for image in (p for p in images if p.name in (f"learning-{env}.png", f"learning-{env}-options.png")):
             rel = os.path.relpath(image, markdown_path.parent)
-            lines += [f"![{env} learning curves]({rel})", ""]
+            what = "with reward-model options" if image.stem.endswith("-options") else "learning curves"
+            lines += [f"![{env} {what}]({rel})", ""]
     lines += [NOTES_START, notes.strip("\n"), NOTES_END, "", SECTION_END]
     return "\n".join(lines) + "\n"
 
