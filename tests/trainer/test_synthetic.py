@@ -177,19 +177,20 @@ def test_spearman_matches_hand_computed_values() -> None:
 def test_learned_reward_ranks_unseen_halfcheetah_segments_like_the_true_reward(feedback: str) -> None:
     # After a few rounds, predicted returns of unlabelled pool segments correlate with their true
     # returns (the smoke criterion). Short 5-step segments give many labels in few steps.
+    # Measured: 0.72–0.85 after the last of 8 rounds over seeds 0–3 (0.5 is passed by round 5 or 6).
     config = SyntheticConfig(
         feedback=feedback,
         n_classes=4 if feedback == "rating" else None,
         **{
             **TINY,
             "segment_steps": 5,
-            "total_steps": 3072,
-            "label_budget": 240,
+            "total_steps": 4096,
+            "label_budget": 320,
             "labels_per_round": 40,
             "candidates_multiple": 1,
             "reward": RewardModelConfig(hidden_size=64, n_hidden_layers=2, epochs=30),
         },
     )
     result = run_synthetic(config, np.random.default_rng(0))
-    assert result.rounds[-1].labels_total == 240
+    assert result.rounds[-1].labels_total == 320
     assert result.rows[-1].reward_spearman > 0.5, [r.reward_spearman for r in result.rounds]
