@@ -10,8 +10,6 @@ from pathlib import Path
 
 from app.db import make_engine, make_session_factory
 from app.settings import get_settings
-from trainer.envs import route_mujoco_warnings
-from trainer.worker import work
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,15 +23,19 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s trainer %(levelname)s %(message)s")
-    route_mujoco_warnings()
     stop = threading.Event()
 
     def _request_stop(signum: int, _frame: object) -> None:
         logging.getLogger(__name__).info("signal %d: stopping after this rollout", signum)
         stop.set()
 
+    # Before the slow imports (torch, MuJoCo), so a Ctrl-C while starting stops cleanly too.
     signal.signal(signal.SIGINT, _request_stop)
     signal.signal(signal.SIGTERM, _request_stop)
+    from trainer.envs import route_mujoco_warnings
+    from trainer.worker import work
+
+    route_mujoco_warnings()
 
     engine = make_engine(args.database_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     work(
