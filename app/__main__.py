@@ -44,8 +44,10 @@ def run_all(settings: Settings, *, workers: int = 1) -> int:
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     migrate(settings)
     researcher_url, participant_url = demo_links(settings)
-    web = subprocess.Popen(serve_command(settings))
-    trainers = [subprocess.Popen([sys.executable, "-m", "trainer"]) for _ in range(workers)]
+    # Each child in its own session: a Ctrl-C reaches only this launcher, which then asks each
+    # child to stop (SIGTERM) and waits, so no child is interrupted halfway through starting.
+    web = subprocess.Popen(serve_command(settings), start_new_session=True)
+    trainers = [subprocess.Popen([sys.executable, "-m", "trainer"], start_new_session=True) for _ in range(workers)]
     print(
         "\nRbRL studio is running.\n"
         f"  researcher:  {researcher_url}\n"

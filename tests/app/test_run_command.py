@@ -44,12 +44,12 @@ def test_run_starts_the_demo_and_ctrl_c_stops_every_process(tmp_path: Path, back
                 time.sleep(0.5)
         assert page is not None and page.status_code == 200
         assert "very good" in page.text  # the demo's 4 classes
-        children = subprocess.run(["pgrep", "-g", str(process.pid)], capture_output=True, text=True).stdout.split()
-        assert len(children) >= 4  # the launcher, the web app, two trainers (and their clip processes)
+        children = subprocess.run(["pgrep", "-P", str(process.pid)], capture_output=True, text=True).stdout.split()
+        assert len(children) == 3  # the web app and two trainers
     finally:
         os.killpg(process.pid, signal.SIGINT)
         output, _ = process.communicate(timeout=120)
     assert process.returncode == 0, output
     assert "Traceback" not in output, output
-    left = subprocess.run(["pgrep", "-g", str(process.pid)], capture_output=True, text=True).stdout.split()
+    left = [pid for pid in children if Path(f"/proc/{pid}").exists()]
     assert left == [], "processes were left running"
