@@ -36,6 +36,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from trainer.config import PPOConfig
 from trainer.envs import make_vec_env, obs_act_dims, route_mujoco_warnings
 from trainer.learned_reward import LearnedRewardVecEnv, RewardSnapshot
+from trainer.ppo import make_ppo
 from trainer.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
 from trainer.segments import SegmentData, SegmentRecorder
 from trainer.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
@@ -444,25 +445,6 @@ class _SyntheticCallback(BaseCallback):
         self._episode_returns = []
 
 
-def _make_ppo(env: VecEnv, config: SyntheticConfig) -> PPO:
-    ppo = config.ppo
-    return PPO(
-        "MlpPolicy",
-        env,
-        n_steps=ppo.n_steps // config.n_envs,
-        batch_size=ppo.batch_size,
-        n_epochs=ppo.n_epochs,
-        learning_rate=ppo.learning_rate,
-        gamma=ppo.gamma,
-        gae_lambda=ppo.gae_lambda,
-        clip_range=ppo.clip_range,
-        ent_coef=ppo.ent_coef,
-        seed=config.seed,
-        device=ppo.device,
-        verbose=0,
-    )
-
-
 def run_synthetic(config: SyntheticConfig, rng: np.random.Generator) -> SyntheticResult:
     """Train PPO for `config.total_steps` with synthetic feedback (or the true reward).
 
@@ -488,7 +470,7 @@ def run_synthetic(config: SyntheticConfig, rng: np.random.Generator) -> Syntheti
         reward_env = LearnedRewardVecEnv(recorder, RewardSnapshot.from_ensemble(ensemble))
         feedback = SyntheticFeedback(config, ensemble=ensemble, recorder=recorder, reward_env=reward_env, rng=rng)
         env = reward_env
-    model = _make_ppo(env, config)
+    model = make_ppo(env, config.ppo, seed=config.seed)
     callback = _SyntheticCallback(feedback, started)
     model.learn(total_timesteps=config.total_steps, callback=callback)
     venv.close()
