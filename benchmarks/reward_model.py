@@ -6,9 +6,9 @@
    (what relabelling each env step would cost), in µs, beside one raw ``env.step`` of
    HalfCheetah-v5 (the baseline), interleaved; also under ``torch.inference_mode()``, the module
    path (``forward``), ``RewardSnapshot`` (trainer.learned_reward: the frozen copy the worker
-   uses), and both on a whole rollout's 2,048 rows at once (what ``RelabelRollout`` does). In
-   context: PPO rollouts and updates (the trainer's PPOConfig, one env) with each reward
-   function relabelling whole rollouts, and with none.
+   uses), and both on a batch of ``CHUNK_STEPS`` rows (what ``RelabellingRolloutBuffer`` hands
+   its background thread). In context: PPO rollouts and updates (the trainer's PPOConfig, one
+   env) with each reward function relabelling the rollouts, and with none.
 2. Retraining: one ``train_ratings`` round with the default RewardModelConfig for 100, 250,
    500, 1000 and 2000 labels (segments of T=30 steps, obs 17, act 6, 4 classes; ratings from
    a synthetic rule), from fresh weights ("first round") and then continuing with 10 more labels
@@ -64,7 +64,7 @@ from benchmarks.common import (
 from trainer.envs import route_mujoco_warnings
 from trainer.reward_model import RewardEnsemble, RewardModelConfig
 
-from trainer.learned_reward import RewardSnapshot
+from trainer.learned_reward import CHUNK_STEPS, RewardSnapshot
 
 SECTION = "Reward model"
 PLOT = ROOT / "docs" / "reward-retraining.png"
@@ -179,7 +179,7 @@ def measure_ppo(
 
     from trainer.config import PPOConfig
     from trainer.envs import make_vec_env
-    from trainer.learned_reward import LearnedRewardVecEnv
+    from trainer.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer
     from trainer.ppo import make_ppo
     from trainer.segments import SegmentRecorder
 
@@ -199,22 +199,22 @@ def measure_ppo(
 
     ppo_cfg = dataclasses.replace(PPOConfig(), n_steps=n_steps, n_epochs=n_epochs, batch_size=min(64, n_steps))
     models = {}
-    relabels: dict[str, list[BaseCallback]] = {}
     for name, fn in reward_fns.items():
         venv = make_vec_env(ENV_ID, {}, seed=SEED)
         env = SegmentRecorder(venv, segment_steps=T, pool_size=500)
-        relabels[name] = []
-        if fn is not None:
-            env = LearnedRewardVecEnv(env, fn)
-            relabels[name] = [env.relabel_callback()]  # r̂ of the whole rollout, at its end
-        models[name] = make_ppo(env, ppo_cfg, seed=SEED)
+        if fn is None:
+            models[name] = make_ppo(env, ppo_cfg, seed=SEED)
+        else:
+            reward_env = LearnedRewardVecEnv(env, fn)
+            models[name] = make_ppo(reward_env, ppo_cfg, seed=SEED, rollout_buffer_class=RelabellingRolloutBuffer)
+            reward_env.attach(models[name])  # r̂ of the rollout, in batches as it goes
     results = {name: PPOResult(name, [], [], n_steps) for name in reward_fns}
     for name, model in models.items():  # warm-up rollout + update
-        model.learn(total_timesteps=n_steps, callback=relabels[name], reset_num_timesteps=False)
+        model.learn(total_timesteps=n_steps, reset_num_timesteps=False)
     for _ in range(repeats):
         for name, model in models.items():
-            clock = Clock()  # after the relabelling: the rollout's time includes it
-            model.learn(total_timesteps=n_steps, callback=[*relabels[name], clock], reset_num_timesteps=False)
+            clock = Clock()  # the rollout ends once r̂ is in: its time includes relabelling
+            model.learn(total_timesteps=n_steps, callback=clock, reset_num_timesteps=False)
             t1 = time.perf_counter()
             results[name].rollout.append(clock.end - clock.start)
             results[name].update.append(t1 - clock.end)
@@ -457,8 +457,8 @@ def main(argv: list[str] | None = None) -> int:
         check_act = np.random.default_rng(2).uniform(-1, 1, (64, ACT_DIM)).astype(np.float32)
         snap = RewardSnapshot.from_ensemble(ensemble)
         max_diff = float(np.max(np.abs(snap(check_rows, check_act) - ensemble.predict_reward(check_rows, check_act))))
-        # A whole rollout's rows at once (2048 = PPOConfig.n_steps), what RelabelRollout does.
-        batch_rows = 256 if quick else 2048
+        # The rows of one background batch, as RelabellingRolloutBuffer evaluates them.
+        batch_rows = CHUNK_STEPS
         batch_obs = np.random.default_rng(3).standard_normal((batch_rows, OBS_DIM))
         batch_act = np.random.default_rng(4).uniform(-1, 1, (batch_rows, ACT_DIM)).astype(np.float32)
         batch_snap = RewardSnapshot.from_ensemble(ensemble)
@@ -610,8 +610,9 @@ def report(
         "### Inference per env step",
         "",
         (f"One (1, {OBS_DIM}) float64 observation and (1, {ACT_DIM}) float32 action per call, as a "
-        "per-step reward wrapper would pass them (the worker instead relabels each whole rollout at "
-        "its end, `RelabelRollout`: the batch rows below); fresh default ensemble (3 members x 3x256). "
+        "per-step reward wrapper would pass them (the worker instead relabels its rollouts in batches "
+        f"of {CHUNK_STEPS} steps on a background thread, `RelabellingRolloutBuffer`: the batch rows "
+        "below); fresh default ensemble (3 members x 3x256). "
         f"Interleaved with the baseline, {base.n} samples of {number} calls each; µs per call, median (min)."),
         "",
         md_table(["per step", "µs median (min)", "CPU µs", "vs env.step", "vs predict_reward"], inf_rows),
@@ -627,7 +628,7 @@ def report(
     )
     for name, (rows, st) in batched.items():
         lines.append(
-            f"- {name} on a batch of {rows} rows (a whole rollout at once): {fmt(1e6 * st.median / rows, 1)} µs "
+            f"- {name} on a batch of {rows} rows (one background batch): {fmt(1e6 * st.median / rows, 1)} µs "
             f"per row, {st.median / rows / base.median:.2f}x an env.step."
         )
     lines += [

@@ -30,7 +30,8 @@ def route_mujoco_warnings() -> None:
 class PhysicsStateInfo(gym.Wrapper):
     """Puts the MuJoCo state the action was taken in (`qpos`, `qvel`) into `info`.
 
-    Those states are all that is needed to re-render a segment later, off-screen.
+    Those states are all that is needed to re-render a segment later, off-screen. For one env
+    stepped by hand (a policy's video); the trainer's vec envs are recorded by SegmentRecorder.
     """
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
@@ -56,11 +57,14 @@ def segment_steps_for(seconds: float, dt: float) -> int:
 
 
 def make_vec_env(env_id: str, env_kwargs: dict[str, Any], *, seed: int, n_envs: int = 1) -> DummyVecEnv:
-    """Vectorised env; Monitor sits under the reward swap, so it records the true episode return."""
+    """Vectorised env; Monitor sits under the reward swap, so it records the true episode return.
+
+    In-process (DummyVecEnv): the segment recorder reads each env's MuJoCo state directly.
+    """
 
     def make(rank: int):  # type: ignore[no-untyped-def]
         def _init() -> gym.Env:
-            env = Monitor(PhysicsStateInfo(gym.make(env_id, **env_kwargs)))
+            env = Monitor(gym.make(env_id, **env_kwargs))
             env.reset(seed=seed + rank)
             env.action_space.seed(seed + rank)
             return env

@@ -1,23 +1,25 @@
 """The learner's reward: r̂(s, a) from the reward model, in place of the env's own.
 
 During a rollout the env's reward is hidden (steps report 0; the true reward goes to
-`info["true_reward"]`); at the rollout's end `RelabelRollout` evaluates r̂ on the whole
-rollout buffer in one batch and recomputes returns and advantages. One batched call costs
-a fraction of 2,048 single-row calls (see docs/benchmarks.md, "Reward model"), and one
-reward function labels every step of a rollout even if a retrained model is swapped in.
+`info["true_reward"]`). The PPO's rollout buffer (`RelabellingRolloutBuffer`) adds r̂ to
+every reward just before stable-baselines3 computes returns and advantages from them. r̂ is
+evaluated in batches of `CHUNK_STEPS` steps on a background thread while the rollout goes
+on: one batched call costs a fraction of many single-row calls (docs/benchmarks.md,
+"Reward model"), and torch releases the GIL in its kernels, so the learner only waits for
+the last batch. One reward function labels each whole rollout: the one set when it began.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 import torch
 from gymnasium import spaces
-from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import RolloutBuffer
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
@@ -26,81 +28,131 @@ from trainer.reward_model import mean_mlp_reward
 # (obs (N, obs_dim), actions (N, act_dim)) -> rewards (N,)
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
+CHUNK_STEPS = 128
+"""Rollout steps per background r̂ batch: big enough to batch well, small enough that the
+last one (the learner waits for it) is short."""
+
 
 class LearnedRewardVecEnv(VecEnvWrapper):
-    """Hides the env's reward from the learner; `RelabelRollout` puts r̂ in its place.
+    """Hides the env's reward from the learner; its `RelabellingRolloutBuffer` puts r̂ in its place.
 
     Each step reports reward 0 and keeps the env's own in `info["true_reward"]`. SB3 adds
     γ·V(terminal obs) to the reward of a time-limit truncation; relabelling adds r̂ to the
     buffer, so that bootstrap survives. `reward_fn` may be swapped at any time: the one set
-    at a rollout's end labels the whole rollout.
+    when a rollout starts labels that whole rollout.
     """
 
     def __init__(self, venv: VecEnv, reward_fn: RewardFn) -> None:
         super().__init__(venv)
         self.reward_fn = reward_fn
-        self.relabelled_by: RelabelRollout | None = None
+        self.buffer: RelabellingRolloutBuffer | None = None
 
     def set_reward_fn(self, reward_fn: RewardFn) -> None:
         self.reward_fn = reward_fn
 
-    def relabel_callback(self) -> RelabelRollout:
-        """The callback to pass to `learn`; without it PPO would learn from zeros."""
-        return RelabelRollout(self)
+    def attach(self, model: OnPolicyAlgorithm) -> None:
+        """Have `model`'s rollout buffer add this env's r̂; call after building or loading it."""
+        buffer = model.rollout_buffer
+        if not isinstance(buffer, RelabellingRolloutBuffer):
+            raise TypeError(
+                f"the model's rollout buffer is a {type(buffer).__name__}: build it with "
+                "rollout_buffer_class=RelabellingRolloutBuffer, or it learns from zeros"
+            )
+        buffer.reward_env = self
+        buffer.env_actions = _env_actions(model)
+        self.buffer = buffer
 
     def reset(self) -> VecEnvObs:
         return self.venv.reset()
 
     def step_wait(self) -> VecEnvStepReturn:
-        if self.relabelled_by is None:
+        if self.buffer is None:
             raise RuntimeError(
-                "LearnedRewardVecEnv reports reward 0 until RelabelRollout fills in r̂: "
-                "pass env.relabel_callback() to learn(callback=...)"
+                "LearnedRewardVecEnv reports reward 0 until its rollout buffer adds r̂: "
+                "build the PPO with rollout_buffer_class=RelabellingRolloutBuffer and call env.attach(model)"
             )
         obs, true_rewards, dones, infos = self.venv.step_wait()
         for info, true_reward in zip(infos, true_rewards):
             info["true_reward"] = float(true_reward)
         return obs, np.zeros(self.num_envs, dtype=np.float32), dones, infos
 
+    def close(self) -> None:
+        if self.buffer is not None:
+            self.buffer.close()
+        super().close()
 
-class RelabelRollout(BaseCallback):
-    """At each rollout's end: rewards += r̂(s, a) over the buffer, then returns and advantages again.
 
-    s is the observation each action was taken from, a the action the env received (clipped
-    to the action space, as SB3 does before stepping; the buffer keeps the unclipped one).
+def _unchanged(actions: np.ndarray) -> np.ndarray:
+    return actions
+
+
+def _env_actions(model: OnPolicyAlgorithm) -> Callable[[np.ndarray], np.ndarray]:
+    """The actions the env received, from the ones the buffer keeps (before SB3 clipped them)."""
+    space = model.action_space
+    if not isinstance(space, spaces.Box):
+        return _unchanged
+    if model.policy.squash_output:
+        return model.policy.unscale_action
+    return lambda actions: np.clip(actions, space.low, space.high)
+
+
+class RelabellingRolloutBuffer(RolloutBuffer):
+    """SB3's rollout buffer, adding r̂(s, a) to each reward before returns and advantages.
+
+    s is the observation each action was taken from, a the action the env received. r̂ of
+    each `CHUNK_STEPS` steps is computed on a background thread as soon as they are in.
     """
 
-    def __init__(self, reward_env: LearnedRewardVecEnv) -> None:
-        super().__init__()
-        self.reward_env = reward_env
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        # Set by LearnedRewardVecEnv.attach once the model exists.
+        self.reward_env: LearnedRewardVecEnv | None = None
+        self.env_actions: Callable[[np.ndarray], np.ndarray] = _unchanged
+        self._executor: ThreadPoolExecutor | None = None
+        self._chunks: list[tuple[int, int, Future[np.ndarray]]] = []
+        self._reward_fn: RewardFn | None = None
+        super().__init__(*args, **kwargs)
 
-    def _init_callback(self) -> None:
-        self.reward_env.relabelled_by = self
+    def reset(self) -> None:
+        super().reset()  # new arrays: r̂ still being computed for the last ones is dropped
+        self._chunks = []
+        # The reward fn in place as the rollout begins labels all of it.
+        self._reward_fn = self.reward_env.reward_fn if self.reward_env is not None else None
 
-    def _on_step(self) -> bool:
-        return True
+    def add(self, *args: Any, **kwargs: Any) -> None:
+        super().add(*args, **kwargs)
+        if self.pos % CHUNK_STEPS == 0:
+            self._submit_up_to(self.pos)
 
-    def _on_rollout_end(self) -> None:
-        relabel(self.model, self.model.rollout_buffer, self.reward_env.reward_fn,  # type: ignore[attr-defined]
-                last_values=self.locals["values"], dones=self.locals["dones"])
+    def compute_returns_and_advantage(self, last_values: torch.Tensor, dones: np.ndarray) -> None:
+        if self._reward_fn is None:
+            raise RuntimeError("no reward function: call LearnedRewardVecEnv.attach(model) before learning")
+        self._submit_up_to(self.pos)
+        for start, stop, rewards in self._chunks:
+            self.rewards[start:stop] += rewards.result()
+        self._chunks = []
+        super().compute_returns_and_advantage(last_values=last_values, dones=dones)
 
+    def _submit_up_to(self, stop: int) -> None:
+        start = self._chunks[-1][1] if self._chunks else 0
+        if stop <= start or self._reward_fn is None:
+            return
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="relabel")
+        # Rows [start, stop) are complete and stay as they are until the next reset.
+        obs = self.observations[start:stop]
+        actions = self.actions[start:stop]
+        self._chunks.append((start, stop, self._executor.submit(self._rewards, self._reward_fn, obs, actions)))
 
-def relabel(
-    model: BaseAlgorithm, buffer: RolloutBuffer, reward_fn: RewardFn, *, last_values: torch.Tensor, dones: np.ndarray
-) -> None:
-    """Add r̂ of every (s, a) in a full rollout buffer to its rewards; recompute GAE."""
-    n_steps, n_envs = buffer.rewards.shape
-    obs = buffer.observations.reshape(n_steps * n_envs, -1)
-    actions = buffer.actions.reshape(n_steps * n_envs, -1)
-    space = model.action_space
-    if isinstance(space, spaces.Box):
-        if model.policy.squash_output:
-            actions = model.policy.unscale_action(actions)
-        else:
-            actions = np.clip(actions, space.low, space.high)
-    rewards = np.asarray(reward_fn(obs, actions), dtype=np.float32).reshape(n_steps, n_envs)
-    buffer.rewards += rewards
-    buffer.compute_returns_and_advantage(last_values=last_values, dones=dones)
+    def _rewards(self, reward_fn: RewardFn, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        steps, n_envs = actions.shape[:2]
+        flat_actions = self.env_actions(actions.reshape(steps * n_envs, -1))
+        rewards = reward_fn(obs.reshape(steps * n_envs, -1), flat_actions)
+        return np.asarray(rewards, dtype=np.float32).reshape(steps, n_envs)
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
 
 
 class RewardSnapshot:

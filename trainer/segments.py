@@ -8,7 +8,7 @@ from io import BytesIO
 from pathlib import Path
 
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 
@@ -45,56 +45,75 @@ def array_from_bytes(data: bytes) -> np.ndarray:
 class SegmentRecorder(VecEnvWrapper):
     """Records every step and cuts non-overlapping segments of `segment_steps` steps.
 
-    Sits below the learned-reward wrapper, so the rewards it sees are the env's own. Segments
-    never cross an episode boundary. The newest `pool_size` segments are kept as candidates.
+    Sits below the learned-reward wrapper, so the rewards it sees are the env's own. It reads
+    the MuJoCo state each action is taken in (what re-rendering needs) from the envs
+    themselves, so they must live in this process: a DummyVecEnv underneath. Segments never
+    cross an episode boundary. The newest `pool_size` segments are kept as candidates.
     """
 
     def __init__(self, venv: VecEnv, *, segment_steps: int, pool_size: int) -> None:
         super().__init__(venv)
+        base = venv.unwrapped
+        if not isinstance(base, DummyVecEnv):
+            raise TypeError(
+                f"SegmentRecorder reads MuJoCo states from the envs, so it needs a DummyVecEnv underneath, "
+                f"not a {type(base).__name__}"
+            )
         self.segment_steps = segment_steps
         self.pool: deque[SegmentData] = deque(maxlen=pool_size)
         self.steps_seen = 0
+        # Fixed for an env's life: gymnasium's MujocoEnv resets its MjData in place.
+        self._physics = [env.unwrapped.data for env in base.envs]  # type: ignore[attr-defined]
+        n, k = venv.num_envs, segment_steps
+        obs_dim = int(np.prod(venv.observation_space.shape or ()))
+        act_dim = int(np.prod(venv.action_space.shape or ()))
+        nq, nv = self._physics[0].qpos.size, self._physics[0].qvel.size
+        # Per env, the segment being recorded; `_filled[i]` of its k rows are in.
+        self._obs = np.zeros((n, k, obs_dim), dtype=np.float32)
+        self._act = np.zeros((n, k, act_dim), dtype=np.float32)
+        self._qpos = np.zeros((n, k, nq))
+        self._qvel = np.zeros((n, k, nv))
+        self._rewards = np.zeros((n, k))
+        self._filled = [0] * n
         self._last_obs: np.ndarray | None = None
-        self._actions: np.ndarray | None = None
-        self._buffers: list[list[tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]]] = [
-            [] for _ in range(venv.num_envs)
-        ]
 
     def reset(self) -> VecEnvObs:
         obs = self.venv.reset()
         self._last_obs = np.asarray(obs)
-        self._buffers = [[] for _ in range(self.num_envs)]
+        self._filled = [0] * self.num_envs
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions)
+        assert self._last_obs is not None, "step before reset"
+        for i, physics in enumerate(self._physics):
+            t = self._filled[i]
+            self._obs[i, t] = self._last_obs[i]
+            self._act[i, t] = actions[i]
+            self._qpos[i, t] = physics.qpos
+            self._qvel[i, t] = physics.qvel
         self.venv.step_async(actions)
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
-        assert self._last_obs is not None and self._actions is not None, "step before reset"
         self.steps_seen += self.num_envs
         for i in range(self.num_envs):
-            buffer = self._buffers[i]
-            buffer.append(
-                (self._last_obs[i], self._actions[i], float(rewards[i]), infos[i]["qpos"], infos[i]["qvel"])
-            )
-            if len(buffer) == self.segment_steps:
-                self.pool.append(self._cut(buffer))
-                buffer.clear()
-            if dones[i]:
-                buffer.clear()
+            self._rewards[i, self._filled[i]] = rewards[i]
+            self._filled[i] += 1
+            if self._filled[i] == self.segment_steps:
+                self.pool.append(self._cut(i))
+                self._filled[i] = 0
+            elif dones[i]:
+                self._filled[i] = 0  # the next step starts a new episode
         self._last_obs = np.asarray(obs)
         return obs, rewards, dones, infos
 
-    def _cut(self, buffer: list[tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]]) -> SegmentData:
-        obs, act, rew, qpos, qvel = zip(*buffer)
+    def _cut(self, i: int) -> SegmentData:
         return SegmentData(
-            observations=np.stack(obs).astype(np.float32),
-            actions=np.stack(act).astype(np.float32),
-            qpos=np.stack(qpos),
-            qvel=np.stack(qvel),
-            true_return=float(np.sum(rew)),
+            observations=self._obs[i].copy(),
+            actions=self._act[i].copy(),
+            qpos=self._qpos[i].copy(),
+            qvel=self._qvel[i].copy(),
+            true_return=float(self._rewards[i].sum()),
             env_step=self.steps_seen,
         )
 

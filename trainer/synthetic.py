@@ -35,7 +35,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from trainer.config import PPOConfig
 from trainer.envs import make_vec_env, obs_act_dims, route_mujoco_warnings
-from trainer.learned_reward import LearnedRewardVecEnv, RewardSnapshot
+from trainer.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer, RewardSnapshot
 from trainer.ppo import make_ppo
 from trainer.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
 from trainer.segments import SegmentData, SegmentRecorder
@@ -474,13 +474,13 @@ def run_synthetic(config: SyntheticConfig, rng: np.random.Generator) -> Syntheti
         reward_env = LearnedRewardVecEnv(recorder, RewardSnapshot.from_ensemble(ensemble))
         feedback = SyntheticFeedback(config, ensemble=ensemble, recorder=recorder, reward_env=reward_env, rng=rng)
         env = reward_env
-    model = make_ppo(env, config.ppo, seed=config.seed)
-    callback = _SyntheticCallback(feedback, started)
-    callbacks: list[BaseCallback] = [callback]
+    buffer_class = RelabellingRolloutBuffer if feedback is not None else None
+    model = make_ppo(env, config.ppo, seed=config.seed, rollout_buffer_class=buffer_class)
     if feedback is not None:
-        callbacks.insert(0, feedback.reward_env.relabel_callback())  # before the feedback round swaps r̂
-    model.learn(total_timesteps=config.total_steps, callback=callbacks)
-    venv.close()
+        feedback.reward_env.attach(model)
+    callback = _SyntheticCallback(feedback, started)
+    model.learn(total_timesteps=config.total_steps, callback=callback)
+    env.close()
     return SyntheticResult(
         config=config,
         rows=callback.rows,

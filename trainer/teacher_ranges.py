@@ -112,9 +112,11 @@ def train_ppo(env_id: str, env_kwargs: dict[str, Any], *, steps: int, seed: int)
     from stable_baselines3 import PPO
     from stable_baselines3.common.monitor import Monitor
 
+    from trainer.ppo import without_log_folder
+
     env = Monitor(gym.make(env_id, **env_kwargs))
     env.reset(seed=seed)
-    model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
+    model = without_log_folder(PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0))
     model.learn(total_timesteps=steps)
     return model
 

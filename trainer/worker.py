@@ -40,8 +40,12 @@ from trainer.envs import (
     obs_act_dims,
     segment_steps_for,
 )
-from trainer.learned_reward import LearnedRewardVecEnv, RewardSnapshot
-from trainer.ppo import make_ppo
+from trainer.learned_reward import (
+    LearnedRewardVecEnv,
+    RelabellingRolloutBuffer,
+    RewardSnapshot,
+)
+from trainer.ppo import load_ppo, make_ppo
 from trainer.render import SegmentRenderer
 from trainer.reward_model import RewardEnsemble, TrainReport
 from trainer.segments import SegmentData, SegmentRecorder, load_pool, save_pool
@@ -398,12 +402,13 @@ def train_run(
     reward_env = LearnedRewardVecEnv(recorder, RewardSnapshot.from_ensemble(ensemble))
     ppo = config.ppo
     if resume_from is not None:
-        model = PPO.load(resume_from / "ppo.zip", env=reward_env, device=ppo.device)
+        model = load_ppo(resume_from / "ppo.zip", reward_env, ppo, rollout_buffer_class=RelabellingRolloutBuffer)
         recorder.pool.extend(load_pool(resume_from / "pool.npz"))
         torch.set_rng_state(torch.load(resume_from / "torch_rng.pt"))
         log.info("run %s: resumed from checkpoint v%d at %d steps", run_id, progress.version, model.num_timesteps)
     else:
-        model = make_ppo(reward_env, ppo, seed=config.seed)
+        model = make_ppo(reward_env, ppo, seed=config.seed, rollout_buffer_class=RelabellingRolloutBuffer)
+    reward_env.attach(model)
 
     clips = ClipWriter(
         database_url=database_url, run_id=run_id, env_id=config.env_id, env_kwargs=config.env_kwargs,
@@ -428,16 +433,14 @@ def train_run(
             return _learn_and_finish(loop, model, config)
         finally:
             loop.close()
-            venv.close()
+            reward_env.close()  # and the envs under it
 
 
 def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunStatus:
     """Learn to the run's total steps, or until stopped; then checkpoint and hand the run on."""
     remaining = config.total_steps - int(model.num_timesteps)
     if remaining > 0:
-        # Relabelling first: the feedback loop may swap in a new reward at the same rollout end.
-        callbacks = [loop.reward_env.relabel_callback(), _FeedbackCallback(loop)]
-        model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=False)
+        model.learn(total_timesteps=remaining, callback=_FeedbackCallback(loop), reset_num_timesteps=False)
     steps = int(model.num_timesteps)
     with session_scope(loop.session_factory) as session:
         if loop.lease_lost:

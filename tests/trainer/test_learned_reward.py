@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 from stable_baselines3 import PPO
@@ -9,7 +11,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from trainer.envs import make_vec_env
-from trainer.learned_reward import LearnedRewardVecEnv, RewardFn
+from trainer.learned_reward import (
+    CHUNK_STEPS,
+    LearnedRewardVecEnv,
+    RelabellingRolloutBuffer,
+    RewardFn,
+)
 
 
 def constant_reward(value: float) -> RewardFn:
@@ -46,16 +53,21 @@ class PerStepReward(VecEnvWrapper):
         return obs, rewards, dones, infos
 
 
-def first_rollout(env, callback=None) -> PPO:  # type: ignore[no-untyped-def]
+def learned_ppo(env: LearnedRewardVecEnv, **kwargs) -> PPO:  # type: ignore[no-untyped-def]
+    model = PPO("MlpPolicy", env, device="cpu", rollout_buffer_class=RelabellingRolloutBuffer, **kwargs)
+    env.attach(model)
+    return model
+
+
+def first_rollout(model: PPO) -> PPO:
     """PPO's first rollout; the update after it reads the buffer and leaves it as it was."""
-    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=1, seed=3, device="cpu")
-    model.learn(total_timesteps=256, callback=callback)
+    model.learn(total_timesteps=model.n_steps * model.n_envs)
     return model
 
 
 def test_steps_report_zero_and_keep_the_true_reward_in_info() -> None:
     venv = LearnedRewardVecEnv(make_vec_env("HalfCheetah-v5", {}, seed=0, n_envs=2), constant_reward(7.0))
-    venv.relabel_callback().init_callback(PPO("MlpPolicy", venv, n_steps=8, batch_size=8, device="cpu"))
+    learned_ppo(venv, n_steps=8, batch_size=8)
     venv.reset()
     venv.step_async(np.full((2, 6), 0.5, dtype=np.float32))
     _, rewards, _, infos = venv.step_wait()
@@ -65,21 +77,31 @@ def test_steps_report_zero_and_keep_the_true_reward_in_info() -> None:
     venv.close()
 
 
-def test_learning_without_the_relabel_callback_is_refused() -> None:
+def test_learning_without_the_relabelling_buffer_is_refused() -> None:
     venv = LearnedRewardVecEnv(make_vec_env("HalfCheetah-v5", {}, seed=0), constant_reward(1.0))
-    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
-    with pytest.raises(RuntimeError, match="relabel_callback"):
-        model.learn(total_timesteps=64)
+    plain = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    with pytest.raises(TypeError, match="RelabellingRolloutBuffer"):
+        venv.attach(plain)
+    with pytest.raises(RuntimeError, match="attach"):
+        plain.learn(total_timesteps=64)
+    unattached = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, device="cpu",
+                     rollout_buffer_class=RelabellingRolloutBuffer)
+    with pytest.raises(RuntimeError, match="attach"):
+        unattached.learn(total_timesteps=64)
     venv.close()
 
 
 def test_relabelled_rollout_equals_rewarding_every_step() -> None:
     # 100-step episodes put time-limit truncations (SB3's γ·V bootstrap) inside the rollout;
-    # PPO's Gaussian actions leave [-1, 1], so the clip before r̂ matters too.
+    # PPO's Gaussian actions leave [-1, 1], so the clip before r̂ matters too. 300 steps are
+    # two whole background batches and a part one.
     kwargs = {"max_episode_steps": 100}
-    reference = first_rollout(PerStepReward(make_vec_env("HalfCheetah-v5", kwargs, seed=0, n_envs=2), state_reward))
+    settings = {"n_steps": 300, "batch_size": 60, "n_epochs": 1, "seed": 3}
+    assert 300 % CHUNK_STEPS != 0
+    reference_env = PerStepReward(make_vec_env("HalfCheetah-v5", kwargs, seed=0, n_envs=2), state_reward)
+    reference = first_rollout(PPO("MlpPolicy", reference_env, device="cpu", **settings))
     env = LearnedRewardVecEnv(make_vec_env("HalfCheetah-v5", kwargs, seed=0, n_envs=2), state_reward)
-    relabelled = first_rollout(env, env.relabel_callback())
+    relabelled = first_rollout(learned_ppo(env, **settings))
 
     ref, got = reference.rollout_buffer, relabelled.rollout_buffer
     assert np.abs(got.actions).max() > 1.0  # unclipped in the buffer
@@ -90,38 +112,32 @@ def test_relabelled_rollout_equals_rewarding_every_step() -> None:
     # And it is not trivially equal: r̂ really varies, and truncations were bootstrapped.
     assert np.std(got.rewards) > 0.01
     assert got.episode_starts.sum() >= 4
+    env.close()
 
 
 def test_a_swapped_reward_fn_labels_the_whole_next_rollout() -> None:
     venv = LearnedRewardVecEnv(make_vec_env("HalfCheetah-v5", {}, seed=0), constant_reward(1.0))
-
-    class Swap(BaseCallback):
-        def _on_step(self) -> bool:
-            return True
-
-        def _on_rollout_end(self) -> None:
-            venv.set_reward_fn(constant_reward(-2.0))
-
-    model = PPO("MlpPolicy", venv, n_steps=128, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    model = learned_ppo(venv, n_steps=300, batch_size=60, n_epochs=1, seed=0)
     seen: list[np.ndarray] = []
 
-    class Peek(BaseCallback):
+    class SwapMidRollout(BaseCallback):
         def _on_step(self) -> bool:
+            if self.num_timesteps == 200:  # after the first batch went to the background thread
+                venv.set_reward_fn(constant_reward(-2.0))
             return True
 
         def _on_rollout_end(self) -> None:
             seen.append(model.rollout_buffer.rewards[:, 0].copy())
 
-    model.learn(total_timesteps=256, callback=[venv.relabel_callback(), Peek(), Swap()])
-    assert np.all(seen[0] == 1.0)
+    model.learn(total_timesteps=600, callback=SwapMidRollout())
+    assert np.all(seen[0] == 1.0)  # the reward in place as a rollout begins labels all of it
     assert np.all(seen[1] == -2.0)
     venv.close()
 
 
 def test_monitor_logs_the_true_return() -> None:
     venv = LearnedRewardVecEnv(make_vec_env("HalfCheetah-v5", {}, seed=0), constant_reward(0.25))
-    model = PPO("MlpPolicy", venv, n_steps=1000, batch_size=100, n_epochs=1, seed=0, device="cpu")
-    model.learn(total_timesteps=1000, callback=venv.relabel_callback())
+    model = first_rollout(learned_ppo(venv, n_steps=1000, batch_size=100, n_epochs=1, seed=0))
     rewards = model.rollout_buffer.rewards[:, 0]
     # The last step is the time-limit truncation, where SB3 adds γ·V(terminal obs) to the reward.
     assert np.all(rewards[:-1] == 0.25) and rewards[-1] != 0.25
@@ -130,6 +146,19 @@ def test_monitor_logs_the_true_return() -> None:
     assert episode["l"] == 1000
     assert episode["r"] != 0.25 * 1000
     venv.close()
+
+
+def test_a_failing_reward_fn_fails_the_rollout_and_close_stops_the_thread() -> None:
+    def broken(obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        raise ValueError("reward model broke")
+
+    venv = LearnedRewardVecEnv(make_vec_env("HalfCheetah-v5", {}, seed=0), broken)
+    model = learned_ppo(venv, n_steps=256, batch_size=64, n_epochs=1, seed=0)
+    with pytest.raises(ValueError, match="reward model broke"):
+        model.learn(total_timesteps=256)
+    assert any(t.name.startswith("relabel") for t in threading.enumerate())
+    venv.close()
+    assert not any(t.name.startswith("relabel") for t in threading.enumerate())
 
 
 def test_reward_snapshot_equals_the_ensemble_and_does_not_follow_later_training() -> None:

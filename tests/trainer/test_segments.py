@@ -84,3 +84,26 @@ def test_pool_round_trips_through_a_file(tmp_path) -> None:
     save_pool(tmp_path / "empty.npz", [])
     assert load_pool(tmp_path / "empty.npz") == []
     recorder.close()
+
+
+def test_each_env_of_a_vec_env_gets_its_own_segments() -> None:
+    # 45-step episodes: each env cuts steps 1-20 and 21-40, drops 41-45, then starts afresh.
+    venv = make_vec_env("HalfCheetah-v5", {"max_episode_steps": 45}, seed=3, n_envs=2)
+    recorder = SegmentRecorder(venv, segment_steps=20, pool_size=100)
+    recorder.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(70):
+        recorder.step_async(rng.uniform(-1, 1, size=(2, 6)).astype(np.float32))
+        recorder.step_wait()
+    # Both envs cut at the same steps; steps_seen counts both envs' steps.
+    assert [s.env_step for s in recorder.pool] == [40, 40, 80, 80, 130, 130]
+    env = gym.make("HalfCheetah-v5")
+    env.reset(seed=0)
+    for segment in recorder.pool:
+        for t in (0, 19):
+            env.unwrapped.set_state(segment.qpos[t], segment.qvel[t])
+            np.testing.assert_allclose(env.unwrapped._get_obs(), segment.observations[t], rtol=1e-5, atol=1e-5)
+    first_env, second_env = recorder.pool[0], recorder.pool[1]
+    assert not np.allclose(first_env.observations, second_env.observations)  # seeded apart
+    env.close()
+    recorder.close()
