@@ -1,6 +1,6 @@
 """Trainer throughput: a full learned-reward run vs plain stable-baselines3 PPO on the true reward.
 
-    python -m benchmarks.trainer [--steps 30000] [--repeats 2] [--pace 14]
+    python -m benchmarks.trainer [--steps 61440] [--repeats 3] [--pace 14]
 
 Both sides: HalfCheetah-v5, the same PPO hyperparameters (trainer.config.PPOConfig), one env,
 one torch thread, on this machine, interleaved (plain, learned, plain, learned, ...). The
@@ -8,7 +8,9 @@ learned-reward run is the real worker (`trainer.worker.train_run`) with everythi
 configured by default: reward model in the loop, segment recording, query selection by
 disagreement, retraining every 10 labels, and clips rendered and encoded in the run's clip
 process, while a scripted rater labels through the real web app (its own process) at
-`--pace` labels per minute (the paper's people gave 14 ratings a minute).
+`--pace` labels per minute (the paper's people gave 14 ratings a minute). The default size
+(30 rollouts, about 1.5 minutes a learned run here) is long enough for that rater's labels to
+retrain the reward model during the measured window; the count is printed.
 
 Throughput on both sides is env steps between the first and the last rollout end divided by
 the time between them, so set-up (imports, spawning, the first clips) counts on neither side.
@@ -112,14 +114,23 @@ def _rater(base_url: str, token: str, pace: float, stop: threading.Event) -> Non
             stop.wait(max(0.0, interval - (time.monotonic() - started)))
 
 
-def _learned(steps: int, seed: int, pace: float) -> tuple[Rate, int, int]:
-    """The real worker on a learned reward; also labels given and clips made."""
+@dataclass(frozen=True)
+class LearnedRun:
+    rate: Rate
+    labels: int
+    clips: int
+    rounds: int
+    """Retraining rounds swapped in between the first and the last rollout end."""
+
+
+def _learned(steps: int, seed: int, pace: float) -> LearnedRun:
+    """The real worker on a learned reward, with what it did."""
     from sqlalchemy import func, select
 
     from app.conditions import RatingCondition, dump_conditions
     from app.db import make_engine, make_session_factory
     from app.migrate import upgrade
-    from app.models import Clip, Experiment, Label, utcnow
+    from app.models import Clip, Experiment, Label, Metric, utcnow
     from app.services.experiments import assign, create_participant, create_run
     from tests.conftest import free_port
     from trainer import store
@@ -173,16 +184,21 @@ def _learned(steps: int, seed: int, pace: float) -> tuple[Rate, int, int]:
         with factory() as session:
             labels = session.scalar(select(func.count(Label.id)))
             clips = session.scalar(select(func.count(Clip.id)))
+            rounds = session.scalar(
+                select(func.count(Metric.id)).where(
+                    Metric.name == "reward_train_seconds", Metric.step > marks[0][0], Metric.step <= marks[-1][0]
+                )
+            )
         engine.dispose()
-    return _rate(marks), int(labels or 0), int(clips or 0)
+    return LearnedRun(_rate(marks), int(labels or 0), int(clips or 0), int(rounds or 0))
 
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.trainer", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=30_000, help="env steps per run (default 30000)")
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=61_440, help="env steps per run (default 61440)")
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--pace", type=float, default=14.0, help="rater labels per minute; 0 = flat out")
     parser.add_argument("--quick", action="store_true", help="a smoke-test size: 6144 steps, 1 repeat")
     args = parser.parse_args(argv)
@@ -195,16 +211,16 @@ def main(argv: list[str] | None = None) -> int:
     route_mujoco_warnings()
     plain: list[Rate] = []
     learned: list[Rate] = []
-    labels = clips = 0
     load_start = os.getloadavg()
     for i in range(args.repeats):
         plain.append(_plain_ppo(args.steps, seed=i))
-        rate, labels, clips = _learned(args.steps, seed=i, pace=args.pace)
+        run = _learned(args.steps, seed=i, pace=args.pace)
+        rate = run.rate
         learned.append(rate)
         print(f"repeat {i + 1}: plain PPO {plain[-1].steps_per_s:.0f} steps/s "
               f"({plain[-1].cpu_us_per_step:.0f} µs CPU/step), learned reward {rate.steps_per_s:.0f} steps/s "
               f"({rate.cpu_us_per_step:.0f} µs CPU/step); ratio {rate.steps_per_s / plain[-1].steps_per_s:.2f} "
-              f"({labels} labels, {clips} clips)", flush=True)
+              f"({run.labels} labels, {run.clips} clips, {run.rounds} retraining rounds swapped in)", flush=True)
     p = statistics.median(r.steps_per_s for r in plain)
     q = statistics.median(r.steps_per_s for r in learned)
     pc = statistics.median(r.cpu_us_per_step for r in plain)

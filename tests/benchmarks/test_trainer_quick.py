@@ -12,9 +12,9 @@ def test_quick_trainer_benchmark_prints_both_sides_and_their_ratio(capsys) -> No
     assert trainer.main(["--quick", "--pace", "60"]) == 0
     out = capsys.readouterr().out
     repeat = re.search(r"repeat 1: plain PPO (\d+) steps/s \((\d+) µs CPU/step\), learned reward (\d+) steps/s "
-                       r"\((\d+) µs CPU/step\); ratio ([\d.]+) \((\d+) labels, (\d+) clips\)", out)
+                       r"\((\d+) µs CPU/step\); ratio ([\d.]+) \((\d+) labels, (\d+) clips, (\d+) retraining rounds", out)
     assert repeat, out
-    plain, plain_cpu, learned, learned_cpu, ratio, labels, clips = repeat.groups()
+    plain, plain_cpu, learned, learned_cpu, ratio, labels, clips, _rounds = repeat.groups()
     assert int(plain) > 0 and int(learned) > 0 and int(plain_cpu) > 0 and int(learned_cpu) > 0
     assert abs(float(ratio) - int(learned) / int(plain)) < 0.02
     # The learned side really ran the loop: clips were made and the rater labelled them.
