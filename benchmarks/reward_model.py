@@ -636,7 +636,8 @@ def report(
         (f"In context: SB3 PPO with the trainer's PPOConfig (n_steps {ppo[0].n_steps}, one env, "
         "`make_vec_env` + `SegmentRecorder` + `LearnedRewardVecEnv`), one rollout + update per "
         "sample, interleaved, median. \"extra µs/step\" is the rollout time per step above the "
-        "no-reward-model baseline."),
+        "no-reward-model baseline. Pinned to one core like the rest of this section, the background "
+        "r̂ thread shares the learner's core here; \"Trainer throughput\" measures the loop unpinned."),
         "",
         md_table(["reward function", "rollout µs/step", "extra µs/step", "update ms", "env steps/s", "vs none"], ppo_rows),
         "",

@@ -32,6 +32,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 
@@ -57,7 +58,6 @@ def _plain_ppo(steps: int, seed: int) -> Rate:
     """SB3 PPO on the true reward, rollout end to rollout end."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
-
     from stable_baselines3.common.env_util import make_vec_env
 
     from trainer.config import PPOConfig
@@ -123,8 +123,36 @@ class LearnedRun:
     """Retraining rounds swapped in between the first and the last rollout end."""
 
 
-def _learned(steps: int, seed: int, pace: float) -> LearnedRun:
-    """The real worker on a learned reward, with what it did."""
+WITHOUT = ("labels", "retraining", "clips")
+"""Parts `--without` can leave out of the learned run, to see what each costs."""
+
+
+class _NoClipProcess:
+    """In place of the run's clip process (`--without clips`): takes jobs and makes nothing."""
+
+    in_flight = 0
+
+    def __init__(self, **_: object) -> None:
+        self.errors: list[str] = []
+
+    def submit(self, job: object) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        pass
+
+
+def _learned(steps: int, seed: int, pace: float, without: frozenset[str] = frozenset()) -> LearnedRun:
+    """The real worker on a learned reward, with what it did; `without` leaves parts out."""
+    from contextlib import ExitStack
+    from unittest import mock
+
     from sqlalchemy import func, select
 
     from app.conditions import RatingCondition, dump_conditions
@@ -133,12 +161,12 @@ def _learned(steps: int, seed: int, pace: float) -> LearnedRun:
     from app.models import Clip, Experiment, Label, Metric, utcnow
     from app.services.experiments import assign, create_participant, create_run
     from tests.conftest import free_port
-    from trainer import store
+    from trainer import store, worker
     from trainer.worker import FeedbackLoop, default_worker_id, train_run
 
     # The worker runs in this thread; mark each rollout end as it reaches the feedback loop.
     marks: list[Mark] = []
-    original = FeedbackLoop.between_rollouts
+    original = FeedbackLoop.between_rollouts  # unpatched: the patch below is undone on exit
 
     def marked(self: FeedbackLoop, model) -> None:  # type: ignore[no-untyped-def]
         marks.append(_mark(int(model.num_timesteps)))
@@ -170,14 +198,19 @@ def _learned(steps: int, seed: int, pace: float) -> LearnedRun:
         rater = threading.Thread(target=_rater, args=(f"http://127.0.0.1:{port}", token, pace, stop), daemon=True)
         try:
             wait_for_web_app(port)
-            rater.start()
+            if "labels" not in without:
+                rater.start()
             with factory() as session:
                 store.claim_run(session, worker_id=default_worker_id(), lease_s=600)
-            FeedbackLoop.between_rollouts = marked  # type: ignore[method-assign]
-            train_run(session_factory=factory, run_id=run_id, worker_id=default_worker_id(),
-                      data_dir=Path(tmp) / "data", stop=threading.Event())
+            with ExitStack() as parts:
+                parts.enter_context(mock.patch.object(FeedbackLoop, "between_rollouts", marked))
+                if "retraining" in without:
+                    parts.enter_context(mock.patch.object(FeedbackLoop, "_should_retrain", lambda *_: False))
+                if "clips" in without:  # nothing to label either
+                    parts.enter_context(mock.patch.object(worker, "ClipWriter", _NoClipProcess))
+                train_run(session_factory=factory, run_id=run_id, worker_id=default_worker_id(),
+                          data_dir=Path(tmp) / "data", stop=threading.Event())
         finally:
-            FeedbackLoop.between_rollouts = original  # type: ignore[method-assign]
             stop.set()
             web.terminate()
             web.wait(10)
@@ -201,6 +234,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--pace", type=float, default=14.0, help="rater labels per minute; 0 = flat out")
     parser.add_argument("--quick", action="store_true", help="a smoke-test size: 6144 steps, 1 repeat")
+    parser.add_argument("--without", choices=WITHOUT, action="append", default=[],
+                        help="leave a part out of the learned run, to see what it costs (repeatable): labels (no "
+                             "rater), retraining (labels never retrain the model), clips (no clip process, so "
+                             "no queries and no labels)")
     args = parser.parse_args(argv)
     if args.quick:
         args.steps, args.repeats = 6144, 1
@@ -214,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     load_start = os.getloadavg()
     for i in range(args.repeats):
         plain.append(_plain_ppo(args.steps, seed=i))
-        run = _learned(args.steps, seed=i, pace=args.pace)
+        run = _learned(args.steps, seed=i, pace=args.pace, without=frozenset(args.without))
         rate = run.rate
         learned.append(rate)
         print(f"repeat {i + 1}: plain PPO {plain[-1].steps_per_s:.0f} steps/s "
@@ -227,11 +264,12 @@ def main(argv: list[str] | None = None) -> int:
     qc = statistics.median(r.cpu_us_per_step for r in learned)
     ratios = [b.steps_per_s / a.steps_per_s for a, b in zip(plain, learned)]
     load_end = os.getloadavg()
+    what = f"without {', '.join(sorted(args.without))}" if args.without else "full loop"
     print(f"\ntrainer throughput, HalfCheetah-v5, {args.steps} steps x {args.repeats}, rater {args.pace:g}/min")
     print(f"  load average (1, 5, 15 min): start {load_start[0]:.2f} {load_start[1]:.2f} {load_start[2]:.2f}, "
           f"end {load_end[0]:.2f} {load_end[1]:.2f} {load_end[2]:.2f}")
     print(f"  baseline (SB3 PPO, true reward): {p:.0f} env steps/s, learner thread {pc:.0f} µs CPU per step")
-    print(f"  learned-reward run (full loop):  {q:.0f} env steps/s, learner thread {qc:.0f} µs CPU per step")
+    print(f"  learned-reward run ({what}):  {q:.0f} env steps/s, learner thread {qc:.0f} µs CPU per step")
     print(f"  ratio (wall, median of the per-repeat ratios): {statistics.median(ratios):.2f} (target >= 0.9)")
     print(f"  ratio (learner-thread CPU per step, baseline / learned): {pc / qc:.2f}")
     return 0

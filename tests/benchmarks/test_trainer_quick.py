@@ -22,3 +22,11 @@ def test_quick_trainer_benchmark_prints_both_sides_and_their_ratio(capsys) -> No
     assert re.search(r"baseline \(SB3 PPO, true reward\): \d+ env steps/s, learner thread \d+ µs CPU per step", out)
     assert re.search(r"ratio \(wall, median of the per-repeat ratios\): [\d.]+ \(target >= 0.9\)", out)
     assert re.search(r"ratio \(learner-thread CPU per step, baseline / learned\): [\d.]+", out)
+
+
+def test_without_clips_the_learned_run_has_no_queries_and_no_labels(capsys) -> None:  # type: ignore[no-untyped-def]
+    assert trainer.main(["--quick", "--without", "clips"]) == 0
+    out = capsys.readouterr().out
+    # The one clip is the finished policy's video, which the worker renders itself.
+    assert re.search(r"\(0 labels, 1 clips, 0 retraining rounds swapped in\)", out), out
+    assert "learned-reward run (without clips)" in out
