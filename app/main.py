@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from fastapi import FastAPI, Request
@@ -20,6 +21,7 @@ from app.services.researcher import MAX_SAMPLE_BYTES
 from app.settings import Settings, get_settings
 
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
+log = logging.getLogger(__name__)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -50,8 +52,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(OverflowError, _out_of_range)
 
     @app.exception_handler(OperationalError)
-    async def _database_unavailable(_request: Request, _exc: OperationalError) -> JSONResponse:
+    async def _database_unavailable(request: Request, exc: OperationalError) -> JSONResponse:
         # A locked or unreachable database is temporary: tell the client to retry, not a 500.
+        # The operator sees the driver's reason (it may be lasting: e.g. a missing table).
+        reason = str(exc.orig or exc).strip().partition("\n")[0]
+        log.warning("database error on %s %s: %s", request.method, request.url.path, reason)
         return JSONResponse(
             {"detail": "the database is busy or unavailable; please retry"},
             status_code=503,

@@ -9,6 +9,7 @@ label ids that it retries, unchanged, after a connection error, as the participa
 from __future__ import annotations
 
 import json
+import logging
 import socket
 import sqlite3
 import threading
@@ -581,7 +582,7 @@ def assert_clear_503(r: httpx.Response) -> None:
 
 @pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
 def test_a_locked_sqlite_database_gives_503_and_retry_after_then_the_retry_succeeds(
-    settings: Settings, session_factory: sessionmaker[Session], study: Study
+    settings: Settings, session_factory: sessionmaker[Session], study: Study, caplog: pytest.LogCaptureFixture
 ) -> None:
     app = create_app(settings.model_copy(update={"sqlite_busy_timeout_ms": 200}))
     path = make_url(settings.database_url).database
@@ -595,9 +596,12 @@ def test_a_locked_sqlite_database_gives_503_and_retry_after_then_the_retry_succe
         try:
             locker.execute("BEGIN EXCLUSIVE")
             started = time.monotonic()
-            r = client.post(f"{api}/labels", json=body)
+            with caplog.at_level(logging.WARNING, logger="app.main"):
+                r = client.post(f"{api}/labels", json=body)
             assert_clear_503(r)
             assert time.monotonic() - started < 5, "the short busy timeout was not applied"
+            # The operator's log says why.
+            assert f"database error on POST {api}/labels: database is locked" in caplog.text
             # Reads go on in WAL mode: the participant still sees where they are.
             assert client.get(f"{api}/stage").status_code == 200
             assert locker.execute("SELECT count(*) FROM label").fetchone() == (0,)
