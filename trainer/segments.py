@@ -117,6 +117,12 @@ class SegmentRecorder(VecEnvWrapper):
             env_step=self.steps_seen,
         )
 
+    def newest(self, n: int) -> tuple[int, list[SegmentData]]:
+        """The pool's newest n segments (they show the current policy), and the pool index of the first."""
+        n = min(n, len(self.pool))
+        offset = len(self.pool) - n
+        return offset, list(self.pool)[offset:]
+
     def take(self, indices: list[int]) -> list[SegmentData]:
         """Remove and return the pool's segments at `indices`, in that order, so none is queried twice."""
         segments = list(self.pool)
@@ -124,6 +130,11 @@ class SegmentRecorder(VecEnvWrapper):
         self.pool.clear()
         self.pool.extend(s for j, s in enumerate(segments) if j not in chosen)
         return [segments[j] for j in indices]
+
+
+def stack_segments(segments: list[SegmentData]) -> tuple[np.ndarray, np.ndarray]:
+    """Observations (N, k, obs_dim) and actions (N, k, act_dim) of segments of one length."""
+    return np.stack([s.observations for s in segments]), np.stack([s.actions for s in segments])
 
 
 def save_pool(path: Path, segments: list[SegmentData]) -> None:

@@ -38,7 +38,7 @@ from trainer.envs import make_vec_env, obs_act_dims, route_mujoco_warnings
 from trainer.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer, RewardSnapshot
 from trainer.ppo import make_ppo
 from trainer.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
-from trainer.segments import SegmentData, SegmentRecorder
+from trainer.segments import SegmentData, SegmentRecorder, stack_segments
 from trainer.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
 from trainer.teachers import (
     DEFAULT_RANGES,
@@ -304,22 +304,15 @@ class SyntheticFeedback:
 
     # -- queries ---------------------------------------------------------------------------
 
-    def _newest_candidates(self, n: int) -> tuple[int, list[SegmentData]]:
-        n = min(n, len(self.recorder.pool))
-        offset = len(self.recorder.pool) - n
-        return offset, list(self.recorder.pool)[offset:]
-
     def _member_returns(self, segments: list[SegmentData]) -> np.ndarray:
-        obs = np.stack([s.observations for s in segments])
-        act = np.stack([s.actions for s in segments])
-        return self.ensemble.member_segment_returns(obs, act)  # (M, N)
+        return self.ensemble.member_segment_returns(*stack_segments(segments))  # (M, N)
 
     def _rate(self, needed: int) -> tuple[int, int]:
         """Ask for `needed` ratings (fewer if the pool is short); returns (asked, answered)."""
         needed = min(needed, len(self.recorder.pool))
         if needed == 0:
             return 0, 0
-        offset, candidates = self._newest_candidates(needed * self.config.candidates_multiple)
+        offset, candidates = self.recorder.newest(needed * self.config.candidates_multiple)
         if self.config.query_selection == "uniform":
             chosen = select_uniform(len(candidates), needed, self.rng)
         else:
@@ -346,7 +339,7 @@ class SyntheticFeedback:
         needed = min(needed, len(self.recorder.pool) // 2)
         if needed == 0:
             return 0, 0
-        offset, candidates = self._newest_candidates(2 * needed * self.config.candidates_multiple)
+        offset, candidates = self.recorder.newest(2 * needed * self.config.candidates_multiple)
         # Disjoint random pairs of candidates; disagreement ranks them.
         order = self.rng.permutation(len(candidates))
         pairs = order[: len(order) // 2 * 2].reshape(-1, 2)
@@ -396,7 +389,7 @@ class SyntheticFeedback:
 
     def _pool_spearman(self) -> float:
         """Held-out check: predicted vs true returns over (up to 500 of) the unlabelled pool."""
-        _, segments = self._newest_candidates(500)
+        _, segments = self.recorder.newest(500)
         if len(segments) < 2:
             return float("nan")
         predicted = self._member_returns(segments).mean(axis=0)

@@ -48,7 +48,13 @@ from trainer.learned_reward import (
 from trainer.ppo import load_ppo, make_ppo
 from trainer.render import SegmentRenderer
 from trainer.reward_model import RewardEnsemble, TrainReport
-from trainer.segments import SegmentData, SegmentRecorder, load_pool, save_pool
+from trainer.segments import (
+    SegmentData,
+    SegmentRecorder,
+    load_pool,
+    save_pool,
+    stack_segments,
+)
 from trainer.selection import (
     preference_disagreement,
     preference_entropy,
@@ -192,7 +198,6 @@ class FeedbackLoop:
         self.ensemble = done.ensemble
         self.progress.trained_label_ids = tuple(done.labels.label_ids)
         self.labelled = done.labels
-        self.progress.version += 1
         # We are between rollouts: the new reward labels the next rollout.
         self.reward_env.set_reward_fn(RewardSnapshot.from_ensemble(self.ensemble))
         self.save_checkpoint(session, model, steps)
@@ -229,6 +234,8 @@ class FeedbackLoop:
         self._executor.shutdown(wait=True, cancel_futures=True)
 
     def save_checkpoint(self, session: Session, model: PPO, steps: int) -> None:
+        """Save the policy, the reward model and what resuming needs, as the run's next version."""
+        self.progress.version += 1
         directory = self.config.checkpoint_dir / f"v{self.progress.version:05d}"
         directory.mkdir(parents=True, exist_ok=True)
         torch.save(self.ensemble.checkpoint_state(), directory / "reward_model.pt")
@@ -258,22 +265,14 @@ class FeedbackLoop:
         else:
             self._queue_preferences(session, needed)
 
-    def _newest_candidates(self, n: int) -> tuple[int, list[SegmentData]]:
-        """The newest n segments of the pool (they show the current policy), and their offset."""
-        n = min(n, len(self.recorder.pool))
-        offset = len(self.recorder.pool) - n
-        return offset, list(self.recorder.pool)[offset:]
-
     def _member_returns(self, segments: list[SegmentData]) -> np.ndarray:
-        obs = np.stack([s.observations for s in segments])
-        act = np.stack([s.actions for s in segments])
-        return self.ensemble.member_segment_returns(obs, act)  # (M, N)
+        return self.ensemble.member_segment_returns(*stack_segments(segments))  # (M, N)
 
     def _queue_ratings(self, session: Session, needed: int) -> None:
         needed = min(needed, len(self.recorder.pool))
         if needed == 0:
             return
-        offset, candidates = self._newest_candidates(needed * self.config.candidates_multiple)
+        offset, candidates = self.recorder.newest(needed * self.config.candidates_multiple)
         selection = self.config.query_selection
         if selection == "uniform":
             chosen = select_uniform(len(candidates), needed, self.rng)
@@ -295,7 +294,7 @@ class FeedbackLoop:
         needed = min(needed, len(self.recorder.pool) // 2)
         if needed == 0:
             return
-        offset, candidates = self._newest_candidates(2 * needed * self.config.candidates_multiple)
+        offset, candidates = self.recorder.newest(2 * needed * self.config.candidates_multiple)
         # Random disjoint pairs of candidates; disagreement ranks them.
         order = self.rng.permutation(len(candidates))
         pairs = order[: len(order) // 2 * 2].reshape(-1, 2)
@@ -448,13 +447,11 @@ def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunS
         if (loop.stop.is_set() or loop.yield_run) and steps < config.total_steps:
             # Keep what was learnt so far, so the run resumes here.
             if not loop.finish_retrain(session, model, steps, wait=True):
-                loop.progress.version += 1
                 loop.save_checkpoint(session, model, steps)
             store.release_run(session, run_id=loop.run_id, worker_id=loop.worker_id, env_steps=steps)
             return RunStatus.queued
         # The last labels count too: the final reward model has seen every label given.
         if not loop.retrain(session, model, steps):
-            loop.progress.version += 1
             loop.save_checkpoint(session, model, steps)
         store_final_video(session, run_id=loop.run_id, model=model, config=config, steps=steps)
         store.finish_run(session, run_id=loop.run_id, worker_id=loop.worker_id, status=RunStatus.done, env_steps=steps)

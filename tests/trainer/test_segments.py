@@ -60,6 +60,9 @@ def test_pool_is_bounded_and_take_removes() -> None:
     recorder = run_recorder(steps=200, segment_steps=10, pool_size=5)
     assert len(recorder.pool) == 5
     steps = [s.env_step for s in recorder.pool]
+    offset, newest = recorder.newest(2)
+    assert offset == 3 and [s.env_step for s in newest] == steps[3:]
+    assert recorder.newest(50)[0] == 0 and len(recorder.newest(50)[1]) == 5
     taken = recorder.take([3, 0])
     assert [s.env_step for s in taken] == [steps[3], steps[0]]
     assert [s.env_step for s in recorder.pool] == [steps[1], steps[2], steps[4]]
