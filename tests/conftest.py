@@ -28,7 +28,7 @@ from app.db import make_engine, make_session_factory  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.migrate import upgrade  # noqa: E402
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions  # noqa: E402
-from app.models import Experiment, utcnow  # noqa: E402
+from app.models import Experiment, Participant, Run, utcnow  # noqa: E402
 from app.services.experiments import assign, create_participant, create_run  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from trainer import store  # noqa: E402
@@ -158,6 +158,27 @@ def add_preference_queries(
         ids.append(query.id)
     session.commit()
     return ids
+
+
+def assign_conditions(
+    session: Session,
+    *,
+    experiment: Experiment,
+    participant: Participant,
+    conditions: list[RatingCondition | PreferenceCondition],
+    segment: SegmentData,
+    clip: EncodedClip,
+    n_queries: int,
+) -> list[Run]:
+    """One run per condition, assigned to `participant` in that order, each with queued queries."""
+    runs = []
+    for position, condition in enumerate(conditions):
+        run = create_run(session, experiment=experiment, condition=condition)
+        assign(session, participant=participant, run=run, position=position)
+        add = add_rating_queries if condition.kind == "rating" else add_preference_queries
+        add(session, run_id=run.id, segment=segment, clip=clip, n=n_queries)
+        runs.append(run)
+    return runs
 
 
 def make_study(

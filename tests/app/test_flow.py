@@ -13,9 +13,9 @@ from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.main import create_app
 from app.models import Assignment, Experiment, Label, Participant, QuestionnaireResponse, utcnow
 from app.services import flow
-from app.services.experiments import assign, create_participant, create_run
+from app.services.experiments import create_participant
 from app.settings import Settings
-from tests.conftest import add_preference_queries, add_rating_queries
+from tests.conftest import assign_conditions
 
 NASA_TLX = {k: 5 for k in ("mental_demand", "physical_demand", "temporal_demand", "performance", "effort", "frustration")}
 
@@ -32,11 +32,8 @@ def make_study_participant(session_factory: sessionmaker[Session], real_segment,
         session.add(experiment)
         session.flush()
         participant = create_participant(session, experiment=experiment)
-        for position, condition in enumerate(conditions):
-            run = create_run(session, experiment=experiment, condition=condition)
-            assign(session, participant=participant, run=run, position=position)
-            add = add_rating_queries if condition.kind == "rating" else add_preference_queries
-            add(session, run_id=run.id, segment=real_segment, clip=real_clip, n=4)
+        assign_conditions(session, experiment=experiment, participant=participant, conditions=conditions,
+                          segment=real_segment, clip=real_clip, n_queries=4)
         session.commit()
         return participant.token
 

@@ -29,10 +29,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.main import create_app
 from app.models import Base, Clip, Experiment, Label, Participant, Query, SampleVideo
-from app.services.experiments import assign, create_participant, create_run
+from app.services.experiments import create_participant
 from app.settings import Settings
 from tests.app.conftest import login, set_test_password
-from tests.conftest import CLASSES, add_preference_queries, add_rating_queries, make_study
+from tests.conftest import CLASSES, assign_conditions, make_study
 
 schemathesis = pytest.importorskip("schemathesis")
 from hypothesis import HealthCheck, Phase, given  # noqa: E402
@@ -108,14 +108,11 @@ def make_flow_participant(session_factory: sessionmaker[Session], segment, clip)
         session.add(experiment)
         session.flush()
         participant = create_participant(session, experiment=experiment)
-        for position, condition in enumerate(conditions):
-            run = create_run(session, experiment=experiment, condition=condition)
-            assign(session, participant=participant, run=run, position=position)
-            add = add_rating_queries if condition.kind == "rating" else add_preference_queries
-            add(session, run_id=run.id, segment=segment, clip=clip, n=4)
+        runs = assign_conditions(session, experiment=experiment, participant=participant, conditions=conditions,
+                                 segment=segment, clip=clip, n_queries=4)
         session.add(SampleVideo(experiment_id=experiment.id, desired=True, caption="good", video=b"\x00\x00\x00\x18ftyp"))
         session.commit()
-        return participant.token, experiment.id, run.id
+        return participant.token, experiment.id, runs[-1].id
 
 
 @pytest.fixture

@@ -15,10 +15,10 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.models import Assignment, Experiment, Participant, QuestionnaireResponse, SampleVideo
-from app.services.experiments import assign, create_participant, create_run
+from app.services.experiments import create_participant
 from tests.app.test_flow import NASA_TLX, shift_clock
 from tests.browser.conftest import DESKTOP, PHONE, SCREENSHOTS, open_page
-from tests.conftest import CLASSES, add_preference_queries, add_rating_queries
+from tests.conftest import CLASSES, assign_conditions
 
 from playwright.sync_api import Browser, Page, Route, expect  # noqa: E402
 
@@ -82,11 +82,8 @@ def make_participant(session_factory: sessionmaker[Session], real_segment, real_
             session.add(SampleVideo(experiment_id=experiment.id, desired=desired, caption=caption,
                                     video=real_clip.video, mime_type=real_clip.mime_type))
         participant = create_participant(session, experiment=experiment)
-        for position, condition in enumerate(conditions):
-            run = create_run(session, experiment=experiment, condition=condition)
-            assign(session, participant=participant, run=run, position=position)
-            add = add_rating_queries if condition.kind == "rating" else add_preference_queries
-            add(session, run_id=run.id, segment=real_segment, clip=real_clip, n=4)
+        assign_conditions(session, experiment=experiment, participant=participant, conditions=conditions,
+                          segment=real_segment, clip=real_clip, n_queries=4)
         session.commit()
         return participant.token
 
