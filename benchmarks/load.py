@@ -316,7 +316,6 @@ def _postmaster_pid(server: object) -> int | None:
         return None
 
 
-
 def run_load(args: argparse.Namespace) -> Result:
     from tests.conftest import free_port
 

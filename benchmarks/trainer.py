@@ -226,7 +226,6 @@ def _learned(steps: int, seed: int, pace: float, without: frozenset[str] = froze
     return LearnedRun(_rate(marks), int(labels or 0), int(clips or 0), int(rounds or 0))
 
 
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.trainer", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

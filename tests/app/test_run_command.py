@@ -39,6 +39,7 @@ def test_run_starts_the_demo_and_ctrl_c_or_kill_stops_every_process(tmp_path: Pa
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
                                preexec_fn=_ignore_sigint)
     lines: list[str] = []
+    children: list[str] = []
     try:
         deadline = time.monotonic() + 120
         assert process.stdout is not None
@@ -64,7 +65,7 @@ def test_run_starts_the_demo_and_ctrl_c_or_kill_stops_every_process(tmp_path: Pa
             output, _ = process.communicate(timeout=120)
         except subprocess.TimeoutExpired:
             os.killpg(process.pid, signal.SIGKILL)  # never leave a demo running past a failed test
-            for pid in children if "children" in locals() else []:
+            for pid in children:
                 subprocess.run(["kill", "-9", pid], check=False)
             raise
     assert process.returncode == 0, output

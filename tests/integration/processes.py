@@ -164,7 +164,6 @@ def start_server(*, database_url: str, data_dir: Path, port: int, log_path: Path
     return server
 
 
-
 class RestartableServer:
     """The web app on one fixed port, which a test may kill and start again; on exit every
     server it started is cleaned up. Each start logs to its own file in ``log_dir``."""
@@ -184,6 +183,7 @@ class RestartableServer:
     def __exit__(self, *_exc: object) -> None:
         for server in self.servers:
             server.cleanup()
+
 
 def start_worker(*, database_url: str, data_dir: Path, worker_id: str, log_path: Path,
                  max_runs: int | None = 1, poll_s: float = 0.2) -> Process:
