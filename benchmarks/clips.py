@@ -67,8 +67,8 @@ from benchmarks.common import (
     update_section,
     versions,
 )
-from trainer.envs import PhysicsStateInfo, route_mujoco_warnings, segment_steps_for
-from trainer.render import X264_PRESET, RenderConfig, SegmentRenderer, encode_mp4
+from trainer.rl.envs import PhysicsStateInfo, route_mujoco_warnings, segment_steps_for
+from trainer.rl.render import X264_PRESET, RenderConfig, SegmentRenderer, encode_mp4
 
 SECTION = "Clip pipeline"
 # A subsection of the section that --write-docs carries over from the file as it was:

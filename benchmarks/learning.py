@@ -6,7 +6,7 @@ The paper's synthetic experiment (White et al. 2024, §5) sized for a 2-core mac
 env, RbRL with n ∈ {2, 3, 4, 5, 6} rating classes and PbRL, all with the same label budget and
 feedback schedule (a preference label is one pair) and the same PPO steps and hyperparameters,
 plus PPO on the env's own reward as the ceiling; several seeds each. Runs go to `--jobs`
-processes with one torch thread each (trainer.synthetic.run_synthetic does one run).
+processes with one torch thread each (research.synthetic.run_synthetic does one run).
 
 Writes, under `--out` (default docs/):
   learning-runs.csv    ground-truth episode return vs env steps, one row per rollout per run;
@@ -115,8 +115,8 @@ def condition_label(condition: str) -> str:
 
 def build_configs(size: Size, *, terminate: bool, seed0: int = 0, reward_options: Sequence[str] = ()) -> list[Any]:
     """Every run of the benchmark, seed-major (all conditions of seed 0 first), PbRL first."""
-    from trainer.reward_model import RewardModelConfig
-    from trainer.synthetic import SyntheticConfig
+    from trainer.rl.reward_model import RewardModelConfig
+    from research.synthetic import SyntheticConfig
 
     reward = RewardModelConfig(epochs=size.reward_epochs)
     overrides = [_parse_override(option) for option in reward_options]
@@ -143,7 +143,7 @@ def build_configs(size: Size, *, terminate: bool, seed0: int = 0, reward_options
 
 
 def _parse_override(option: str) -> tuple[str, Any]:
-    from trainer.reward_model import RewardModelConfig
+    from trainer.rl.reward_model import RewardModelConfig
 
     key, sep, raw = option.partition("=")
     names = {f.name for f in dataclasses.fields(RewardModelConfig)}
@@ -160,7 +160,7 @@ def condition_of(config: Any) -> str:
     """The config's condition, with any reward-model option that differs from the benchmark's."""
     name = config.condition
     if config.feedback == "rating":
-        from trainer.reward_model import RewardModelConfig
+        from trainer.rl.reward_model import RewardModelConfig
 
         base = dataclasses.asdict(RewardModelConfig(epochs=config.reward.epochs))
         changed = [f"{k}={v}" for k, v in dataclasses.asdict(config.reward).items() if base[k] != v]
@@ -177,7 +177,7 @@ def run_one(config: Any) -> dict[str, Any]:
     """One run (in a worker process): its rollout rows and rounds as plain dicts."""
     import torch
 
-    from trainer.synthetic import run_synthetic
+    from research.synthetic import run_synthetic
 
     torch.set_num_threads(1)
     result = run_synthetic(config, np.random.default_rng(1_000 + config.seed))
@@ -511,11 +511,11 @@ def markdown_section(
     lines = [SECTION_START, ""]
     lines += [
         "The paper's synthetic experiment (§5), sized for a 2-core machine: RbRL with n rating classes and "
-        "PbRL, each labelled by an oracle teacher (`trainer.teachers`: ratings bin the true segment return over "
+        "PbRL, each labelled by an oracle teacher (`research.teachers`: ratings bin the true segment return over "
         "`DEFAULT_RANGES`; preferences pick the larger true return), with the same label budget and feedback "
         "schedule (a preference label is one pair of 50-step segments) and the same PPO steps and "
         "hyperparameters, against PPO on the env's own reward (the ceiling). Queries are chosen by ensemble "
-        "disagreement over a candidate pool 5× the queries needed (`trainer.synthetic.run_synthetic`).",
+        "disagreement over a candidate pool 5× the queries needed (`research.synthetic.run_synthetic`).",
         "",
         "Commands that produced the files (with their wall time and the machine's 1-minute load average "
         "while they ran; later ones added runs with `--merge`):",
@@ -708,7 +708,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             run["rounds"] = [r for r in rounds if _key(r) == _key(run)]
         commands = previous or [command]
     else:
-        from trainer.envs import route_mujoco_warnings
+        from trainer.rl.envs import route_mujoco_warnings
 
         route_mujoco_warnings()
         configs = build_configs(size, terminate=args.terminate, seed0=args.seed0, reward_options=args.reward_option)

@@ -195,7 +195,7 @@ def setup(database_url: str, n_participants: int, queries_per_participant: int) 
     from app.services.flow import stages_for
     from tests.conftest import record_segment
     from trainer import store
-    from trainer.render import RenderConfig, SegmentRenderer
+    from trainer.rl.render import RenderConfig, SegmentRenderer
 
     upgrade(database_url)
     segment = record_segment()

@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     from app.migrate import upgrade
     from app.settings import Settings
     from tests.conftest import free_port, make_study, record_segment
-    from trainer.render import RenderConfig, SegmentRenderer
+    from trainer.rl.render import RenderConfig, SegmentRenderer
 
     with tempfile.TemporaryDirectory(prefix="rbrl-next-") as tmp:
         url = f"sqlite:///{tmp}/next.db"

@@ -5,7 +5,7 @@
 1. Inference: ``RewardEnsemble.predict_reward`` on one (1, 17) observation and (1, 6) action
    (what relabelling each env step would cost), in µs, beside one raw ``env.step`` of
    HalfCheetah-v5 (the baseline), interleaved; also under ``torch.inference_mode()``, the module
-   path (``forward``), ``RewardSnapshot`` (trainer.learned_reward: the frozen copy the worker
+   path (``forward``), ``RewardSnapshot`` (trainer.rl.learned_reward: the frozen copy the worker
    uses), and both on a batch of ``CHUNK_STEPS`` rows (what ``RelabellingRolloutBuffer`` hands
    its background thread). In context: PPO rollouts and updates (the trainer's PPOConfig, one
    env) with each reward function relabelling the rollouts, and with none.
@@ -61,10 +61,10 @@ from benchmarks.common import (
     update_section,
     versions,
 )
-from trainer.envs import route_mujoco_warnings
-from trainer.reward_model import RewardEnsemble, RewardModelConfig
+from trainer.rl.envs import route_mujoco_warnings
+from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig
 
-from trainer.learned_reward import CHUNK_STEPS, RewardSnapshot
+from trainer.rl.learned_reward import CHUNK_STEPS, RewardSnapshot
 
 SECTION = "Reward model"
 PLOT = ROOT / "docs" / "reward-retraining.png"
@@ -178,10 +178,10 @@ def measure_ppo(
     from stable_baselines3.common.callbacks import BaseCallback
 
     from trainer.config import PPOConfig
-    from trainer.envs import make_vec_env
-    from trainer.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer
-    from trainer.ppo import make_ppo
-    from trainer.segments import SegmentRecorder
+    from trainer.rl.envs import make_vec_env
+    from trainer.rl.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer
+    from trainer.rl.ppo import make_ppo
+    from trainer.rl.segments import SegmentRecorder
 
     class Clock(BaseCallback):
         def __init__(self) -> None:

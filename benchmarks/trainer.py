@@ -61,7 +61,7 @@ def _plain_ppo(steps: int, seed: int) -> Rate:
     from stable_baselines3.common.env_util import make_vec_env
 
     from trainer.config import PPOConfig
-    from trainer.ppo import make_ppo
+    from trainer.rl.ppo import make_ppo
 
     class Clock(BaseCallback):
         def __init__(self) -> None:
@@ -242,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         args.steps, args.repeats = 6144, 1
     os.environ.setdefault("MUJOCO_GL", "egl")
     import trainer  # noqa: F401
-    from trainer.envs import route_mujoco_warnings
+    from trainer.rl.envs import route_mujoco_warnings
 
     route_mujoco_warnings()
     plain: list[Rate] = []

@@ -32,9 +32,9 @@ from app.models import Experiment, Participant, Run, utcnow  # noqa: E402
 from app.services.experiments import assign, create_participant, create_run  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from trainer import store  # noqa: E402
-from trainer.envs import route_mujoco_warnings  # noqa: E402
-from trainer.render import EncodedClip, RenderConfig, SegmentRenderer  # noqa: E402
-from trainer.segments import SegmentData  # noqa: E402
+from trainer.rl.envs import route_mujoco_warnings  # noqa: E402
+from trainer.rl.render import EncodedClip, RenderConfig, SegmentRenderer  # noqa: E402
+from trainer.rl.segments import SegmentData  # noqa: E402
 from tests.postgres import PostgresServer  # noqa: E402
 
 CLASSES = ["very bad", "bad", "good", "very good"]

@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     # Before the slow imports (torch, MuJoCo), so a Ctrl-C while starting stops cleanly too.
     signal.signal(signal.SIGINT, _request_stop)
     signal.signal(signal.SIGTERM, _request_stop)
-    from trainer.envs import route_mujoco_warnings
+    from trainer.rl.envs import route_mujoco_warnings
     from trainer.worker import work
 
     route_mujoco_warnings()

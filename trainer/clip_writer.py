@@ -14,8 +14,8 @@ import queue
 from dataclasses import dataclass
 from typing import Any
 
-from trainer.render import RenderConfig
-from trainer.segments import SegmentData
+from trainer.rl.render import RenderConfig
+from trainer.rl.segments import SegmentData
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +80,8 @@ def _serve(target: _Target, jobs: mp.Queue, done: mp.Queue) -> None:  # pragma: 
     os.nice(CLIP_NICENESS)
     import trainer  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
     from app.db import make_engine, make_session_factory
-    from trainer.envs import route_mujoco_warnings
-    from trainer.render import SegmentRenderer
+    from trainer.rl.envs import route_mujoco_warnings
+    from trainer.rl.render import SegmentRenderer
 
     route_mujoco_warnings()
     engine = make_engine(target.database_url)

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from trainer.render import RenderConfig
-from trainer.reward_model import RewardModelConfig
+from trainer.rl.render import RenderConfig
+from trainer.rl.reward_model import RewardModelConfig
 
 T = TypeVar("T")
 QUERY_SELECTIONS = ("disagreement", "entropy", "uniform")

@@ -23,8 +23,8 @@ from app.models import (
     Segment,
     utcnow,
 )
-from trainer.render import EncodedClip
-from trainer.segments import SegmentData, array_from_bytes, array_to_bytes
+from trainer.rl.render import EncodedClip
+from trainer.rl.segments import SegmentData, array_from_bytes, array_to_bytes
 
 
 def _has_people(run_id_column):  # type: ignore[no-untyped-def]

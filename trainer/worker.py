@@ -33,29 +33,29 @@ from app.models import Experiment, Run, RunStatus, utcnow
 from trainer import store
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.config import RunConfig, run_config_from_experiment
-from trainer.envs import (
+from trainer.rl.envs import (
     PhysicsStateInfo,
     env_dt,
     make_vec_env,
     obs_act_dims,
     segment_steps_for,
 )
-from trainer.learned_reward import (
+from trainer.rl.learned_reward import (
     LearnedRewardVecEnv,
     RelabellingRolloutBuffer,
     RewardSnapshot,
 )
-from trainer.ppo import load_ppo, make_ppo
-from trainer.render import SegmentRenderer
-from trainer.reward_model import RewardEnsemble, TrainReport
-from trainer.segments import (
+from trainer.rl.ppo import load_ppo, make_ppo
+from trainer.rl.render import SegmentRenderer
+from trainer.rl.reward_model import RewardEnsemble, TrainReport
+from trainer.rl.segments import (
     SegmentData,
     SegmentRecorder,
     load_pool,
     save_pool,
     stack_segments,
 )
-from trainer.selection import (
+from trainer.rl.selection import (
     preference_disagreement,
     preference_entropy,
     rating_disagreement,

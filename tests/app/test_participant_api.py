@@ -16,8 +16,8 @@ from app.models import Experiment, Label, Query, Run, utcnow
 from app.services import labelling
 from app.services.experiments import assign, create_participant
 from tests.conftest import CLASSES, Study, add_rating_queries
-from trainer.render import EncodedClip
-from trainer.segments import SegmentData
+from trainer.rl.render import EncodedClip
+from trainer.rl.segments import SegmentData
 
 
 def new_id() -> str:

@@ -18,8 +18,8 @@ from app.models import Assignment, Experiment, Label, Participant, Run, RunStatu
 from app.services import researcher as service
 from tests.app.conftest import page_csrf
 from tests.conftest import CLASSES, add_rating_queries
-from trainer.render import EncodedClip
-from trainer.segments import SegmentData
+from trainer.rl.render import EncodedClip
+from trainer.rl.segments import SegmentData
 
 
 def experiment_form(**overrides: str) -> dict[str, str]:

@@ -64,7 +64,7 @@ def test_rounds_csv_records_every_feedback_round(quick: Path) -> None:
 
 def test_reward_model_quality_is_reported(quick: Path) -> None:
     # Spearman of predicted vs true returns over unlabelled pool segments, after each round
-    # (that it exceeds 0.5 after a few rounds is checked in tests/trainer/test_synthetic.py).
+    # (that it exceeds 0.5 after a few rounds is checked in tests/research/test_synthetic.py).
     _, rows = read_csv(quick / "learning-rounds.csv")
     assert rows and all(-1.0 <= float(r["reward_spearman"]) <= 1.0 for r in rows)
     assert all(0.0 <= float(r["reward_accuracy"]) <= 1.0 and int(r["reward_epochs"]) >= 1 for r in rows)

@@ -27,8 +27,8 @@ from tests.browser.conftest import (
     open_page,
 )
 from tests.conftest import CLASSES, Study, add_rating_queries
-from trainer.render import EncodedClip
-from trainer.segments import SegmentData
+from trainer.rl.render import EncodedClip
+from trainer.rl.segments import SegmentData
 
 from playwright.sync_api import Browser, Route, expect  # noqa: E402
 

@@ -21,7 +21,7 @@ from app.models import Checkpoint, Clip, Experiment, Label, Metric, Run, Segment
 from app.services.experiments import assign, create_participant, create_run
 from app.settings import Settings
 from tests.conftest import CLASSES
-from trainer.reward_model import RewardEnsemble
+from trainer.rl.reward_model import RewardEnsemble
 
 ROOT = Path(__file__).resolve().parents[2]
 N_LABELS = 10

@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.models import Clip, Query
 from app.settings import Settings
 from trainer.clip_writer import CLIP_NICENESS, ClipJob, ClipWriter
-from trainer.render import RenderConfig, decode_mp4
+from trainer.rl.render import RenderConfig, decode_mp4
 
 pytestmark = pytest.mark.slow
 
@@ -52,7 +52,7 @@ def test_the_clip_process_exits_when_its_worker_is_killed(settings: Settings, st
         sys.path.insert(0, {str(os.getcwd())!r})
         from tests.conftest import record_segment
         from trainer.clip_writer import CLIP_NICENESS, ClipJob, ClipWriter
-        from trainer.render import RenderConfig
+        from trainer.rl.render import RenderConfig
         clips = ClipWriter(database_url={settings.database_url!r}, run_id={study.run_id}, env_id="HalfCheetah-v5",
                            env_kwargs={{}}, render=RenderConfig())
         clips.submit(ClipJob("rating", (record_segment(),), 0.0))

@@ -15,7 +15,7 @@ from app.models import Checkpoint, Experiment, Metric, Run
 from app.settings import Settings
 from app.services.experiments import create_run
 from trainer import store
-from trainer.segments import load_pool
+from trainer.rl.segments import load_pool
 from trainer.worker import train_run
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]

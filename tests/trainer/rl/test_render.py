@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from trainer.render import (
+from trainer.rl.render import (
     EncodedClip,
     RenderConfig,
     SegmentRenderer,
@@ -273,7 +273,7 @@ def test_render_config_rejects_odd_sizes() -> None:
 
 def test_hopper_floor_is_drawn_coarser_with_the_same_picture(monkeypatch: pytest.MonkeyPatch) -> None:
     """Hopper-v5's floor grid of 0.125 m squares cost 2.25x a frame; 2 m squares look the same."""
-    import trainer.render as render
+    import trainer.rl.render as render
 
     qpos, qvel = record_segment("Hopper-v5", 40, seed=2, terminate_when_unhealthy=False)
     config = RenderConfig(width=128, height=128)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
+from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
 
 OBS_DIM, ACT_DIM, T = 4, 2, 5
 TRUE_WEIGHTS = np.array([1.0, -0.5, 0.25, 0.0])
@@ -249,7 +249,7 @@ def test_checkpoint_state_is_a_snapshot():
 
 
 def test_class_weights_are_inverse_frequencies_with_mean_one() -> None:
-    from trainer.reward_model import class_weights
+    from trainer.rl.reward_model import class_weights
 
     w = class_weights(np.array([0, 0, 0, 1]), n_classes=3)  # class 2 empty
     # 4 labels, 2 classes present: class 0 -> 4/(2*3), class 1 -> 4/(2*1)
@@ -260,7 +260,7 @@ def test_class_weights_are_inverse_frequencies_with_mean_one() -> None:
 def test_weighted_rating_loss_is_the_weighted_mean_of_per_label_losses() -> None:
     import torch
 
-    from trainer.losses import rating_loss
+    from trainer.rl.losses import rating_loss
 
     returns = torch.tensor([0.0, 1.0, 2.0, 3.0], dtype=torch.float64)
     ratings = torch.tensor([0, 0, 1, 1])

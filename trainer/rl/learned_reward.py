@@ -23,7 +23,7 @@ from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from trainer.reward_model import mean_mlp_reward
+from trainer.rl.reward_model import mean_mlp_reward
 
 # (obs (N, obs_dim), actions (N, act_dim)) -> rewards (N,)
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]

@@ -10,7 +10,7 @@ import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from trainer.config import PPOConfig
-from trainer.ppo import load_ppo, make_ppo
+from trainer.rl.ppo import load_ppo, make_ppo
 
 
 @pytest.fixture

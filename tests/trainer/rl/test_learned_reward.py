@@ -10,8 +10,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
-from trainer.envs import make_vec_env
-from trainer.learned_reward import (
+from trainer.rl.envs import make_vec_env
+from trainer.rl.learned_reward import (
     CHUNK_STEPS,
     LearnedRewardVecEnv,
     RelabellingRolloutBuffer,
@@ -162,8 +162,8 @@ def test_a_failing_reward_fn_fails_the_rollout_and_close_stops_the_thread() -> N
 
 
 def test_reward_snapshot_equals_the_ensemble_and_does_not_follow_later_training() -> None:
-    from trainer.learned_reward import RewardSnapshot
-    from trainer.reward_model import RewardEnsemble, RewardModelConfig
+    from trainer.rl.learned_reward import RewardSnapshot
+    from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig
 
     rng = np.random.default_rng(0)
     ensemble = RewardEnsemble(17, 6, RewardModelConfig(epochs=5), seed=1)

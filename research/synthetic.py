@@ -6,7 +6,7 @@ clips or people: between PPO rollouts, once the schedule says so, it
   1. picks queries from the SegmentRecorder's pool by ensemble disagreement (or uniformly):
      single segments for ratings, disjoint random pairs ranked by preference disagreement
      for preferences;
-  2. labels them with a synthetic teacher (trainer.teachers) from each segment's true return;
+  2. labels them with a synthetic teacher (research.teachers) from each segment's true return;
   3. retrains the reward ensemble on all labels so far and swaps a RewardSnapshot of it
      into the learner's LearnedRewardVecEnv.
 
@@ -34,13 +34,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from trainer.config import PPOConfig
-from trainer.envs import make_vec_env, obs_act_dims, route_mujoco_warnings
-from trainer.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer, RewardSnapshot
-from trainer.ppo import make_ppo
-from trainer.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
-from trainer.segments import SegmentData, SegmentRecorder, stack_segments
-from trainer.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
-from trainer.teachers import (
+from trainer.rl.envs import make_vec_env, obs_act_dims, route_mujoco_warnings
+from trainer.rl.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer, RewardSnapshot
+from trainer.rl.ppo import make_ppo
+from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
+from trainer.rl.segments import SegmentData, SegmentRecorder, stack_segments
+from trainer.rl.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
+from research.teachers import (
     DEFAULT_RANGES,
     PreferenceNoise,
     PreferenceTeacher,
@@ -89,7 +89,7 @@ class SyntheticConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     reward: RewardModelConfig = field(default_factory=RewardModelConfig)
     rating_range: RatingRange | None = None
-    """The rating teacher's per-step range; None takes trainer.teachers.DEFAULT_RANGES[env_id]."""
+    """The rating teacher's per-step range; None takes research.teachers.DEFAULT_RANGES[env_id]."""
     rating_noise: RatingNoise = field(default_factory=RatingNoise)
     preference_noise: PreferenceNoise = field(default_factory=PreferenceNoise)
 

@@ -110,7 +110,7 @@ def rating_entropy(
     """
     import torch
 
-    from trainer.losses import normalize_returns, rating_boundaries, rating_probabilities
+    from trainer.rl.losses import normalize_returns, rating_boundaries, rating_probabilities
 
     candidates = torch.as_tensor(np.asarray(member_returns, dtype=np.float64))
     labelled = torch.as_tensor(np.asarray(labelled_member_returns, dtype=np.float64))

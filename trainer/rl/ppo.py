@@ -18,7 +18,7 @@ def make_ppo(
     """PPO with an MLP policy on `env`; `n_steps` is per env, as in SB3.
 
     `rollout_buffer_class`: SB3's RolloutBuffer unless given (the trainer gives
-    trainer.learned_reward.RelabellingRolloutBuffer).
+    trainer.rl.learned_reward.RelabellingRolloutBuffer).
     """
     model = PPO(
         "MlpPolicy",

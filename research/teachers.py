@@ -6,7 +6,7 @@ true return. Both take the noise models of BPref (Lee et al. 2021) — stochasti
 mistake, skip and (for preferences) equal — as described in docs/teachers.md.
 
 `label_through_api` drives the real participant web API with such a teacher, looking up each
-clip's ground truth in the database; `python -m trainer.teachers --participant-url ...` runs it.
+clip's ground truth in the database; `python -m research.teachers --participant-url ...` runs it.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import Clip, Segment
-from trainer.losses import rating_probabilities
+from trainer.rl.losses import rating_probabilities
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ class RatingRange:
             raise ValueError(f"need finite lo < hi, got lo={self.lo}, hi={self.hi}")
 
 
-# Measured, not guessed (`python -m trainer.teacher_ranges --ppo-steps 100000`, seed 0; the
+# Measured, not guessed (`python -m research.teacher_ranges --ppo-steps 100000`, seed 0; the
 # command, the machine and the numbers behind each value are in docs/teachers.md):
 # lo = 5th percentile of the per-step mean true reward of 50-step segments of a uniformly random
 # policy; hi = 95th percentile over segments of stable-baselines3 PPO trained on the true reward
@@ -600,7 +600,7 @@ def label_through_api(
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m trainer.teachers",
+        prog="python -m research.teachers",
         description="A scripted participant: labels through the web API from the clips' true returns.",
     )
     parser.add_argument("--participant-url", required=True, help="the participant link, http://host:port/p/<token>")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from trainer.envs import env_dt, make_vec_env, segment_steps_for
-from trainer.segments import SegmentRecorder, array_from_bytes, array_to_bytes
+from trainer.rl.envs import env_dt, make_vec_env, segment_steps_for
+from trainer.rl.segments import SegmentRecorder, array_from_bytes, array_to_bytes
 
 
 def test_segment_length_in_seconds_follows_the_env_dt() -> None:
@@ -75,7 +75,7 @@ def test_array_bytes_round_trip() -> None:
 
 
 def test_pool_round_trips_through_a_file(tmp_path) -> None:
-    from trainer.segments import load_pool, save_pool
+    from trainer.rl.segments import load_pool, save_pool
 
     recorder = run_recorder(steps=60, segment_steps=20)
     save_pool(tmp_path / "pool.npz", list(recorder.pool))

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from trainer.losses import (
+from trainer.rl.losses import (
     normalize_returns,
     preference_loss,
     rating_boundaries,

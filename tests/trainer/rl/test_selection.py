@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from trainer.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
+from trainer.rl.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
 
 
 def test_rating_disagreement_is_the_std_over_members():
@@ -77,7 +77,7 @@ def test_select_uniform_covers_the_pool():
 
 
 def test_preference_entropy_is_highest_for_pairs_the_model_cannot_tell_apart() -> None:
-    from trainer.selection import preference_entropy
+    from trainer.rl.selection import preference_entropy
 
     a = np.array([[0.0, 5.0, 1.0], [0.0, 5.0, -1.0]])
     b = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
@@ -89,7 +89,7 @@ def test_preference_entropy_is_highest_for_pairs_the_model_cannot_tell_apart() -
 
 
 def test_rating_entropy_is_highest_between_class_boundaries() -> None:
-    from trainer.selection import rating_entropy
+    from trainer.rl.selection import rating_entropy
 
     labelled = np.array([[0.0, 1.0, 9.0, 10.0]])  # two classes: 0, 0, 1, 1
     ratings = np.array([0, 0, 1, 1])

@@ -2,10 +2,10 @@
 
 lo is a low percentile of the per-step mean true reward over segments of a uniformly random
 policy; hi is a high percentile over segments of a PPO policy trained on the true reward for a
-bounded number of steps. The numbers in `trainer.teachers.DEFAULT_RANGES` come from this
+bounded number of steps. The numbers in `research.teachers.DEFAULT_RANGES` come from this
 script; docs/teachers.md gives the command, the machine and the table.
 
-    python -m trainer.teacher_ranges --env HalfCheetah-v5 --ppo-steps 150000
+    python -m research.teacher_ranges --env HalfCheetah-v5 --ppo-steps 150000
 
 Segments are cut as the trainer cuts them: non-overlapping windows of `--segment-steps` steps
 inside one episode. Random Hopper and Walker2d episodes mostly end (fall) within 50 steps, so
@@ -29,7 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from trainer.envs import route_mujoco_warnings
+from trainer.rl.envs import route_mujoco_warnings
 
 DEFAULT_ENVS = ("HalfCheetah-v5", "Walker2d-v5", "Hopper-v5", "Swimmer-v5", "Ant-v5")
 
@@ -112,7 +112,7 @@ def train_ppo(env_id: str, env_kwargs: dict[str, Any], *, steps: int, seed: int)
     from stable_baselines3 import PPO
     from stable_baselines3.common.monitor import Monitor
 
-    from trainer.ppo import without_log_folder
+    from trainer.rl.ppo import without_log_folder
 
     env = Monitor(gym.make(env_id, **env_kwargs))
     env.reset(seed=seed)

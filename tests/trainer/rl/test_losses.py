@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from trainer.losses import (
+from trainer.rl.losses import (
     normalize_returns,
     preference_loss,
     preference_probabilities,

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from trainer.config import PPOConfig
-from trainer.learned_reward import RewardSnapshot
-from trainer.reward_model import RewardEnsemble, RewardModelConfig
-from trainer.synthetic import SyntheticConfig, run_synthetic, spearman
+from trainer.rl.learned_reward import RewardSnapshot
+from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig
+from research.synthetic import SyntheticConfig, run_synthetic, spearman
 
 # Tiny and quick; the loop is the same as at the benchmark's size. Two env copies × 256 steps
 # make a 512-step rollout; HalfCheetah's 1,000-step episodes end once per copy by 2,048 steps.
@@ -138,7 +138,7 @@ def test_a_short_pool_leaves_queries_due_for_later_rounds() -> None:
 
 
 def test_skipped_queries_count_against_the_budget_but_train_nothing() -> None:
-    from trainer.teachers import RatingNoise
+    from research.teachers import RatingNoise
 
     # A teacher that skips everything: every query is asked, none becomes a label.
     config = SyntheticConfig(

@@ -17,10 +17,10 @@ from app.models import Label
 from app.settings import Settings
 from tests.conftest import Study
 from trainer import store
-from trainer.render import EncodedClip
-from trainer.segments import SegmentData
-from trainer.teacher_ranges import segment_means
-from trainer.teachers import (
+from trainer.rl.render import EncodedClip
+from trainer.rl.segments import SegmentData
+from research.teacher_ranges import segment_means
+from research.teachers import (
     DEFAULT_RANGES,
     PreferenceNoise,
     PreferenceTeacher,
