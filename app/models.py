@@ -54,13 +54,6 @@ class Base(DeclarativeBase):
     pass
 
 
-class FeedbackKind(str, enum.Enum):
-    """A condition's kind of feedback."""
-
-    rating = "rating"
-    preference = "preference"
-
-
 class RunStatus(str, enum.Enum):
     waiting = "waiting"  # made for a participant who has not started yet; not claimed
     queued = "queued"
