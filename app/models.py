@@ -103,8 +103,13 @@ class Experiment(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     archived: Mapped[bool] = mapped_column(Boolean, default=False)
+    # The researcher who created it (None: made from the shell, or before named accounts).
+    created_by_id: Mapped[int | None] = mapped_column(
+        ForeignKey("researcher_account.id", name="fk_experiment_created_by_id"), nullable=True
+    )
 
     runs: Mapped[list[Run]] = relationship(back_populates="experiment")
+    created_by: Mapped[ResearcherAccount | None] = relationship()
 
 
 class SampleVideo(Base):
@@ -300,6 +305,54 @@ class ResearcherAccount(Base):
     username: Mapped[str] = mapped_column(String(100), unique=True)
     password_hash: Mapped[str] = mapped_column(String(500))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # A disabled account cannot log in and has no live sessions; its history stays attributed.
+    disabled_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+
+class ResearcherSession(Base):
+    """One login, revocable on the server. The cookie carries a random id; only its SHA-256 is
+    stored, so a copy of the database cannot be replayed as cookies."""
+
+    __tablename__ = "researcher_session"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    account_id: Mapped[int] = mapped_column(ForeignKey("researcher_account.id"), index=True)
+    address: Mapped[str] = mapped_column(String(100), default="")  # the client's address at login
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    last_seen_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    end_reason: Mapped[str | None] = mapped_column(String(20), nullable=True)  # logout, everywhere, password, ...
+
+    account: Mapped[ResearcherAccount] = relationship()
+
+
+class LoginThrottle(Base):
+    """Failed-login counters, shared by every web process: one row per limited key (an
+    account and address, an address, an account). See app.services.login_limit."""
+
+    __tablename__ = "login_throttle"
+
+    key: Mapped[str] = mapped_column(String(300), primary_key=True)
+    failures: Mapped[int] = mapped_column(Integer, default=0)  # attempts in the window not known to succeed
+    window_started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    blocked_until: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    strikes: Mapped[int] = mapped_column(Integer, default=0)  # blocks in a row: the back-off doubles each
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, index=True)
+
+
+class ExportRecord(Base):
+    """Who exported what from which experiment, and when (shown on the experiment's page)."""
+
+    __tablename__ = "export_log"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
+    researcher_id: Mapped[int | None] = mapped_column(ForeignKey("researcher_account.id"), nullable=True)
+    what: Mapped[str] = mapped_column(String(50))  # a table's name, or "zip"
+    exported_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    researcher: Mapped[ResearcherAccount | None] = relationship()
 
 
 class ServerSecret(Base):
