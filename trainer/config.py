@@ -16,10 +16,11 @@ QUERY_SELECTIONS = ("disagreement", "entropy", "uniform")
 
 @dataclass(frozen=True)
 class PPOConfig:
-    """stable-baselines3 PPO hyperparameters (its MuJoCo defaults)."""
+    """stable-baselines3 PPO hyperparameters; `PPO_PRESETS` names published sets of them."""
 
     n_steps: int = 2048
-    """Env steps per rollout; reward weights are swapped and clips queued between rollouts."""
+    """Env steps per rollout, over all envs (SB3's n_steps × n_envs); reward weights are swapped
+    and clips queued between rollouts."""
     batch_size: int = 64
     n_epochs: int = 10
     learning_rate: float = 3e-4
@@ -27,9 +28,82 @@ class PPOConfig:
     gae_lambda: float = 0.95
     clip_range: float = 0.2
     ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (64, 64)
+    """Hidden layers of the policy and (separately) of the value network."""
+    activation: str = "tanh"
+    """"tanh" or "relu"."""
+    log_std_init: float = 0.0
+    ortho_init: bool = True
+    normalize_observations: bool = False
+    """Running mean/std normalisation of what the policy sees (SB3's VecNormalize); the reward
+    model and the segments always see the env's own observations."""
+    normalize_reward: bool = False
+    """Scale the reward PPO learns from by a running std of its discounted return (VecNormalize's
+    rule): the env's reward for true-reward runs, r̂ for learned-reward runs."""
+    n_envs: int = 1
+    """Env copies stepped together in one process (DummyVecEnv); must divide n_steps."""
     device: str = "cpu"
     """The MLP policy is small: the CPU is faster than a GPU round trip."""
     torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
+        if self.n_envs < 1 or self.n_steps % self.n_envs:
+            raise ValueError(f"n_envs must be positive and divide n_steps ({self.n_steps}), got {self.n_envs}")
+        object.__setattr__(self, "net_arch", tuple(int(n) for n in self.net_arch))
+
+
+ACTIVATIONS = ("tanh", "relu")
+
+# rl-baselines3-zoo's tuned PPO hyperparameters for the MuJoCo tasks (hyperparams/ppo.yml, the
+# "-v3" entries, which the v5 envs keep the reward of), with its `normalize: true` as
+# normalize_observations + normalize_reward; SB3's own defaults as "sb3". The zoo's v3 entries
+# are one env each.
+_ZOO_256 = dict(net_arch=(256, 256), activation="relu", log_std_init=-2.0, ortho_init=False)
+PPO_PRESETS: dict[str, dict[str, Any]] = {
+    "sb3": {},
+    "zoo-halfcheetah": dict(
+        n_steps=512, batch_size=64, n_epochs=20, learning_rate=2.0633e-05, gamma=0.98, gae_lambda=0.92,
+        clip_range=0.1, ent_coef=0.000401762, vf_coef=0.58096, max_grad_norm=0.8,
+        normalize_observations=True, normalize_reward=True, **_ZOO_256,
+    ),
+    "zoo-hopper": dict(
+        n_steps=512, batch_size=32, n_epochs=5, learning_rate=9.80828e-05, gamma=0.999, gae_lambda=0.99,
+        clip_range=0.2, ent_coef=0.00229519, vf_coef=0.835671, max_grad_norm=0.7,
+        normalize_observations=True, normalize_reward=True, **_ZOO_256,
+    ),
+    "zoo-walker2d": dict(
+        n_steps=512, batch_size=32, n_epochs=20, learning_rate=5.05041e-05, gamma=0.99, gae_lambda=0.95,
+        clip_range=0.1, ent_coef=0.000585045, vf_coef=0.871923, max_grad_norm=1.0,
+        normalize_observations=True, normalize_reward=True,
+    ),
+    # The zoo's untuned MuJoCo entry (Ant): SB3's defaults with normalisation; Swimmer adds γ.
+    "zoo-mujoco": dict(normalize_observations=True, normalize_reward=True),
+    "zoo-swimmer": dict(gamma=0.9999, normalize_observations=True, normalize_reward=True),
+}
+_PRESET_BY_ENV = {"HalfCheetah": "zoo-halfcheetah", "Hopper": "zoo-hopper", "Walker2d": "zoo-walker2d", "Swimmer": "zoo-swimmer"}
+
+
+def default_ppo_preset(env_id: str) -> str:
+    """The zoo preset for an env id ("HalfCheetah-v5" -> "zoo-halfcheetah"); "zoo-mujoco" otherwise."""
+    return _PRESET_BY_ENV.get(env_id.split("-")[0], "zoo-mujoco")
+
+
+def ppo_config(env_id: str, overrides: dict[str, Any] | None = None) -> PPOConfig:
+    """A PPOConfig from a preset plus overrides: `{"preset": "sb3", "n_envs": 4}`.
+
+    Without "preset" (or with "auto") the env's own zoo preset is taken.
+    """
+    overrides = dict(overrides or {})
+    preset = overrides.pop("preset", "auto")
+    if preset == "auto":
+        preset = default_ppo_preset(env_id)
+    if preset not in PPO_PRESETS:
+        raise ValueError(f"unknown PPO preset {preset!r}; use one of {sorted(PPO_PRESETS)} or 'auto'")
+    return _build(PPOConfig, {**PPO_PRESETS[preset], **overrides})
 
 
 @dataclass(frozen=True)
@@ -84,11 +158,12 @@ def run_config_from_experiment(
 ) -> RunConfig:
     """Combine an experiment row, its run and its `trainer_config` JSON into a RunConfig.
 
-    `trainer_config` may hold `ppo`, `reward` and `render` sections and top-level RunConfig
-    fields (e.g. `pool_size`); anything it does not name keeps its default.
+    `trainer_config` may hold `ppo` (a `preset` name plus PPOConfig fields; the env's zoo preset
+    by default), `reward` and `render` sections and top-level RunConfig fields (e.g.
+    `pool_size`); anything it does not name keeps its default.
     """
     extra = dict(experiment.trainer_config or {})
-    ppo = _build(PPOConfig, extra.pop("ppo", {}))
+    ppo = ppo_config(experiment.env_id, extra.pop("ppo", {}))
     reward = _build(RewardModelConfig, extra.pop("reward", {}))
     render = _build(RenderConfig, extra.pop("render", {}))
     if experiment.query_selection not in QUERY_SELECTIONS:

@@ -27,6 +27,7 @@ import torch
 from sqlalchemy.orm import Session, sessionmaker
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecNormalize
 
 from app.db import session_scope
 from app.models import Experiment, Run, RunStatus, utcnow
@@ -43,9 +44,10 @@ from trainer.rl.envs import (
 from trainer.rl.learned_reward import (
     LearnedRewardVecEnv,
     RelabellingRolloutBuffer,
+    ReturnScaler,
     RewardSnapshot,
 )
-from trainer.rl.ppo import load_ppo, make_ppo
+from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo
 from trainer.rl.render import SegmentRenderer
 from trainer.rl.reward_model import RewardEnsemble, TrainReport
 from trainer.rl.segments import (
@@ -242,6 +244,11 @@ class FeedbackLoop:
         model.save(directory / "ppo.zip")  # policy, its optimizer and the step count
         # What else a resumed run needs to go on as if never stopped.
         save_pool(directory / "pool.npz", list(self.recorder.pool))
+        normalization = model.get_vec_normalize_env()
+        if normalization is not None:
+            normalization.save(str(directory / "vecnormalize.pkl"))  # running obs statistics
+        if self.reward_env.scaler is not None:
+            (directory / "reward_scale.json").write_text(json.dumps(self.reward_env.scaler.state_dict()))
         (directory / "rng.json").write_text(json.dumps(self.rng.bit_generator.state))
         torch.save(torch.get_rng_state(), directory / "torch_rng.pt")
         store.add_checkpoint(
@@ -340,9 +347,12 @@ def record_policy(model: PPO, config: RunConfig, *, seconds: float) -> SegmentDa
     env = PhysicsStateInfo(gym.make(config.env_id, **config.env_kwargs))
     obs, _ = env.reset(seed=config.seed + 10_000)
     steps = segment_steps_for(seconds, float(env.unwrapped.dt))  # type: ignore[attr-defined]
+    # The policy learnt on normalised observations: show it the same, with the stats frozen.
+    normalization = model.get_vec_normalize_env()
     rows = []
     for _ in range(steps):
-        action, _ = model.predict(obs, deterministic=True)
+        seen = normalization.normalize_obs(obs) if normalization is not None else obs
+        action, _ = model.predict(seen, deterministic=True)
         next_obs, reward, terminated, truncated, info = env.step(action)
         rows.append((obs, action, reward, info["qpos"], info["qvel"]))
         obs = next_obs
@@ -391,22 +401,28 @@ def train_run(
             progress = _Progress(version=checkpoint.version, trained_label_ids=tuple(checkpoint.label_ids))
 
     torch.set_num_threads(config.ppo.torch_threads)
-    venv = make_vec_env(config.env_id, config.env_kwargs, seed=config.seed)
+    ppo = config.ppo
+    venv = make_vec_env(config.env_id, config.env_kwargs, seed=config.seed, n_envs=ppo.n_envs)
     obs_dim, act_dim = obs_act_dims(venv)
     recorder = SegmentRecorder(venv, segment_steps=config.segment_steps, pool_size=config.pool_size)
     if resume_from is not None:
         ensemble = RewardEnsemble.from_checkpoint_state(torch.load(resume_from / "reward_model.pt", weights_only=False))
     else:
         ensemble = RewardEnsemble(obs_dim, act_dim, config.reward, seed=config.seed)
-    reward_env = LearnedRewardVecEnv(recorder, RewardSnapshot.from_ensemble(ensemble))
-    ppo = config.ppo
+    scaler = ReturnScaler(ppo.n_envs, ppo.gamma) if ppo.normalize_reward else None
+    reward_env = LearnedRewardVecEnv(recorder, RewardSnapshot.from_ensemble(ensemble), scaler=scaler)
+    policy_env = normalize_for_ppo(reward_env, ppo, learned_reward=True)
     if resume_from is not None:
-        model = load_ppo(resume_from / "ppo.zip", reward_env, ppo, rollout_buffer_class=RelabellingRolloutBuffer)
+        if isinstance(policy_env, VecNormalize):
+            policy_env = VecNormalize.load(str(resume_from / "vecnormalize.pkl"), reward_env)
+        if scaler is not None:
+            scaler.load_state_dict(json.loads((resume_from / "reward_scale.json").read_text()))
+        model = load_ppo(resume_from / "ppo.zip", policy_env, ppo, rollout_buffer_class=RelabellingRolloutBuffer)
         recorder.pool.extend(load_pool(resume_from / "pool.npz"))
         torch.set_rng_state(torch.load(resume_from / "torch_rng.pt"))
         log.info("run %s: resumed from checkpoint v%d at %d steps", run_id, progress.version, model.num_timesteps)
     else:
-        model = make_ppo(reward_env, ppo, seed=config.seed, rollout_buffer_class=RelabellingRolloutBuffer)
+        model = make_ppo(policy_env, ppo, seed=config.seed, rollout_buffer_class=RelabellingRolloutBuffer)
     reward_env.attach(model)
 
     clips = ClipWriter(
@@ -432,7 +448,7 @@ def train_run(
             return _learn_and_finish(loop, model, config)
         finally:
             loop.close()
-            reward_env.close()  # and the envs under it
+            policy_env.close()  # and the envs under it
 
 
 def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunStatus:

@@ -4,18 +4,46 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from typing import Any
+
+import torch.nn as nn
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from trainer.config import PPOConfig
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+
+
+def policy_kwargs(config: PPOConfig) -> dict[str, Any]:
+    """SB3 MlpPolicy settings: separate policy and value networks of `config.net_arch`."""
+    layers = list(config.net_arch)
+    return dict(
+        net_arch=dict(pi=layers, vf=list(layers)),
+        activation_fn=_ACTIVATIONS[config.activation],
+        log_std_init=config.log_std_init,
+        ortho_init=config.ortho_init,
+    )
+
+
+def normalize_for_ppo(venv: VecEnv, config: PPOConfig, *, learned_reward: bool) -> VecEnv:
+    """`venv` under SB3's VecNormalize where the config normalises, else as it is.
+
+    VecNormalize scales the env's reward; under a learned reward that reward is hidden (0), so
+    r̂ is scaled by the relabelling buffer's ReturnScaler instead (same rule).
+    """
+    norm_reward = config.normalize_reward and not learned_reward
+    if not (config.normalize_observations or norm_reward):
+        return venv
+    return VecNormalize(venv, norm_obs=config.normalize_observations, norm_reward=norm_reward, gamma=config.gamma)
 
 
 def make_ppo(
     env: VecEnv, config: PPOConfig, *, seed: int, rollout_buffer_class: type[RolloutBuffer] | None = None
 ) -> PPO:
-    """PPO with an MLP policy on `env`; `n_steps` is per env, as in SB3.
+    """PPO with an MLP policy on `env`; `config.n_steps` is the rollout over all of its envs.
 
     `rollout_buffer_class`: SB3's RolloutBuffer unless given (the trainer gives
     trainer.rl.learned_reward.RelabellingRolloutBuffer).
@@ -31,6 +59,9 @@ def make_ppo(
         gae_lambda=config.gae_lambda,
         clip_range=config.clip_range,
         ent_coef=config.ent_coef,
+        vf_coef=config.vf_coef,
+        max_grad_norm=config.max_grad_norm,
+        policy_kwargs=policy_kwargs(config),
         seed=seed,
         device=config.device,
         rollout_buffer_class=rollout_buffer_class,

@@ -185,3 +185,63 @@ def torch_tensor(a: np.ndarray):  # type: ignore[no-untyped-def]
     import torch
 
     return torch.from_numpy(a)
+
+
+def test_return_scaler_scales_as_vecnormalize_scales_the_env_reward() -> None:
+    """The learned reward is scaled by the very rule VecNormalize applies to an env's reward."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from trainer.rl.learned_reward import ReturnScaler
+
+    venv = make_vec_env("HalfCheetah-v5", {}, seed=3, n_envs=2)
+    normalized = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=0.98)
+    normalized.reset()
+    rng = np.random.default_rng(0)
+    raw, expected, starts = [], [], []
+    start = np.ones(2, dtype=np.float32)
+    for _ in range(1200):  # past a 1,000-step time limit, so episodes end and restart
+        normalized.step_async(rng.uniform(-1, 1, size=(2, 6)).astype(np.float32))
+        _, reward, dones, _ = normalized.step_wait()
+        raw.append(normalized.get_original_reward())
+        expected.append(reward)
+        starts.append(start)
+        start = dones.astype(np.float32)
+    scaler = ReturnScaler(2, 0.98)
+    scaled = scaler.scale(np.array(raw), np.array(starts))
+    np.testing.assert_allclose(scaled, np.array(expected), rtol=1e-5)
+    normalized.close()
+
+
+def test_under_observation_normalisation_the_reward_sees_the_envs_own_observations() -> None:
+    """VecNormalize above changes what the policy sees, never what r̂ is computed from."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    seen: list[np.ndarray] = []
+
+    def recording_reward(obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        seen.append(obs.copy())
+        return state_reward(obs, act)
+
+    reward_env = LearnedRewardVecEnv(make_vec_env("HalfCheetah-v5", {}, seed=1, n_envs=2), recording_reward)
+    policy_env = VecNormalize(reward_env, norm_obs=True, norm_reward=False)
+    model = first_rollout(learned_ppo_on(policy_env, reward_env, n_steps=64, batch_size=64, n_epochs=1))
+    buffer = model.rollout_buffer
+    reference = make_vec_env("HalfCheetah-v5", {}, seed=1, n_envs=2)
+    obs = reference.reset()
+    # SB3's update leaves the buffer's own arrays flattened env-major: back to (steps, envs, dim).
+    actions = np.clip(buffer.actions.reshape(2, 64, 6).swapaxes(0, 1), -1, 1)
+    policy_obs = buffer.observations.reshape(2, 64, -1).swapaxes(0, 1)
+    for t in range(64):  # the same actions from the same start: the env's own observations
+        np.testing.assert_allclose(buffer.env_observations[t], obs, rtol=1e-5)
+        obs, *_ = reference.step(actions[t])
+    # the policy's observations were normalised, so they differ from those r̂ saw
+    assert not np.allclose(policy_obs[5:], buffer.env_observations[5:])
+    np.testing.assert_allclose(np.concatenate(seen), buffer.env_observations.reshape(128, -1), rtol=1e-6)
+    policy_env.close()
+    reference.close()
+
+
+def learned_ppo_on(policy_env, reward_env: LearnedRewardVecEnv, **kwargs) -> PPO:  # type: ignore[no-untyped-def]
+    model = PPO("MlpPolicy", policy_env, device="cpu", rollout_buffer_class=RelabellingRolloutBuffer, **kwargs)
+    reward_env.attach(model)
+    return model

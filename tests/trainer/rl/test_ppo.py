@@ -34,3 +34,30 @@ def test_learning_and_resuming_leave_no_log_folder(temp_dir: Path, tmp_path: Pat
     assert resumed.num_timesteps == 128
     # (torch may make its own cache folder there; SB3 made one SB3-<timestamp> folder per learn())
     assert [p.name for p in temp_dir.iterdir() if p.name.startswith("SB3-")] == []
+
+
+def test_each_benchmark_env_gets_its_zoo_preset_and_overrides_win() -> None:
+    from trainer.config import PPO_PRESETS, default_ppo_preset, ppo_config
+
+    cheetah = ppo_config("HalfCheetah-v5")
+    assert (cheetah.n_steps, cheetah.batch_size, cheetah.n_epochs, cheetah.gamma) == (512, 64, 20, 0.98)
+    assert cheetah.net_arch == (256, 256) and cheetah.activation == "relu" and cheetah.normalize_observations
+    assert default_ppo_preset("Hopper-v5") == "zoo-hopper" and default_ppo_preset("Ant-v5") == "zoo-mujoco"
+    assert ppo_config("HalfCheetah-v5", {"preset": "sb3"}) == PPOConfig()
+    assert ppo_config("HalfCheetah-v5", {"n_envs": 4}).n_envs == 4
+    with pytest.raises(ValueError, match="unknown PPO preset 'fast'"):
+        ppo_config("HalfCheetah-v5", {"preset": "fast"})
+    with pytest.raises(ValueError, match="divide n_steps"):
+        ppo_config("HalfCheetah-v5", {"n_envs": 3})
+    assert set(PPO_PRESETS) >= {"sb3", "zoo-halfcheetah", "zoo-hopper", "zoo-walker2d"}
+
+
+def test_a_preset_builds_the_networks_it_names() -> None:
+    from trainer.config import ppo_config
+
+    env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    model = make_ppo(env, ppo_config("HalfCheetah-v5", {"n_steps": 64}), seed=0)
+    linear = [m for m in model.policy.mlp_extractor.policy_net if hasattr(m, "weight")]
+    assert [m.out_features for m in linear] == [256, 256]
+    assert type(model.policy.mlp_extractor.policy_net[1]).__name__ == "ReLU"
+    assert float(model.policy.log_std.detach()[0]) == -2.0
