@@ -23,6 +23,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -110,6 +111,11 @@ class Experiment(Base):
 
     runs: Mapped[list[Run]] = relationship(back_populates="experiment")
     created_by: Mapped[ResearcherAccount | None] = relationship()
+    # Rater consistency (app.services.consistency): the share of a participant's queries in a
+    # condition that re-show a clip they labelled before (0: none), and whether the answers to
+    # those repeats also train the reward model (else only the first answer does).
+    repeat_share: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    repeats_train: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
 
 
 class SampleVideo(Base):
@@ -192,6 +198,7 @@ class Clip(Base):
 
 class Participant(Base):
     __tablename__ = "participant"
+    __table_args__ = (UniqueConstraint("experiment_id", "external_id", name="uq_participant_external_id"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     token: Mapped[str] = mapped_column(String(64), unique=True, index=True)
@@ -201,6 +208,12 @@ class Participant(Base):
     stage_index: Mapped[int] = mapped_column(Integer, default=0)
     stage_started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # Self-enrolled through the experiment's link (app.services.enrolment): the recruiting
+    # platform's id for them (e.g. PROLIFIC_PID) and the URL parameters it sent; None when
+    # added by the researcher. One participant per external id: the constraint settles races.
+    external_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    url_params: Mapped[dict[str, str] | None] = mapped_column(JSON, nullable=True)
+    declined_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # declined consent
 
     experiment: Mapped[Experiment] = relationship()
     assignments: Mapped[list[Assignment]] = relationship(
@@ -251,6 +264,11 @@ class Query(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     # Server time when the query came on screen (when it became the participant's current one).
     shown_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    # A repeat (rater consistency): made by the web app for the same participant, with the clips
+    # of an earlier query of theirs; it repeats that query's standing label.
+    repeat_of_query_id: Mapped[int | None] = mapped_column(
+        ForeignKey("query.id", name="fk_query_repeat_of_query_id"), nullable=True
+    )
 
     clip_a: Mapped[Clip] = relationship(foreign_keys=[clip_a_id])
     clip_b: Mapped[Clip | None] = relationship(foreign_keys=[clip_b_id])
@@ -279,6 +297,31 @@ class Label(Base):
     undone_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True, index=True)
 
     query: Mapped[Query] = relationship()
+
+
+class EnrolmentLink(Base):
+    """An experiment's self-enrolment link for recruiting platforms: /join/{slug}.
+
+    `enrolled` counts the places taken (arrivals through the link who did not decline
+    consent); a conditional UPDATE of it is what holds the cap under concurrent arrivals.
+    """
+
+    __tablename__ = "enrolment_link"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), unique=True)
+    slug: Mapped[str] = mapped_column(String(64), unique=True)
+    is_open: Mapped[bool] = mapped_column(Boolean, default=True)
+    cap: Mapped[int] = mapped_column(Integer)
+    enrolled: Mapped[int] = mapped_column(Integer, default=0)
+    # URL parameter names to store; the first identifies the participant (e.g. PROLIFIC_PID).
+    parameters: Mapped[list[str]] = mapped_column(JSON, default=list)
+    # Where the thanks page sends people, "{code}" replaced by their code; None: no redirect.
+    completion_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)
+    completion_code: Mapped[str] = mapped_column(String(100), default="")
+    declined_code: Mapped[str] = mapped_column(String(100), default="")  # for who declines consent
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
 class QuestionnaireResponse(Base):
