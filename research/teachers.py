@@ -1,7 +1,7 @@
 """Synthetic teachers: scripted raters that answer from the environment's true reward.
 
 A rating teacher bins a segment's true return into n evenly spaced classes over a
-per-environment range (design.md §2); a preference teacher picks the segment with the larger
+per-environment range (docs/teachers.md); a preference teacher picks the segment with the larger
 true return. Both take the noise models of BPref (Lee et al. 2021) — stochastic, myopic,
 mistake, skip and (for preferences) equal — as described in docs/teachers.md.
 

@@ -1,6 +1,6 @@
 """Losses of rating-based RL (RbRL, White et al. 2024) and the preference baseline.
 
-Notation follows the paper and design.md §1: R̂ is a predicted segment return, R̃ its
+Notation follows the paper and docs/method.md: R̂ is a predicted segment return, R̃ its
 value normalised over the batch, R̄_0..R̄_n the rating class boundaries and Q_σ(i) the
 modelled probability that segment σ has rating class i.
 """

@@ -1,7 +1,7 @@
 """Query selection: which candidate segments (or pairs) to ask a person about.
 
 Uniform sampling, or ensemble disagreement over a larger candidate pool followed by
-picking its top (design.md §1).
+picking its top (docs/method.md, "Query selection").
 """
 
 from __future__ import annotations
