@@ -40,6 +40,7 @@ from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.deps import SessionDep
+from app.errors import ErrorCode, error_body
 from app.models import ResearcherAccount, ServerSecret
 
 log = logging.getLogger(__name__)
@@ -432,7 +433,9 @@ ResearcherCsrfDep = Annotated[ResearcherAccount, Depends(require_researcher_csrf
 def _login_required(request: Request, _exc: Exception) -> Response:
     if wants_json(request):
         return JSONResponse(
-            {"detail": "researcher login required"}, status_code=401, headers={"WWW-Authenticate": "Cookie"}
+            error_body("researcher login required", ErrorCode.login_required),
+            status_code=401,
+            headers={"WWW-Authenticate": "Cookie"},
         )
     if request.method in ("GET", "HEAD"):
         target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
@@ -449,7 +452,9 @@ _CSRF_MESSAGE = (
 
 def _csrf_failed(request: Request, _exc: Exception) -> Response:
     if wants_json(request):
-        return JSONResponse({"detail": "missing or invalid CSRF token; nothing was changed"}, status_code=403)
+        return JSONResponse(
+            error_body("missing or invalid CSRF token; nothing was changed", ErrorCode.csrf_failed), status_code=403
+        )
     templates = request.app.state.templates
     return templates.TemplateResponse(  # type: ignore[no-any-return]
         request,

@@ -6,14 +6,17 @@ import logging
 from pathlib import Path
 
 from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from sqlalchemy.exc import DataError, OperationalError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import auth
 from app.db import make_engine, make_session_factory
-from app.errors import ServiceError
+from app.errors import ErrorCode, ServiceError, error_body
 from app.middleware import BodySizeLimit, SecurityHeaders
 from app.routes import clips, dashboard, export, participant, researcher, study
 from app.services import export as export_service
@@ -22,6 +25,52 @@ from app.settings import Settings, get_settings
 
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
 log = logging.getLogger(__name__)
+
+# The code of a framework error by its status (an unknown path, a wrong method, ...).
+_HTTP_CODES = {404: ErrorCode.not_found, 405: ErrorCode.method_not_allowed, 413: ErrorCode.body_too_large}
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Every error answers {"detail": ..., "code": ...} (app.errors), whoever raised it."""
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
+        return JSONResponse(exc.body(), status_code=exc.status_code)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_request(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own list of problems stays the detail (each names its field and says why).
+        return JSONResponse(error_body(jsonable_encoder(exc.errors()), ErrorCode.validation_error), status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = _HTTP_CODES.get(exc.status_code, ErrorCode.http_error)
+        return JSONResponse(error_body(exc.detail, code), status_code=exc.status_code, headers=exc.headers)
+
+    async def _out_of_range(_request: Request, _exc: Exception) -> JSONResponse:
+        # An id beyond the database's integer range in a URL (PostgreSQL: DataError, SQLite's
+        # driver: OverflowError) is bad input, not a server error.
+        return JSONResponse(error_body("a value in the request is out of range", ErrorCode.out_of_range), status_code=422)
+
+    app.add_exception_handler(DataError, _out_of_range)
+    app.add_exception_handler(OverflowError, _out_of_range)
+
+    @app.exception_handler(OperationalError)
+    async def _database_unavailable(request: Request, exc: OperationalError) -> JSONResponse:
+        # A locked or unreachable database is temporary: tell the client to retry, not a 500.
+        # The operator sees the driver's reason (it may be lasting: e.g. a missing table).
+        reason = str(exc.orig or exc).strip().partition("\n")[0]
+        log.warning("database error on %s %s: %s", request.method, request.url.path, reason)
+        return JSONResponse(
+            error_body("the database is busy or unavailable; please retry", ErrorCode.database_unavailable),
+            status_code=503,
+            headers={"Retry-After": "1"},
+        )
+
+    @app.exception_handler(Exception)
+    async def _internal_error(_request: Request, _exc: Exception) -> JSONResponse:
+        # Starlette logs the traceback and re-raises after this answer; the client gets no details.
+        return JSONResponse(error_body("internal server error", ErrorCode.internal_error), status_code=500)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -38,30 +87,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # The export links on the researcher's pages name the service's tables, so they cannot drift.
     app.state.templates.env.globals["export_tables"] = export_service.TABLES
     auth.install(app)  # researcher login: signing key, account, handlers, csrf_field() in templates
-
-    @app.exception_handler(ServiceError)
-    async def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse({"detail": exc.message}, status_code=exc.status_code)
-
-    async def _out_of_range(_request: Request, _exc: Exception) -> JSONResponse:
-        # An id beyond the database's integer range in a URL (PostgreSQL: DataError, SQLite's
-        # driver: OverflowError) is bad input, not a server error.
-        return JSONResponse({"detail": "a value in the request is out of range"}, status_code=422)
-
-    app.add_exception_handler(DataError, _out_of_range)
-    app.add_exception_handler(OverflowError, _out_of_range)
-
-    @app.exception_handler(OperationalError)
-    async def _database_unavailable(request: Request, exc: OperationalError) -> JSONResponse:
-        # A locked or unreachable database is temporary: tell the client to retry, not a 500.
-        # The operator sees the driver's reason (it may be lasting: e.g. a missing table).
-        reason = str(exc.orig or exc).strip().partition("\n")[0]
-        log.warning("database error on %s %s: %s", request.method, request.url.path, reason)
-        return JSONResponse(
-            {"detail": "the database is busy or unavailable; please retry"},
-            status_code=503,
-            headers={"Retry-After": "1"},
-        )
+    install_error_handlers(app)
 
     # JSON bodies are small; sample-video uploads are checked again, exactly, by their route.
     app.add_middleware(

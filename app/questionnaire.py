@@ -10,7 +10,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from app.errors import Invalid, NotFound
+from app.errors import ErrorCode, Invalid, NotFound
 
 QUESTIONNAIRE_DIR = Path(__file__).resolve().parent / "questionnaires"
 _NAME = re.compile(r"^[a-z0-9][a-z0-9-]{0,99}$")
@@ -99,29 +99,37 @@ def options_for(item: ChoiceItem, condition_names: list[str]) -> list[str]:
 def validate_answers(
     questionnaire: Questionnaire, answers: dict[str, Any], *, condition_names: list[str]
 ) -> dict[str, Any]:
-    """The answers, checked item by item; Invalid lists every problem at once."""
+    """The answers, checked item by item; Invalid lists every problem at once, and says in its
+    `fields` which item each is about (code answer_required or answer_invalid)."""
     known = {item.id for item in questionnaire.items}
     problems = [f"unknown item {key!r}" for key in answers if key not in known]
+    fields: dict[str, dict[str, str]] = {}
+
+    def refuse(item_id: str, code: ErrorCode, message: str) -> None:
+        problems.append(f"{item_id}: {message}")
+        fields[item_id] = {"code": code.value, "message": message}
+
     clean: dict[str, Any] = {}
     for item in questionnaire.items:
         value = answers.get(item.id)
         if value is None or value == "":
             if item.required:
-                problems.append(f"{item.id}: an answer is required")
+                refuse(item.id, ErrorCode.answer_required, "an answer is required")
             continue
         if isinstance(item, LikertItem):
             if isinstance(value, bool) or not isinstance(value, int) or not item.scale_min <= value <= item.scale_max:
-                problems.append(f"{item.id}: choose a whole number from {item.scale_min} to {item.scale_max}")
+                message = f"choose a whole number from {item.scale_min} to {item.scale_max}"
+                refuse(item.id, ErrorCode.answer_invalid, message)
                 continue
         elif isinstance(item, ChoiceItem):
             if value not in options_for(item, condition_names):
-                problems.append(f"{item.id}: choose one of the options")
+                refuse(item.id, ErrorCode.answer_invalid, "choose one of the options")
                 continue
         else:
             if not isinstance(value, str) or len(value) > item.max_length:
-                problems.append(f"{item.id}: text of at most {item.max_length} characters")
+                refuse(item.id, ErrorCode.answer_invalid, f"text of at most {item.max_length} characters")
                 continue
         clean[item.id] = value
     if problems:
-        raise Invalid("; ".join(problems))
+        raise Invalid("; ".join(problems), code=ErrorCode.invalid_answers, fields=fields)
     return clean

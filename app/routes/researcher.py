@@ -18,7 +18,7 @@ from app import auth
 from app.auth import ResearcherCsrfDep, ResearcherDep
 from app.conditions import MAX_CLASSES, parse_conditions
 from app.deps import SessionDep
-from app.errors import Conflict, Invalid, ServiceError
+from app.errors import Conflict, ErrorCode, Invalid, ServiceError
 from app.markdown import render_markdown
 from app.models import Experiment, ResearcherAccount, utcnow
 from app.services import overview
@@ -267,6 +267,7 @@ def unarchive_experiment(experiment_id: int, db: SessionDep, researcher: Researc
 
 class UploadTooLarge(ServiceError):
     status_code = 413
+    code = ErrorCode.body_too_large
 
 
 def _upload_size_limit(request: Request) -> None:

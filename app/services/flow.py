@@ -18,7 +18,7 @@ from typing import Literal
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
-from app.errors import Conflict, NotFound
+from app.errors import Conflict, ErrorCode, NotFound
 from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus
 
 StageKind = Literal["consent", "samples", "practice", "condition", "questionnaire", "break", "thanks"]
@@ -119,18 +119,18 @@ def _may_leave(state: StageState, now: datetime) -> None:
     """Conflict unless the participant may move on from this stage now."""
     kind = state.stage.kind
     if kind == "thanks":
-        raise Conflict("the study is complete")
+        raise Conflict("the study is complete", code=ErrorCode.study_complete)
     if kind == "condition":
         if state.ends_at is None:
-            raise Conflict("this condition is untimed and has no next stage")
+            raise Conflict("this condition is untimed and has no next stage", code=ErrorCode.untimed_condition)
         if now < state.ends_at:
-            raise Conflict("this condition is still running")
+            raise Conflict("this condition is still running", code=ErrorCode.condition_running)
     if kind == "break" and state.ends_at is not None and now < state.ends_at:
-        raise Conflict("the break is not over yet")
+        raise Conflict("the break is not over yet", code=ErrorCode.break_not_over)
     if kind == "questionnaire":
-        raise Conflict("submit the questionnaire to continue")
+        raise Conflict("submit the questionnaire to continue", code=ErrorCode.questionnaire_required)
     if kind == "consent":
-        raise Conflict("give consent to continue")
+        raise Conflict("give consent to continue", code=ErrorCode.consent_required)
 
 
 def enter_stage(session: Session, *, participant: Participant, index: int, now: datetime) -> None:
@@ -164,11 +164,13 @@ def advance(session: Session, *, participant: Participant, from_index: int, now:
     if participant.stage_index == from_index + 1:
         return current_state(session, participant=participant)
     if participant.stage_index != from_index:
-        raise Conflict(f"the participant is at stage {participant.stage_index}, not {from_index}")
+        raise Conflict(
+            f"the participant is at stage {participant.stage_index}, not {from_index}", code=ErrorCode.stage_mismatch
+        )
     state = current_state(session, participant=participant)
     _may_leave(state, now)
     if from_index + 1 >= len(stages_of(session, participant)):
-        raise Conflict("this is the last stage")
+        raise Conflict("this is the last stage", code=ErrorCode.last_stage)
     enter_stage(session, participant=participant, index=from_index + 1, now=now)
     return current_state(session, participant=participant)
 
@@ -207,14 +209,14 @@ def labelling_target(
     """
     state = current_state(session, participant=participant)
     if state.stage.kind not in ("practice", "condition") or state.assignment is None:
-        raise Conflict("no labelling condition is open for this participant")
+        raise Conflict("no labelling condition is open for this participant", code=ErrorCode.no_labelling_stage)
     run = state.assignment.run
     if state.stage.kind == "practice":
         if state.practice_left == 0 and not for_undo:
-            raise Conflict("the practice round is finished")
+            raise Conflict("the practice round is finished", code=ErrorCode.practice_finished)
         return LabellingTarget(state.assignment, run, True, None)
     if state.assignment.started_at is None:
-        raise Conflict("this condition has not started")
+        raise Conflict("this condition has not started", code=ErrorCode.condition_not_started)
     if state.ends_at is not None and now >= state.ends_at:
-        raise Conflict("time is up for this condition: no more labels are accepted")
+        raise Conflict("time is up for this condition: no more labels are accepted", code=ErrorCode.time_up)
     return LabellingTarget(state.assignment, run, False, state.ends_at)

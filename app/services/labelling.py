@@ -9,7 +9,7 @@ from sqlalchemy import bindparam, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, contains_eager
 
-from app.errors import Conflict, Invalid, NotFound
+from app.errors import Conflict, ErrorCode, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.schemas import LabelIn
 from app.services.flow import LabellingTarget, labelling_target
@@ -125,7 +125,7 @@ def get_participant(session: Session, *, token: str) -> Participant:
     """The participant with this link token, or NotFound."""
     participant = session.scalars(_PARTICIPANT_BY_TOKEN, {"token": token}).unique().first()
     if participant is None:
-        raise NotFound("unknown participant token")
+        raise NotFound("unknown participant token", code=ErrorCode.participant_not_found)
     return participant
 
 
@@ -233,20 +233,22 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
     existing = _find_by_client_id(session, participant, data.id)
     if existing is not None:
         if not _same_answer(existing, data):
-            raise Conflict(f"label id {data.id} was already used for a different answer")
+            raise Conflict(
+                f"label id {data.id} was already used for a different answer", code=ErrorCode.label_id_reused
+            )
         return _stored(session, participant, existing, created=False)
 
     query = session.get(Query, data.query_id)
     if query is None:
-        raise NotFound(f"unknown query {data.query_id}")
+        raise NotFound(f"unknown query {data.query_id}", code=ErrorCode.query_not_found)
     if query.participant_id != participant.id:
-        raise Conflict(f"query {query.id} was not served to this participant")
+        raise Conflict(f"query {query.id} was not served to this participant", code=ErrorCode.query_not_served)
     target = labelling_target(session, participant=participant, now=now)
     if query.run_id != target.run.id:
-        raise Conflict(f"query {query.id} belongs to another condition")
+        raise Conflict(f"query {query.id} belongs to another condition", code=ErrorCode.query_other_condition)
     _check_value(target.run, query, data)
     if query.status != _SERVED:
-        raise Conflict(f"query {query.id} is already answered")
+        raise Conflict(f"query {query.id} is already answered", code=ErrorCode.query_answered)
 
     response_ms = data.response_ms
     if response_ms is None and query.shown_at is not None:
@@ -289,7 +291,7 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
     stored = _find_by_client_id(session, participant, data.id)
     if stored is not None and _same_answer(stored, data):
         return _stored(session, participant, stored, created=False)
-    raise Conflict(f"query {query.id} is already answered")
+    raise Conflict(f"query {query.id} is already answered", code=ErrorCode.query_answered)
 
 
 def _undo(session: Session, *, participant: Participant, label: Label, now: datetime) -> Label:
@@ -325,7 +327,7 @@ def undo_last_label(session: Session, *, participant: Participant, now: datetime
         .limit(1)
     )
     if label is None:
-        raise NotFound("there is no label to undo")
+        raise NotFound("there is no label to undo", code=ErrorCode.nothing_to_undo)
     return _undo(session, participant=participant, label=label, now=now)
 
 
@@ -333,7 +335,7 @@ def undo_label(session: Session, *, participant: Participant, client_id: str, no
     """Undo the label with this client id, if it is the last one given (safe to retry)."""
     label = _find_by_client_id(session, participant, client_id)
     if label is None:
-        raise NotFound(f"unknown label {client_id}")
+        raise NotFound(f"unknown label {client_id}", code=ErrorCode.label_not_found)
     if label.undone_at is not None:
         return label
     target = labelling_target(session, participant=participant, now=now, for_undo=True)
@@ -349,5 +351,5 @@ def undo_label(session: Session, *, participant: Participant, client_id: str, no
         .limit(1)
     )
     if last != label.id:
-        raise Conflict("only the last label can be undone")
+        raise Conflict("only the last label can be undone", code=ErrorCode.not_last_label)
     return _undo(session, participant=participant, label=label, now=now)

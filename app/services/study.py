@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 
 from app import questionnaire as questionnaires
 from app.conditions import parse_conditions
-from app.errors import Conflict, Invalid
+from app.errors import Conflict, ErrorCode, Invalid
 from app.models import Experiment, Participant, QuestionnaireResponse, Run, SampleVideo
 from app.schemas import ConditionOut, StageOut
 from app.services import flow
@@ -59,12 +59,12 @@ def condition_names(session: Session, *, participant: Participant) -> list[str]:
 
 def give_consent(session: Session, *, participant: Participant, from_stage: int, consent: bool, now: datetime) -> None:
     if not consent:
-        raise Invalid("consent is required to take part")
+        raise Invalid("consent is required to take part", code=ErrorCode.consent_required)
     if participant.stage_index == from_stage + 1:
         return  # a retried request
     state = flow.current_state(session, participant=participant)
     if state.stage.index != from_stage or state.stage.kind != "consent":
-        raise Conflict("the participant is not at the consent stage")
+        raise Conflict("the participant is not at the consent stage", code=ErrorCode.stage_mismatch)
     flow.enter_stage(session, participant=participant, index=from_stage + 1, now=now)
 
 
@@ -80,7 +80,7 @@ def submit_questionnaire(
         return
     state = flow.current_state(session, participant=participant)
     if state.stage.index != from_stage or state.stage.kind != "questionnaire" or state.stage.questionnaire is None:
-        raise Conflict("the participant is not at a questionnaire stage")
+        raise Conflict("the participant is not at a questionnaire stage", code=ErrorCode.stage_mismatch)
     definition = questionnaires.load(state.stage.questionnaire)
     clean = questionnaires.validate_answers(
         definition, answers, condition_names=condition_names(session, participant=participant)

@@ -226,7 +226,7 @@ def test_undo_marks_the_last_label_and_serves_its_query_again(
 def test_undo_with_nothing_to_undo_is_404(client: TestClient, study: Study) -> None:
     r = client.delete(f"/api/participant/{study.token}/labels/last")
     assert r.status_code == 404
-    assert r.json() == {"detail": "there is no label to undo"}
+    assert r.json() == {"detail": "there is no label to undo", "code": "nothing_to_undo"}
 
 
 def test_participant_status(client: TestClient, study: Study) -> None:
