@@ -6,6 +6,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
+from app.vocabulary import condition_name
+
 DEFAULT_CLASS_LABELS: dict[int, list[str]] = {
     2: ["bad", "good"],
     3: ["bad", "neutral", "good"],
@@ -21,7 +23,7 @@ class RatingCondition(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kind: Literal["rating"] = "rating"
+    kind: Literal["rating"] = "rating"  # pydantic's discriminator needs the literal: FeedbackKind.rating
     n_classes: int = Field(ge=2, le=MAX_CLASSES)
     class_labels: tuple[str, ...] = ()
 
@@ -38,7 +40,7 @@ class RatingCondition(BaseModel):
 
     @property
     def name(self) -> str:
-        return f"rating-{self.n_classes}"
+        return condition_name(self.kind, self.n_classes)
 
 
 class PreferenceCondition(BaseModel):
@@ -46,11 +48,11 @@ class PreferenceCondition(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kind: Literal["preference"] = "preference"
+    kind: Literal["preference"] = "preference"  # FeedbackKind.preference
 
     @property
     def name(self) -> str:
-        return "preference"
+        return condition_name(self.kind, None)
 
 
 Condition = Annotated[RatingCondition | PreferenceCondition, Field(discriminator="kind")]

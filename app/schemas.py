@@ -7,6 +7,8 @@ from typing import Literal
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_validator
 
+from app.vocabulary import FeedbackKind
+
 # 0 = the first (left) clip is better, 1 = the second (right), 0.5 = equally good.
 PREFERENCE_VALUES = (0.0, 0.5, 1.0)
 
@@ -20,13 +22,13 @@ class UpcomingQueryOut(BaseModel):
     """The query after the current one, served to the same participant so the page can preload it."""
 
     query_id: int
-    kind: Literal["rating", "preference"]
+    kind: FeedbackKind
     clips: list[ClipRef]
 
 
 class NextQueryOut(BaseModel):
     query_id: int
-    kind: Literal["rating", "preference"]
+    kind: FeedbackKind
     clips: list[ClipRef]
     classes: list[str]  # rating class labels, worst first; empty for preference queries
     shown_at: datetime
@@ -85,12 +87,12 @@ class LabelOut(BaseModel):
 class ParticipantOut(BaseModel):
     labels_given: int
     classes: list[str]
-    kind: Literal["rating", "preference"] | None  # None when no condition is open
+    kind: FeedbackKind | None  # None when no condition is open
     ends_at: datetime | None
 
 
 class ConditionOut(BaseModel):
-    kind: Literal["rating", "preference"]
+    kind: FeedbackKind
     classes: list[str]
 
 

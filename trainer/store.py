@@ -23,6 +23,7 @@ from app.models import (
     Segment,
     utcnow,
 )
+from app.vocabulary import RATING, trainable
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData, array_from_bytes, array_to_bytes
 
@@ -203,14 +204,8 @@ class PreferenceLabels:
 
 
 def _trainable(run_id: int):  # type: ignore[no-untyped-def]
-    """Labels that train: not undone, skipped, practice or "can't tell"."""
-    return (
-        Label.run_id == run_id,
-        Label.undone_at.is_(None),
-        Label.skipped.is_(False),
-        Label.practice.is_(False),
-        Label.cant_tell.is_(False),
-    )
+    """This run's labels that train (app.vocabulary.trainable)."""
+    return (Label.run_id == run_id, *trainable())
 
 
 def trainable_label_stats(session: Session, *, run_id: int) -> tuple[int, datetime | None]:
@@ -223,7 +218,7 @@ def trainable_label_stats(session: Session, *, run_id: int) -> tuple[int, dateti
 
 def trainable_label_ids(session: Session, *, run_id: int, kind: str) -> list[int]:
     """The ids `load_labels` would return, without loading any segment."""
-    value = Label.rating if kind == "rating" else Label.preference
+    value = Label.rating if kind == RATING else Label.preference
     return list(
         session.scalars(select(Label.id).where(*_trainable(run_id), value.is_not(None)).order_by(Label.id))
     )
@@ -271,7 +266,7 @@ def load_preference_labels(session: Session, *, run_id: int) -> PreferenceLabels
 
 
 def load_labels(session: Session, *, run_id: int, kind: str) -> RatingLabels | PreferenceLabels:
-    if kind == "rating":
+    if kind == RATING:
         return load_rating_labels(session, run_id=run_id)
     return load_preference_labels(session, run_id=run_id)
 

@@ -22,6 +22,7 @@ from app.errors import NotFound
 from app.models import utcnow
 from app.services import dashboard as service
 from app.services import plots
+from app.vocabulary import RATING, REWARD_METRICS, MetricName
 
 router = APIRouter()
 
@@ -106,14 +107,14 @@ def labels_per_minute_plot(experiment_id: int, db: SessionDep, researcher: Resea
 def run_plot(run_id: int, name: str, db: SessionDep, researcher: ResearcherDep) -> Response:
     run = service.get_run(db, run_id=run_id)
     if name == "feedback":
-        if run.feedback_kind == "rating":
+        if run.feedback_kind == RATING:
             return _svg(plots.class_distribution(service.class_distributions(db, [run])[run.id]))
         return _svg(plots.preference_distribution(service.preference_distributions(db, [run])[run.id]))
     if name == "reward_model":
-        return _svg(plots.reward_model(service.metric_series(db, run_id=run.id, names=service.REWARD_METRICS)))
+        return _svg(plots.reward_model(service.metric_series(db, run_id=run.id, names=REWARD_METRICS)))
     if name == "return":
         if not run.experiment.ground_truth_meaningful:
             raise NotFound("this experiment's environment reward is not its goal: no ground-truth plot")
-        series = service.metric_series(db, run_id=run.id, names=[service.RETURN_METRIC])
-        return _svg(plots.true_return(series[service.RETURN_METRIC]))
+        series = service.metric_series(db, run_id=run.id, names=[MetricName.TRUE_EPISODE_RETURN])
+        return _svg(plots.true_return(series[MetricName.TRUE_EPISODE_RETURN]))
     raise NotFound(f"unknown plot {name!r}; plots: {', '.join(RUN_PLOTS)}")

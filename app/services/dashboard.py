@@ -1,7 +1,7 @@
 """Numbers for the researcher's live dashboard, each aggregated in SQL.
 
-Every figure counts labels that were given for real: not undone, not practice. Skips are
-counted apart from labels. The number of queries does not grow with the number of labels,
+Every figure counts labels that were given for real, and skips apart from them, as
+app.vocabulary defines them; a condition's state and active time are app.vocabulary's too. The number of queries does not grow with the number of labels,
 participants or runs: one GROUP BY per quantity for the whole experiment (or one run).
 """
 
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import ColumnElement, case, func, or_, select
+from sqlalchemy import ColumnElement, case, func, select
 from sqlalchemy.orm import Session
 
 from app.errors import NotFound
@@ -32,19 +32,19 @@ from app.models import (
     Segment,
 )
 from app.models import Query as QueryRow
-
-# Metrics the trainer logs (trainer/worker.py) that the dashboard plots.
-RETURN_METRIC = "true_episode_return"
-REWARD_METRICS = ("reward_accuracy", "reward_loss", "labels_used")
+from app.vocabulary import (
+    PREFERENCE,
+    RATING,
+    MetricName,
+    active_time,
+    answered,
+    condition_name,
+    count_given,
+    count_skips,
+    given,
+)
 PREFERENCE_ANSWERS = ("first", "second", "equal", "cant_tell")
 PREFERENCE_TITLES = {"first": "first", "second": "second", "equal": "equal", "cant_tell": "can't tell"}
-
-
-def condition_name(run: Run) -> str:
-    """The condition's short name, as app.conditions names it: "rating-4" or "preference"."""
-    if run.feedback_kind == "rating":
-        return f"rating-{run.n_classes}"
-    return run.feedback_kind
 
 
 @dataclass(frozen=True)
@@ -133,11 +133,6 @@ class Dashboard:
         raise NotFound(f"unknown run {run_id}")
 
 
-def _counted(*extra: ColumnElement[bool]) -> list[ColumnElement[bool]]:
-    """Labels that count: not undone, not practice."""
-    return [Label.undone_at.is_(None), Label.practice.is_(False), *extra]
-
-
 def _run_filter(experiment_id: int, run_id: int | None) -> list[ColumnElement[bool]]:
     where = [Run.experiment_id == experiment_id]
     if run_id is not None:
@@ -188,48 +183,29 @@ def median_response_ms(
 
 
 def _label_counts(session: Session, where: list[ColumnElement[bool]]) -> dict[tuple[int, int], tuple[int, int]]:
-    """(participant id, run id) -> (labels, skips) answered within the assignment's window."""
-    in_window = [
-        Label.answered_at >= Assignment.started_at,
-        or_(Assignment.ends_at.is_(None), Label.answered_at <= Assignment.ends_at),
-        or_(Assignment.finished_at.is_(None), Label.answered_at <= Assignment.finished_at),
-    ]
+    """(participant id, run id) -> (labels, skips). The server takes a condition's labels only
+    inside its active window (app.services.flow.labelling_target), so no window filter here:
+    these are the participant's counter's numbers."""
     rows = session.execute(
-        select(
-            Label.participant_id,
-            Label.run_id,
-            func.sum(case((Label.skipped.is_(False), 1), else_=0)),
-            func.sum(case((Label.skipped.is_(True), 1), else_=0)),
-        )
+        select(Label.participant_id, Label.run_id, count_given(), count_skips())
         .join(Run, Run.id == Label.run_id)
-        # "+ 0": SQLite then finds the assignment by participant (one or two rows), not by run
-        # (everyone in the condition), for each label.
-        .join(
-            Assignment,
-            (Assignment.participant_id == Label.participant_id) & (Assignment.run_id + 0 == Label.run_id),
-        )
-        .where(*where, *_counted(), *in_window)
+        .where(*where, *answered())
         .group_by(Label.participant_id, Label.run_id)
     )
     return {(p, r): (int(n or 0), int(s or 0)) for p, r, n, s in rows}
 
 
-def _minutes(start: datetime, end: datetime) -> float:
-    return max(0.0, (end - start).total_seconds() / 60)
-
-
 def labelling_rates(
     session: Session, *, experiment_id: int, now: datetime, run_id: int | None = None
 ) -> list[AssignmentRate]:
-    """Labels per minute per participant and condition, over each condition's active time:
-    from `Assignment.started_at` to the earliest of now, `ends_at` and `finished_at`. Only
-    labels answered (`Label.answered_at`) within that window count."""
+    """Labels per minute per participant and condition, over each condition's active time
+    (app.vocabulary.active_time: from its start to the earliest of now, its end and its finish)."""
     where = _run_filter(experiment_id, run_id)
     counts = _label_counts(session, where)
     medians = median_response_ms(
         session,
         group_by=[Label.participant_id, Label.run_id],
-        where=[Label.run_id.in_(select(Run.id).where(*where)), *_counted(Label.skipped.is_(False))],
+        where=[Label.run_id.in_(select(Run.id).where(*where)), *given()],
     )
     rows = session.execute(
         select(Assignment, Participant.code, Participant.stage_index, Run.feedback_kind, Run.n_classes)
@@ -240,20 +216,10 @@ def labelling_rates(
     )
     rates = []
     for assignment, code, stage_index, kind, n_classes in rows:
-        condition = f"rating-{n_classes}" if kind == "rating" else kind
         labels, skipped = counts.get((assignment.participant_id, assignment.run_id), (0, 0))
-        if assignment.started_at is None:
-            until, minutes, state = None, 0.0, "not started"
-        else:
-            ends = [t for t in (assignment.ends_at, assignment.finished_at) if t is not None]
-            until = min([now, *ends])
-            minutes = _minutes(assignment.started_at, until)
-            if assignment.finished_at is not None:
-                state = "finished"
-            elif assignment.ends_at is not None and now >= assignment.ends_at:
-                state = "time up"
-            else:
-                state = "labelling"
+        active = active_time(
+            started_at=assignment.started_at, ends_at=assignment.ends_at, finished_at=assignment.finished_at, now=now
+        )
         rates.append(
             AssignmentRate(
                 assignment_id=assignment.id,
@@ -261,16 +227,16 @@ def labelling_rates(
                 participant_code=code,
                 stage_index=stage_index,
                 run_id=assignment.run_id,
-                condition=condition,
+                condition=condition_name(kind, n_classes),
                 position=assignment.position,
                 started_at=assignment.started_at,
-                active_until=until,
-                active_minutes=minutes,
+                active_until=active.until,
+                active_minutes=active.minutes,
                 labels=labels,
                 skipped=skipped,
-                per_minute=labels / minutes if minutes > 0 else None,
+                per_minute=active.labels_per_minute(labels),
                 median_response_ms=medians.get((assignment.participant_id, assignment.run_id)),
-                state=state,
+                state=active.state.value,
             )
         )
     return rates
@@ -291,7 +257,7 @@ def condition_rates(runs: Sequence[Run], rates: Sequence[AssignmentRate]) -> lis
         result.append(
             ConditionRate(
                 run_id=run.id,
-                condition=condition_name(run),
+                condition=condition_name(run.feedback_kind, run.n_classes),
                 participants=len(started),
                 labels=labels,
                 active_minutes=minutes,
@@ -304,7 +270,7 @@ def condition_rates(runs: Sequence[Run], rates: Sequence[AssignmentRate]) -> lis
 
 def class_distributions(session: Session, runs: Sequence[Run]) -> dict[int, list[ClassCount]]:
     """Ratings per class for each rating run, every class listed (empty ones with 0)."""
-    rating_runs = [r for r in runs if r.feedback_kind == "rating"]
+    rating_runs = [r for r in runs if r.feedback_kind == RATING]
     if not rating_runs:
         return {}
     rows = session.execute(
@@ -312,7 +278,7 @@ def class_distributions(session: Session, runs: Sequence[Run]) -> dict[int, list
         .where(
             Label.run_id.in_([r.id for r in rating_runs]),
             Label.rating.is_not(None),
-            *_counted(Label.skipped.is_(False)),
+            *given(),
         )
         .group_by(Label.run_id, Label.rating)
     )
@@ -327,7 +293,7 @@ def class_distributions(session: Session, runs: Sequence[Run]) -> dict[int, list
 
 def preference_distributions(session: Session, runs: Sequence[Run]) -> dict[int, dict[str, int]]:
     """Preference answers per run: first (0), second (1), equal (0.5), can't tell."""
-    preference_runs = [r for r in runs if r.feedback_kind == "preference"]
+    preference_runs = [r for r in runs if r.feedback_kind == PREFERENCE]
     if not preference_runs:
         return {}
     answer = case(
@@ -339,7 +305,7 @@ def preference_distributions(session: Session, runs: Sequence[Run]) -> dict[int,
     ).label("answer")
     rows = session.execute(
         select(Label.run_id, answer, func.count(Label.id))
-        .where(Label.run_id.in_([r.id for r in preference_runs]), *_counted(Label.skipped.is_(False)))
+        .where(Label.run_id.in_([r.id for r in preference_runs]), *given())
         .group_by(Label.run_id, answer)
     )
     result = {r.id: dict.fromkeys(PREFERENCE_ANSWERS, 0) for r in preference_runs}
@@ -435,18 +401,14 @@ def build(session: Session, *, experiment_id: int, now: datetime, run_id: int | 
 
     counts: dict[int, list[int]] = defaultdict(lambda: [0, 0])
     for run_id_, labels, skipped in session.execute(
-        select(
-            Label.run_id,
-            func.sum(case((Label.skipped.is_(False), 1), else_=0)),
-            func.sum(case((Label.skipped.is_(True), 1), else_=0)),
-        )
-        .where(Label.run_id.in_(run_ids), *_counted())
+        select(Label.run_id, count_given(), count_skips())
+        .where(Label.run_id.in_(run_ids), *answered())
         .group_by(Label.run_id)
     ):
         counts[run_id_] = [int(labels or 0), int(skipped or 0)]
 
     medians = median_response_ms(
-        session, group_by=[Label.run_id], where=[Label.run_id.in_(run_ids), *_counted(Label.skipped.is_(False))]
+        session, group_by=[Label.run_id], where=[Label.run_id.in_(run_ids), *given()]
     )
     classes = class_distributions(session, runs)
     preferences = preference_distributions(session, runs)
@@ -457,7 +419,7 @@ def build(session: Session, *, experiment_id: int, now: datetime, run_id: int | 
     run_dashboards = [
         RunDashboard(
             run=run,
-            condition=condition_name(run),
+            condition=condition_name(run.feedback_kind, run.n_classes),
             labels=counts[run.id][0],
             skipped=counts[run.id][1],
             queue=queues[run.id],
@@ -522,10 +484,10 @@ def fields(dashboard: Dashboard) -> dict[str, str]:
         out[f"{p}-queue"] = _fmt_int(r.queue_depth)
         out[f"{p}-served"] = _fmt_int(r.queue.get(QueryStatus.served.value, 0))
         out[f"{p}-median"] = _fmt_ms(r.median_response_ms)
-        out[f"{p}-accuracy"] = _fmt_percent(r.latest.get("reward_accuracy"))
-        out[f"{p}-loss"] = _fmt(r.latest.get("reward_loss"), ".3f")
-        out[f"{p}-labels-used"] = _fmt(r.latest.get("labels_used"), ".0f")
-        out[f"{p}-return"] = _fmt(r.latest.get(RETURN_METRIC))
+        out[f"{p}-accuracy"] = _fmt_percent(r.latest.get(MetricName.REWARD_ACCURACY))
+        out[f"{p}-loss"] = _fmt(r.latest.get(MetricName.REWARD_LOSS), ".3f")
+        out[f"{p}-labels-used"] = _fmt(r.latest.get(MetricName.LABELS_USED), ".0f")
+        out[f"{p}-return"] = _fmt(r.latest.get(MetricName.TRUE_EPISODE_RETURN))
         for c in r.classes or []:
             out[f"{p}-class-{c.index}"] = _fmt_int(c.count)
         for key, n in (r.preferences or {}).items():

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.models import Assignment, Experiment, Participant, Run, RunStatus, utcnow
+from app.vocabulary import DEFAULT_SEGMENT_SECONDS
 
 DEMO_NAME = "Demo: HalfCheetah, 4 rating classes"
 # Short codes avoid characters people confuse when reading them out (0/O, 1/I/L).
@@ -88,7 +89,7 @@ def ensure_demo(session: Session) -> Demo:
             instructions="Rate how well the cheetah runs forward: fast and upright is very good.",
             flow="open",
             conditions=dump_conditions([RatingCondition(n_classes=4)]),
-            segment_seconds=1.5,
+            segment_seconds=DEFAULT_SEGMENT_SECONDS,
             total_steps=4_000_000,
             ground_truth_meaningful=True,
         )

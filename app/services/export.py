@@ -5,13 +5,12 @@ timing), `sessions` (one row per participant: condition order and, per condition
 start, end, finish, labels given and labels per minute), `questionnaires` (one row per
 answered item), `runs` and `metrics`.
 
-In `sessions`, a condition's *labels* are the labels given for real: that participant's
-labels in that condition's run that are neither practice, undone nor skipped — the number the
-participant's own "Labels given" counter shows; skips are counted in `skipped`. Its *labels per
-minute* are those labels over its active minutes, from `started_at` to `finished_at`, or to
-`ends_at` if the time ran out first (the dashboard's window); blank while the condition has
-not started or is still running (no finish, and its end, if any, not yet reached when the
-export was made).
+In `sessions`, a condition's *labels* are the labels given for real (app.vocabulary.given:
+neither practice, undone nor skipped) — the number the participant's own "Labels given"
+counter shows; skips are counted in `skipped`. Its *labels per minute* are those labels over
+its active minutes (app.vocabulary.active_time, the dashboard's window: from `started_at` to
+`finished_at`, or to `ends_at` if the time ran out first); blank while the condition has not
+started or is still running, since the number would still change.
 
 CSV as Python's `csv` module writes it (RFC 4180: comma, double quotes, CRLF), UTF-8 without
 a byte-order mark, one header row. Times are ISO-8601 in UTC with a `Z`, to the microsecond;
@@ -32,7 +31,7 @@ from datetime import datetime, timezone
 from itertools import groupby
 from typing import Any
 
-from sqlalchemy import case, func, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, aliased
 
 from app.errors import NotFound
@@ -48,7 +47,7 @@ from app.models import (
     Run,
     Segment,
 )
-from app.services.dashboard import condition_name
+from app.vocabulary import MetricName, active_time, answered, condition_name, count_given, count_skips, given
 
 CHUNK_ROWS = 500
 TABLES = ("labels", "sessions", "questionnaires", "runs", "metrics")
@@ -146,7 +145,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
             labels = run.class_labels
             rating_label = labels[rating] if rating is not None and 0 <= rating < len(labels) else None
             rows.append([
-                label_id, client_id, code, condition_name(run), run.feedback_kind, run.n_classes, run_id,
+                label_id, client_id, code, condition_name(run.feedback_kind, run.n_classes), run.feedback_kind, run.n_classes, run_id,
                 query_id, kind, score, _joined(clip_a_id, clip_b_id), _joined(seg_a_id, seg_b_id), rating,
                 rating_label, preference, cant_tell, skipped, practice, undone_at, shown_at, client_shown_at,
                 answered_at, response_ms, return_a if meaningful else None, return_b if meaningful else None,
@@ -178,37 +177,16 @@ def _session_columns(n: int) -> list[str]:
     return columns
 
 
-def labels_per_minute(
-    labels: int, *, started_at: datetime | None, ends_at: datetime | None, finished_at: datetime | None,
-    now: datetime,
-) -> float | None:
-    """Labels over the condition's active minutes (see the module docstring); None while it has
-    not started or is still running, or if no time passed."""
-    if started_at is None:
-        return None
-    if finished_at is not None:
-        until = min(t for t in (ends_at, finished_at) if t is not None)
-    elif ends_at is not None and ends_at <= now:
-        until = ends_at  # time ran out; the participant has not moved on yet
-    else:
-        return None
-    minutes = (until - started_at).total_seconds() / 60
-    return labels / minutes if minutes > 0 else None
-
-
 def _session_rows(session: Session, ctx: _Context, n: int) -> Iterator[list[list[Any]]]:
     """One row per participant; their conditions, in order, in columns condition_1_*, condition_2_*..."""
     # Counts per (participant, run), joined in SQL so that the participants still stream.
     counts = (
         select(
             Label.participant_id, Label.run_id,
-            func.sum(case((Label.skipped.is_(False), 1), else_=0)).label("labels"),
-            func.sum(case((Label.skipped.is_(True), 1), else_=0)).label("skipped"),
+            count_given().label("labels"), count_skips().label("skipped"),
         )
         .join(Participant, Participant.id == Label.participant_id)
-        .where(
-            Participant.experiment_id == ctx.experiment.id, Label.undone_at.is_(None), Label.practice.is_(False)
-        )
+        .where(Participant.experiment_id == ctx.experiment.id, *answered())
         .group_by(Label.participant_id, Label.run_id)
         .subquery()
     )  # fmt: skip
@@ -230,15 +208,14 @@ def _session_rows(session: Session, ctx: _Context, n: int) -> Iterator[list[list
     def row(group: list[Sequence[Any]]) -> list[Any]:
         _, code, created_at, stage_index, stage_started_at = group[0][:5]
         assignments = [g for g in group if g[5] is not None]
-        conditions = [condition_name(ctx.runs[g[5]]) for g in assignments]
+        conditions = [condition_name(ctx.runs[g[5]].feedback_kind, ctx.runs[g[5]].n_classes) for g in assignments]
         out = [code, created_at, stage_index, stage_started_at, ";".join(conditions)]
         for i in range(n):
             if i < len(assignments):
                 run_id, started_at, ends_at, finished_at, labels, skipped = assignments[i][5:11]
                 labels, skipped = int(labels or 0), int(skipped or 0)
-                rate = labels_per_minute(
-                    labels, started_at=started_at, ends_at=ends_at, finished_at=finished_at, now=ctx.now
-                )
+                active = active_time(started_at=started_at, ends_at=ends_at, finished_at=finished_at, now=ctx.now)
+                rate = active.final_labels_per_minute(labels)
                 out += [run_id, conditions[i], started_at, ends_at, finished_at, labels, skipped, rate]
             else:
                 out += [None] * len(_ASSIGNMENT_FIELDS)
@@ -272,7 +249,8 @@ def _questionnaire_rows(session: Session, ctx: _Context) -> Iterator[list[list[A
     for batch in _stream(session, statement):
         rows = []
         for code, questionnaire, stage_index, run_id, answers, submitted_at in batch:
-            condition = condition_name(ctx.runs[run_id]) if run_id in ctx.runs else None
+            run = ctx.runs.get(run_id)
+            condition = condition_name(run.feedback_kind, run.n_classes) if run is not None else None
             for item_id, answer in (answers or {}).items():
                 rows.append(
                     [code, questionnaire, stage_index, run_id, condition, item_id, escape_free_text(answer), submitted_at]
@@ -305,18 +283,13 @@ def _final_metrics(session: Session, ctx: _Context, names: Sequence[str]) -> dic
 
 
 def _run_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
-    names = ("reward_accuracy", "reward_loss", "true_episode_return")
+    names = (MetricName.REWARD_ACCURACY, MetricName.REWARD_LOSS, MetricName.TRUE_EPISODE_RETURN)
     final = _final_metrics(session, ctx, names)
     labels = dict(
         session.execute(
             select(Label.run_id, func.count(Label.id))
             .join(Run, Run.id == Label.run_id)
-            .where(
-                Run.experiment_id == ctx.experiment.id,
-                Label.undone_at.is_(None),
-                Label.practice.is_(False),
-                Label.skipped.is_(False),
-            )
+            .where(Run.experiment_id == ctx.experiment.id, *given())
             .group_by(Label.run_id)
         ).all()
     )
@@ -324,10 +297,11 @@ def _run_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
     rows = []
     for run in sorted(ctx.runs.values(), key=lambda r: r.id):
         rows.append([
-            run.id, condition_name(run), run.feedback_kind, run.n_classes, run.class_labels, run.status,
+            run.id, condition_name(run.feedback_kind, run.n_classes), run.feedback_kind, run.n_classes, run.class_labels, run.status,
             run.env_steps, run.total_steps, run.seed, run.created_at, run.started_at, run.finished_at,
-            labels.get(run.id, 0), final.get((run.id, "reward_accuracy")), final.get((run.id, "reward_loss")),
-            final.get((run.id, "true_episode_return")) if meaningful else None, run.error,
+            labels.get(run.id, 0), final.get((run.id, MetricName.REWARD_ACCURACY)),
+            final.get((run.id, MetricName.REWARD_LOSS)),
+            final.get((run.id, MetricName.TRUE_EPISODE_RETURN)) if meaningful else None, run.error,
         ])  # fmt: skip
     yield rows
 

@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from app.errors import Conflict, ErrorCode, NotFound
 from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus
+from app.vocabulary import practice_answers
 
 StageKind = Literal["consent", "samples", "practice", "condition", "questionnaire", "break", "thanks"]
 
@@ -85,12 +86,10 @@ def stages_of(session: Session, participant: Participant) -> list[Stage]:
 
 
 def practice_labels_given(session: Session, *, participant: Participant, run_id: int) -> int:
+    """Practice answers that use up the round, skips included (app.vocabulary.practice_answers)."""
     return session.scalar(
         select(func.count(Label.id)).where(
-            Label.participant_id == participant.id,
-            Label.run_id == run_id,
-            Label.practice.is_(True),
-            Label.undone_at.is_(None),
+            Label.participant_id == participant.id, Label.run_id == run_id, *practice_answers()
         )
     ) or 0
 
@@ -133,16 +132,11 @@ def _may_leave(state: StageState, now: datetime) -> None:
         raise Conflict("give consent to continue", code=ErrorCode.consent_required)
 
 
-def enter_stage(session: Session, *, participant: Participant, index: int, now: datetime) -> None:
-    """Move to stage `index` and do what entering it means (start timers, queue runs)."""
+def _begin_stage(session: Session, *, participant: Participant, now: datetime) -> None:
+    """Do what being in the current stage from `now` means: start its timers. Leaves no stage."""
     experiment = _experiment(session, participant)
     assignments = _assignments(session, participant)
-    stages = stages_for(experiment, len(assignments))
-    previous = stages[participant.stage_index]
-    if previous.kind == "condition" and previous.position is not None:
-        assignments[previous.position].finished_at = now
-    stage = stages[index]
-    participant.stage_index = index
+    stage = stages_for(experiment, len(assignments))[participant.stage_index]
     participant.stage_started_at = now
     if experiment.started_at is None:
         experiment.started_at = now  # from now on the experiment can no longer be edited
@@ -152,6 +146,19 @@ def enter_stage(session: Session, *, participant: Participant, index: int, now: 
             assignment.started_at = now
             if experiment.flow == "study":
                 assignment.ends_at = now + timedelta(minutes=experiment.condition_minutes)
+
+
+def enter_stage(session: Session, *, participant: Participant, index: int, now: datetime) -> None:
+    """Leave the current stage for stage `index` (another one) and start that one's timers."""
+    if index == participant.stage_index:
+        raise ValueError(f"the participant is already at stage {index}")
+    experiment = _experiment(session, participant)
+    assignments = _assignments(session, participant)
+    previous = stages_for(experiment, len(assignments))[participant.stage_index]
+    if previous.kind == "condition" and previous.position is not None:
+        assignments[previous.position].finished_at = now  # the participant moved on
+    participant.stage_index = index
+    _begin_stage(session, participant=participant, now=now)
     session.commit()
 
 
@@ -179,10 +186,12 @@ def start(session: Session, *, participant: Participant, now: datetime) -> None:
     """Record the start of the first stage (on the first visit) and queue the participant's runs,
     so the trainer has clips ready by the time they reach a condition."""
     if participant.stage_started_at is None:
-        participant.stage_started_at = now
-        state = current_state(session, participant=participant)
-        if state.stage.kind == "condition":
-            enter_stage(session, participant=participant, index=participant.stage_index, now=now)
+        if current_state(session, participant=participant).stage.kind == "condition":
+            # The open flow's condition begins on the first visit. Nothing is left, so nothing
+            # is marked finished (entering the same stage again used to finish it at once).
+            _begin_stage(session, participant=participant, now=now)
+        else:
+            participant.stage_started_at = now
     run_ids = [a.run_id for a in _assignments(session, participant)]
     session.execute(
         update(Run).where(Run.id.in_(run_ids), Run.status == RunStatus.waiting.value).values(status=RunStatus.queued.value)

@@ -13,6 +13,7 @@ from app.errors import Conflict, ErrorCode, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.schemas import LabelIn
 from app.services.flow import LabellingTarget, labelling_target
+from app.vocabulary import PREFERENCE, RATING, given
 
 # A few tries are enough: each lost race means another participant took a query.
 _CLAIM_ATTEMPTS = 5
@@ -37,13 +38,15 @@ _PARTICIPANT_BY_TOKEN = (
     .where(Participant.token == bindparam("token"))
     .order_by(Assignment.position)
 )
-_COUNT_LABELS = select(func.count(Label.id)).where(
-    Label.participant_id == bindparam("participant_id"),
-    Label.run_id == bindparam("run_id"),
-    Label.practice == bindparam("practice"),
-    Label.undone_at.is_(None),
-    Label.skipped.is_(False),
-)
+# One statement per stage kind (app.vocabulary.given, for practice or for real), built once.
+_COUNT_LABELS = {
+    practice: select(func.count(Label.id)).where(
+        Label.participant_id == bindparam("participant_id"),
+        Label.run_id == bindparam("run_id"),
+        *given(practice=practice),
+    )
+    for practice in (False, True)
+}
 _LABEL_BY_CLIENT_ID = select(Label).where(
     Label.participant_id == bindparam("participant_id"), Label.client_id == bindparam("client_id")
 )
@@ -134,10 +137,8 @@ def run_for(session: Session, assignment: Assignment) -> Run:
 
 
 def count_labels(session: Session, *, participant: Participant, run_id: int, practice: bool = False) -> int:
-    """Labels this participant gave for one run and did not undo, skips excluded."""
-    return session.scalar(
-        _COUNT_LABELS, {"participant_id": participant.id, "run_id": run_id, "practice": practice}
-    ) or 0
+    """The participant's "Labels given" counter: labels given for one run (app.vocabulary.given)."""
+    return session.scalar(_COUNT_LABELS[practice], {"participant_id": participant.id, "run_id": run_id}) or 0
 
 
 def served_queries(session: Session, *, participant: Participant, run_id: int) -> list[Query]:
@@ -186,15 +187,15 @@ def _promote_next(session: Session, *, participant: Participant, run_id: int, no
 
 def _check_value(run: Run, query: Query, data: LabelIn) -> None:
     """The answer fits the query's kind and the run's classes, or Invalid."""
-    given = data.model_fields_set
-    if "rating" in given and "preference" in given:
+    sent = data.model_fields_set
+    if "rating" in sent and "preference" in sent:
         raise Invalid("give either rating or preference, not both")
     if data.skip:
         if data.rating is not None or data.preference is not None:
             raise Invalid("a skip carries no rating or preference")
         return
-    if query.kind == "rating":
-        if "preference" in given:
+    if query.kind == RATING:
+        if "preference" in sent:
             raise Invalid(f"query {query.id} is a rating query: send rating, not preference")
         if data.rating is None:
             raise Invalid("rating is required (or skip: true)")
@@ -202,9 +203,9 @@ def _check_value(run: Run, query: Query, data: LabelIn) -> None:
         if not 0 <= data.rating < run.n_classes:
             raise Invalid(f"rating must be an integer in 0..{run.n_classes - 1}")
     else:
-        if "rating" in given:
+        if "rating" in sent:
             raise Invalid(f"query {query.id} is a preference query: send preference, not rating")
-        if "preference" not in given:
+        if "preference" not in sent:
             raise Invalid("preference is required: 0, 1, 0.5 or null (can't tell); or skip: true")
 
 
@@ -260,7 +261,7 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
         run_id=query.run_id,
         rating=data.rating,
         preference=data.preference,
-        cant_tell=not data.skip and query.kind == "preference" and data.preference is None,
+        cant_tell=not data.skip and query.kind == PREFERENCE and data.preference is None,
         skipped=data.skip,
         practice=target.practice,
         shown_at=query.shown_at,

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from app.conditions import parse_conditions
 from app.models import Checkpoint, Experiment, Label, Metric, Participant, Query, QueryStatus, Run, RunStatus
 from app.services.researcher import participant_rows
+from app.vocabulary import given
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ def _latest_metrics(session: Session, run_id: int) -> dict[str, float]:
 
 def summarize_run(session: Session, run: Run) -> RunSummary:
     labels = session.scalar(
-        select(func.count(Label.id)).where(Label.run_id == run.id, Label.undone_at.is_(None), Label.skipped.is_(False))
+        select(func.count(Label.id)).where(Label.run_id == run.id, *given())
     )
     queue = session.scalar(
         select(func.count(Query.id)).where(Query.run_id == run.id, Query.status == QueryStatus.pending.value)
@@ -71,7 +72,7 @@ class StudyStatus:
     participants: int
     stages: list[tuple[str, int]]  # (stage, participants in it), in the flow's order
     runs: dict[str, int]  # run status -> runs, every status, in RunStatus order
-    labels: int  # labels given for real: not practice, undone or skipped
+    labels: int  # labels given for real (app.vocabulary.given)
     labels_by_condition: dict[str, int]  # condition name -> labels, in the experiment's order
 
 

@@ -14,6 +14,8 @@ import threading
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
+from app.vocabulary import MetricName
+
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
@@ -130,10 +132,13 @@ def reward_model(series: dict[str, list[tuple[int, float]]]) -> str:
         axes = figure.subplots(3, 1, sharex=True)
         figure.suptitle("Reward model")
         figure.subplots_adjust(hspace=0.25)
-        panels = [("reward_accuracy", "accuracy"), ("reward_loss", "loss"), ("labels_used", "labels used")]
+        panels = [
+            (MetricName.REWARD_ACCURACY, "accuracy"), (MetricName.REWARD_LOSS, "loss"),
+            (MetricName.LABELS_USED, "labels used"),
+        ]
         for ax, (name, label), color in zip(axes, panels, COLORS):
             _line(ax, series.get(name, []), label=label, color=color)
-        if series.get("reward_accuracy"):
+        if series.get(MetricName.REWARD_ACCURACY):
             axes[0].set_ylim(-0.02, 1.02)
         _steps_axis(axes[-1])
 
@@ -175,6 +180,7 @@ def labels_per_minute(rates: Sequence[AssignmentRate]) -> str:
             figure.subplots_adjust(bottom=0.3)
         else:
             ax.set_xticks(range(len(codes)), codes)
+        ax.set_ylim(bottom=0)  # rates are never negative, even when every bar is 0
         ax.set_ylabel("labels / minute")
         ax.grid(axis="x", visible=False)
         ax.legend(frameon=False)

@@ -27,6 +27,17 @@ from app.conditions import (
 from app.errors import Conflict, Invalid, NotFound
 from app.models import Assignment, Clip, Experiment, Label, Participant, Run, RunStatus, SampleVideo
 from app.services.experiments import assign, create_participant, create_run
+from app.vocabulary import (
+    DEFAULT_SEGMENT_SECONDS,
+    PREFERENCE,
+    RATING,
+    ConditionState,
+    active_time,
+    answered,
+    condition_name,
+    count_given,
+    count_skips,
+)
 
 AnyCondition = RatingCondition | PreferenceCondition
 
@@ -109,7 +120,7 @@ class ExperimentIn(BaseModel):
     instructions: str = Field(default="", max_length=20_000)
     # Told apart by `kind`, so a bad condition gets one error (not one per kind it is not).
     conditions: list[Condition] = Field(min_length=1, max_length=MAX_CONDITIONS)
-    segment_seconds: float = Field(default=1.5, ge=0.2, le=10)
+    segment_seconds: float = Field(default=DEFAULT_SEGMENT_SECONDS, ge=0.2, le=10)
     condition_minutes: float = Field(default=30.0, gt=0, le=240)
     break_minutes: float = Field(default=10.0, ge=0, le=120)
     practice_queries: int = Field(default=3, ge=0, le=50)
@@ -171,9 +182,9 @@ def _parse_condition_slot(form: Mapping[str, str], i: int) -> AnyCondition | Non
     kind = (form.get(f"condition_{i}_kind") or "").strip()
     if kind == "":
         return None
-    if kind == "preference":
+    if kind == PREFERENCE:
         return PreferenceCondition()
-    if kind != "rating":
+    if kind != RATING:
         raise ValueError(f"unknown kind of condition {kind!r}")
     raw_n = (form.get(f"condition_{i}_n_classes") or "").strip()
     try:
@@ -258,7 +269,9 @@ def form_values(experiment: Experiment | None) -> dict[str, Any]:
         conditions: list[AnyCondition] = [RatingCondition(n_classes=2), PreferenceCondition()]
     else:
         values = {key: getattr(experiment, key) for key in FIELD_LABELS if key not in ("conditions", "env_kwargs")}
-        values["segment_seconds"] = experiment.segment_seconds if experiment.segment_seconds is not None else 1.5
+        values["segment_seconds"] = (
+            experiment.segment_seconds if experiment.segment_seconds is not None else DEFAULT_SEGMENT_SECONDS
+        )
         values["env_kwargs"] = json.dumps(experiment.env_kwargs or {})
         conditions = list(parse_conditions(experiment.conditions))
     for i in range(MAX_CONDITIONS):
@@ -547,10 +560,12 @@ class ConditionProgress:
     name: str  # e.g. "rating-2", "preference"
     run_id: int
     run_status: str
-    labels: int  # not undone, not skipped, not practice
+    labels: int  # given for real (app.vocabulary.given)
+    skipped: int
     started_at: datetime | None
     ends_at: datetime | None
     finished_at: datetime | None
+    state: ConditionState
 
 
 @dataclass(frozen=True)
@@ -567,10 +582,6 @@ class ParticipantRow:
     @property
     def labels_by_condition(self) -> dict[str, int]:
         return {c.name: c.labels for c in self.conditions}
-
-
-def _condition_name(run: Run) -> str:
-    return f"rating-{run.n_classes}" if run.feedback_kind == "rating" else run.feedback_kind
 
 
 def _stage_name(experiment: Experiment, participant: Participant, n_conditions: int, names: list[str]) -> str:
@@ -598,17 +609,12 @@ def participant_rows(session: Session, *, experiment: Experiment, now: datetime)
     participants = list(
         session.scalars(select(Participant).where(Participant.experiment_id == experiment.id).order_by(Participant.id))
     )
-    label_counts: dict[tuple[int, int], int] = {
-        (pid, rid): count
-        for pid, rid, count in session.execute(
-            select(Label.participant_id, Label.run_id, func.count(Label.id))
+    label_counts: dict[tuple[int, int], tuple[int, int]] = {
+        (pid, rid): (int(labels), int(skips))
+        for pid, rid, labels, skips in session.execute(
+            select(Label.participant_id, Label.run_id, count_given(), count_skips())
             .join(Participant, Participant.id == Label.participant_id)
-            .where(
-                Participant.experiment_id == experiment.id,
-                Label.undone_at.is_(None),
-                Label.skipped.is_(False),
-                Label.practice.is_(False),
-            )
+            .where(Participant.experiment_id == experiment.id, *answered())
             .group_by(Label.participant_id, Label.run_id)
         )
     }
@@ -626,15 +632,19 @@ def participant_rows(session: Session, *, experiment: Experiment, now: datetime)
         progress = []
         seconds_left = None
         for assignment, run in assignments.get(participant.id, []):
+            labels, skips = label_counts.get((participant.id, run.id), (0, 0))
+            active = active_time(
+                started_at=assignment.started_at, ends_at=assignment.ends_at, finished_at=assignment.finished_at,
+                now=now,
+            )
             progress.append(
                 ConditionProgress(
-                    name=_condition_name(run), run_id=run.id, run_status=run.status,
-                    labels=label_counts.get((participant.id, run.id), 0), started_at=assignment.started_at,
-                    ends_at=assignment.ends_at, finished_at=assignment.finished_at,
+                    name=condition_name(run.feedback_kind, run.n_classes), run_id=run.id, run_status=run.status,
+                    labels=labels, skipped=skips, started_at=assignment.started_at,
+                    ends_at=assignment.ends_at, finished_at=assignment.finished_at, state=active.state,
                 )
             )
-            running = assignment.started_at is not None and assignment.finished_at is None
-            if running and assignment.ends_at is not None and assignment.ends_at > now:
+            if active.state is ConditionState.labelling and assignment.ends_at is not None:
                 seconds_left = (assignment.ends_at - now).total_seconds()
         names = [c.name for c in progress]
         stage = _stage_name(experiment, participant, len(progress), names)

@@ -28,7 +28,8 @@ from app.models import (
 )
 from app.routes import dashboard as dashboard_routes
 from app.routes import export as export_routes
-from app.services import dashboard
+from app.services import dashboard, labelling
+from app.vocabulary import REWARD_METRICS, MetricName
 
 T0 = datetime(2024, 5, 1, 10, 0, tzinfo=timezone.utc)
 NOW = T0 + timedelta(minutes=25)
@@ -222,18 +223,22 @@ def test_labels_per_minute_per_participant_and_condition(built: dashboard.Dashbo
     )  # fmt: skip
 
 
-def test_labels_outside_the_active_window_do_not_count_towards_the_rate(
+def test_a_participants_labels_are_counted_as_their_own_counter_counts_them(
     session_factory: sessionmaker[Session], board: Board
 ) -> None:
+    # A stored label counts wherever it is shown, whenever it was answered: the server takes a
+    # condition's labels only while it is open, so the dashboard filters no time window of its
+    # own (one filtering one did not count the open flow's labels at all).
     with session_factory() as session:
         run, p2 = session.get(Run, board.rating_run), session.get(Participant, board.p2)
         assert run is not None and p2 is not None
         add_label(session, run, p2, at=minutes(12), rating=0)  # after P2 finished at T0+10
         session.commit()
         built = dashboard.build(session, experiment_id=board.experiment_id, now=NOW)
+        counter = labelling.count_labels(session, participant=p2, run_id=run.id)
     rate = next(a for a in built.rates if a.assignment_id == board.assignments["p2-rating"])
-    assert (rate.labels, rate.per_minute) == (2, 0.2)
-    assert built.run(board.rating_run).labels == 6  # the run still counts it
+    assert (rate.labels, rate.per_minute) == (counter, 0.3) == (3, 0.3)
+    assert built.run(board.rating_run).labels == 6
 
 
 def test_condition_rates_pool_people_and_average_their_rates(built: dashboard.Dashboard, board: Board) -> None:
@@ -282,7 +287,7 @@ def test_metric_series_and_latest_values(
 ) -> None:
     with session_factory() as session:
         series = dashboard.metric_series(
-            session, run_id=board.rating_run, names=[*dashboard.REWARD_METRICS, dashboard.RETURN_METRIC]
+            session, run_id=board.rating_run, names=[*REWARD_METRICS, MetricName.TRUE_EPISODE_RETURN]
         )
     assert series == {
         "reward_accuracy": [(100, 0.5), (200, 0.75)],

@@ -247,18 +247,6 @@ def test_sessions_rate_is_blank_while_a_condition_runs(session_factory: sessionm
     assert over[0]["condition_2_labels_per_minute"] == "0.03333333333333333"
 
 
-def test_labels_per_minute() -> None:
-    rate = export.labels_per_minute
-    assert rate(5, started_at=None, ends_at=None, finished_at=None, now=at(9)) is None  # not started
-    assert rate(5, started_at=at(0), ends_at=None, finished_at=None, now=at(9)) is None  # untimed, running
-    assert rate(5, started_at=at(0), ends_at=at(10), finished_at=None, now=at(9)) is None  # running
-    assert rate(5, started_at=at(0), ends_at=at(10), finished_at=None, now=at(10)) == 0.5  # time ran out
-    assert rate(5, started_at=at(0), ends_at=at(10), finished_at=at(12), now=at(20)) == 0.5  # left after the end
-    assert rate(5, started_at=at(0), ends_at=None, finished_at=at(2), now=at(20)) == 2.5  # untimed, finished
-    assert rate(0, started_at=at(0), ends_at=at(10), finished_at=at(10), now=at(20)) == 0.0
-    assert rate(3, started_at=at(0), ends_at=at(0), finished_at=at(0), now=at(20)) is None  # no time passed
-
-
 def test_questionnaires_csv_has_a_row_per_item(session_factory: sessionmaker[Session], ids: Ids) -> None:
     assert table(session_factory, ids.experiment, "questionnaires") == lines(
         "participant_code,questionnaire,stage_index,run_id,condition,item_id,answer,submitted_at",

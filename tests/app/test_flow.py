@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import uuid
 from datetime import timedelta
 
@@ -201,3 +203,31 @@ def test_advancing_past_a_timed_open_condition_is_refused(
                        clip=real_clip, ends_at=utcnow() - timedelta(seconds=1))
     r = advance(client, study.token, 0)
     assert r.status_code == 409 and r.json()["detail"] == "this is the last stage"
+
+
+def test_first_visit_in_the_open_flow_keeps_the_condition_open(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], real_segment, real_clip
+) -> None:
+    """The demo's path: open the link, rate, undo, skip; the condition is still labelling."""
+    from tests.conftest import make_study
+
+    study = make_study(session_factory, condition=RatingCondition(n_classes=2), segment=real_segment, clip=real_clip)
+    client = researcher_client
+    assert client.get(f"/p/{study.token}").status_code == 200
+    for rating in (0, 1, 1):
+        assert label(client, study.token, {"rating": rating})[1].status_code == 201
+    assert client.delete(f"/api/participant/{study.token}/labels/last").status_code == 200
+    assert label(client, study.token, {"skip": True})[1].status_code == 201
+    assert client.get(f"/p/{study.token}").status_code == 200  # a reload changes nothing
+
+    with session_factory() as session:
+        participant = session.scalars(select(Participant).where(Participant.token == study.token)).one()
+        assert participant.assignments[0].finished_at is None
+        code = participant.code
+    dashboard = client.get(f"/api/experiments/{study.experiment_id}/dashboard").json()
+    mine = [a for a in dashboard["assignments"] if a["participant_code"] == code]
+    assert [(a["state"], a["labels"], a["skipped"]) for a in mine] == [("labelling", 2, 1)]
+    assert mine[0]["labels_per_minute"] > 0
+    sessions = client.get(f"/experiments/{study.experiment_id}/export/sessions.csv").text
+    row = next(r for r in csv.DictReader(io.StringIO(sessions)) if r["participant_code"] == code)
+    assert (row["condition_1_finished_at"], row["condition_1_labels"], row["condition_1_skipped"]) == ("", "2", "1")
