@@ -35,9 +35,14 @@ def demo_links(settings: Settings) -> tuple[str, str]:
 
 
 def serve_command(settings: Settings) -> list[str]:
+    # uvicorn believes X-Forwarded-For/-Proto from 127.0.0.1 unless told otherwise, which lets any
+    # local client pose as any address; it believes exactly TRUSTED_PROXIES here (none by default).
+    proxies = ["--forwarded-allow-ips", ",".join(settings.trusted_proxies)] if settings.trusted_proxies else [
+        "--no-proxy-headers"
+    ]
     return [
         sys.executable, "-m", "uvicorn", "--factory", "app.main:create_app",
-        "--host", settings.host, "--port", str(settings.port), "--log-level", "warning",
+        "--host", settings.host, "--port", str(settings.port), "--log-level", "warning", *proxies,
     ]
 
 

@@ -11,14 +11,18 @@ Routes use two dependencies:
 Templates get ``csrf_field(request)`` (a hidden input) and ``csrf_token(request)`` as globals.
 
 The cookie holds a JSON payload and its HMAC-SHA256 under a key kept in ``ServerSecret``, so
-every web process signs and checks alike. The password is a scrypt hash in
-``ResearcherAccount``; it comes from ``RESEARCHER_PASSWORD`` or, on the first start without
-one, is generated and printed once to stderr.
+every web process signs and checks alike. A logged-in cookie names a row of
+``researcher_session`` (app.services.accounts), so the server can end it: logout, "log out
+everywhere", a password change, a disabled account, the idle and absolute time-outs. Each
+researcher has a named account (``python -m app researchers add NAME``); the password of the
+account ``researcher`` comes from ``RESEARCHER_PASSWORD`` or, on the first start without one, is
+generated and printed once to stderr. Failed logins are limited in the database
+(app.services.login_limit).
 """
 
 from __future__ import annotations
 
-import base64
+import dataclasses
 import hashlib
 import hmac
 import json
@@ -27,8 +31,7 @@ import secrets
 import sys
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Annotated, Any
 from urllib.parse import quote
 
@@ -41,78 +44,35 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.deps import SessionDep
 from app.errors import ErrorCode, error_body
-from app.models import ResearcherAccount, ServerSecret
+from app.models import ResearcherAccount, ServerSecret, utcnow
+from app.passwords import b64 as _b64
+from app.passwords import hash_password, unb64 as _unb64, verify_password
+from app.services import accounts
+from app.services.login_limit import LoginLimits
+from app.settings import Settings
 
 log = logging.getLogger(__name__)
 
-USERNAME = "researcher"
+USERNAME = accounts.DEFAULT_USERNAME
 PASSWORD_ENV = "RESEARCHER_PASSWORD"
 SESSION_COOKIE = "rbrl_session"
-SESSION_MAX_AGE_S = 24 * 3600
 CSRF_FIELD = "csrf_token"
 CSRF_HEADER = "x-csrf-token"
 SIGNING_SECRET_NAME = "session_signing_key"
-# Login rate limit: this many failures per client address within the window give 429.
-LOGIN_MAX_FAILURES = 5
-LOGIN_WINDOW_S = 60.0
-# scrypt cost: n=2^14, r=8, p=1 (16 MiB, tens of milliseconds), the usual interactive choice.
-SCRYPT_N, SCRYPT_R, SCRYPT_P = 2**14, 8, 1
-SCRYPT_DKLEN = 32
-
-
-# --- password hashing -----------------------------------------------------------------------
-
-
-def _b64(data: bytes) -> str:
-    return base64.urlsafe_b64encode(data).rstrip(b"=").decode("ascii")
-
-
-def _unb64(text: str) -> bytes:
-    return base64.urlsafe_b64decode(text + "=" * (-len(text) % 4))
-
-
-def _scrypt(password: str, salt: bytes, n: int, r: int, p: int, dklen: int) -> bytes:
-    return hashlib.scrypt(
-        password.encode("utf-8"), salt=salt, n=n, r=r, p=p, dklen=dklen, maxmem=256 * 1024 * 1024
-    )
-
-
-def hash_password(password: str) -> str:
-    """A scrypt hash with a random salt: ``scrypt$n=16384,r=8,p=1$<salt>$<hash>`` (base64url)."""
-    salt = secrets.token_bytes(16)
-    digest = _scrypt(password, salt, SCRYPT_N, SCRYPT_R, SCRYPT_P, SCRYPT_DKLEN)
-    return f"scrypt$n={SCRYPT_N},r={SCRYPT_R},p={SCRYPT_P}${_b64(salt)}${_b64(digest)}"
-
-
-def verify_password(password: str, stored: str) -> bool:
-    """Whether ``password`` matches a hash from ``hash_password`` (constant-time compare)."""
-    try:
-        scheme, params, salt_text, digest_text = stored.split("$")
-        if scheme != "scrypt":
-            return False
-        values = dict(item.split("=", 1) for item in params.split(","))
-        n, r, p = int(values["n"]), int(values["r"]), int(values["p"])
-        salt, expected = _unb64(salt_text), _unb64(digest_text)
-    except (ValueError, KeyError):
-        return False
-    if not (2 <= n <= 2**20 and 1 <= r <= 32 and 1 <= p <= 16 and expected):
-        return False
-    actual = _scrypt(password, salt, n, r, p, len(expected))
-    return hmac.compare_digest(actual, expected)
 
 
 # --- accounts and secrets -------------------------------------------------------------------
 
 
 def set_password(session: Session, *, password: str, username: str = USERNAME) -> ResearcherAccount:
-    """Create the account or replace its password (commits). Existing sessions stop working."""
+    """Create the account or replace its password (commits). Its existing sessions end."""
     account = session.scalar(select(ResearcherAccount).where(ResearcherAccount.username == username))
     if account is None:
         account = ResearcherAccount(username=username, password_hash=hash_password(password))
         session.add(account)
+        session.commit()
     else:
-        account.password_hash = hash_password(password)
-    session.commit()
+        accounts.change_password(session, account=account, password=password, now=utcnow())
     return account
 
 
@@ -158,47 +118,12 @@ def ensure_secret(session: Session, name: str) -> str:
     return row.value
 
 
-# --- login rate limit -----------------------------------------------------------------------
+# --- client address -------------------------------------------------------------------------
 
 
-class LoginLimiter:
-    """At most ``max_failures`` failed logins per client within ``window_s`` (per process)."""
-
-    def __init__(self, max_failures: int = LOGIN_MAX_FAILURES, window_s: float = LOGIN_WINDOW_S) -> None:
-        self.max_failures = max_failures
-        self.window_s = window_s
-        self._failures: dict[str, deque[float]] = {}
-        self._lock = threading.Lock()
-
-    def _recent(self, key: str, now: float) -> deque[float]:
-        times = self._failures.setdefault(key, deque())
-        while times and times[0] <= now - self.window_s:
-            times.popleft()
-        return times
-
-    def retry_after(self, key: str, now: float | None = None) -> float | None:
-        """Seconds until this client may try again, or None if it may try now."""
-        now = time.monotonic() if now is None else now
-        with self._lock:
-            times = self._recent(key, now)
-            if len(times) < self.max_failures:
-                return None
-            return max(1.0, times[0] + self.window_s - now)
-
-    def failed(self, key: str, now: float | None = None) -> None:
-        now = time.monotonic() if now is None else now
-        with self._lock:
-            self._recent(key, now).append(now)
-            if len(self._failures) > 10_000:  # forget idle clients
-                for k in [k for k, v in self._failures.items() if not v]:
-                    del self._failures[k]
-
-    def succeeded(self, key: str) -> None:
-        with self._lock:
-            self._failures.pop(key, None)
-
-
-def client_key(request: Request) -> str:
+def client_address(request: Request) -> str:
+    """The client's address: the peer's, or what a trusted proxy says (TRUSTED_PROXIES; uvicorn
+    rewrites the peer only for those, see app.__main__.serve_command)."""
     return request.client.host if request.client else "unknown"
 
 
@@ -207,13 +132,15 @@ def client_key(request: Request) -> str:
 
 @dataclass
 class AuthState:
-    """Per-app auth state: the signing key (loaded on first need) and the login limiter."""
+    """Per-app auth state: the signing key (loaded on first need) and the session and login rules."""
 
     session_factory: sessionmaker[Session]
     password: str | None
-    limiter: LoginLimiter = field(default_factory=LoginLimiter)
+    policy: accounts.SessionPolicy
+    limits: LoginLimits
+    cookie_secure: bool | None = None
     _key: bytes | None = None
-    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
 
     def key(self) -> bytes:
         if self._key is None:
@@ -248,7 +175,7 @@ def _sign(key: bytes, payload: dict[str, Any]) -> str:
     return f"{body}.{mac}"
 
 
-def _unsign(key: bytes, value: str) -> dict[str, Any] | None:
+def _unsign(key: bytes, value: str, max_age_s: float) -> dict[str, Any] | None:
     body, sep, mac = value.partition(".")
     if not sep or not value.isascii():
         return None
@@ -262,14 +189,9 @@ def _unsign(key: bytes, value: str) -> dict[str, Any] | None:
     if not isinstance(payload, dict):
         return None
     issued = payload.get("iat")
-    if not isinstance(issued, int) or not (0 <= time.time() - issued <= SESSION_MAX_AGE_S):
+    if not isinstance(issued, int) or not (0 <= time.time() - issued <= max_age_s):
         return None
     return payload
-
-
-def _account_tag(key: bytes, account: ResearcherAccount) -> str:
-    """Binds a session to the password it was opened with: a new password ends old sessions."""
-    return _b64(hmac.new(key, f"{account.id}:{account.password_hash}".encode(), hashlib.sha256).digest()[:12])
 
 
 _UNREAD = object()
@@ -281,37 +203,52 @@ def read_session(request: Request) -> dict[str, Any] | None:
     if cached is not _UNREAD:
         return cached  # type: ignore[no-any-return]
     raw = request.cookies.get(SESSION_COOKIE)
-    payload = _unsign(auth_state(request).key(), raw) if raw else None
+    state = auth_state(request)
+    payload = _unsign(state.key(), raw, state.policy.absolute.total_seconds()) if raw else None
     request.state.rbrl_session = payload
     return payload
 
 
 def _secure(request: Request) -> bool:
+    """Whether cookies get ``Secure``: COOKIE_SECURE, else when served over HTTPS."""
+    configured = auth_state(request).cookie_secure
+    if configured is not None:
+        return configured
     settings = getattr(request.app.state, "settings", None)
     public_url = getattr(settings, "public_url", None) or ""
     return request.url.scheme == "https" or public_url.startswith("https://")
 
 
-def open_session(request: Request, *, account: ResearcherAccount | None) -> str:
+def open_session(request: Request, *, account: ResearcherAccount | None, db: Session | None = None) -> str:
     """A new signed session (anonymous, or for ``account``) with a fresh CSRF token; the cookie value.
 
-    The request sees the new session at once (``csrf_token(request)``), so a page rendered after
-    this call carries the new token; ``write_session_cookie`` puts it on the response.
+    A session for an account is also a row in ``researcher_session`` (made through ``db``, which
+    commits), which the server can end. The request sees the new session at once
+    (``csrf_token(request)``), so a page rendered after this call carries the new token;
+    ``write_session_cookie`` puts it on the response.
     """
     key = auth_state(request).key()
     payload: dict[str, Any] = {"csrf": secrets.token_urlsafe(32), "iat": int(time.time())}
     if account is not None:
-        payload["uid"] = account.id
-        payload["tag"] = _account_tag(key, account)
+        if db is None:
+            raise TypeError("a logged-in session needs the database session to record it in")
+        payload["sid"] = accounts.open_session(db, account=account, address=client_address(request), now=utcnow())
     request.state.rbrl_session = payload
     return _sign(key, payload)
+
+
+def end_session(request: Request, db: Session) -> None:
+    """End this request's logged-in session on the server (logout); nothing if it has none."""
+    payload = read_session(request)
+    if payload and isinstance(payload.get("sid"), str):
+        accounts.end_session(db, raw=payload["sid"], now=utcnow())
 
 
 def write_session_cookie(request: Request, response: Response, value: str) -> None:
     response.set_cookie(
         SESSION_COOKIE,
         value,
-        max_age=SESSION_MAX_AGE_S,
+        max_age=int(auth_state(request).policy.absolute.total_seconds()),
         path="/",
         httponly=True,
         samesite="lax",
@@ -319,9 +256,11 @@ def write_session_cookie(request: Request, response: Response, value: str) -> No
     )
 
 
-def set_session_cookie(request: Request, response: Response, *, account: ResearcherAccount | None) -> str:
+def set_session_cookie(
+    request: Request, response: Response, *, account: ResearcherAccount | None, db: Session | None = None
+) -> str:
     """Open a new session on ``response``; returns its CSRF token."""
-    write_session_cookie(request, response, open_session(request, account=account))
+    write_session_cookie(request, response, open_session(request, account=account, db=db))
     return csrf_token(request)
 
 
@@ -357,16 +296,13 @@ def safe_next(target: str | None) -> str:
 
 
 def current_researcher(request: Request, db: Session) -> ResearcherAccount | None:
-    """The logged-in researcher, or None (no cookie, bad signature, expired, or password changed)."""
+    """The logged-in researcher, or None: no cookie, a bad signature, or a session that ended
+    (logout, password change, disabled account) or timed out (idle or absolute)."""
     payload = read_session(request)
-    if not payload or not isinstance(payload.get("uid"), int):
+    if not payload or not isinstance(payload.get("sid"), str):
         return None
-    account = db.get(ResearcherAccount, payload["uid"])
-    if account is None:
-        return None
-    if not hmac.compare_digest(str(payload.get("tag", "")), _account_tag(auth_state(request).key(), account)):
-        return None
-    return account
+    row = accounts.live_session(db, raw=payload["sid"], policy=auth_state(request).policy, now=utcnow())
+    return row.account if row is not None else None
 
 
 def require_researcher(request: Request, db: SessionDep) -> ResearcherAccount:
@@ -464,7 +400,7 @@ def _csrf_failed(request: Request, _exc: Exception) -> Response:
     )
 
 
-def researcher_password(settings: Any) -> str | None:
+def researcher_password(settings: Settings) -> str | None:
     """The configured password (RESEARCHER_PASSWORD), if any."""
     secret = settings.researcher_password
     return secret.get_secret_value() or None if secret is not None else None
@@ -476,7 +412,14 @@ def install(app: FastAPI) -> None:
     The signing key and the account are made now if the database is ready (so a generated
     password is printed at start-up), else on the first request that needs them.
     """
-    state = AuthState(session_factory=app.state.session_factory, password=researcher_password(app.state.settings))
+    settings: Settings = app.state.settings
+    state = AuthState(
+        session_factory=app.state.session_factory,
+        password=researcher_password(settings),
+        policy=accounts.SessionPolicy.from_settings(settings),
+        limits=LoginLimits.from_settings(settings),
+        cookie_secure=settings.cookie_secure,
+    )
     app.state.auth = state
     app.add_exception_handler(LoginRequired, _login_required)
     app.add_exception_handler(CsrfFailed, _csrf_failed)

@@ -8,6 +8,7 @@ same service functions as the researcher's web pages.
     python -m app status [1] [--json]
     python -m app export 1 --out study-1/
     python -m app runs list
+    python -m app researchers add NAME [--password-stdin]   (list, disable, enable, reset-password)
 
 An experiment file is YAML (JSON is YAML too) with the fields of the web form; see
 examples/paper-study.yaml. Tables are tab-separated with a header row; `--json` prints JSON
@@ -19,6 +20,7 @@ cannot be used is exit status 1.
 from __future__ import annotations
 
 import argparse
+import getpass
 import json
 import random
 import sys
@@ -35,11 +37,11 @@ from sqlalchemy.orm import Session
 from app.db import make_engine, make_session_factory
 from app.errors import ServiceError
 from app.models import Experiment, Run, utcnow
-from app.services import overview, researcher
+from app.services import accounts, overview, researcher
 from app.settings import Settings, get_settings
 
 # The first words `python -m app` hands on to this module.
-COMMANDS = ("experiments", "participants", "runs", "status", "export")
+COMMANDS = ("experiments", "participants", "runs", "status", "export", "researchers")
 
 Handler = Callable[[Settings, Session, argparse.Namespace], int]
 
@@ -252,6 +254,62 @@ def runs_list(settings: Settings, session: Session, args: argparse.Namespace) ->
 
 # --- arguments ------------------------------------------------------------------------------
 
+def _read_password(args: argparse.Namespace) -> str:
+    """The new password: the first line of stdin (--password-stdin), else asked twice on the terminal."""
+    if args.password_stdin:
+        password = sys.stdin.readline().rstrip("\r\n")
+    else:
+        if not sys.stdin.isatty():
+            raise InputError("no terminal to ask for the password on: pipe it in with --password-stdin")
+        password = getpass.getpass("New password: ")
+        if getpass.getpass("Repeat it: ") != password:
+            raise InputError("the two passwords differ; nothing was changed")
+    accounts.check_password(password)
+    return password
+
+
+def researchers_add(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    accounts.check_username(args.name)  # before asking for a password
+    account = accounts.create_account(session, username=args.name, password=_read_password(args))
+    print(f"researcher account {account.username!r} created")
+    return 0
+
+
+def researchers_list(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    rows = [
+        {"username": r.username, "created_at": r.created_at.isoformat(),
+         "disabled_at": r.disabled_at.isoformat() if r.disabled_at else None, "live_sessions": r.live_sessions,
+         "last_seen_at": r.last_seen_at.isoformat() if r.last_seen_at else None}
+        for r in accounts.account_rows(session, policy=accounts.SessionPolicy.from_settings(settings), now=utcnow())
+    ]  # fmt: skip
+    if args.json:
+        _print_json(rows)
+    else:
+        _print_rows(rows)
+    return 0
+
+
+def researchers_disable(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    account = accounts.get_account(session, args.name)
+    ended = accounts.set_disabled(session, account=account, disabled=True, now=utcnow())
+    print(f"researcher account {account.username!r} disabled; {ended} session(s) ended")
+    return 0
+
+
+def researchers_enable(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    account = accounts.get_account(session, args.name)
+    accounts.set_disabled(session, account=account, disabled=False, now=utcnow())
+    print(f"researcher account {account.username!r} enabled")
+    return 0
+
+
+def researchers_reset_password(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    account = accounts.get_account(session, args.name)
+    ended = accounts.change_password(session, account=account, password=_read_password(args), now=utcnow())
+    print(f"password of {account.username!r} changed; {ended} session(s) ended")
+    return 0
+
+
 
 def _json_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -300,6 +358,26 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     runs.add_parser("list").set_defaults(handler=runs_list)
     return parser
 
+
+    people = groups.add_parser("researchers", help="named researcher accounts").add_subparsers(
+        dest="command", required=True
+    )
+    for name, handler, text, asks in (
+        ("add", researchers_add, "a new account (asks for its password)", True),
+        ("reset-password", researchers_reset_password, "a new password; the account's sessions end", True),
+        ("disable", researchers_disable, "the account can no longer log in; its sessions end", False),
+        ("enable", researchers_enable, "a disabled account may log in again", False),
+    ):
+        command = people.add_parser(name, help=text)
+        command.add_argument("name")
+        if asks:
+            command.add_argument(
+                "--password-stdin", action="store_true", help="read the password from the first line of stdin"
+            )
+        command.set_defaults(handler=handler)
+    rlist = people.add_parser("list", help="every account: created, disabled, live sessions, last request")
+    _json_flag(rlist)
+    rlist.set_defaults(handler=researchers_list)
 
 def main(argv: list[str] | None = None, *, prog: str = "python -m app.cli") -> int:
     args = _parser(prog).parse_args(argv)

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import ipaddress
 from pathlib import Path
+from typing import Annotated, Any
 
-from pydantic import Field, SecretStr
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
 class Settings(BaseSettings):
@@ -28,8 +30,65 @@ class Settings(BaseSettings):
         description="How long a web request waits on a database lock: SQLite busy timeout, PostgreSQL lock_timeout.",
     )
     researcher_password: SecretStr | None = Field(
-        default=None, description="The researcher login's password; without it one is generated and printed once."
+        default=None,
+        description="The password of the account `researcher`; without it one is generated and printed once.",
     )
+    # --- sessions and login (app.auth, app.services.accounts, app.services.login_limit) ---
+    session_idle_minutes: float = Field(
+        default=120.0, gt=0, description="A researcher session ends after this long without a request."
+    )
+    session_max_hours: float = Field(
+        default=24.0, gt=0, description="A researcher session ends this long after login, however busy."
+    )
+    cookie_secure: bool | None = Field(
+        default=None,
+        description="Mark cookies Secure (HTTPS only). Unset: when the request came over HTTPS or PUBLIC_URL is https.",
+    )
+    trusted_proxies: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description=(
+            "Addresses or networks (comma-separated) of reverse proxies whose X-Forwarded-For and "
+            "X-Forwarded-Proto are believed; empty: none, the peer's address is the client's."
+        ),
+    )
+    login_max_failures: int = Field(
+        default=5, ge=1, description="Failed logins to one account from one address per window before a back-off."
+    )
+    login_address_max_failures: int = Field(
+        default=20, ge=1, description="Failed logins from one address (any accounts) per window before a back-off."
+    )
+    login_account_max_failures: int = Field(
+        default=50,
+        ge=1,
+        description=(
+            "Failed logins to one account (any addresses) per window before a back-off, which spares "
+            "addresses that logged in to that account before."
+        ),
+    )
+    login_window_s: float = Field(default=60.0, gt=0, description="The window the login limits count over.")
+    login_max_block_s: float = Field(
+        default=3600.0, gt=0, description="The longest back-off; each block in a row doubles, from one window."
+    )
+    api_docs: bool = Field(
+        default=False, description="Serve interactive API docs at /docs (local assets); /openapi.json is always served."
+    )
+
+    @field_validator("trusted_proxies", mode="before")
+    @classmethod
+    def _split_proxies(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            return [part.strip() for part in value.split(",") if part.strip()]
+        return value
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _check_proxies(cls, value: list[str]) -> list[str]:
+        for item in value:
+            try:
+                ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                raise ValueError(f"TRUSTED_PROXIES: {item!r} is not an IP address or network") from None
+        return value
 
     @property
     def base_url(self) -> str:

@@ -4,6 +4,7 @@ GET /experiments/{id}/export/{table}.csv   table: labels, sessions, questionnair
 GET /experiments/{id}/export.zip           all of them, labels.csv ... metrics.csv
 
 Both stream: rows are read in batches and sent as they are written (app.services.export).
+Each export is logged with the researcher who made it (shown on the experiment's page).
 The stream reads through its own session, opened when the body starts and closed when it
 ends, since the request's session may be closed before a streamed body is sent.
 """
@@ -19,6 +20,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.auth import ResearcherDep
 from app.deps import SessionDep
 from app.models import utcnow
+from app.services import accounts
 from app.services import export as service
 
 router = APIRouter()
@@ -43,6 +45,7 @@ def export_table(
 ) -> StreamingResponse:
     experiment = service.check_export(db, experiment_id=experiment_id, table=table)
     now = utcnow()
+    accounts.record_export(db, experiment_id=experiment_id, researcher_id=researcher.id, what=table, now=now)
     body = _body(
         request.app.state.session_factory,
         lambda session: service.iter_csv(session, experiment_id=experiment_id, table=table, now=now),
@@ -58,6 +61,7 @@ def export_table(
 def export_zip(experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherDep) -> StreamingResponse:
     experiment = service.check_export(db, experiment_id=experiment_id)
     now = utcnow()
+    accounts.record_export(db, experiment_id=experiment_id, researcher_id=researcher.id, what="zip", now=now)
     body = _body(
         request.app.state.session_factory,
         lambda session: service.iter_zip(session, experiment_id=experiment_id, now=now),

@@ -20,8 +20,8 @@ from app.conditions import MAX_CLASSES, parse_conditions
 from app.deps import SessionDep
 from app.errors import Conflict, ErrorCode, Invalid, ServiceError
 from app.markdown import render_markdown
-from app.models import Experiment, ResearcherAccount, utcnow
-from app.services import overview
+from app.models import Experiment, utcnow
+from app.services import accounts, login_limit, overview
 from app.services import researcher as service
 
 router = APIRouter()
@@ -79,38 +79,52 @@ def login_page(request: Request, db: SessionDep, next: str = "/") -> Response:
 
 @router.post("/login", response_class=HTMLResponse, include_in_schema=False)
 def login(request: Request, db: SessionDep, form: FormDep) -> Response:
-    state = auth.auth_state(request)
-    client = auth.client_key(request)
     fields = _texts(form)
     target = auth.safe_next(fields.get("next"))
     username = fields.get("username", "").strip() or auth.USERNAME
     context = {"next": target, "username": username}
-    wait = state.limiter.retry_after(client)
-    if wait is not None:
+    auth.verify_csrf(request, fields.get(auth.CSRF_FIELD))
+    outcome = login_limit.authenticate(
+        db, username=username, password=fields.get("password", ""), address=auth.client_address(request),
+        limits=auth.auth_state(request).limits, now=utcnow(),
+    )  # fmt: skip
+    if outcome.retry_after_s is not None:
+        wait = int(outcome.retry_after_s) + 1
         response = _render(
             request, "researcher/login.html",
-            {**context, "error": f"Too many failed logins. Wait {int(wait) + 1} seconds, then try again."},
+            {**context, "error": f"Too many failed logins. Wait {wait} seconds, then try again."},
             status_code=429,
-        )
-        response.headers["Retry-After"] = str(int(wait) + 1)
+        )  # fmt: skip
+        response.headers["Retry-After"] = str(wait)
         return response
-    auth.verify_csrf(request, fields.get(auth.CSRF_FIELD))
-    account = db.scalar(
-        select(ResearcherAccount).where(ResearcherAccount.username == username)
-    )
-    if account is None or not auth.verify_password(fields.get("password", ""), account.password_hash):
-        state.limiter.failed(client)
+    if outcome.disabled:
+        return _render(
+            request, "researcher/login.html",
+            {**context, "error": "This account is disabled. Ask the lab's administrator to enable it."},
+            status_code=403,
+        )  # fmt: skip
+    if outcome.account is None:
         return _render(
             request, "researcher/login.html", {**context, "error": "Wrong username or password."}, status_code=401
         )
-    state.limiter.succeeded(client)
     response = _redirect(target)
-    auth.set_session_cookie(request, response, account=account)
+    auth.set_session_cookie(request, response, account=outcome.account, db=db)
     return response
 
 
 @router.post("/logout", include_in_schema=False)
-def logout(request: Request, _csrf: auth.CsrfDep) -> Response:
+def logout(request: Request, db: SessionDep, _csrf: auth.CsrfDep) -> Response:
+    """End this session on the server (an old copy of the cookie opens nothing) and drop the cookie."""
+    auth.end_session(request, db)
+    response = _redirect("/login")
+    auth.clear_session_cookie(request, response)
+    return response
+
+
+@router.post("/logout/everywhere", include_in_schema=False)
+def logout_everywhere(request: Request, db: SessionDep, researcher: ResearcherCsrfDep) -> Response:
+    """End every session of this researcher's account, on every device."""
+    accounts.end_all_sessions(db, account_id=researcher.id, now=utcnow())
     response = _redirect("/login")
     auth.clear_session_cookie(request, response)
     return response
@@ -170,7 +184,7 @@ def create_experiment(request: Request, db: SessionDep, researcher: ResearcherCs
         data = service.parse_experiment_form(fields)
     except service.FormErrors as exc:
         return _form_page(request, experiment=None, values=fields, errors=exc.errors, status_code=422)
-    experiment = service.create_experiment(db, data=data)
+    experiment = service.create_experiment(db, data=data, created_by=researcher)
     return _redirect(f"/experiments/{experiment.id}?notice=created")
 
 
@@ -200,6 +214,7 @@ def _experiment_page(
             "max_participants": service.MAX_PARTICIPANTS_AT_ONCE,
         },
         status_code=status_code,
+            "exports": accounts.export_history(db, experiment_id=experiment.id),
     )
 
 
@@ -246,7 +261,7 @@ def edit_experiment(
 
 @router.post("/experiments/{experiment_id}/clone", include_in_schema=False)
 def clone_experiment(experiment_id: int, db: SessionDep, researcher: ResearcherCsrfDep) -> Response:
-    copy = service.clone_experiment(db, experiment=service.get_experiment(db, experiment_id))
+    copy = service.clone_experiment(db, experiment=service.get_experiment(db, experiment_id), created_by=researcher)
     return _redirect(f"/experiments/{copy.id}/edit")
 
 

@@ -25,7 +25,7 @@ from app.conditions import (
     parse_conditions,
 )
 from app.errors import Conflict, Invalid, NotFound
-from app.models import Assignment, Clip, Experiment, Label, Participant, Run, RunStatus, SampleVideo
+from app.models import Assignment, Clip, Experiment, Label, Participant, ResearcherAccount, Run, RunStatus, SampleVideo
 from app.services.experiments import assign, create_participant, create_run
 from app.vocabulary import (
     DEFAULT_SEGMENT_SECONDS,
@@ -311,9 +311,9 @@ def _apply(experiment: Experiment, data: ExperimentIn) -> None:
     experiment.flow = data.flow
 
 
-def create_experiment(session: Session, *, data: ExperimentIn) -> Experiment:
-    """A new experiment from validated form data (commits)."""
-    experiment = Experiment()
+def create_experiment(session: Session, *, data: ExperimentIn, created_by: ResearcherAccount | None = None) -> Experiment:
+    """A new experiment from validated form data (commits), noting who created it."""
+    experiment = Experiment(created_by_id=created_by.id if created_by is not None else None)
     _apply(experiment, data)
     session.add(experiment)
     session.commit()
@@ -381,9 +381,15 @@ _COPIED = (
 )
 
 
-def clone_experiment(session: Session, *, experiment: Experiment) -> Experiment:
-    """A not-started copy of an experiment's configuration and sample videos, without participants (commits)."""
-    copy = Experiment(name=f"Copy of {experiment.name}"[:200], archived=False, started_at=None)
+def clone_experiment(
+    session: Session, *, experiment: Experiment, created_by: ResearcherAccount | None = None
+) -> Experiment:
+    """A not-started copy of an experiment's configuration and sample videos, without participants
+    (commits); the copy is created by ``created_by``."""
+    copy = Experiment(
+        name=f"Copy of {experiment.name}"[:200], archived=False, started_at=None,
+        created_by_id=created_by.id if created_by is not None else None,
+    )  # fmt: skip
     for key in _COPIED:
         value = getattr(experiment, key)
         setattr(copy, key, json.loads(json.dumps(value)) if isinstance(value, (dict, list)) else value)

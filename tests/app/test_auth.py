@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import re
+import time
 from collections.abc import Iterator
+from datetime import timedelta
 
 import pytest
 from fastapi.routing import APIRoute
@@ -14,8 +16,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app import auth
 from app.main import create_app
-from app.models import ResearcherAccount, ServerSecret
+from app.models import ResearcherAccount, ServerSecret, utcnow
 from app.routes import researcher as researcher_routes
+from app.services import accounts
 from app.settings import Settings
 from tests.app.conftest import PASSWORD, csrf_from, login, page_csrf, set_test_password
 
@@ -95,7 +98,7 @@ def test_every_researcher_route_requires_login(client: TestClient) -> None:
             response = client.request(method, path, follow_redirects=False, headers={"accept": "text/html"})
             if path.startswith("/api/"):
                 assert response.status_code == 401, (method, path)
-                assert response.json() == {"detail": "researcher login required"}
+                assert response.json()["detail"] == "researcher login required"
             else:
                 assert _is_login_redirect(response, path), (method, path, response.status_code)
             checked += 1
@@ -185,6 +188,98 @@ def test_logout_needs_csrf_and_ends_the_session(researcher_client: TestClient) -
     assert _is_login_redirect(client.get("/", follow_redirects=False), "/")
 
 
+def test_an_old_cookie_after_logout_opens_nothing(
+    researcher_client: TestClient, settings: Settings, study: object
+) -> None:
+    client = researcher_client
+    experiment_id = study.experiment_id  # type: ignore[attr-defined]
+    old_cookie = client.cookies[auth.SESSION_COOKIE]
+    export = f"/experiments/{experiment_id}/export/labels.csv"
+    assert client.get(export).status_code == 200
+    assert client.post("/logout", data={"csrf_token": page_csrf(client)}, follow_redirects=False).status_code == 303
+    other = create_app(settings)  # another web process: the end is in the database, not in memory
+    try:
+        with TestClient(other) as replay:
+            replay.cookies.set(auth.SESSION_COOKIE, old_cookie)
+            assert replay.get("/api/researcher/experiments").status_code == 401
+            assert _is_login_redirect(replay.get("/", follow_redirects=False), "/")
+            assert _is_login_redirect(replay.get(export, follow_redirects=False), export)
+            assert replay.get(export, headers={"accept": "application/json"}).status_code == 401
+    finally:
+        other.state.engine.dispose()
+
+
+def test_log_out_everywhere_ends_every_session_of_that_account_only(
+    researcher_client: TestClient, settings: Settings, session_factory: sessionmaker[Session]
+) -> None:
+    with session_factory() as session:
+        accounts.create_account(session, username="ada", password="ada's own password")
+    app = create_app(settings)
+    try:
+        with TestClient(app) as laptop, TestClient(app) as ada:
+            assert login(laptop).status_code == 303  # the researcher on a second device
+            assert login(ada, "ada's own password", username="ada").status_code == 303
+            response = researcher_client.post(
+                "/logout/everywhere", data={"csrf_token": page_csrf(researcher_client)}, follow_redirects=False
+            )
+            assert response.status_code == 303 and response.headers["location"] == "/login"
+            assert _is_login_redirect(researcher_client.get("/", follow_redirects=False), "/")
+            assert _is_login_redirect(laptop.get("/", follow_redirects=False), "/")
+            assert ada.get("/", follow_redirects=False).status_code == 200  # another account's session lives on
+    finally:
+        app.state.engine.dispose()
+
+
+def test_sessions_time_out_idle_and_absolute(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], settings: Settings
+) -> None:
+    policy = accounts.SessionPolicy.from_settings(settings.model_copy(update={"session_idle_minutes": 30, "session_max_hours": 8}))
+    start = utcnow()
+    with session_factory() as session:
+        account = accounts.get_account(session, "researcher")
+        raw = accounts.open_session(session, account=account, address="192.0.2.1", now=start)
+        # Busy: a request every 20 minutes keeps it alive, up to the absolute limit.
+        for minutes in range(20, 8 * 60, 20):
+            assert accounts.live_session(session, raw=raw, policy=policy, now=start + timedelta(minutes=minutes))
+        assert accounts.live_session(session, raw=raw, policy=policy, now=start + timedelta(hours=8)) is None
+        idle = accounts.open_session(session, account=account, address="192.0.2.1", now=start)
+        assert accounts.live_session(session, raw=idle, policy=policy, now=start + timedelta(minutes=29))
+        assert accounts.live_session(session, raw=idle, policy=policy, now=start + timedelta(minutes=60)) is None
+        assert accounts.live_session(session, raw="not a session", policy=policy, now=start) is None
+
+
+def test_a_short_idle_setting_ends_a_real_session(settings: Settings, session_factory: sessionmaker[Session]) -> None:
+    set_test_password(session_factory)
+    app = create_app(settings.model_copy(update={"session_idle_minutes": 0.5 / 60}))  # half a second
+    try:
+        with TestClient(app) as client:
+            assert login(client).status_code == 303
+            assert client.get("/", follow_redirects=False).status_code == 200
+            time.sleep(0.7)
+            assert _is_login_redirect(client.get("/", follow_redirects=False), "/")
+    finally:
+        app.state.engine.dispose()
+
+
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
+def test_cookie_secure_setting(settings: Settings, session_factory: sessionmaker[Session]) -> None:
+    set_test_password(session_factory)
+    cases = [  # (COOKIE_SECURE, PUBLIC_URL, served over, Secure expected)
+        (True, None, "http", True), (False, None, "https", False), (None, None, "http", False),
+        (None, None, "https", True), (None, "https://lab.example", "http", True),
+    ]  # fmt: skip
+    for secure, public_url, scheme, expected in cases:
+        app = create_app(settings.model_copy(update={"cookie_secure": secure, "public_url": public_url}))
+        try:
+            with TestClient(app, base_url=f"{scheme}://testserver") as client:
+                cookie = client.get("/login").headers["set-cookie"].lower()
+                assert ("; secure" in cookie) is expected, (secure, public_url, scheme, cookie)
+                if expected == (scheme == "https"):  # a cookie the client sends back: log in for real
+                    assert "; secure" in login(client).headers["set-cookie"].lower() or not expected
+        finally:
+            app.state.engine.dispose()
+
+
 def test_login_form_needs_csrf(client: TestClient, session_factory: sessionmaker[Session]) -> None:
     set_test_password(session_factory)
     response = client.post("/login", data={"username": "researcher", "password": PASSWORD}, follow_redirects=False)
@@ -193,29 +288,45 @@ def test_login_form_needs_csrf(client: TestClient, session_factory: sessionmaker
     assert _is_login_redirect(client.get("/", follow_redirects=False), "/")
 
 
-# --- rate limit -----------------------------------------------------------------------------
+# --- rate limit (the counters themselves: tests/app/test_login_limit.py) ----------------------
 
 
 def test_login_rate_limit(client: TestClient, session_factory: sessionmaker[Session]) -> None:
     set_test_password(session_factory)
-    for _ in range(auth.LOGIN_MAX_FAILURES):
+    for _ in range(Settings().login_max_failures):
         assert login(client, "guess").status_code == 401
-    response = login(client, PASSWORD)  # even the right password waits now
+    response = login(client, PASSWORD)  # from the same address, even the right password waits now
     assert response.status_code == 429
     assert int(response.headers["retry-after"]) >= 1
     assert "Too many failed logins" in response.text
     assert _is_login_redirect(client.get("/", follow_redirects=False), "/")
 
 
-def test_limiter_forgets_failures_after_the_window() -> None:
-    limiter = auth.LoginLimiter(max_failures=2, window_s=60)
-    limiter.failed("1.2.3.4", now=0)
-    limiter.failed("1.2.3.4", now=10)
-    assert limiter.retry_after("1.2.3.4", now=11) == pytest.approx(49)
-    assert limiter.retry_after("5.6.7.8", now=11) is None  # per client
-    assert limiter.retry_after("1.2.3.4", now=61) is None
-    limiter.succeeded("1.2.3.4")
-    assert limiter.retry_after("1.2.3.4", now=12) is None
+def test_a_correct_login_takes_its_count_back(client: TestClient, session_factory: sessionmaker[Session]) -> None:
+    set_test_password(session_factory)
+    for _ in range(Settings().login_max_failures - 1):
+        assert login(client, "guess").status_code == 401
+    assert login(client).status_code == 303
+    client.cookies.clear()
+    assert login(client, "typo").status_code == 401  # a fresh count: not the last straw
+    assert login(client).status_code == 303
+
+
+def test_a_disabled_account_cannot_log_in_and_its_sessions_end(
+    researcher_client: TestClient, session_factory: sessionmaker[Session]
+) -> None:
+    with session_factory() as session:
+        account = accounts.get_account(session, "researcher")
+        assert accounts.set_disabled(session, account=account, disabled=True, now=utcnow()) == 1
+    assert _is_login_redirect(researcher_client.get("/", follow_redirects=False), "/")
+    researcher_client.cookies.clear()
+    response = login(researcher_client)
+    assert response.status_code == 403 and "disabled" in response.text
+    assert login(researcher_client, "wrong").status_code == 401  # without the password, nothing is told
+    with session_factory() as session:
+        accounts.set_disabled(session, account=accounts.get_account(session, "researcher"), disabled=False, now=utcnow())
+    researcher_client.cookies.clear()
+    assert login(researcher_client).status_code == 303
 
 
 # --- participants are not researchers -------------------------------------------------------

@@ -353,7 +353,10 @@ def test_csv_route(researcher_client: TestClient, session_factory: sessionmaker[
 
 def test_routes_return_streaming_responses(session_factory: sessionmaker[Session], ids: Ids) -> None:
     request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(session_factory=session_factory)))
-    account = ResearcherAccount(id=1, username="researcher", password_hash="-")
+    with session_factory() as session:  # a real account: each export is logged under it
+        account = ResearcherAccount(username="researcher", password_hash="-")
+        session.add(account)
+        session.commit()
 
     async def collect(response: StreamingResponse) -> list[bytes]:
         return [chunk async for chunk in response.body_iterator]  # type: ignore[misc]
