@@ -207,6 +207,7 @@ def _experiment_page(
             "order_counts": service.order_counts(db, experiment=experiment),
             "base_url": settings.base_url.rstrip("/"),
             "refusal": service.edit_refusal(db, experiment),
+            "exports": accounts.export_history(db, experiment_id=experiment.id),
             "notice": NOTICES.get(notice or ""),
             "error": error,
             "format_seconds": service.format_seconds,
@@ -214,7 +215,6 @@ def _experiment_page(
             "max_participants": service.MAX_PARTICIPANTS_AT_ONCE,
         },
         status_code=status_code,
-            "exports": accounts.export_history(db, experiment_id=experiment.id),
     )
 
 
