@@ -17,7 +17,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app import auth
 from app.db import make_engine, make_session_factory
 from app.errors import ErrorCode, ServiceError, error_body
-from app.middleware import BodySizeLimit, SecurityHeaders
+from app.middleware import BodySizeLimit, JsonBodyCheck, SecurityHeaders
 from app.routes import clips, dashboard, export, participant, researcher, study
 from app.services import export as export_service
 from app.services.researcher import MAX_SAMPLE_BYTES
@@ -89,6 +89,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     auth.install(app)  # researcher login: signing key, account, handlers, csrf_field() in templates
     install_error_handlers(app)
 
+    # Inside the size limit: every JSON body is checked once here (non-finite numbers, NUL in text).
+    app.add_middleware(JsonBodyCheck)
     # JSON bodies are small; sample-video uploads are checked again, exactly, by their route.
     app.add_middleware(
         BodySizeLimit, default_bytes=256 * 1024, upload_bytes=MAX_SAMPLE_BYTES + 1024 * 1024, upload_path_part="/samples"

@@ -92,3 +92,100 @@ async def _refuse(send: Send, limit: int) -> None:
     headers: list[Any] = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     await send({"type": "http.response.start", "status": 413, "headers": headers})
     await send({"type": "http.response.body", "body": body})
+
+
+# Deeper than any body the API takes (questionnaire answers are two levels), far below where
+# Python's parser and encoders run out of stack.
+MAX_JSON_DEPTH = 32
+_BODILESS_METHODS = (b"GET", b"HEAD", b"OPTIONS")
+
+
+class _Refused(ValueError):
+    pass
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if value in (float("inf"), float("-inf")):
+        raise _Refused(f"the number {text[:40]} is too large")
+    return value
+
+
+def _no_constant(name: str) -> float:
+    raise _Refused(f"{name} is not a number JSON allows")
+
+
+def json_body_problem(body: bytes) -> str | None:
+    """Why the app must not take this JSON body, or None (also for a body that is not JSON at
+    all: FastAPI answers that one itself). Python's parser reads NaN, Infinity and 1e999 as
+    floats and FastAPI passes them on; PostgreSQL refuses NUL in text."""
+    try:
+        value = json.loads(body, parse_constant=_no_constant, parse_float=_finite_float)
+    except _Refused as exc:
+        return f"{exc}: numbers must be finite"
+    except RecursionError:
+        return f"the JSON body is nested deeper than {MAX_JSON_DEPTH} levels"
+    except ValueError:  # not JSON (or not UTF-8): the route's own parsing says so
+        return None
+    stack = [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if depth > MAX_JSON_DEPTH:
+            return f"the JSON body is nested deeper than {MAX_JSON_DEPTH} levels"
+        if isinstance(item, str):
+            if "\x00" in item:
+                return "text in the JSON body holds a NUL character (\\u0000), which cannot be stored"
+        elif isinstance(item, dict):
+            stack.extend((key, depth) for key in item)
+            stack.extend((child, depth + 1) for child in item.values())
+        elif isinstance(item, list):
+            stack.extend((child, depth + 1) for child in item)
+    return None
+
+
+def _is_json(content_type: bytes | None) -> bool:
+    """Whether FastAPI reads a body with this content type as JSON (it does with none at all)."""
+    if not content_type:
+        return True
+    media = content_type.split(b";", 1)[0].strip().lower()
+    return media == b"application/json" or (media.startswith(b"application/") and media.endswith(b"+json"))
+
+
+class JsonBodyCheck:
+    """One check for every JSON request body, before any route runs: NaN, ±Infinity, a NUL in
+    text or absurd nesting is a 422 naming the problem (inside BodySizeLimit, so the body it
+    reads is already bounded)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"].encode() in _BODILESS_METHODS:
+            await self.app(scope, receive, send)
+            return
+        if not _is_json(dict(scope.get("headers", [])).get(b"content-type")):
+            await self.app(scope, receive, send)
+            return
+        messages: list[Message] = []
+        chunks: list[bytes] = []
+        while True:
+            message = await receive()
+            messages.append(message)
+            if message["type"] != "http.request":
+                break
+            chunks.append(message.get("body", b""))
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        problem = json_body_problem(body) if body.strip() else None
+        if problem is not None:
+            payload = json.dumps(error_body(problem, ErrorCode.validation_error)).encode()
+            headers = [(b"content-type", b"application/json"), (b"content-length", str(len(payload)).encode())]
+            await send({"type": "http.response.start", "status": 422, "headers": headers})
+            await send({"type": "http.response.body", "body": payload})
+            return
+
+        async def replay() -> Message:
+            return messages.pop(0) if messages else await receive()
+
+        await self.app(scope, replay, send)
