@@ -22,6 +22,7 @@ from app.errors import Conflict, ErrorCode, Invalid, ServiceError
 from app.markdown import render_markdown
 from app.models import Experiment, utcnow
 from app.services import accounts, login_limit, overview
+from app.services import enrolment as enrolment_service
 from app.services import researcher as service
 
 router = APIRouter()
@@ -36,6 +37,9 @@ NOTICES = {
     "sample-added": "Sample video added.",
     "sample-deleted": "Sample video removed.",
     "participants-added": "Participants added: send each their link.",
+    "enrolment-opened": "The enrolment link is open: give it to the recruiting platform.",
+    "enrolment-saved": "Enrolment settings saved.",
+    "enrolment-closed": "The enrolment link is closed: nobody new can join; who joined can still come back.",
 }
 
 
@@ -213,6 +217,7 @@ def _experiment_page(
             "format_seconds": service.format_seconds,
             "max_sample_mb": service.MAX_SAMPLE_BYTES // (1024 * 1024),
             "max_participants": service.MAX_PARTICIPANTS_AT_ONCE,
+            "enrolment": enrolment_service.link_panel(db, experiment=experiment, base_url=settings.base_url),
         },
         status_code=status_code,
     )

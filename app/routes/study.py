@@ -12,7 +12,7 @@ from app.errors import NotFound
 from app.markdown import render_markdown
 from app.models import Experiment, SampleVideo, utcnow
 from app.schemas import AdvanceIn, ConsentIn, QuestionnaireIn, StageOut
-from app.services import flow, study
+from app.services import enrolment, flow, study
 from app.services.labelling import get_participant
 
 router = APIRouter()
@@ -45,6 +45,9 @@ def participant_page(token: str, request: Request, db: WriterSessionDep) -> HTML
     }
     if stage.kind == "samples":
         context["samples"] = study.sample_videos(db, experiment_id=participant.experiment_id)
+    if stage.kind in ("consent", "thanks"):  # a self-enrolled participant's way out: codes, redirect
+        context["completion"] = enrolment.completion(db, participant=participant)
+        context["completion_redirect_s"] = enrolment.REDIRECT_S
     if stage.kind == "questionnaire" and stage.questionnaire:
         definition = questionnaires.load(stage.questionnaire)
         names = study.condition_names(db, participant=participant)

@@ -537,28 +537,60 @@ def add_participants(
     """
     if not 1 <= n <= MAX_PARTICIPANTS_AT_ONCE:
         raise Invalid(f"add between 1 and {MAX_PARTICIPANTS_AT_ONCE} participants at once")
+    conditions = _conditions_to_add(experiment)
+    counts = order_counts(session, experiment=experiment)
+    added = [
+        _add_with_next_order(session, experiment=experiment, conditions=conditions, counts=counts, rng=rng)
+        for _ in range(n)
+    ]
+    session.commit()
+    return added
+
+
+def add_balanced_participant(
+    session: Session, *, experiment: Experiment, rng: random.Random, external_id: str | None = None,
+    url_params: dict[str, str] | None = None,
+) -> Participant:
+    """One participant with the balanced design's next condition order, as `add_participants`
+    gives it, and the recruiting platform's id and URL parameters (self-enrolment). Flushes and
+    does not commit: a taken external id is an IntegrityError for the caller to settle."""
+    conditions = _conditions_to_add(experiment)
+    counts = order_counts(session, experiment=experiment)
+    participant = _add_with_next_order(session, experiment=experiment, conditions=conditions, counts=counts, rng=rng)
+    if external_id is not None:
+        participant.external_id = external_id
+        participant.url_params = dict(url_params or {})
+        session.flush()
+    return participant
+
+
+def _conditions_to_add(experiment: Experiment) -> list[AnyCondition]:
     if experiment.archived:
         raise Conflict("this experiment is archived; unarchive it to add participants")
     conditions = parse_conditions(experiment.conditions)
     if not conditions:
         raise Invalid("this experiment has no conditions")
+    return conditions
+
+
+def _add_with_next_order(
+    session: Session, *, experiment: Experiment, conditions: list[AnyCondition],
+    counts: Counter[tuple[int, ...]], rng: random.Random,
+) -> Participant:
+    """A participant with one of the least-used condition orders in `counts` (at random among
+    them; counted in), and a waiting run and an assignment per condition. Flushes."""
     orders = list(itertools.permutations(range(len(conditions))))
-    counts = order_counts(session, experiment=experiment)
-    added = []
-    for _ in range(n):
-        fewest = min(counts[o] for o in orders)
-        order = rng.choice([o for o in orders if counts[o] == fewest])
-        counts[order] += 1
-        participant = create_participant(session, experiment=experiment)
-        for position, condition_index in enumerate(order):
-            run = create_run(
-                session, experiment=experiment, condition=conditions[condition_index], seed=rng.randrange(2**31)
-            )
-            run.status = RunStatus.waiting.value
-            assign(session, participant=participant, run=run, position=position)
-        added.append(participant)
-    session.commit()
-    return added
+    fewest = min(counts[o] for o in orders)
+    order = rng.choice([o for o in orders if counts[o] == fewest])
+    counts[order] += 1
+    participant = create_participant(session, experiment=experiment)
+    for position, condition_index in enumerate(order):
+        run = create_run(
+            session, experiment=experiment, condition=conditions[condition_index], seed=rng.randrange(2**31)
+        )
+        run.status = RunStatus.waiting.value
+        assign(session, participant=participant, run=run, position=position)
+    return participant
 
 
 @dataclass(frozen=True)
