@@ -112,6 +112,8 @@ def load_experiment_file(path: str) -> researcher.ExperimentIn:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader: plain data only
     except yaml.YAMLError as exc:
         raise InputError(f"{path} is not valid YAML: {exc}") from None
+    except RecursionError:  # PyYAML builds nested values by recursion
+        raise InputError(f"{path} is nested far too deep to be an experiment file") from None
     if data is None:
         raise InputError(f"{path} is empty; it needs the experiment's fields (name: ..., env_id: ..., conditions: ...)")
     if not isinstance(data, dict):

@@ -3,11 +3,31 @@
 from __future__ import annotations
 
 from datetime import datetime, timezone
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_validator
 
 from app.vocabulary import FeedbackKind
+
+
+def holds_nul(value: Any) -> bool:
+    """Whether any text in `value` (nested lists, tuples, dicts and their keys, models) holds
+    a NUL character: PostgreSQL refuses NUL in text, so the app refuses it on both databases."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, str):
+            if "\x00" in item:
+                return True
+        elif isinstance(item, BaseModel):
+            stack.append(item.model_dump())
+        elif isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, (list, tuple)):
+            stack.extend(item)
+    return False
+
 
 # 0 = the first (left) clip is better, 1 = the second (right), 0.5 = equally good.
 PREFERENCE_VALUES = (0.0, 0.5, 1.0)

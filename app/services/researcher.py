@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import itertools
 import json
 import random
@@ -26,7 +25,8 @@ from app.conditions import (
 )
 from app.errors import Conflict, Invalid, NotFound
 from app.models import Assignment, Clip, Experiment, Label, Participant, ResearcherAccount, Run, RunStatus, SampleVideo
-from app.services.experiments import assign, create_participant, create_run
+from app.schemas import holds_nul
+from app.services.experiments import assign, create_participant, create_run, env_kwargs_problem
 from app.vocabulary import (
     DEFAULT_SEGMENT_SECONDS,
     PREFERENCE,
@@ -75,35 +75,12 @@ def check_env_id(env_id: str) -> Any:
     return spec
 
 
-def env_options(spec: Any) -> list[str] | None:
-    """The keyword arguments an env's constructor takes, or None if it takes any (or can't be read)."""
-    from gymnasium.envs.registration import load_env_creator
-
-    try:
-        creator = load_env_creator(spec.entry_point) if isinstance(spec.entry_point, str) else spec.entry_point
-        parameters = inspect.signature(creator).parameters.values()
-    except Exception:  # noqa: BLE001 - an env we cannot inspect is checked by the trainer instead
-        return None
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD and p.name != "kwargs" for p in parameters):
-        return None
-    names = [p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
-    return [n for n in names if n not in ("self", "render_mode")]
-
-
-def unknown_env_options(env_id: str, spec: Any, env_kwargs: Mapping[str, Any]) -> str | None:
-    """What is wrong with `env_kwargs` for this env (options its constructor does not take), or None."""
-    options = env_options(spec)
-    unknown = sorted(set(env_kwargs) - set(options)) if options is not None else []
-    if not unknown:
-        return None
-    return f"{env_id} has no option {', '.join(unknown)}; its options are: {', '.join(options or [])}"
-
-
 def check_env(env_id: str, env_kwargs: Mapping[str, Any]) -> Any:
     """The form's checks of the env, for input from elsewhere (the CLI): ValueError if the id is
-    not a registered MuJoCo env or it has no such options; else its gymnasium spec."""
+    not a registered MuJoCo env or its options are not ones it takes, with values it takes; else
+    its gymnasium spec."""
     spec = check_env_id(env_id)
-    problem = unknown_env_options(env_id, spec, env_kwargs)
+    problem = env_kwargs_problem(env_id, spec, env_kwargs)
     if problem:
         raise ValueError(problem)
     return spec
@@ -140,6 +117,8 @@ class ExperimentIn(BaseModel):
                 value = json.loads(text)
             except json.JSONDecodeError as exc:
                 raise ValueError(f"not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+            except RecursionError:
+                raise ValueError("nested far too deep; an option is a number, true/false, text or a short list") from None
             if not isinstance(value, dict):
                 raise ValueError('must be a JSON object, e.g. {"terminate_when_unhealthy": false}')
         return value
@@ -150,6 +129,14 @@ class ExperimentIn(BaseModel):
         names = [c.name for c in value]
         if len(set(names)) != len(names):
             raise ValueError("each condition must differ (two rating conditions need different numbers of classes)")
+        return value
+
+    @field_validator("*")
+    @classmethod
+    def _no_nul(cls, value: Any) -> Any:
+        # PostgreSQL refuses NUL in text: refused here, so both databases take the same experiments.
+        if holds_nul(value):
+            raise ValueError("must not hold a NUL character (\\0), which cannot be stored")
         return value
 
 
@@ -248,7 +235,7 @@ def parse_experiment_form(form: Mapping[str, str]) -> ExperimentIn:
         except ValueError as exc:
             errors["env_id"] = str(exc)
         else:
-            problem = unknown_env_options(env_id, spec, parsed.env_kwargs if parsed is not None else {})
+            problem = env_kwargs_problem(env_id, spec, parsed.env_kwargs if parsed is not None else {})
             if problem:
                 errors["env_kwargs"] = problem
     if errors or parsed is None:
@@ -441,6 +428,8 @@ def add_sample(
         raise Invalid(f"the video is {len(video) / 1e6:.1f} MB; at most {MAX_SAMPLE_BYTES // (1024 * 1024)} MB")
     if not is_mp4(video):
         raise Invalid("the file is not an MP4 video (H.264 in an .mp4 file plays in every browser)")
+    if holds_nul(caption):
+        raise Invalid("the caption must not hold a NUL character (\\0), which cannot be stored")
     sample = SampleVideo(
         experiment_id=experiment.id, desired=desired, caption=caption.strip()[:500], video=video,
         mime_type="video/mp4",
