@@ -68,12 +68,19 @@ def format_value(value: Any) -> str:
     return str(value)
 
 
-_FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+# What a spreadsheet may take as the start of a formula (the full-width forms too), and the
+# blanks it skips before looking.
+_FORMULA_STARTS = ("=", "+", "-", "@", "\uff1d", "\uff0b", "\uff0d", "\uff20")
+_BLANKS = " \t\r\n\x0b\x0c\u00a0\u3000"
 
 
-def escape_free_text(value: Any) -> Any:
-    """Participant free text that a spreadsheet would run as a formula gets a leading '."""
-    if isinstance(value, str) and value.startswith(_FORMULA_STARTS):
+def escape_text(value: Any) -> Any:
+    """The one rule for every text cell of every table: text that a spreadsheet could run as a
+    formula (its first non-blank character starts one, or it starts with a tab or line break)
+    gets a leading '. Numbers, times and booleans are not text and stay as they are."""
+    if not isinstance(value, str):
+        return value
+    if value.lstrip(_BLANKS).startswith(_FORMULA_STARTS) or value[:1] in ("\t", "\r", "\n"):
         return "'" + value
     return value
 
@@ -253,7 +260,7 @@ def _questionnaire_rows(session: Session, ctx: _Context) -> Iterator[list[list[A
             condition = condition_name(run.feedback_kind, run.n_classes) if run is not None else None
             for item_id, answer in (answers or {}).items():
                 rows.append(
-                    [code, questionnaire, stage_index, run_id, condition, item_id, escape_free_text(answer), submitted_at]
+                    [code, questionnaire, stage_index, run_id, condition, item_id, answer, submitted_at]
                 )
         yield rows
 
@@ -343,7 +350,7 @@ def _csv_chunks(header: list[str], batches: Iterable[list[list[Any]]]) -> Iterat
     writer = csv.writer(buffer)
     writer.writerow(header)
     for batch in batches:
-        writer.writerows([format_value(v) for v in row] for row in batch)
+        writer.writerows([format_value(escape_text(v)) for v in row] for row in batch)
         if buffer.tell():
             yield buffer.getvalue().encode("utf-8")
             buffer.seek(0)

@@ -406,9 +406,27 @@ def test_export_refuses_anonymous_requests(client: TestClient, ids: Ids, path: s
 @pytest.mark.parametrize(
     ("text", "exported"),
     [("=HYPERLINK(\"x\")", "'=HYPERLINK(\"x\")"), ("+1", "'+1"), ("-2", "'-2"), ("@SUM(A1)", "'@SUM(A1)"),
-     ("fine", "fine"), (7, 7)],
+     (" =1+1", "' =1+1"), ("\n=1+1", "'\n=1+1"), ("\r\n @x", "'\r\n @x"), ("\u00a0=x", "'\u00a0=x"),
+     ("\uff1dSUM(A1)", "'\uff1dSUM(A1)"), ("\tx", "'\tx"), ("-a1b2c3d4", "'-a1b2c3d4"),
+     ("fine", "fine"), ("a=b", "a=b"), ("", ""), (7, 7), (-3.25, -3.25)],
 )
-def test_free_text_that_looks_like_a_formula_is_escaped(text: object, exported: object) -> None:
-    from app.services.export import escape_free_text
+def test_text_that_looks_like_a_formula_is_escaped(text: object, exported: object) -> None:
+    assert export.escape_text(text) == exported
 
-    assert escape_free_text(text) == exported
+
+def test_every_text_cell_of_every_table_is_escaped_by_the_one_rule(
+    session_factory: sessionmaker[Session], ids: Ids
+) -> None:
+    with session_factory() as session:
+        session.get(Label, ids.l1).client_id = "-cmd-1234"  # a client id may begin with "-"
+        response = session.scalars(select(QuestionnaireResponse).where(QuestionnaireResponse.stage_index == 2)).one()
+        response.answers = {**response.answers, "comment": " =HYPERLINK(\"http://x\")", "other": "\n=1+2"}
+        session.commit()
+    labels = list(csv.DictReader(io.StringIO(table(session_factory, ids.experiment, "labels"))))
+    assert labels[0]["client_id"] == "'-cmd-1234"
+    assert labels[1]["true_return_a"] == "-3.25"  # a number, not text: as it is
+    answers = {
+        row["item_id"]: row["answer"]
+        for row in csv.DictReader(io.StringIO(table(session_factory, ids.experiment, "questionnaires")))
+    }
+    assert answers["comment"] == "' =HYPERLINK(\"http://x\")" and answers["other"] == "'\n=1+2"
