@@ -22,6 +22,9 @@ SECURITY_HEADERS = [
     (b"cross-origin-opener-policy", b"same-origin"),
 ]
 
+# For a response that holds a secret (a participant's token, an export): no browser or proxy keeps it.
+NO_STORE = {"Cache-Control": "no-store"}
+
 
 class SecurityHeaders:
     def __init__(self, app: ASGIApp) -> None:

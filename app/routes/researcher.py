@@ -20,6 +20,7 @@ from app.conditions import MAX_CLASSES, parse_conditions
 from app.deps import SessionDep
 from app.errors import Conflict, ErrorCode, Invalid, ServiceError
 from app.markdown import render_markdown
+from app.middleware import NO_STORE
 from app.models import Experiment, utcnow
 from app.services import accounts, login_limit, overview
 from app.services import enrolment as enrolment_service
@@ -43,9 +44,11 @@ NOTICES = {
 }
 
 
-def _render(request: Request, name: str, context: dict[str, Any], status_code: int = 200) -> HTMLResponse:
+def _render(
+    request: Request, name: str, context: dict[str, Any], status_code: int = 200, headers: dict[str, str] | None = None
+) -> HTMLResponse:
     return request.app.state.templates.TemplateResponse(  # type: ignore[no-any-return]
-        request, name, context, status_code=status_code
+        request, name, context, status_code=status_code, headers=headers
     )
 
 
@@ -220,6 +223,7 @@ def _experiment_page(
             "enrolment": enrolment_service.link_panel(db, experiment=experiment, base_url=settings.base_url),
         },
         status_code=status_code,
+        headers=NO_STORE,  # it lists every participant's link
     )
 
 
@@ -396,9 +400,12 @@ def api_experiments(db: SessionDep, researcher: ResearcherDep) -> list[dict[str,
 
 
 @router.get("/api/researcher/experiments/{experiment_id}/participants")
-def api_participants(request: Request, experiment_id: int, db: SessionDep, researcher: ResearcherDep) -> list[dict[str, Any]]:
+def api_participants(
+    request: Request, response: Response, experiment_id: int, db: SessionDep, researcher: ResearcherDep
+) -> list[dict[str, Any]]:
     """Each participant's code, link, condition order, stage, labels per condition and time left."""
     experiment = service.get_experiment(db, experiment_id)
+    response.headers.update(NO_STORE)  # the links are the participants' keys
     base = request.app.state.settings.base_url.rstrip("/")
     return [
         {

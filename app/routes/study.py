@@ -8,9 +8,10 @@ from fastapi.responses import HTMLResponse
 
 from app import questionnaire as questionnaires
 from app.deps import SessionDep, WriterSessionDep
-from app.errors import NotFound
+from app.errors import Gone, NotFound
 from app.markdown import render_markdown
-from app.models import Experiment, SampleVideo, utcnow
+from app.middleware import NO_STORE
+from app.models import SampleVideo, utcnow
 from app.schemas import AdvanceIn, ConsentIn, QuestionnaireIn, StageOut
 from app.services import enrolment, flow, study
 from app.services.labelling import get_participant
@@ -29,19 +30,26 @@ _TEMPLATES = {
 
 
 @router.get("/p/{token}", response_class=HTMLResponse, include_in_schema=False)
-def participant_page(token: str, request: Request, db: WriterSessionDep) -> HTMLResponse:
-    participant = get_participant(db, token=token)
+def participant_page(token: str, request: Request, db: SessionDep) -> HTMLResponse:
+    """Show the participant's stage. Only reads: a link preview (a chat app fetching the link)
+    must not start anyone's study; the page's script starts it (POST .../start)."""
+    templates = request.app.state.templates
+    try:
+        participant = get_participant(db, token=token)
+    except (NotFound, Gone) as exc:
+        return templates.TemplateResponse(  # type: ignore[no-any-return]
+            request, "study/unavailable.html", {"code": exc.code}, status_code=exc.status_code, headers=NO_STORE
+        )
     now = utcnow()
-    flow.start(db, participant=participant, now=now)
     stage = study.stage_out(db, participant=participant, now=now)
-    experiment = db.get(Experiment, participant.experiment_id)
+    experiment = participant.experiment
     context: dict = {
         "token": token,
         "experiment": experiment,
         "stage": stage,
         "kind": stage.condition.kind if stage.condition else None,
         "classes": stage.condition.classes if stage.condition else [],
-        "instructions_html": render_markdown(experiment.instructions if experiment else ""),
+        "instructions_html": render_markdown(experiment.instructions),
     }
     if stage.kind == "samples":
         context["samples"] = study.sample_videos(db, experiment_id=participant.experiment_id)
@@ -57,7 +65,19 @@ def participant_page(token: str, request: Request, db: WriterSessionDep) -> HTML
             for item in definition.items
             if isinstance(item, questionnaires.ChoiceItem)
         }
-    return request.app.state.templates.TemplateResponse(request, _TEMPLATES[stage.kind], context)
+    return templates.TemplateResponse(  # type: ignore[no-any-return]
+        request, _TEMPLATES[stage.kind], context, headers=NO_STORE
+    )
+
+
+@router.post("/api/participant/{token}/start", response_model=StageOut)
+def start(token: str, db: WriterSessionDep) -> StageOut:
+    """The participant opened their page: start their first stage and queue their runs.
+    Idempotent: a repeat (a reload, a retry) changes nothing and answers the current stage."""
+    participant = get_participant(db, token=token)
+    now = utcnow()
+    flow.start(db, participant=participant, now=now)
+    return study.stage_out(db, participant=participant, now=now)
 
 
 @router.get("/api/participant/{token}/stage", response_model=StageOut)

@@ -9,7 +9,7 @@ from sqlalchemy import bindparam, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, contains_eager
 
-from app.errors import Conflict, ErrorCode, Invalid, NotFound
+from app.errors import Conflict, ErrorCode, Gone, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.schemas import LabelIn
 from app.services.flow import LabellingTarget, labelling_target
@@ -125,10 +125,13 @@ class NextQueries:
 
 
 def get_participant(session: Session, *, token: str) -> Participant:
-    """The participant with this link token, or NotFound."""
+    """The participant with this link token; NotFound, or Gone if their experiment is archived."""
     participant = session.scalars(_PARTICIPANT_BY_TOKEN, {"token": token}).unique().first()
     if participant is None:
         raise NotFound("unknown participant token", code=ErrorCode.participant_not_found)
+    if participant.experiment.archived:
+        # Archiving ends labelling; what the participant gave is kept, and unarchiving reopens it.
+        raise Gone("this study is closed", code=ErrorCode.study_closed)
     return participant
 
 

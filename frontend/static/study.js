@@ -1,7 +1,11 @@
 // The study's non-labelling stages: consent, sample videos, questionnaires, the break.
-// Every action is a JSON POST with the stage index it leaves, so a retry is harmless;
-// after each, the page reloads and the server decides what to show.
-"use strict";
+// Opening the page starts the participant (POST start, safe to repeat: the GET of the page only
+// reads, so a link preview starts nothing). Every action is a JSON POST with the stage index it
+// leaves, so a retry is harmless; after each, the page reloads and the server decides what to
+// show. The server's refusals are told apart by their error `code` (retry.js, shared with the
+// labelling page).
+
+import { readError, retryable, send as request, sleep, untilAnswered } from "./retry.js";
 
 (() => {
   const root = document.getElementById("study");
@@ -15,8 +19,6 @@
   const ATTEMPTS = 5;
   let busy = false;
 
-  const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
-
   function showProblem(message) {
     problem.textContent = message;
     problem.hidden = false;
@@ -27,16 +29,15 @@
     problem.textContent = "";
   }
 
-  // Retry-After is seconds or an HTTP date; wait at least a moment and at most half a minute.
-  function retryAfterMs(response) {
-    const header = response.headers.get("Retry-After");
-    let seconds = Number(header);
-    if (header === null || header.trim() === "" || Number.isNaN(seconds)) {
-      const date = Date.parse(header || "");
-      seconds = Number.isNaN(date) ? 1 : (date - Date.now()) / 1000;
+  // POST start once the page is open; every other POST waits for it. A closed study or a
+  // wrong link shows the server's page for it on a reload.
+  const started = (async () => {
+    const response = await untilAnswered(() => request(`${api}/start`, "POST"), { attempts: ATTEMPTS });
+    if (response && !response.ok) {
+      const error = await readError(response);
+      if (error.code === "study_closed" || error.code === "participant_not_found") window.location.reload();
     }
-    return Math.min(30, Math.max(0, seconds)) * 1000;
-  }
+  })();
 
   // The buttons that send: inert (but still focusable) while a request is out.
   function setBusy(value) {
@@ -49,56 +50,44 @@
   }
 
   // POST `body` (with from_stage) to `path`. On success the page reloads; otherwise this
-  // resolves to {status, detail} (status 0: the server could not be reached). Network errors
-  // and 503 are retried; so is a 409 whose detail matches `retryConflict` (the server's clock
-  // a moment behind the page's countdown).
-  async function post(path, body, { retryConflict = null } = {}) {
-    for (let attempt = 0; attempt < ATTEMPTS; attempt += 1) {
-      let response;
-      try {
-        response = await fetch(api + path, {
-          method: "POST",
-          headers: { "Content-Type": "application/json" },
-          body: JSON.stringify({ from_stage: fromStage, ...body }),
-        });
-      } catch (error) {
-        if (attempt < ATTEMPTS - 1) {
-          showProblem("The connection dropped. Trying again…");
-          await sleep(1000 * (attempt + 1));
-        }
-        continue;
-      }
+  // resolves to the server's ApiError ({status, code, message, fields}; status 0: the server
+  // could not be reached). Network errors and busy answers are retried; so is a refusal whose
+  // code is in `retryCodes` (e.g. the server's clock a moment behind the page's countdown).
+  async function post(path, body, { retryCodes = [] } = {}) {
+    await started;
+    for (let attempt = 1; ; attempt += 1) {
+      const response = await untilAnswered(() => request(api + path, "POST", { from_stage: fromStage, ...body }), {
+        attempts: ATTEMPTS,
+        onRetry: (busyAnswer) => {
+          if (!busyAnswer) showProblem("The connection dropped. Trying again…");
+        },
+      });
+      if (response === null || retryable(response.status)) return { status: 0, code: "", message: "" };
       if (response.ok) {
         window.location.reload();
         return null;
       }
-      if (response.status === 503) {
-        if (attempt < ATTEMPTS - 1) await sleep(retryAfterMs(response));
-        continue;
-      }
-      const data = await response.json().catch(() => ({}));
-      const detail = typeof data.detail === "string" ? data.detail : "";
-      if (retryConflict && response.status === 409 && retryConflict.test(detail) && attempt < ATTEMPTS - 1) {
+      const error = await readError(response);
+      if (retryCodes.includes(error.code) && attempt < ATTEMPTS) {
         await sleep(1000);
         continue;
       }
-      return { status: response.status, detail };
+      return error;
     }
-    return { status: 0, detail: "" };
   }
 
   // Send, and say what went wrong if it did not work. `onRejected` may handle a 4xx itself
   // (it returns true then).
-  async function send(path, body, { retryConflict = null, onRejected = null, refocus = null } = {}) {
+  async function send(path, body, { retryCodes = [], onRejected = null, refocus = null } = {}) {
     if (busy) return;
     setBusy(true);
     hideProblem();
-    const failure = await post(path, body, { retryConflict });
+    const failure = await post(path, body, { retryCodes });
     if (failure === null) return; // reloading
     setBusy(false);
     if (failure.status === 0) {
       showProblem("The server cannot be reached. Please wait a moment and try again.");
-    } else if (failure.status === 409 && /participant is at stage/.test(failure.detail)) {
+    } else if (failure.code === "stage_mismatch" || failure.code === "study_closed") {
       // Another tab moved on: show where the participant is now.
       showProblem("This page is out of date. Loading the current step…");
       setTimeout(() => window.location.reload(), 1500);
@@ -106,7 +95,7 @@
     } else if (onRejected && onRejected(failure)) {
       return; // it said what is wrong, and where
     } else {
-      showProblem(failure.detail || "That did not work; please check your answers.");
+      showProblem(failure.message || "That did not work; please check your answers.");
     }
     if (refocus) refocus.focus();
   }
@@ -115,7 +104,7 @@
     advanceButton.addEventListener("click", () => {
       if (advanceButton.disabled) return;
       const options = { refocus: advanceButton };
-      if (root.dataset.kind === "break") options.retryConflict = /not over yet/;
+      if (root.dataset.kind === "break") options.retryCodes = ["break_not_over"];
       send("/advance", {}, options);
     });
   }
@@ -221,15 +210,14 @@
       }
     });
 
-    // The server's own checks: "item_id: what is wrong; other_id: …".
+    // The server's own checks, item by item: {item id: {code, message}}.
     function onRejected(failure) {
-      if (failure.status !== 422) return false;
+      if (failure.code !== "invalid_answers" || !failure.fields) return false;
       const marked = [];
-      for (const part of failure.detail.split("; ")) {
-        const match = /^([a-z0-9_]+): (.+)$/.exec(part);
-        const item = match && byId.get(match[1]);
+      for (const [id, refusal] of Object.entries(failure.fields)) {
+        const item = byId.get(id);
         if (!item) continue;
-        mark(item, /answer is required/.test(match[2]) ? messageFor(item) : `Please check this answer: ${match[2]}.`);
+        mark(item, refusal.code === "answer_required" ? messageFor(item) : `Please check this answer: ${refusal.message}.`);
         marked.push(item);
       }
       if (marked.length === 0) return false;
@@ -294,7 +282,7 @@
     if (document.visibilityState !== "visible" || busy || questionnaire) return;
     let stage;
     try {
-      const response = await fetch(`${api}/stage`, { headers: { Accept: "application/json" } });
+      const response = await request(`${api}/stage`);
       if (!response.ok) return;
       stage = await response.json();
     } catch (error) {

@@ -548,6 +548,20 @@ def test_add_participants_through_the_form(
     assert count(session_factory, Participant) == 4
 
 
+def test_pages_that_list_participants_links_are_not_stored(
+    researcher_client: TestClient, session_factory: sessionmaker[Session]  # noqa: F811
+) -> None:
+    experiment_id = create(researcher_client)
+    with session_factory() as session:
+        experiment = session.get(Experiment, experiment_id)
+        assert experiment is not None
+        service.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
+    for path in (f"/experiments/{experiment_id}", f"/api/researcher/experiments/{experiment_id}/participants"):
+        response = researcher_client.get(path)
+        assert response.status_code == 200 and "/p/" in response.text, path
+        assert response.headers["cache-control"] == "no-store", path
+
+
 def test_participant_table_counts_labels_and_time_left(
     researcher_client: TestClient,  # noqa: F811
     session_factory: sessionmaker[Session],

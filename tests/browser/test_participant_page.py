@@ -302,7 +302,7 @@ def test_lost_response_and_503_are_retried_with_the_same_id(
     def flaky(route: Route) -> None:
         bodies.append(json.loads(route.request.post_data or "{}"))
         if len(bodies) == 1:
-            route.fulfill(status=503, headers={"Retry-After": "0"}, json={"detail": "busy"})
+            route.fulfill(status=503, headers={"Retry-After": "0"}, json={"detail": "busy", "code": "database_unavailable"})
         elif len(bodies) == 2:
             route.fetch()  # the server stores it, but the answer never arrives
             route.abort("connectionreset")

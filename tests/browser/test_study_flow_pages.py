@@ -171,7 +171,7 @@ def test_consent_samples_condition_questionnaire_break_in_the_browser(
             if len(tries) == 1:
                 route.abort("connectionreset")
             elif len(tries) == 2:
-                route.fulfill(status=503, headers={"Retry-After": "0"}, json={"detail": "busy"})
+                route.fulfill(status=503, headers={"Retry-After": "0"}, json={"detail": "busy", "code": "database_unavailable"})
             else:
                 route.continue_()
 
@@ -312,7 +312,10 @@ def test_the_comparison_questionnaire_and_the_server_checks(
         page.locator("#item-why textarea").fill("Quicker to decide.")
         page.route(
             "**/api/participant/*/questionnaire",
-            lambda route: route.fulfill(status=422, json={"detail": "more_difficult: choose one of the options"}),
+            lambda route: route.fulfill(status=422, json={
+                "detail": "more_difficult: choose one of the options", "code": "invalid_answers",
+                "fields": {"more_difficult": {"code": "answer_invalid", "message": "choose one of the options"}},
+            }),
         )
         page.get_by_role("button", name="Submit").tap()
         expect(page.get_by_role("alert")).to_contain_text("Which task was more difficult?")

@@ -188,7 +188,7 @@ def test_the_countdown_runs_out_by_itself(
         def early(route: Route) -> None:
             advances.append(route.request.post_data or "")
             if len(advances) <= 2:
-                route.fulfill(status=409, json={"detail": "this condition is still running"})
+                route.fulfill(status=409, json={"detail": "this condition is still running", "code": "condition_running"})
             else:
                 route.continue_()
 
