@@ -15,7 +15,10 @@ from collections.abc import Iterator
 
 import httpx
 import pytest
+from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
+
+from app.models import Participant
 
 from tests.browser.conftest import (
     DESKTOP,
@@ -79,6 +82,25 @@ def test_page_plays_the_clip_and_shows_one_button_per_class(rater: Rater, study:
 
     page.wait_for_timeout(300)  # a frame further into the clip
     page.screenshot(path=str(SCREENSHOTS / "participant-rating.png"))
+
+
+def test_opening_the_page_starts_a_participant_nobody_started(
+    browser: Browser, live_server: str, study: Study, session_factory: sessionmaker[Session]
+) -> None:
+    """The page's script POSTs start (the GET of the page starts nothing), then the first clip plays."""
+    with session_factory() as session:
+        participant = session.scalars(select(Participant).where(Participant.token == study.token)).one()
+        participant.assignments[0].started_at = None  # the link was never opened
+        session.commit()
+    with open_page(browser, live_server, study.token) as rater:
+        starts: list[str] = []
+        rater.page.on("request", lambda r: starts.append(r.method) if r.url.endswith("/start") else None)
+        rater.open()
+        assert rater.wait_playing() == study.query_ids[0]
+        assert starts == ["POST"]
+    with session_factory() as session:
+        participant = session.scalars(select(Participant).where(Participant.token == study.token)).one()
+        assert participant.stage_started_at is not None and participant.assignments[0].started_at is not None
 
 
 def test_rating_page_fits_a_phone(browser: Browser, live_server: str, study: Study) -> None:
