@@ -18,7 +18,7 @@ from app import auth
 from app.db import make_engine, make_session_factory
 from app.errors import ErrorCode, ServiceError, error_body
 from app.middleware import BodySizeLimit, JsonBodyCheck, SecurityHeaders
-from app.routes import clips, dashboard, enrolment, export, participant, researcher, study
+from app.routes import api_docs, clips, dashboard, enrolment, export, participant, researcher, study
 from app.services import export as export_service
 from app.services.researcher import MAX_SAMPLE_BYTES
 from app.settings import Settings, get_settings
@@ -75,7 +75,9 @@ def install_error_handlers(app: FastAPI) -> None:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
-    app = FastAPI(title="RbRL studio", version="0.1.0")
+    # FastAPI's own /docs and /redoc need a CDN and inline script, which the CSP forbids: off;
+    # API_DOCS=true serves our own page with local assets instead (app/routes/api_docs.py).
+    app = FastAPI(title="RbRL studio", version="0.1.0", docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.engine = make_engine(
         settings.database_url,
@@ -104,4 +106,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(researcher.router)
     app.include_router(dashboard.router)
     app.include_router(export.router)
+    if settings.api_docs:
+        app.include_router(api_docs.router)
     return app
