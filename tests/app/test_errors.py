@@ -48,9 +48,13 @@ def test_framework_errors_carry_codes_too(client: TestClient, study: Study) -> N
     big = '{"id": "%s", "query_id": 1, "rating": 1, "pad": "%s"}' % (new_id(), "x" * 300_000)
     assert code(client.post(f"{api}/labels", content=big, headers={"content-type": "application/json"}), 413) \
         == "body_too_large"
-    assert code(client.get("/clips/99999999999999999999999.mp4"), 422) == "out_of_range"
-    assert code(client.get("/clips/12345.mp4"), 404) == "not_found"
     assert code(client.get("/api/researcher/experiments"), 401) == "login_required"
+
+
+def test_researcher_api_errors_carry_codes(researcher_client: TestClient) -> None:
+    api = "/api/researcher/experiments"
+    assert code(researcher_client.get(f"{api}/12345/participants"), 404) == "not_found"
+    assert code(researcher_client.get(f"{api}/99999999999999999999999/participants"), 422) == "out_of_range"
 
 
 def test_labelling_errors_name_what_went_wrong(
