@@ -174,7 +174,11 @@ def participants_list(settings: Settings, session: Session, args: argparse.Names
     if args.json:
         _print_json([
             {"code": r.participant.code, "url": f"{settings.base_url}/p/{r.participant.token}", "stage": r.stage,
-             "order": [c.name for c in r.conditions], "labels": r.labels_by_condition}
+             "order": [c.name for c in r.conditions], "labels": r.labels_by_condition,
+             "conditions": [
+                 {"name": c.name, "state": c.state.value, "labels": c.labels, "skipped": c.skipped}
+                 for c in r.conditions
+             ]}
             for r in rows
         ])  # fmt: skip
         return 0

@@ -229,7 +229,8 @@ def test_participants_as_json(
     names = {"rating": "rating-2", "preference": "preference"}
     assert listed == [
         {"code": a["code"], "url": a["url"], "stage": "not started", "order": [names[k] for k in order],
-         "labels": {names[k]: 0 for k in order}}
+         "labels": {names[k]: 0 for k in order},
+         "conditions": [{"name": names[k], "state": "not started", "labels": 0, "skipped": 0} for k in order]}
         for a, order in zip(added, orders)
     ]  # fmt: skip
 

@@ -57,6 +57,14 @@ def label(client: TestClient, token: str, answer: dict):  # type: ignore[no-unty
     return query.json(), client.post(f"/api/participant/{token}/labels", json=body)
 
 
+def open_link(client: TestClient, token: str) -> None:
+    """What the participant's browser does on opening the link (a reload does the same): get
+    the page, and make the page's own call that starts the study, where the app has one."""
+    assert client.get(f"/p/{token}").status_code == 200
+    started = client.post(f"/api/participant/{token}/start")
+    assert started.status_code in (200, 404, 405), started.text
+
+
 def shift_clock(session_factory: sessionmaker[Session], token: str, minutes: float) -> None:
     """Make the server's stored start times `minutes` older: as if that much time passed."""
     delta = timedelta(minutes=minutes)
@@ -213,12 +221,12 @@ def test_first_visit_in_the_open_flow_keeps_the_condition_open(
 
     study = make_study(session_factory, condition=RatingCondition(n_classes=2), segment=real_segment, clip=real_clip)
     client = researcher_client
-    assert client.get(f"/p/{study.token}").status_code == 200
+    open_link(client, study.token)
     for rating in (0, 1, 1):
         assert label(client, study.token, {"rating": rating})[1].status_code == 201
     assert client.delete(f"/api/participant/{study.token}/labels/last").status_code == 200
     assert label(client, study.token, {"skip": True})[1].status_code == 201
-    assert client.get(f"/p/{study.token}").status_code == 200  # a reload changes nothing
+    open_link(client, study.token)  # a reload changes nothing
 
     with session_factory() as session:
         participant = session.scalars(select(Participant).where(Participant.token == study.token)).one()
