@@ -23,6 +23,7 @@ from app.models import (
     Segment,
     utcnow,
 )
+from app.services.consistency import trains_on_repeats
 from app.vocabulary import RATING, trainable
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData, array_from_bytes, array_to_bytes
@@ -204,8 +205,9 @@ class PreferenceLabels:
 
 
 def _trainable(run_id: int):  # type: ignore[no-untyped-def]
-    """This run's labels that train (app.vocabulary.trainable)."""
-    return (Label.run_id == run_id, *trainable())
+    """This run's labels that train (app.vocabulary.trainable); answers to re-shown clips only if
+    the experiment says so (app.services.consistency.trains_on_repeats)."""
+    return (Label.run_id == run_id, *trainable(), trains_on_repeats(run_id))
 
 
 def trainable_label_stats(session: Session, *, run_id: int) -> tuple[int, datetime | None]:

@@ -18,6 +18,7 @@ from typing import Any
 from sqlalchemy import ColumnElement, case, func, select
 from sqlalchemy.orm import Session
 
+from app.consistency import Agreement
 from app.errors import NotFound
 from app.models import (
     Assignment,
@@ -32,6 +33,7 @@ from app.models import (
     Segment,
 )
 from app.models import Query as QueryRow
+from app.services.consistency import Consistency, consistency_rows
 from app.vocabulary import (
     PREFERENCE,
     RATING,
@@ -119,6 +121,8 @@ class Dashboard:
     conditions: list[ConditionRate]
     generated_at: datetime
     participants: int = 0
+    # Per assignment, with re-shown clips on (the experiment's repeat_share): test–retest agreement.
+    consistency: tuple[Consistency, ...] = ()
 
     @property
     def live(self) -> bool:
@@ -442,6 +446,9 @@ def build(session: Session, *, experiment_id: int, now: datetime, run_id: int | 
         conditions=condition_rates(runs, rates),
         generated_at=now,
         participants=participants or 0,
+        consistency=tuple(consistency_rows(session, experiment_id=experiment_id, run_id=run_id))
+        if experiment.repeat_share
+        else (),
     )
 
 
@@ -508,7 +515,27 @@ def fields(dashboard: Dashboard) -> dict[str, str]:
         out[f"{p}-minutes"] = _fmt(a.active_minutes)
         out[f"{p}-rate"] = _fmt(a.per_minute)
         out[f"{p}-median"] = _fmt_ms(a.median_response_ms)
+    for c in dashboard.consistency:
+        p = f"a-{c.assignment_id}"
+        out[f"{p}-repeats"] = _fmt_int(c.agreement.pairs)
+        out[f"{p}-consistency"] = format_agreement(c.agreement)
     return out
+
+
+def format_agreement(a: Agreement) -> str:
+    """A rater's test–retest agreement in a few words: kappa and exact repeats for ratings; the
+    same-side share for preferences, with ties and "can't tell" (repeated / pairs) apart."""
+    if a.pairs == 0:
+        return "–"
+    if a.kind == RATING:
+        kappa = "–" if a.kappa is None else f"{a.kappa:.2f}"
+        return f"κ {kappa} · {_fmt_percent(a.agreement)} same"
+    parts = [f"{_fmt_percent(a.agreement)} same side of {a.decisive}" if a.decisive else "no decisive pairs"]
+    if a.ties:
+        parts.append(f"ties {a.ties_repeated}/{a.ties}")
+    if a.cant_tell:
+        parts.append(f"can't tell {a.cant_tell_repeated}/{a.cant_tell}")
+    return " · ".join(parts)
 
 
 def progress(dashboard: Dashboard) -> dict[str, float]:
@@ -611,6 +638,17 @@ def summary(dashboard: Dashboard) -> dict[str, Any]:
                 "median_response_ms": a.median_response_ms,
             }
             for a in dashboard.rates
+        ],
+        "consistency": [
+            {
+                "assignment_id": c.assignment_id,
+                "participant_code": c.participant_code,
+                "run_id": c.run_id,
+                "condition": c.condition,
+                "repeats_shown": c.repeats_shown,
+                **{k: v for k, v in vars(c.agreement).items() if k != "kind"},
+            }
+            for c in dashboard.consistency
         ],
         "fields": fields(dashboard),
         "progress": progress(dashboard),

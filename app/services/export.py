@@ -3,7 +3,11 @@
 Tables (`TABLES`): `labels` (every label, undone and practice ones included, with its
 timing), `sessions` (one row per participant: condition order and, per condition, its run,
 start, end, finish, labels given and labels per minute), `questionnaires` (one row per
-answered item), `runs` and `metrics`.
+answered item), `runs`, `metrics`, and `consistency` (one row per participant and condition:
+re-shown clips and test–retest agreement, app.services.consistency). In `labels`, a repeat
+names the query it re-shows and the label it repeats. Every table with a row per participant
+(`sessions`, `consistency`) ends with what self-enrolment stored: `external_id`, `declined_at`
+and a `url_<name>` column per URL parameter of the enrolment link (app.services.enrolment).
 
 In `sessions`, a condition's *labels* are the labels given for real (app.vocabulary.given:
 neither practice, undone nor skipped) — the number the participant's own "Labels given"
@@ -35,6 +39,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, aliased
 
 from app.errors import NotFound
+from app.services import consistency, enrolment
 from app.models import (
     Assignment,
     Clip,
@@ -50,7 +55,7 @@ from app.models import (
 from app.vocabulary import MetricName, active_time, answered, condition_name, count_given, count_skips, given
 
 CHUNK_ROWS = 500
-TABLES = ("labels", "sessions", "questionnaires", "runs", "metrics")
+TABLES = ("labels", "sessions", "questionnaires", "runs", "metrics", "consistency")
 
 
 def format_value(value: Any) -> str:
@@ -118,19 +123,32 @@ LABEL_COLUMNS = [
     "label_id", "client_id", "participant_code", "condition", "feedback_kind", "n_classes", "run_id",
     "query_id", "query_kind", "query_score", "clip_ids", "segment_ids", "rating", "rating_label",
     "preference", "cant_tell", "skipped", "practice", "undone_at", "shown_at", "client_shown_at",
-    "answered_at", "response_ms", "true_return_a", "true_return_b",
+    "answered_at", "response_ms", "true_return_a", "true_return_b", "repeat_of_query_id", "repeats_label_id",
 ]  # fmt: skip
 
 
 def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
     clip_a, clip_b = aliased(Clip), aliased(Clip)
     seg_a, seg_b = aliased(Segment), aliased(Segment)
+    # A repeat (app.services.consistency) is marked with the label it repeats: the standing label
+    # of the query it re-shows.
+    original = aliased(Label)
+    repeats_label = (
+        select(func.max(original.id))
+        .where(
+            original.query_id == Query.repeat_of_query_id,
+            original.participant_id == Label.participant_id,
+            original.undone_at.is_(None),
+        )
+        .scalar_subquery()
+    )
     statement = (
         select(
             Label.id, Label.client_id, Participant.code, Label.run_id, Label.query_id, Query.kind, Query.score,
             Query.clip_a_id, Query.clip_b_id, clip_a.segment_id, clip_b.segment_id, Label.rating,
             Label.preference, Label.cant_tell, Label.skipped, Label.practice, Label.undone_at, Label.shown_at,
             Label.client_shown_at, Label.answered_at, Label.response_ms, seg_a.true_return, seg_b.true_return,
+            Query.repeat_of_query_id, repeats_label,
         )
         .join(Run, Run.id == Label.run_id)
         .join(Participant, Participant.id == Label.participant_id)
@@ -147,7 +165,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
         rows = []
         for (label_id, client_id, code, run_id, query_id, kind, score, clip_a_id, clip_b_id, seg_a_id, seg_b_id,
              rating, preference, cant_tell, skipped, practice, undone_at, shown_at, client_shown_at, answered_at,
-             response_ms, return_a, return_b) in batch:  # fmt: skip
+             response_ms, return_a, return_b, repeat_of, repeats_label_id) in batch:  # fmt: skip
             run = ctx.runs[run_id]
             labels = run.class_labels
             rating_label = labels[rating] if rating is not None and 0 <= rating < len(labels) else None
@@ -156,6 +174,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
                 query_id, kind, score, _joined(clip_a_id, clip_b_id), _joined(seg_a_id, seg_b_id), rating,
                 rating_label, preference, cant_tell, skipped, practice, undone_at, shown_at, client_shown_at,
                 answered_at, response_ms, return_a if meaningful else None, return_b if meaningful else None,
+                repeat_of, repeats_label_id if repeat_of is not None else None,
             ])  # fmt: skip
         yield rows
 
@@ -184,8 +203,9 @@ def _session_columns(n: int) -> list[str]:
     return columns
 
 
-def _session_rows(session: Session, ctx: _Context, n: int) -> Iterator[list[list[Any]]]:
-    """One row per participant; their conditions, in order, in columns condition_1_*, condition_2_*..."""
+def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) -> Iterator[list[list[Any]]]:
+    """One row per participant; their conditions, in order, in columns condition_1_*, condition_2_*...;
+    then what self-enrolment stored (the `enrolled` columns of enrolment.export_columns)."""
     # Counts per (participant, run), joined in SQL so that the participants still stream.
     counts = (
         select(
@@ -202,6 +222,7 @@ def _session_rows(session: Session, ctx: _Context, n: int) -> Iterator[list[list
             Participant.id, Participant.code, Participant.created_at, Participant.stage_index,
             Participant.stage_started_at, Assignment.run_id, Assignment.started_at, Assignment.ends_at,
             Assignment.finished_at, counts.c.labels, counts.c.skipped,
+            Participant.external_id, Participant.url_params, Participant.declined_at,
         )
         .outerjoin(Assignment, Assignment.participant_id == Participant.id)
         .outerjoin(
@@ -226,7 +247,10 @@ def _session_rows(session: Session, ctx: _Context, n: int) -> Iterator[list[list
                 out += [run_id, conditions[i], started_at, ends_at, finished_at, labels, skipped, rate]
             else:
                 out += [None] * len(_ASSIGNMENT_FIELDS)
-        return out
+        external_id, url_params, declined_at = group[0][11:14]
+        return out + enrolment.export_values(
+            enrolled, external_id=external_id, url_params=url_params, declined_at=declined_at
+        )
 
     for batch in _stream(session, statement):
         groups = [list(g) for _, g in groupby([*carry, *batch], key=lambda r: r[0])]
@@ -335,14 +359,46 @@ def _table(session: Session, ctx: _Context, table: str) -> tuple[list[str], Iter
         return LABEL_COLUMNS, _label_rows(session, ctx)
     if table == "sessions":
         n = _max_assignments(session, ctx)
-        return _session_columns(n), _session_rows(session, ctx, n)
+        enrolled = enrolment.export_columns(session, experiment_id=ctx.experiment.id)
+        return _session_columns(n) + enrolled, _session_rows(session, ctx, n, enrolled)
     if table == "questionnaires":
         return QUESTIONNAIRE_COLUMNS, _questionnaire_rows(session, ctx)
     if table == "runs":
         return RUN_COLUMNS, _run_rows(session, ctx)
     if table == "metrics":
         return METRIC_COLUMNS, _metric_rows(session, ctx)
+    if table == "consistency":
+        enrolled = enrolment.export_columns(session, experiment_id=ctx.experiment.id)
+        return CONSISTENCY_COLUMNS + enrolled, _consistency_rows(session, ctx, enrolled)
     raise NotFound(f"unknown table {table!r}; tables: {', '.join(TABLES)}")
+
+
+CONSISTENCY_COLUMNS = [
+    "participant_code", "condition", "condition_number", "run_id", "repeats_shown", "pairs", "agreement", "kappa",
+    "decisive", "ties", "ties_repeated", "cant_tell", "cant_tell_repeated",
+]  # fmt: skip
+
+
+def _consistency_rows(session: Session, ctx: _Context, enrolled: list[str]) -> Iterator[list[list[Any]]]:
+    """One row per participant and condition: repeats and test–retest agreement (app.consistency)."""
+    people = {
+        pid: (external_id, url_params, declined_at)
+        for pid, external_id, url_params, declined_at in session.execute(
+            select(Participant.id, Participant.external_id, Participant.url_params, Participant.declined_at).where(
+                Participant.experiment_id == ctx.experiment.id
+            )
+        )
+    }
+    rows = []
+    for c in consistency.consistency_rows(session, experiment_id=ctx.experiment.id):
+        a = c.agreement
+        external_id, url_params, declined_at = people[c.participant_id]
+        rows.append([
+            c.participant_code, c.condition, c.position + 1, c.run_id, c.repeats_shown, a.pairs, a.agreement, a.kappa,
+            a.decisive, a.ties, a.ties_repeated, a.cant_tell, a.cant_tell_repeated,
+            *enrolment.export_values(enrolled, external_id=external_id, url_params=url_params, declined_at=declined_at),
+        ])  # fmt: skip
+    yield rows
 
 
 def _csv_chunks(header: list[str], batches: Iterable[list[list[Any]]]) -> Iterator[bytes]:

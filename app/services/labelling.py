@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session, contains_eager
 from app.errors import Conflict, ErrorCode, Gone, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.schemas import LabelIn
+from app.services import consistency
 from app.services.flow import LabellingTarget, labelling_target
 from app.vocabulary import PREFERENCE, RATING, given
 
@@ -161,14 +162,19 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
     served = served_queries(session, participant=participant, run_id=target.run.id)
     attempts = 0
     while len(served) < 1 + ahead and attempts < _CLAIM_ATTEMPTS:
+        order, shown = ((served[-1].serve_order or 0) + 1 if served else 1), (None if served else now)
+        if not target.practice and participant.experiment.repeat_share:
+            # Rater consistency: now and then, a clip they labelled before (app.services.consistency).
+            repeat = consistency.make_repeat(
+                session, experiment=participant.experiment, participant=participant, run=target.run,
+                previous=served[-1] if served else None, serve_order=order, shown_at=shown,
+            )
+            if repeat is not None:
+                served.append(repeat)
+                continue
         claimed = session.scalars(
             _CLAIM,
-            {
-                "from_run": target.run.id,
-                "to_participant": participant.id,
-                "order": (served[-1].serve_order or 0) + 1 if served else 1,
-                "shown": None if served else now,
-            },
+            {"from_run": target.run.id, "to_participant": participant.id, "order": order, "shown": shown},
         ).first()
         if claimed is not None:
             served.append(claimed)

@@ -26,6 +26,7 @@ from app.conditions import (
 from app.errors import Conflict, Invalid, NotFound
 from app.models import Assignment, Clip, Experiment, Label, Participant, ResearcherAccount, Run, RunStatus, SampleVideo
 from app.schemas import holds_nul
+from app.services.consistency import MAX_REPEAT_SHARE
 from app.services.experiments import assign, create_participant, create_run, env_kwargs_problem
 from app.vocabulary import (
     DEFAULT_SEGMENT_SECONDS,
@@ -107,6 +108,9 @@ class ExperimentIn(BaseModel):
     query_selection: Literal["disagreement", "entropy", "uniform"] = "disagreement"
     ground_truth_meaningful: bool = True
     flow: Literal["study", "open"] = "study"
+    # Rater consistency (app.services.consistency): the share of queries that re-show a clip.
+    repeat_share: float = Field(default=0.0, ge=0, le=MAX_REPEAT_SHARE)
+    repeats_train: bool = False
 
     @field_validator("env_kwargs", mode="before")
     @classmethod
@@ -157,6 +161,8 @@ FIELD_LABELS = {
     "query_selection": "Query selection",
     "ground_truth_meaningful": "Ground truth",
     "flow": "Flow",
+    "repeat_share": "Re-shown clips",
+    "repeats_train": "Train on re-shown clips",
 }
 
 
@@ -191,7 +197,7 @@ def _parse_condition_slot(form: Mapping[str, str], i: int) -> AnyCondition | Non
 _FORM_ORDER = ["name", "env_id", "env_kwargs", "instructions", "ground_truth_meaningful", "conditions"] + [
     f"condition_{i}" for i in range(MAX_CONDITIONS)
 ] + ["flow", "condition_minutes", "break_minutes", "practice_queries", "segment_seconds", "total_steps",
-     "queue_size", "retrain_every", "query_selection"]
+     "queue_size", "retrain_every", "query_selection", "repeat_share", "repeats_train"]
 
 
 def _form_position(item: tuple[str, str]) -> int:
@@ -215,10 +221,11 @@ def parse_experiment_form(form: Mapping[str, str]) -> ExperimentIn:
     data: dict[str, Any] = {
         key: form[key]
         for key in FIELD_LABELS
-        if key in form and key not in ("conditions", "ground_truth_meaningful")
+        if key in form and key not in ("conditions", "ground_truth_meaningful", "repeats_train")
     }
     data["conditions"] = conditions
     data["ground_truth_meaningful"] = form.get("ground_truth_meaningful") in ("on", "true", "1", "yes")
+    data["repeats_train"] = form.get("repeats_train") in ("on", "true", "1", "yes")
     try:
         parsed = ExperimentIn.model_validate(data)
     except ValidationError as exc:
@@ -296,6 +303,8 @@ def _apply(experiment: Experiment, data: ExperimentIn) -> None:
     experiment.query_selection = data.query_selection
     experiment.ground_truth_meaningful = data.ground_truth_meaningful
     experiment.flow = data.flow
+    experiment.repeat_share = data.repeat_share
+    experiment.repeats_train = data.repeats_train
 
 
 def create_experiment(session: Session, *, data: ExperimentIn, created_by: ResearcherAccount | None = None) -> Experiment:
@@ -364,7 +373,7 @@ _COPIED = (
     "env_id", "env_kwargs", "instructions", "conditions", "segment_seconds", "segment_steps", "total_steps",
     "queue_size", "retrain_every", "query_selection", "flow", "condition_minutes", "break_minutes",
     "practice_queries", "questionnaire_after_condition", "questionnaire_final", "ground_truth_meaningful",
-    "trainer_config",
+    "trainer_config", "repeat_share", "repeats_train",
 )
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import random
 import re
 import threading
@@ -17,7 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.errors import Conflict, Invalid
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus, utcnow
-from app.services import enrolment
+from app.services import enrolment, export
 from app.services import researcher as researcher_service
 from app.services.flow import stages_of
 from tests.app.conftest import page_csrf
@@ -375,3 +377,29 @@ def test_the_researcher_opens_and_closes_the_link_on_the_experiment_page(
     assert researcher_client.post(f"/experiments/{experiment_id}/enrolment/reopen", data={}).status_code == 403
     with session_factory() as session:
         assert enrolment.get_link(session, experiment_id=experiment_id).is_open is False  # type: ignore[union-attr]
+
+
+# --- the exports --------------------------------------------------------------------------------------
+
+
+def test_every_per_participant_export_carries_the_platforms_parameters(
+    client: TestClient, session_factory: sessionmaker[Session]
+) -> None:
+    experiment_id = make_experiment(session_factory)
+    link = open_link(session_factory, experiment_id)
+    token_of(arrive(client, link.slug, **PROLIFIC))
+    token_of(arrive(client, link.slug, PROLIFIC_PID="-2+3"))  # a spreadsheet would run it: escaped
+    with session_factory() as session:
+        researcher_service.add_participants(session, experiment=session.get(Experiment, experiment_id), n=1, rng=random.Random(0))  # type: ignore[arg-type]
+    for table in ("sessions", "consistency"):
+        with session_factory() as session:
+            text = b"".join(export.iter_csv(session, experiment_id=experiment_id, table=table)).decode()
+        rows = list(csv.DictReader(io.StringIO(text)))
+        header = text.splitlines()[0].split(",")
+        assert header[-5:] == ["external_id", "declined_at", "url_PROLIFIC_PID", "url_STUDY_ID", "url_SESSION_ID"]
+        by_id = {r["external_id"]: r for r in rows}
+        first = by_id[PROLIFIC["PROLIFIC_PID"]]
+        assert (first["url_PROLIFIC_PID"], first["url_STUDY_ID"], first["url_SESSION_ID"]) == tuple(PROLIFIC.values())
+        assert by_id["'-2+3"]["url_STUDY_ID"] == ""
+        assert by_id[""]["url_PROLIFIC_PID"] == ""  # added by hand
+        assert len(rows) == (3 if table == "sessions" else 6)  # consistency: a row per condition
