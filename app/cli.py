@@ -258,8 +258,6 @@ def runs_list(settings: Settings, session: Session, args: argparse.Namespace) ->
     return 0
 
 
-# --- arguments ------------------------------------------------------------------------------
-
 def _read_password(args: argparse.Namespace) -> str:
     """The new password: the first line of stdin (--password-stdin), else asked twice on the terminal."""
     if args.password_stdin:
@@ -316,6 +314,8 @@ def researchers_reset_password(settings: Settings, session: Session, args: argpa
     return 0
 
 
+# --- arguments ------------------------------------------------------------------------------
+
 
 def _json_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -362,8 +362,6 @@ def _parser(prog: str) -> argparse.ArgumentParser:
 
     runs = groups.add_parser("runs", help="list trainer runs").add_subparsers(dest="command", required=True)
     runs.add_parser("list").set_defaults(handler=runs_list)
-    return parser
-
 
     people = groups.add_parser("researchers", help="named researcher accounts").add_subparsers(
         dest="command", required=True
@@ -384,6 +382,8 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     rlist = people.add_parser("list", help="every account: created, disabled, live sessions, last request")
     _json_flag(rlist)
     rlist.set_defaults(handler=researchers_list)
+    return parser
+
 
 def main(argv: list[str] | None = None, *, prog: str = "python -m app.cli") -> int:
     args = _parser(prog).parse_args(argv)
