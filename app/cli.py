@@ -9,6 +9,7 @@ same service functions as the researcher's web pages.
     python -m app export 1 --out study-1/
     python -m app runs list
     python -m app researchers add NAME [--password-stdin]   (list, disable, enable, reset-password)
+    python -m app enrolment open 1 --cap 50 --completion-code C1A2B3   (show, close, reopen)
 
 An experiment file is YAML (JSON is YAML too) with the fields of the web form; see
 examples/paper-study.yaml. Tables are tab-separated with a header row; `--json` prints JSON
@@ -37,11 +38,11 @@ from sqlalchemy.orm import Session
 from app.db import make_engine, make_session_factory
 from app.errors import ServiceError
 from app.models import Experiment, Run, utcnow
-from app.services import accounts, overview, researcher
+from app.services import accounts, enrolment, overview, researcher
 from app.settings import Settings, get_settings
 
 # The first words `python -m app` hands on to this module.
-COMMANDS = ("experiments", "participants", "runs", "status", "export", "researchers")
+COMMANDS = ("experiments", "participants", "runs", "status", "export", "researchers", "enrolment")
 
 Handler = Callable[[Settings, Session, argparse.Namespace], int]
 
@@ -321,6 +322,55 @@ def _json_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
 
+def _link_row(settings: Settings, link: Any) -> dict[str, Any]:
+    return {
+        "url": enrolment.join_url(settings.base_url, link), "open": link.is_open, "enrolled": link.enrolled,
+        "cap": link.cap, "parameters": ",".join(link.parameters), "completion_url": link.completion_url,
+        "completion_code": link.completion_code, "declined_code": link.declined_code,
+    }  # fmt: skip
+
+
+def _print_link(settings: Settings, link: Any, as_json: bool) -> None:
+    row = _link_row(settings, link)
+    if as_json:
+        _print_json({**row, "parameters": list(link.parameters)})
+    else:
+        _print_rows([row])
+
+
+def enrolment_open(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    """Open the experiment's enrolment link, or change its settings: what is not given stays as
+    it was (for a new link: Prolific's parameters and completion URL)."""
+    experiment = researcher.get_experiment(session, args.experiment)
+    values = dict(enrolment.link_panel(session, experiment=experiment, base_url=settings.base_url).values)
+    if args.platform is not None:
+        values["parameters"] = ",".join(enrolment.PLATFORMS[args.platform])
+        if args.platform != "prolific" and values["completion_url"] == enrolment.PROLIFIC_COMPLETION_URL:
+            values["completion_url"] = ""
+    given = {"cap": args.cap, "parameters": args.params, "completion_url": args.completion_url,
+             "completion_code": args.completion_code, "declined_code": args.declined_code}  # fmt: skip
+    values.update({k: str(v) for k, v in given.items() if v is not None})
+    link = enrolment.open_link(session, experiment=experiment, data=enrolment.parse_link(values), now=utcnow())
+    _print_link(settings, link, args.json)
+    return 0
+
+
+def enrolment_set_open(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    experiment = researcher.get_experiment(session, args.experiment)
+    link = enrolment.set_open(session, experiment=experiment, is_open=args.command == "reopen", now=utcnow())
+    _print_link(settings, link, args.json)
+    return 0
+
+
+def enrolment_show(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    experiment = researcher.get_experiment(session, args.experiment)
+    link = enrolment.get_link(session, experiment_id=experiment.id)
+    if link is None:
+        raise InputError(f"experiment {experiment.id} has no enrolment link; `enrolment open {experiment.id} --cap N` makes one")
+    _print_link(settings, link, args.json)
+    return 0
+
+
 def _parser(prog: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     groups = parser.add_subparsers(dest="group", required=True)
@@ -382,6 +432,29 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     rlist = people.add_parser("list", help="every account: created, disabled, live sessions, last request")
     _json_flag(rlist)
     rlist.set_defaults(handler=researchers_list)
+
+    links = groups.add_parser("enrolment", help="an experiment's self-enrolment link for recruiting platforms").add_subparsers(
+        dest="command", required=True
+    )
+    opener = links.add_parser("open", help="open the link, or change its settings; prints it")
+    opener.add_argument("experiment", type=int)
+    opener.add_argument("--cap", type=int, help="participants at most (needed for a new link)")
+    opener.add_argument("--platform", choices=["prolific", "mturk"], help="its URL parameters (default: prolific)")
+    opener.add_argument("--params", help="URL parameter names, comma-separated, the participant's id first")
+    opener.add_argument("--completion-url", help='where the last page sends people; "{code}" becomes their code')
+    opener.add_argument("--completion-code")
+    opener.add_argument("--declined-code", help="the code for who declines consent")
+    _json_flag(opener)
+    opener.set_defaults(handler=enrolment_open)
+    for name, text in (("close", "nobody new can join (who joined can come back)"), ("reopen", "open it again")):
+        command = links.add_parser(name, help=text)
+        command.add_argument("experiment", type=int)
+        _json_flag(command)
+        command.set_defaults(handler=enrolment_set_open)
+    show = links.add_parser("show", help="the link, its state and its settings")
+    show.add_argument("experiment", type=int)
+    _json_flag(show)
+    show.set_defaults(handler=enrolment_show)
     return parser
 
 

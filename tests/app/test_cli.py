@@ -307,3 +307,38 @@ def test_an_unmigrated_database_is_a_clear_error(
     monkeypatch.setenv("DATABASE_URL", f"sqlite:///{tmp_path / 'empty.db'}")
     code, _, err = run_cli(capsys, "status")
     assert code == 1 and "python -m app migrate" in err and "Traceback" not in err
+
+
+def test_the_enrolment_link_from_the_shell(
+    env: Settings, session_factory: sessionmaker[Session], capsys: pytest.CaptureFixture[str]
+) -> None:
+    with session_factory() as session:
+        experiment = Experiment(name="crowd", env_id="HalfCheetah-v5", env_kwargs={}, conditions=SPEC["conditions"])
+        session.add(experiment)
+        session.commit()
+        eid = str(experiment.id)
+    code, _, err = run_cli(capsys, "enrolment", "show", eid)
+    assert code == 2 and "has no enrolment link" in err
+    code, _, err = run_cli(capsys, "enrolment", "open", eid)  # a new link needs its cap
+    assert code == 2 and "Participants at most" in err
+    code, _, err = run_cli(capsys, "enrolment", "open", eid, "--cap", "20", "--completion-url", "javascript:alert(1)")
+    assert code == 2 and "Completion URL" in err
+    code, _, _ = run_cli(capsys, "enrolment", "show", eid)
+    assert code == 2  # nothing was stored
+
+    assert cli.main(["enrolment", "open", eid, "--cap", "20", "--completion-code", "C1A2", "--json"]) == 0
+    link = json.loads(capsys.readouterr().out)
+    assert link["url"].startswith("https://study.example/join/") and len(link["url"].rsplit("/", 1)[1]) >= 22
+    assert link["parameters"] == ["PROLIFIC_PID", "STUDY_ID", "SESSION_ID"] and link["open"] is True
+    assert link["completion_url"] == "https://app.prolific.com/submissions/complete?cc={code}"
+
+    code, out, _ = run_cli(capsys, "enrolment", "open", eid, "--cap", "30", "--declined-code", "NO")
+    header, row = out
+    shown = dict(zip(header, row))
+    assert (shown["url"], shown["cap"], shown["completion_code"], shown["declined_code"]) == (link["url"], "30", "C1A2", "NO")
+    assert run_cli(capsys, "enrolment", "close", eid)[1][1][1] == "False"
+    assert run_cli(capsys, "enrolment", "reopen", eid)[1][1][1] == "True"
+    assert cli.main(["enrolment", "open", eid, "--platform", "mturk", "--json"]) == 0
+    mturk = json.loads(capsys.readouterr().out)
+    assert mturk["parameters"] == ["workerId", "assignmentId", "hitId"] and mturk["completion_url"] is None
+    assert app_main.main(["enrolment", "show", eid]) == 0  # also as `python -m app enrolment ...`
