@@ -1,6 +1,6 @@
 """CSV export of labels, timings, questionnaires: one file per table, or a zip of all.
 
-GET /experiments/{id}/export/{table}.csv   table: labels, sessions, questionnaires, runs, metrics
+GET /experiments/{id}/export/{table}.csv   table: labels, sessions, questionnaires, runs, metrics, consistency
 GET /experiments/{id}/export.zip           all of them, labels.csv ... metrics.csv
 
 Both stream: rows are read in batches and sent as they are written (app.services.export).

@@ -237,3 +237,20 @@ def test_the_repeat_share_is_an_experiment_setting(session_factory: sessionmaker
     with pytest.raises(researcher_service.FormErrors) as refused:
         researcher_service.parse_experiment_form(experiment_form(repeat_share="0.9"))
     assert "repeat_share" in refused.value.errors
+
+
+def test_the_dashboard_page_shows_each_raters_consistency(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], real_segment: SegmentData,
+    real_clip: EncodedClip,
+) -> None:
+    study = rating_study(session_factory, real_segment, real_clip, n=10, share=0.5)
+    label_all(researcher_client, session_factory, study.token, lambda q: {"rating": 1})
+    with session_factory() as session:
+        (mine,) = [r for r in consistency.consistency_rows(session, experiment_id=study.experiment_id) if r.repeats_shown]
+    page = researcher_client.get(f"/experiments/{study.experiment_id}/dashboard").text
+    assert ">Consistency</th>" in page
+    # Always class 1: every repeat the same, but no spread to tell it from chance.
+    assert f'<span data-key="a-{mine.assignment_id}-consistency">κ – · 100% same</span>' in page
+    assert f'<span data-key="a-{mine.assignment_id}-repeats">{mine.agreement.pairs}</span>' in page
+    page = researcher_client.get(f"/experiments/{study.experiment_id}").text
+    assert "50 % of each participant's queries re-show a clip" in page and "only the first answer trains" in page
