@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
@@ -28,6 +28,7 @@ from app.models import Assignment, Clip, Experiment, Label, Participant, Researc
 from app.schemas import holds_nul
 from app.services.consistency import MAX_REPEAT_SHARE
 from app.services.experiments import assign, create_participant, create_run, env_kwargs_problem
+from app.services.trainer_settings import TrainerConfigError, check_trainer_config
 from app.vocabulary import (
     DEFAULT_SEGMENT_SECONDS,
     PREFERENCE,
@@ -47,7 +48,8 @@ MAX_PARTICIPANTS_AT_ONCE = 500
 MAX_SAMPLE_BYTES = 20 * 1024 * 1024
 # Fields whose change alters what the trainer does with a run once it has begun.
 TRAINING_FIELDS = (
-    "env_id", "env_kwargs", "segment_seconds", "total_steps", "queue_size", "retrain_every", "query_selection",
+    "env_id", "env_kwargs", "segment_seconds", "segment_steps", "total_steps", "queue_size", "retrain_every",
+    "query_selection", "trainer_config",
 )
 
 
@@ -108,6 +110,10 @@ class ExperimentIn(BaseModel):
     query_selection: Literal["disagreement", "entropy", "uniform"] = "disagreement"
     ground_truth_meaningful: bool = True
     flow: Literal["study", "open"] = "study"
+    # Advanced: clips of a fixed number of env steps instead of seconds, and the trainer's own
+    # settings (PPO, reward model, rendering), checked by app.services.trainer_settings.
+    segment_steps: int | None = Field(default=None, ge=2, le=10_000)
+    trainer_config: dict[str, Any] = Field(default_factory=dict)
     # Rater consistency (app.services.consistency): the share of queries that re-show a clip.
     repeat_share: float = Field(default=0.0, ge=0, le=MAX_REPEAT_SHARE)
     repeats_train: bool = False
@@ -126,6 +132,32 @@ class ExperimentIn(BaseModel):
             if not isinstance(value, dict):
                 raise ValueError('must be a JSON object, e.g. {"terminate_when_unhealthy": false}')
         return value
+
+    @field_validator("segment_steps", mode="before")
+    @classmethod
+    def _steps_blank(cls, value: Any) -> Any:
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("trainer_config", mode="before")
+    @classmethod
+    def _trainer_json(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            try:
+                value = json.loads(value.strip() or "{}")
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+        return value
+
+    @field_validator("trainer_config")
+    @classmethod
+    def _trainer_accepts(cls, value: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+        env_id = info.data.get("env_id")
+        if env_id is None:
+            return value  # the env id has its own error
+        try:
+            return check_trainer_config(value, env_id=env_id)
+        except TrainerConfigError as exc:
+            raise ValueError(str(exc)) from None
 
     @field_validator("conditions")
     @classmethod
@@ -161,6 +193,8 @@ FIELD_LABELS = {
     "query_selection": "Query selection",
     "ground_truth_meaningful": "Ground truth",
     "flow": "Flow",
+    "segment_steps": "Clip length in steps",
+    "trainer_config": "Trainer settings",
     "repeat_share": "Re-shown clips",
     "repeats_train": "Train on re-shown clips",
 }
@@ -197,7 +231,7 @@ def _parse_condition_slot(form: Mapping[str, str], i: int) -> AnyCondition | Non
 _FORM_ORDER = ["name", "env_id", "env_kwargs", "instructions", "ground_truth_meaningful", "conditions"] + [
     f"condition_{i}" for i in range(MAX_CONDITIONS)
 ] + ["flow", "condition_minutes", "break_minutes", "practice_queries", "segment_seconds", "total_steps",
-     "queue_size", "retrain_every", "query_selection", "repeat_share", "repeats_train"]
+     "queue_size", "retrain_every", "query_selection", "repeat_share", "repeats_train", "segment_steps", "trainer_config"]
 
 
 def _form_position(item: tuple[str, str]) -> int:
@@ -257,9 +291,9 @@ def form_values(experiment: Experiment | None) -> dict[str, Any]:
         values: dict[str, Any] = {
             key: ("" if info.default is None or callable(info.default) else info.default)
             for key, info in defaults.items()
-            if key not in ("conditions", "env_kwargs")
+            if key not in ("conditions", "env_kwargs", "trainer_config")
         }
-        values.update(name="", env_id="HalfCheetah-v5", env_kwargs="{}", instructions="")
+        values.update(name="", env_id="HalfCheetah-v5", env_kwargs="{}", instructions="", trainer_config="{}")
         conditions: list[AnyCondition] = [RatingCondition(n_classes=2), PreferenceCondition()]
     else:
         values = {key: getattr(experiment, key) for key in FIELD_LABELS if key not in ("conditions", "env_kwargs")}
@@ -267,6 +301,8 @@ def form_values(experiment: Experiment | None) -> dict[str, Any]:
             experiment.segment_seconds if experiment.segment_seconds is not None else DEFAULT_SEGMENT_SECONDS
         )
         values["env_kwargs"] = json.dumps(experiment.env_kwargs or {})
+        values["trainer_config"] = json.dumps(experiment.trainer_config or {}, indent=1) if experiment.trainer_config else "{}"
+        values["segment_steps"] = "" if experiment.segment_steps is None else experiment.segment_steps
         conditions = list(parse_conditions(experiment.conditions))
     for i in range(MAX_CONDITIONS):
         c = conditions[i] if i < len(conditions) else None
@@ -293,7 +329,8 @@ def _apply(experiment: Experiment, data: ExperimentIn) -> None:
     experiment.instructions = data.instructions
     experiment.conditions = dump_conditions(data.conditions)
     experiment.segment_seconds = data.segment_seconds
-    experiment.segment_steps = None  # people's clips are set in seconds
+    experiment.segment_steps = data.segment_steps  # None: clips are set in seconds
+    experiment.trainer_config = dict(data.trainer_config)
     experiment.condition_minutes = data.condition_minutes
     experiment.break_minutes = data.break_minutes
     experiment.practice_queries = data.practice_queries
@@ -353,7 +390,7 @@ def update_experiment(session: Session, *, experiment: Experiment, data: Experim
         new = data.model_dump()
         changed = [
             FIELD_LABELS[f] for f in TRAINING_FIELDS
-            if (getattr(experiment, f) or ({} if f == "env_kwargs" else None)) != new[f]
+            if (getattr(experiment, f) or ({} if f in ("env_kwargs", "trainer_config") else None)) != new[f]
         ]
         if changed:
             raise Conflict(
