@@ -35,6 +35,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from sqlalchemy.orm import Session
 
+from app.conditions import parse_conditions
 from app.db import make_engine, make_session_factory
 from app.errors import ServiceError
 from app.models import Experiment, Run, utcnow
@@ -147,7 +148,7 @@ def experiments_create(settings: Settings, session: Session, args: argparse.Name
 def experiments_list(settings: Settings, session: Session, args: argparse.Namespace) -> int:
     rows = [
         {"id": e.id, "name": e.name, "env_id": e.env_id, "flow": e.flow,
-         "conditions": ", ".join(c["kind"] + (f"-{c['n_classes']}" if c.get("n_classes") else "") for c in e.conditions),
+         "conditions": ", ".join(c.name for c in parse_conditions(e.conditions)),
          "started_at": e.started_at.isoformat() if e.started_at else None, "archived": e.archived}
         for e in session.scalars(select(Experiment).order_by(Experiment.id))
     ]  # fmt: skip
