@@ -24,6 +24,7 @@ from sqlalchemy import (
     TypeDecorator,
     UniqueConstraint,
     false,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -116,6 +117,11 @@ class Experiment(Base):
     # those repeats also train the reward model (else only the first answer does).
     repeat_share: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     repeats_train: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    # Attention checks (app.services.attention): the share of a participant's queries in a
+    # condition that are checks with a known answer (0: none), and the share of checks passed
+    # below which the participant fails them (None: checks are only measured).
+    attention_share: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    attention_min_pass_rate: Mapped[float | None] = mapped_column(Float, nullable=True)
 
 
 class SampleVideo(Base):
@@ -269,6 +275,11 @@ class Query(Base):
     repeat_of_query_id: Mapped[int | None] = mapped_column(
         ForeignKey("query.id", name="fk_query_repeat_of_query_id"), nullable=True
     )
+    # An attention check (app.services.attention): made by the web app for one participant, with
+    # the check's clips; its label has a known right answer and never trains or counts.
+    attention_check_id: Mapped[int | None] = mapped_column(
+        ForeignKey("attention_check.id", name="fk_query_attention_check_id"), nullable=True
+    )
 
     clip_a: Mapped[Clip] = relationship(foreign_keys=[clip_a_id])
     clip_b: Mapped[Clip | None] = relationship(foreign_keys=[clip_b_id])
@@ -295,6 +306,9 @@ class Label(Base):
     answered_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)  # server, when received
     response_ms: Mapped[float | None] = mapped_column(Float, nullable=True)
     undone_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True, index=True)
+    # The answer to an attention check (its query's attention_check_id): kept apart from the
+    # labels by app.vocabulary, so it never trains the reward model nor counts as a label given.
+    attention_check: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
 
     query: Mapped[Query] = relationship()
 
@@ -320,8 +334,43 @@ class EnrolmentLink(Base):
     completion_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)
     completion_code: Mapped[str] = mapped_column(String(100), default="")
     declined_code: Mapped[str] = mapped_column(String(100), default="")  # for who declines consent
+    # For who fails the attention checks (app.services.attention); empty: the completion code.
+    failed_check_code: Mapped[str] = mapped_column(String(100), default="", server_default=text("''"))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class ClassAnchor(Base):
+    """An example clip of one rating class ("this is *very bad*"), shown in the sample-videos stage
+    and on the rating page's key (app.services.anchors). The video is a copy: of a clip the trainer
+    rendered (`clip_id` says which) or of an uploaded MP4."""
+
+    __tablename__ = "class_anchor"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
+    condition: Mapped[str] = mapped_column(String(50))  # a rating condition's name, e.g. "rating-4"
+    class_index: Mapped[int] = mapped_column(Integer)  # 0 = the worst class
+    caption: Mapped[str] = mapped_column(String(500), default="")
+    video: Mapped[bytes] = mapped_column(LargeBinary)
+    mime_type: Mapped[str] = mapped_column(String(50), default="video/mp4")
+    clip_id: Mapped[int | None] = mapped_column(ForeignKey("clip.id"), nullable=True)  # if copied from one
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class AttentionCheck(Base):
+    """A clip with a known answer (app.services.attention): in a rating condition it must be rated
+    in `expected_class`; in a preference condition `clip_id` must be preferred to `other_clip_id`."""
+
+    __tablename__ = "attention_check"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
+    condition: Mapped[str] = mapped_column(String(50))  # a condition's name: "rating-4", "preference"
+    clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id"))
+    other_clip_id: Mapped[int | None] = mapped_column(ForeignKey("clip.id"), nullable=True)  # preference
+    expected_class: Mapped[int | None] = mapped_column(Integer, nullable=True)  # rating
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
 class QuestionnaireResponse(Base):
