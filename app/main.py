@@ -89,6 +89,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # The export links on the researcher's pages name the service's tables, so they cannot drift.
     app.state.templates.env.globals["export_tables"] = export_service.TABLES
     auth.install(app)  # researcher login: signing key, account, handlers, csrf_field() in templates
+    clips.install(app)  # the clip URL key; clip_url() in templates
     install_error_handlers(app)
 
     # Inside the size limit: every JSON body is checked once here (non-finite numbers, NUL in text).

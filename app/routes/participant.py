@@ -8,7 +8,9 @@ from fastapi.responses import JSONResponse
 from app.deps import SessionDep, WriterSessionDep
 from app.models import Label, Query, utcnow
 from app.schemas import ClipRef, LabelIn, LabelOut, NextQueryOut, ParticipantOut, UpcomingQueryOut
+from app.routes.clips import ClipKeyDep
 from app.services import flow, labelling
+from app.services.clips import participant_clip_url
 
 router = APIRouter()
 
@@ -32,9 +34,10 @@ def _label_out(label: Label, labels_given: int) -> LabelOut:
     )
 
 
-def _clips(query: Query) -> list[ClipRef]:
+def _clips(query: Query, token: str, key: bytes) -> list[ClipRef]:
+    """The query's clips, each with the URL that serves it to this participant (no cookie needed)."""
     clip_ids = [query.clip_a_id] + ([query.clip_b_id] if query.clip_b_id is not None else [])
-    return [ClipRef(id=cid, url=f"/clips/{cid}.mp4") for cid in clip_ids]
+    return [ClipRef(id=cid, url=participant_clip_url(key, token, cid)) for cid in clip_ids]
 
 
 def _labels_given(db: SessionDep, participant, label: Label) -> int:  # type: ignore[no-untyped-def]
@@ -63,7 +66,7 @@ def participant_status(token: str, db: SessionDep) -> ParticipantOut:
     response_model=NextQueryOut,
     responses={204: {"description": "Nothing ready yet; ask again after Retry-After seconds."}},
 )
-def next_query(token: str, db: WriterSessionDep) -> NextQueryOut | Response:
+def next_query(token: str, db: WriterSessionDep, key: ClipKeyDep) -> NextQueryOut | Response:
     participant = labelling.get_participant(db, token=token)
     result = labelling.next_queries(db, participant=participant, now=utcnow(), ahead=1)
     target, queries = result.target, result.queries
@@ -74,8 +77,10 @@ def next_query(token: str, db: WriterSessionDep) -> NextQueryOut | Response:
     return NextQueryOut(
         query_id=query.id,
         kind=query.kind,  # type: ignore[arg-type]
-        clips=_clips(query),
-        upcoming=UpcomingQueryOut(query_id=queries[1].id, kind=queries[1].kind, clips=_clips(queries[1]))  # type: ignore[arg-type]
+        clips=_clips(query, token, key),
+        upcoming=UpcomingQueryOut(
+            query_id=queries[1].id, kind=queries[1].kind, clips=_clips(queries[1], token, key)  # type: ignore[arg-type]
+        )
         if len(queries) > 1
         else None,
         classes=target.run.class_labels,

@@ -355,12 +355,6 @@ def delete_sample(
     return _redirect(f"/experiments/{experiment_id}?notice=sample-deleted#samples")
 
 
-@router.get("/experiments/{experiment_id}/samples/{sample_id}.mp4", include_in_schema=False)
-def sample_video(experiment_id: int, sample_id: int, db: SessionDep, researcher: ResearcherDep) -> Response:
-    sample = service.get_sample(db, experiment=service.get_experiment(db, experiment_id), sample_id=sample_id)
-    return Response(sample.video, media_type=sample.mime_type, headers={"Cache-Control": "private, max-age=3600"})
-
-
 # --- participants ---------------------------------------------------------------------------
 
 

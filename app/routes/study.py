@@ -3,7 +3,7 @@ conditions, questionnaires, break, thanks. One URL, /p/{token}, shows whichever 
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
 
 from app import questionnaire as questionnaires
@@ -11,7 +11,7 @@ from app.deps import SessionDep, WriterSessionDep
 from app.errors import Gone, NotFound
 from app.markdown import render_markdown
 from app.middleware import NO_STORE
-from app.models import SampleVideo, utcnow
+from app.models import utcnow
 from app.schemas import AdvanceIn, ConsentIn, QuestionnaireIn, StageOut
 from app.services import enrolment, flow, study
 from app.services.labelling import get_participant
@@ -111,14 +111,3 @@ def submit_questionnaire(token: str, body: QuestionnaireIn, db: WriterSessionDep
     study.submit_questionnaire(db, participant=participant, from_stage=body.from_stage, answers=body.answers, now=now)
     return study.stage_out(db, participant=participant, now=now)
 
-
-@router.get("/samples/{sample_id}.mp4", response_class=Response)
-def sample_video(sample_id: int, db: SessionDep) -> Response:
-    sample = db.get(SampleVideo, sample_id)
-    if sample is None:
-        raise NotFound(f"unknown sample video {sample_id}")
-    return Response(
-        content=sample.video,
-        media_type=sample.mime_type,
-        headers={"Accept-Ranges": "none", "Cache-Control": "private, max-age=3600"},
-    )

@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from app.conditions import (
     MAX_CLASSES,
@@ -502,6 +502,7 @@ def list_samples(session: Session, *, experiment: Experiment) -> list[SampleVide
     return list(
         session.scalars(
             select(SampleVideo)
+            .options(defer(SampleVideo.video))  # loaded when used (a clone); pages stream each by its URL
             .where(SampleVideo.experiment_id == experiment.id)
             .order_by(SampleVideo.desired.desc(), SampleVideo.id)
         )

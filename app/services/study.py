@@ -6,7 +6,7 @@ from datetime import datetime
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from app import questionnaire as questionnaires
 from app.conditions import parse_conditions
@@ -107,6 +107,7 @@ def sample_videos(session: Session, *, experiment_id: int) -> list[SampleVideo]:
     return list(
         session.scalars(
             select(SampleVideo)
+            .options(defer(SampleVideo.video))  # the page lists them; each video is streamed by its own URL
             .where(SampleVideo.experiment_id == experiment_id)
             .order_by(SampleVideo.desired.desc(), SampleVideo.id)
         )

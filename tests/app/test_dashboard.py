@@ -29,6 +29,7 @@ from app.models import (
 from app.routes import dashboard as dashboard_routes
 from app.routes import export as export_routes
 from app.services import dashboard, labelling
+from app.services.clips import researcher_clip_url
 from app.vocabulary import REWARD_METRICS, MetricName
 
 T0 = datetime(2024, 5, 1, 10, 0, tzinfo=timezone.utc)
@@ -438,7 +439,9 @@ def test_experiment_dashboard_page_shows_numbers_and_plots(researcher_client: Te
 
 def test_run_page_shows_the_final_policy_video_of_a_finished_run(researcher_client: TestClient, board: Board) -> None:
     html = researcher_client.get(f"/runs/{board.rating_run}").text
-    assert f'src="/clips/{board.latest_clip}.mp4"' in html
+    url = researcher_clip_url(researcher_client.app.state.clip_url_key, board.latest_clip)  # type: ignore[attr-defined]
+    assert f'src="{url}"' in html
+    assert researcher_client.get(url).status_code == 200  # the researcher's login is all it needs
     assert "finished policy" in html
     assert len(_plot_urls(html)) == 3
     running = researcher_client.get(f"/runs/{board.preference_run}")

@@ -199,7 +199,7 @@ def test_unknown_token_and_malformed_bodies(client: TestClient, session_factory,
     assert client.get("/api/participant/nope/stage").status_code == 404
     assert client.post(f"/api/participant/{token}/advance", json={"from_stage": "0"}).status_code == 422
     assert client.post(f"/api/participant/{token}/consent", json={"from_stage": 0}).status_code == 422
-    assert client.get("/samples/12345.mp4").status_code == 404
+    assert client.get(f"/api/participant/{token}/samples/12345.mp4").status_code == 404
 
 
 def test_advancing_past_a_timed_open_condition_is_refused(

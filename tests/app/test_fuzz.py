@@ -384,7 +384,8 @@ def test_out_of_range_ids_are_a_4xx(fuzz_client: TestClient, target: Target) -> 
     researcher = TestClient(target.app, raise_server_exceptions=False, cookies={SESSION_COOKIE: target.cookie})
     requests: list[tuple[str, Any]] = []
     for n in BIG:
-        for url in (f"/clips/{n}.mp4", f"/samples/{n}.mp4"):
+        for url in (f"/api/participant/{token}/clips/{n}-AAAAAAAAAAAAAAAAAAAAAA.mp4",
+                    f"/api/participant/{token}/samples/{n}.mp4"):
             requests.append((f"GET {url}", lambda u=url: fuzz_client.get(u)))
         for url in (f"/api/researcher/experiments/{n}/participants", f"/api/experiments/{n}/dashboard",
                     f"/api/runs/{n}/dashboard"):

@@ -41,7 +41,9 @@ def test_next_serves_a_rating_query_with_its_clip_and_classes(client: TestClient
     assert body["query_id"] == study.query_ids[0]
     assert body["classes"] == CLASSES
     assert len(body["clips"]) == 1
-    assert body["clips"][0]["url"] == f"/clips/{body['clips'][0]['id']}.mp4"
+    # Under the participant's own token path, named by a ref nobody can count through.
+    url = body["clips"][0]["url"]
+    assert url.startswith(f"/api/participant/{study.token}/clips/{body['clips'][0]['id']}-") and url.endswith(".mp4")
     assert body["labels_given"] == 0
 
 

@@ -626,7 +626,7 @@ def test_an_unreachable_postgresql_server_gives_503_not_500() -> None:
             ("GET", "/api/participant/some-token/stage", {}),
             ("GET", "/api/participant/some-token/next", {}),
             ("POST", "/api/participant/some-token/labels", {"json": body}),
-            ("GET", "/clips/1.mp4", {}),
+            ("GET", "/api/participant/some-token/clips/1-AAAAAAAAAAAAAAAAAAAAAA.mp4", {}),
             # With a session cookie to check, the researcher API needs the database too.
             ("GET", "/api/researcher/experiments", {"headers": {"cookie": "rbrl_session=e30.bm9wZQ"}}),
         ]:
