@@ -127,7 +127,9 @@ SPEC = {
 }
 
 
-def _create_from_file(tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str], suffix: str = ".json") -> tuple[int, str]:
+def _create_from_file(
+    tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str], suffix: str = ".json"
+) -> tuple[int, str]:
     path = tmp_path / f"experiment{suffix}"
     path.write_text(text, encoding="utf-8")
     code = cli.main(["experiments", "create", "--file", str(path)])

@@ -54,7 +54,9 @@ def test_a_body_without_content_length_is_counted_too(client: TestClient, study:
 # --- JSON bodies: non-finite numbers, NUL in text, absurd nesting --------------------------
 
 
-def _post_raw(client: TestClient, path: str, body: str, content_type: str | None = "application/json"):  # type: ignore[no-untyped-def]
+def _post_raw(  # type: ignore[no-untyped-def]
+    client: TestClient, path: str, body: str, content_type: str | None = "application/json"
+):
     headers = {"content-type": content_type} if content_type else {}
     return client.post(path, content=body.encode(), headers=headers)
 
