@@ -1,4 +1,4 @@
-"""A throwaway PostgreSQL server on loopback for the test suite (Debian's postgresql package)."""
+"""A throwaway PostgreSQL server on loopback for the test suite and the benchmarks (Debian's postgresql package)."""
 
 from __future__ import annotations
 

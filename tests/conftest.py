@@ -9,7 +9,6 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import socket  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
@@ -17,8 +16,6 @@ from dataclasses import dataclass  # noqa: E402
 from datetime import datetime  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import uvicorn  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
@@ -35,7 +32,8 @@ from trainer import store  # noqa: E402
 from trainer.rl.envs import route_mujoco_warnings  # noqa: E402
 from trainer.rl.render import EncodedClip, RenderConfig, SegmentRenderer  # noqa: E402
 from trainer.rl.segments import SegmentData  # noqa: E402
-from tests.postgres import PostgresServer  # noqa: E402
+from research.harness import free_port, record_segment  # noqa: E402,F401  (tests import them from here)
+from research.postgres import PostgresServer  # noqa: E402
 
 CLASSES = ["very bad", "bad", "good", "very good"]
 
@@ -89,26 +87,6 @@ def client(settings: Settings) -> Iterator[TestClient]:
     with TestClient(app) as test_client:
         yield test_client
     app.state.engine.dispose()
-
-
-def record_segment(env_id: str = "HalfCheetah-v5", steps: int = 30, seed: int = 0) -> SegmentData:
-    """A real segment of random behaviour, with the states to re-render it."""
-    env = gym.make(env_id)
-    obs, _ = env.reset(seed=seed)
-    env.action_space.seed(seed)
-    rows = []
-    total = 0.0
-    for _ in range(steps):
-        data = env.unwrapped.data  # type: ignore[attr-defined]
-        qpos, qvel = data.qpos.copy(), data.qvel.copy()
-        action = env.action_space.sample()
-        next_obs, reward, *_ = env.step(action)
-        rows.append((obs, action, qpos, qvel))
-        total += float(reward)
-        obs = next_obs
-    env.close()
-    o, a, p, v = (np.stack(x) for x in zip(*rows))
-    return SegmentData(o.astype(np.float32), a.astype(np.float32), p, v, total, env_step=steps)
 
 
 @pytest.fixture(scope="session")
@@ -224,12 +202,6 @@ def preference_study(
 ) -> Study:
     """A preference experiment: one run, two participants and 5 queued two-clip queries."""
     return make_study(session_factory, condition=PreferenceCondition(), segment=real_segment, clip=real_clip)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

@@ -1,0 +1,38 @@
+"""Set-up that the test suite and the benchmarks share (neither imports the other's): a free
+loopback port, and a real segment of random behaviour to render clips from."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+
+from trainer.rl.segments import SegmentData
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def record_segment(env_id: str = "HalfCheetah-v5", steps: int = 30, seed: int = 0) -> SegmentData:
+    """A real segment of random behaviour, with the states to re-render it."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    rows = []
+    total = 0.0
+    for _ in range(steps):
+        data = env.unwrapped.data  # type: ignore[attr-defined]
+        qpos, qvel = data.qpos.copy(), data.qvel.copy()
+        action = env.action_space.sample()
+        next_obs, reward, *_ = env.step(action)
+        rows.append((obs, action, qpos, qvel))
+        total += float(reward)
+        obs = next_obs
+    env.close()
+    o, a, p, v = (np.stack(x) for x in zip(*rows))
+    return SegmentData(o.astype(np.float32), a.astype(np.float32), p, v, total, env_step=steps)
