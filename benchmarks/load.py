@@ -15,7 +15,9 @@ preloads the upcoming query and shows it at the moment of the answer, so the nex
 watch starts then, not when the GET returns. Participants start spread over one clip length,
 as people do; `--no-watch` drops the pause (back-to-back, a saturation figure).
 
-Baseline, in the same run under the same load: each participant GETs a static file from the
+Each participant is one `research.participant_client.ParticipantClient` (its own connection,
+like one browser each) in its own thread, with no repeats: a refusal or a lost connection is
+an error of the run. Baseline, in the same run under the same load: each participant GETs a static file from the
 same server once per query, while its clip plays. At the end every acknowledged label id is
 looked up in the database: labels stored vs acknowledged must match exactly.
 """
@@ -23,19 +25,22 @@ looked up in the database: labels stored vs acknowledged must match exactly.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import datetime as dt
 import json
 import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
-import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import httpx
+
 from benchmarks.common import wait_for_web_app
+from research.harness import free_port, record_segment
+from research.participant_client import ParticipantApiError, ParticipantClient
 
 ROOT = Path(__file__).resolve().parent.parent
 STATIC = "/static/style.css"
@@ -92,91 +97,79 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(round(q / 100 * (len(ordered) - 1))))]
 
 
-async def participant(  # type: ignore[no-untyped-def]
-    http, token: str, *, deadline: float, watch_s: float, start_delay: float, tally: Tally
+def participant(
+    client: ParticipantClient, *, deadline: float, watch_s: float, start_delay: float, tally: Tally
 ) -> None:
-    import httpx
-
     try:
-        await _participant(http, token, deadline=deadline, watch_s=watch_s, start_delay=start_delay, tally=tally)
+        _participant(client, deadline=deadline, watch_s=watch_s, start_delay=start_delay, tally=tally)
+    except ParticipantApiError as exc:  # a refusal: the figure would not be the server's normal work
+        tally.errors.append(f"{exc.status} {exc.code}: {exc}"[:300])
     except httpx.HTTPError as exc:  # a timeout (a hung server) or a dropped connection
         tally.errors.append(f"{type(exc).__name__}: {exc}")
 
 
-async def _participant(  # type: ignore[no-untyped-def]
-    http, token: str, *, deadline: float, watch_s: float, start_delay: float, tally: Tally
+def _participant(
+    client: ParticipantClient, *, deadline: float, watch_s: float, start_delay: float, tally: Tally
 ) -> None:
-    await asyncio.sleep(start_delay)
-    r = await http.get(f"/api/participant/{token}/next")
+    time.sleep(start_delay)
+    query = client.next()
     on_screen = time.monotonic()
     while True:
-        if r.status_code == 204:
+        if query is None:
             tally.empty += 1
-            await asyncio.sleep(float(r.headers.get("retry-after", 1)))
+            time.sleep(client.retry_after_s)
             if time.monotonic() >= deadline:
                 return
-            r = await http.get(f"/api/participant/{token}/next")
+            query = client.next()
             on_screen = time.monotonic()
             continue
-        if r.status_code != 200:
-            tally.errors.append(f"next {r.status_code}: {r.text[:200]}")
-            return
-        query = r.json()
         b0 = time.perf_counter()  # the baseline, while the clip plays
-        static = await http.get(STATIC)
+        static = client.http.get(client.base + STATIC)
         tally.baseline_ms.append((time.perf_counter() - b0) * 1000)
         if static.status_code != 200:
             tally.errors.append(f"static {static.status_code}")
         wait = on_screen + watch_s - time.monotonic()
         if wait > 0:
-            await asyncio.sleep(wait)  # nobody can judge a clip before it has played
+            time.sleep(wait)  # nobody can judge a clip before it has played
         if time.monotonic() >= deadline:
             return
-        label_id = uuid.uuid4().hex
         answered = time.monotonic()
         started = time.perf_counter()
-        posted = await http.post(
-            f"/api/participant/{token}/labels",
-            json={"id": label_id, "query_id": query["query_id"], "rating": 1,
-                  "response_ms": round((answered - on_screen) * 1000, 1)},
-        )
-        r = await http.get(f"/api/participant/{token}/next")
+        posted = client.label(query, 1, response_ms=(answered - on_screen) * 1000)
+        upcoming = client.next()
         tally.latencies_ms.append((time.perf_counter() - started) * 1000)
-        if posted.status_code in (200, 201):
-            tally.acknowledged.add(label_id)
+        if posted.stored and posted.client_id is not None:
+            tally.acknowledged.add(posted.client_id)
         else:
-            tally.errors.append(f"label {posted.status_code}: {posted.text[:200]}")
-        upcoming = query.get("upcoming")
-        preloaded = upcoming is not None and r.status_code == 200 and r.json()["query_id"] == upcoming["query_id"]
+            tally.errors.append(f"label 409 {posted.code}")
+        preloaded = upcoming is not None and upcoming.query_id == query.upcoming_query_id
         # The page swaps the preloaded clip in at the answer; otherwise it shows when it arrives.
         on_screen = answered if preloaded else time.monotonic()
+        query = upcoming
 
 
-async def drive(base_url: str, tokens: list[str], seconds: float, watch_s: float) -> Tally:
-    import contextlib
-    import importlib.util
-
-    import httpx
-
-    # The clients share the server's two cores, so they should cost little. httpcore asks for
-    # sniffio on every lock it takes; without it installed, each ask is a failed import that
-    # searches sys.path (a third of the client's CPU in a profile). None in sys.modules makes
-    # that import fail at once, as it would anyway.
-    if importlib.util.find_spec("sniffio") is None:
-        sys.modules["sniffio"] = None  # type: ignore[assignment]
+def drive(base_url: str, tokens: list[str], seconds: float, watch_s: float) -> Tally:
     tally = Tally()
     spread = watch_s / len(tokens)
-    async with contextlib.AsyncExitStack() as stack:
-        # One client (one connection) per participant, like one browser each: a pool shared by
-        # all of them scans every connection for every request (quadratic in participants).
-        clients = [
-            await stack.enter_async_context(httpx.AsyncClient(base_url=base_url, timeout=30)) for _ in tokens
-        ]
+    # One client (one connection) per participant, like one browser each, each in its own
+    # thread. No repeats: a refused or failed request is an error of the run, not hidden.
+    clients = [ParticipantClient(f"{base_url}/p/{token}", timeout_s=30, backoff_s=()) for token in tokens]
+    try:
         deadline = time.monotonic() + seconds  # after making the clients (each loads the CA certificates)
-        await asyncio.gather(*(
-            participant(http, t, deadline=deadline, watch_s=watch_s, start_delay=i * spread, tally=tally)
-            for i, (http, t) in enumerate(zip(clients, tokens))
-        ))
+        threads = [
+            threading.Thread(
+                target=participant, args=(client,), daemon=True,
+                kwargs={"deadline": deadline, "watch_s": watch_s, "start_delay": i * spread, "tally": tally},
+            )
+            for i, client in enumerate(clients)
+        ]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=max(0.0, deadline - time.monotonic()) + 60)
+    finally:
+        for client in clients:
+            client.close()
     return tally
 
 
@@ -193,7 +186,6 @@ def setup(database_url: str, n_participants: int, queries_per_participant: int) 
     from app.models import Experiment, Query, QueryStatus, utcnow
     from app.services.experiments import assign, create_participant, create_run
     from app.services.flow import stages_for
-    from tests.conftest import record_segment
     from trainer import store
     from trainer.rl.render import RenderConfig, SegmentRenderer
 
@@ -317,14 +309,12 @@ def _postmaster_pid(server: object) -> int | None:
 
 
 def run_load(args: argparse.Namespace) -> Result:
-    from tests.conftest import free_port
-
     with tempfile.TemporaryDirectory(prefix="rbrl-load-") as tmp:
         server = None
         if args.database == "sqlite":
             database_url = f"sqlite:///{tmp}/load.db"
         else:
-            from tests.postgres import PostgresServer
+            from research.postgres import PostgresServer
 
             server = PostgresServer(port=free_port())
             server.start()
@@ -352,7 +342,7 @@ def run_load(args: argparse.Namespace) -> Result:
                         "clients": time.process_time(), "postgresql": _tree_cpu_s(postgres) if postgres else 0.0}
                 load_start = os.getloadavg()
                 started = dt.datetime.now(dt.UTC)
-                tally = asyncio.run(drive(f"http://127.0.0.1:{port}", tokens, args.seconds, watch_s))
+                tally = drive(f"http://127.0.0.1:{port}", tokens, args.seconds, watch_s)
                 load_end = os.getloadavg()
                 cpu = {"web": _tree_cpu_s(web.pid) - cpu0["web"],
                        "trainer": (_tree_cpu_s(trainer.pid) - cpu0["trainer"]) if trainer else 0.0,

@@ -4,10 +4,10 @@ loopback port, and a real segment of random behaviour to render clips from."""
 from __future__ import annotations
 
 import socket
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from trainer.rl.segments import SegmentData
+if TYPE_CHECKING:  # the trainer's imports (torch, stable-baselines3) only for who records a segment
+    from trainer.rl.segments import SegmentData
 
 
 def free_port() -> int:
@@ -19,6 +19,9 @@ def free_port() -> int:
 def record_segment(env_id: str = "HalfCheetah-v5", steps: int = 30, seed: int = 0) -> SegmentData:
     """A real segment of random behaviour, with the states to re-render it."""
     import gymnasium as gym
+    import numpy as np
+
+    from trainer.rl.segments import SegmentData
 
     env = gym.make(env_id)
     obs, _ = env.reset(seed=seed)
