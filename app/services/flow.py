@@ -192,6 +192,8 @@ def start(session: Session, *, participant: Participant, now: datetime) -> None:
             _begin_stage(session, participant=participant, now=now)
         else:
             participant.stage_started_at = now
+    if participant.declined_at is not None:
+        return  # declined consent (app.services.enrolment): nobody will label their runs
     run_ids = [a.run_id for a in _assignments(session, participant)]
     session.execute(
         update(Run).where(Run.id.in_(run_ids), Run.status == RunStatus.waiting.value).values(status=RunStatus.queued.value)

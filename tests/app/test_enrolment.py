@@ -230,8 +230,12 @@ def test_declining_consent_ends_with_the_declined_code_and_frees_the_place(
     experiment_id = make_experiment(session_factory)
     link = open_link(session_factory, experiment_id, cap=1)
     token = token_of(arrive(client, link.slug, **PROLIFIC))
+    assert client.post(f"/api/participant/{token}/start").status_code == 200  # the page opened: runs queued
+    with session_factory() as session:
+        assert set(session.scalars(select(Run.status).where(Run.experiment_id == experiment_id))) == {"queued"}
     response = client.post(f"/p/{token}/decline", data={"from_stage": "0"}, follow_redirects=False)
     assert response.status_code == 303 and response.headers["location"] == f"/p/{token}"
+    assert client.post(f"/api/participant/{token}/start").status_code == 200  # a late start queues nothing
     page = client.get(f"/p/{token}")
     assert "You chose not to take part" in page.text and "NOCONSENT" in page.text
     url = "https://app.prolific.com/submissions/complete?cc=NOCONSENT"

@@ -153,7 +153,8 @@ def test_declining_consent_goes_back_with_the_declined_code(
     with open_page(browser, live_server, token="") as rater:
         page = rater.page
         stub_platform(page, seen)
-        page.goto(join_path(slug, **PROLIFIC))
+        with page.expect_response(lambda r: r.url.endswith("/start")):  # the page has started them
+            page.goto(join_path(slug, **PROLIFIC))
         expect(page.get_by_role("heading", name="Welcome")).to_be_visible()
         page.get_by_role("button", name="I do not want to take part").click()
         expect(page.get_by_role("heading", name="You chose not to take part")).to_be_visible()
