@@ -47,6 +47,31 @@ UPCOMING_READY_JS = """() => {
 ROUND_TRIP_JS = """async (url) => { const t0 = performance.now(); await fetch(url); return performance.now() - t0; }"""
 
 
+def _study(session_factory, segment, clip, *, n_queries: int) -> str:  # type: ignore[no-untyped-def]
+    """An open-flow rating experiment with one participant and `n_queries` queued queries, each
+    with a clip of its own (so no clip is in the browser's cache before it is preloaded)."""
+    from app.conditions import RatingCondition, dump_conditions
+    from app.models import Experiment, utcnow
+    from app.services.experiments import assign, create_participant, create_run
+    from trainer import store
+
+    condition = RatingCondition(n_classes=4)
+    with session_factory() as session:
+        experiment = Experiment(name="next clip", env_id="HalfCheetah-v5", env_kwargs={},
+                                conditions=dump_conditions([condition]), flow="open", total_steps=10_000)
+        session.add(experiment)
+        session.flush()
+        run = create_run(session, experiment=experiment, condition=condition)
+        participant = create_participant(session, experiment=experiment)
+        assign(session, participant=participant, run=run, position=0, started_at=utcnow())
+        for _ in range(n_queries):
+            segment_row = store.save_segment(session, run_id=run.id, segment=segment)
+            clip_row = store.save_clip(session, segment_id=segment_row.id, clip=clip)
+            store.enqueue_query(session, run_id=run.id, kind="rating", clip_a_id=clip_row.id, score=0.0)
+        session.commit()
+        return participant.token
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.next_clip", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -59,12 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
     from playwright.sync_api import sync_playwright
 
-    from app.conditions import RatingCondition
     from app.db import make_engine, make_session_factory
     from app.main import create_app
     from app.migrate import upgrade
     from app.settings import Settings
-    from tests.conftest import free_port, make_study, record_segment
+    from research.harness import free_port, record_segment
     from trainer.rl.render import RenderConfig, SegmentRenderer
 
     with tempfile.TemporaryDirectory(prefix="rbrl-next-") as tmp:
@@ -74,8 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         with SegmentRenderer("HalfCheetah-v5", {}, RenderConfig()) as renderer:
             clip = renderer.render_clip(segment.qpos, segment.qvel)
         engine = make_engine(url)
-        study = make_study(make_session_factory(engine), condition=RatingCondition(n_classes=4), segment=segment,
-                           clip=clip, n_queries=args.labels + 5)
+        token = _study(make_session_factory(engine), segment, clip, n_queries=args.labels + 5)
         port = free_port()
         app = create_app(Settings(database_url=url, data_dir=f"{tmp}/data", researcher_password="bench", port=port))
         server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
@@ -88,10 +111,10 @@ def main(argv: list[str] | None = None) -> int:
             with sync_playwright() as p:
                 browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
                 page = browser.new_page()
-                page.goto(f"http://127.0.0.1:{port}/p/{study.token}")
+                page.goto(f"http://127.0.0.1:{port}/p/{token}")
                 for i in range(args.labels):
                     page.wait_for_function(UPCOMING_READY_JS, timeout=30_000)
-                    trips.append(page.evaluate(ROUND_TRIP_JS, f"/api/participant/{study.token}/stage"))
+                    trips.append(page.evaluate(ROUND_TRIP_JS, f"/api/participant/{token}/stage"))
                     swaps.append(page.evaluate(MEASURE_JS, str(1 + i % 4)))
                 browser.close()
         finally:

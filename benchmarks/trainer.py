@@ -94,23 +94,24 @@ def _rate(marks: list[Mark]) -> Rate:
 
 def _rater(base_url: str, token: str, pace: float, stop: threading.Event) -> None:
     """A scripted participant: random ratings at `pace` labels a minute (0: as fast as it can)."""
-    import httpx
+    from research.participant_client import ParticipantApiError, ParticipantClient, RequestStopped
 
     rng = np.random.default_rng(0)
     interval = 60.0 / pace if pace > 0 else 0.0
-    with httpx.Client(base_url=base_url, timeout=10) as http:
+    with ParticipantClient(f"{base_url}/p/{token}", timeout_s=10, stop=stop) as participant:
         while not stop.is_set():
             started = time.monotonic()
-            r = http.get(f"/api/participant/{token}/next")
-            if r.status_code != 200:
+            try:
+                query = participant.next()
+                if query is not None:
+                    participant.label(query, int(rng.integers(len(query.classes))))
+            except RequestStopped:
+                return
+            except ParticipantApiError:  # e.g. the run finished under it: ask again later
+                query = None
+            if query is None:
                 stop.wait(0.5)
                 continue
-            query = r.json()
-            http.post(
-                f"/api/participant/{token}/labels",
-                json={"id": os.urandom(16).hex(), "query_id": query["query_id"],
-                      "rating": int(rng.integers(len(query["classes"])))},
-            )
             stop.wait(max(0.0, interval - (time.monotonic() - started)))
 
 
@@ -160,7 +161,7 @@ def _learned(steps: int, seed: int, pace: float, without: frozenset[str] = froze
     from app.migrate import upgrade
     from app.models import Clip, Experiment, Label, Metric, utcnow
     from app.services.experiments import assign, create_participant, create_run
-    from tests.conftest import free_port
+    from research.harness import free_port
     from trainer import store, worker
     from trainer.worker import FeedbackLoop, default_worker_id, train_run
 
