@@ -119,6 +119,9 @@ class Stage:
     condition_kind: str | None
     classes: tuple[str, ...]
     labels_given: int
+    started_at: str | None = None
+    ends_at: str | None = None
+    """The stage's stored start and end (ISO 8601, the server's clock)."""
 
     @classmethod
     def from_json(cls, body: dict[str, Any]) -> Stage:
@@ -129,6 +132,7 @@ class Stage:
             seconds_left=body.get("seconds_left"), practice_left=body.get("practice_left"),
             condition_kind=condition.get("kind"), classes=tuple(condition.get("classes") or ()),
             labels_given=int(body.get("labels_given") or 0),
+            started_at=body.get("started_at"), ends_at=body.get("ends_at"),
         )
 
 
@@ -197,15 +201,15 @@ class ParticipantClient:
     """The participant API over HTTP, for one participant link.
 
     `backoff_s` are the waits before each repeat of a request that met a busy server or a lost
-    connection (`()`: no repeats, the answer or the error as it came); with `retry_for_s` it
-    goes on repeating at the last wait until that long after the first try (a server that is
+    connection (`()`: no repeats, the answer or the error as it came); with `retry_until` (a
+    `time.monotonic()` time) it goes on repeating at the last wait until then (a server that is
     being restarted). `stop` (an Event) ends such waiting: the request then raises
     `RequestStopped`.
     """
 
     def __init__(
         self, participant_url: str, *, http: httpx.Client | None = None, timeout_s: float = 30.0,
-        backoff_s: Sequence[float] = RETRY_BACKOFF_S, retry_for_s: float | None = None,
+        backoff_s: Sequence[float] = RETRY_BACKOFF_S, retry_until: float | None = None,
         stop: Any | None = None,
     ) -> None:
         self.base, self.token = split_participant_url(participant_url)
@@ -213,17 +217,17 @@ class ParticipantClient:
         self._own_http = http is None
         self.http = http if http is not None else httpx.Client(timeout=timeout_s)
         self.backoff_s = tuple(backoff_s)
-        self.retry_for_s = retry_for_s
+        self.retry_until = retry_until
         self.stop = stop
         self.stats = RequestStats()
         self.retry_after_s = 2.0
         """The server's last Retry-After when nothing was ready."""
 
-    def _wait_before(self, attempt: int, started: float) -> float | None:
+    def _wait_before(self, attempt: int) -> float | None:
         """The wait before repeat number `attempt` (0-based), or None: give up."""
         if attempt < len(self.backoff_s):
             return self.backoff_s[attempt]
-        if self.retry_for_s is not None and self.backoff_s and time.monotonic() - started < self.retry_for_s:
+        if self.retry_until is not None and self.backoff_s and time.monotonic() < self.retry_until:
             return self.backoff_s[-1]
         return None
 
@@ -232,7 +236,6 @@ class ParticipantClient:
     ) -> httpx.Response:
         """Send, repeating the identical request on a busy server or a connection error; the
         answer is returned whatever its status."""
-        started = time.monotonic()
         attempt = 0
         while True:
             if self.stop is not None and self.stop.is_set():
@@ -240,7 +243,7 @@ class ParticipantClient:
             try:
                 response = self.http.request(method, url, json=json, headers=headers)
             except httpx.TransportError as exc:
-                wait = self._wait_before(attempt, started)
+                wait = self._wait_before(attempt)
                 if wait is None:
                     raise
                 log.warning("%s %s failed (%s); retrying", method, url, exc)
@@ -248,7 +251,7 @@ class ParticipantClient:
             else:
                 if response.status_code not in RETRY_STATUSES:
                     return response
-                wait = self._wait_before(attempt, started)
+                wait = self._wait_before(attempt)
                 if wait is None:
                     return response
                 log.warning("%s %s: %d; retrying", method, url, response.status_code)

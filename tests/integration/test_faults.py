@@ -42,6 +42,14 @@ from app.models import (
 )
 from app.services.experiments import assign, create_participant, create_run
 from app.settings import Settings
+from research.participant_client import (
+    LabelResult,
+    ParticipantApiError,
+    ParticipantClient,
+    RequestStopped,
+    Stage,
+    new_client_id,
+)
 from tests.conftest import CLASSES, Study, add_rating_queries, free_port, make_study
 from tests.integration.processes import (
     Process,
@@ -59,9 +67,10 @@ from tests.integration.processes import (
 
 @dataclass
 class Rater:
-    """Labels as fast as it can: GET next, POST a label with a fresh client id; on a connection
-    error or a 503 it retries the same request (the same label id and answer) until it gets an
-    answer. Anything else than 200/201 for a label, or 200/204 for next, is recorded as unexpected."""
+    """Labels as fast as it can through the participant client: next, then a label under a fresh
+    client id; on a lost connection or a 503 the client repeats the same request (the same label
+    id and answer) until it gets an answer or the deadline passes. A refused label, undo or next
+    is recorded as unexpected."""
 
     base_url: str
     token: str
@@ -70,75 +79,56 @@ class Rater:
     stop: threading.Event = field(default_factory=threading.Event)
     undo_at: int | None = None  # undo the label with this index (0-based) right after giving it
     skip_at: int | None = None  # send a skip as this label
-    sent: dict[str, dict] = field(default_factory=dict)  # label id -> body, in the order sent
+    sent: dict[str, dict] = field(default_factory=dict)  # label id -> {"query_id", "rating" | "skip"}, in order sent
     acked: dict[str, int] = field(default_factory=dict)  # label id -> status of the 2xx that answered it
     undone: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
     posting: threading.Event = field(default_factory=threading.Event)  # set while a label POST is out
     transport_errors: int = 0
-    retried_503: int = 0
     error: BaseException | None = None
 
-    def _request(self, http: httpx.Client, method: str, path: str, **kwargs) -> httpx.Response | None:  # type: ignore[no-untyped-def]
-        while not self.stop.is_set():
-            if time.monotonic() > self.deadline:
-                raise TimeoutError(f"rater: {method} {path} got no answer before the deadline")
-            try:
-                response = http.request(method, path, **kwargs)
-            except httpx.TransportError:
-                self.transport_errors += 1
-                time.sleep(0.05)
-                continue
-            if response.status_code == 503:
-                self.retried_503 += 1
-                time.sleep(0.1)
-                continue
-            return response
-        return None
-
     def run(self) -> None:
+        participant = ParticipantClient(
+            f"{self.base_url}/p/{self.token}", timeout_s=10, backoff_s=(0.05,), retry_until=self.deadline,
+            stop=self.stop,
+        )
         try:
-            self._run()
+            self._run(participant)
+        except RequestStopped:
+            pass
+        except ParticipantApiError as exc:
+            self.unexpected.append(str(exc))
         except BaseException as exc:  # noqa: BLE001 - reported by the test
             self.error = exc
+        finally:
+            self.transport_errors = participant.stats.transport_errors
+            participant.close()
 
-    def _run(self) -> None:
-        api = f"/api/participant/{self.token}"
-        with httpx.Client(base_url=self.base_url, timeout=10) as http:
-            while len(self.acked) < self.n_labels and not self.stop.is_set():
-                r = self._request(http, "GET", f"{api}/next")
-                if r is None:
+    def _run(self, participant: ParticipantClient) -> None:
+        while len(self.acked) < self.n_labels and not self.stop.is_set():
+            query = participant.next()
+            self.transport_errors = participant.stats.transport_errors
+            if query is None:
+                time.sleep(0.1)
+                continue
+            i = len(self.acked)
+            label_id = new_client_id()
+            answer = None if i == self.skip_at else i % len(CLASSES)
+            self.sent[label_id] = {"query_id": query.query_id, **({"skip": True} if answer is None else {"rating": answer})}
+            self.posting.set()
+            try:
+                result = participant.label(query, answer, client_id=label_id)
+            finally:
+                self.posting.clear()
+            if not result.stored:
+                self.unexpected.append(f"label {label_id}: refused, {result.code}")
+                return
+            self.acked[label_id] = 201 if result.created else 200
+            if i == self.undo_at:
+                if not participant.undo(label_id).undone:
+                    self.unexpected.append(f"undo {label_id}: not undone")
                     return
-                if r.status_code == 204:
-                    time.sleep(0.1)
-                    continue
-                if r.status_code != 200:
-                    self.unexpected.append(f"GET next: {r.status_code} {r.text[:300]}")
-                    return
-                i = len(self.acked)
-                label_id = uuid.uuid4().hex
-                body: dict = {"id": label_id, "query_id": r.json()["query_id"]}
-                body.update({"skip": True} if i == self.skip_at else {"rating": i % len(CLASSES)})
-                self.sent[label_id] = body
-                self.posting.set()
-                try:
-                    r = self._request(http, "POST", f"{api}/labels", json=body)
-                finally:
-                    self.posting.clear()
-                if r is None:
-                    return
-                if r.status_code not in (200, 201) or r.json().get("id") != label_id:
-                    self.unexpected.append(f"POST label {label_id}: {r.status_code} {r.text[:300]}")
-                    return
-                self.acked[label_id] = r.status_code
-                if i == self.undo_at:
-                    undo = self._request(http, "DELETE", f"{api}/labels/{label_id}")
-                    if undo is None:
-                        return
-                    if undo.status_code != 200 or not undo.json()["undone"]:
-                        self.unexpected.append(f"undo {label_id}: {undo.status_code} {undo.text[:300]}")
-                        return
-                    self.undone.append(label_id)
+                self.undone.append(label_id)
 
 
 def start_rater(rater: Rater) -> threading.Thread:
@@ -227,9 +217,10 @@ def test_a_label_stored_as_the_server_dies_is_acknowledged_once_on_retry(
     with RestartableServer(database_url=settings.database_url, data_dir=settings.data_dir,
                            port=free_port(), log_dir=tmp_path) as web:
         server = web.start()
-        with httpx.Client(base_url=server.base_url, timeout=20) as http:
-            query_id = http.get(f"{api}/next").json()["query_id"]
-        body = {"id": uuid.uuid4().hex, "query_id": query_id, "rating": 3}
+        with ParticipantClient(f"{server.base_url}/p/{study.token}", timeout_s=20) as participant:
+            query = participant.next()
+        assert query is not None
+        body = {"id": new_client_id(), "query_id": query.query_id, "rating": 3}
         payload = json.dumps(body).encode()
         # Send the POST and never read its answer, as if the connection broke on the way back.
         with socket.create_connection(("127.0.0.1", server.port), timeout=20) as raw:
@@ -241,15 +232,15 @@ def test_a_label_stored_as_the_server_dies_is_acknowledged_once_on_retry(
                      timeout_s=30, interval_s=0.02, what="the label to be committed")
             server.kill9()
         server = web.start()
-        with httpx.Client(base_url=server.base_url, timeout=20) as http:
-            retry = http.post(f"{api}/labels", json=body)
-            assert retry.status_code == 200, retry.text  # a replay: the stored label, nothing new
-            assert retry.json()["id"] == body["id"] and retry.json()["labels_given"] == 1
-            changed = http.post(f"{api}/labels", json={**body, "rating": 0})
-            assert changed.status_code == 409, changed.text
+        with ParticipantClient(f"{server.base_url}/p/{study.token}", timeout_s=20) as participant:
+            retry = participant.label(query, 3, client_id=body["id"])
+            assert retry.stored and not retry.created, retry  # a replay (200): the stored label, nothing new
+            assert retry.labels_given == 1
+            changed = participant.label(query, 0, client_id=body["id"])
+            assert not changed.stored and changed.code == "label_id_reused", changed
             # The participant goes on with the next query.
-            nxt = http.get(f"{api}/next").json()
-            assert nxt["query_id"] != query_id and nxt["labels_given"] == 1
+            nxt = participant.next()
+            assert nxt is not None and nxt.query_id != query.query_id and nxt.labels_given == 1
     labels = labels_of(session_factory, study.token)
     assert [(label.client_id, label.rating) for label in labels] == [(body["id"], 3)]
 
@@ -481,19 +472,17 @@ def make_timed_participant(session_factory: sessionmaker[Session], real_segment,
         return participant.token, runs[0].id
 
 
-def timed_get(http: httpx.Client, path: str) -> tuple[httpx.Response, float, float, datetime, datetime]:
-    """The response, and the monotonic and wall-clock times just before and just after it."""
+def timed_stage(participant: ParticipantClient) -> tuple[Stage, float, float, datetime, datetime]:
+    """The stage, and the monotonic and wall-clock times just before and just after asking."""
     t0, w0 = time.monotonic(), datetime.now(UTC)
-    r = http.get(path)
-    return r, t0, time.monotonic(), w0, datetime.now(UTC)
+    stage = participant.stage()
+    return stage, t0, time.monotonic(), w0, datetime.now(UTC)
 
 
-def post_label(http: httpx.Client, token: str, rating: int) -> httpx.Response:
-    query = http.get(f"/api/participant/{token}/next")
-    assert query.status_code == 200, query.text
-    assert query.json()["practice"] is False
-    return http.post(f"/api/participant/{token}/labels",
-                     json={"id": uuid.uuid4().hex, "query_id": query.json()["query_id"], "rating": rating})
+def post_label(participant: ParticipantClient, rating: int) -> LabelResult:
+    query = participant.next()
+    assert query is not None and query.practice is False, query
+    return participant.label(query, rating)
 
 
 @pytest.mark.slow
@@ -501,56 +490,54 @@ def test_a_timed_condition_goes_on_after_a_server_kill_with_the_right_timer(
     settings: Settings, session_factory: sessionmaker[Session], real_segment, real_clip, tmp_path: Path
 ) -> None:
     token, run_id = make_timed_participant(session_factory, real_segment, real_clip)
-    api = f"/api/participant/{token}"
     with RestartableServer(database_url=settings.database_url, data_dir=settings.data_dir,
                            port=free_port(), log_dir=tmp_path) as web:
         server = web.start()
-        with httpx.Client(base_url=server.base_url, timeout=20) as http:
-            assert http.get(f"/p/{token}").status_code == 200
-            assert http.post(f"{api}/consent", json={"from_stage": 0, "consent": True}).json()["kind"] == "samples"
-            s = http.post(f"{api}/advance", json={"from_stage": 1}).json()
-            assert (s["kind"], s["index"], s["condition"]["kind"]) == ("condition", 2, "rating")
-            assert post_label(http, token, 1).status_code == 201
-            before, b0, b1, _, _ = timed_get(http, f"{api}/stage")
-        assert before.status_code == 200
-        before_stage = before.json()
+        with ParticipantClient(f"{server.base_url}/p/{token}", timeout_s=20, backoff_s=()) as participant:
+            assert participant.http.get(f"{server.base_url}/p/{token}").status_code == 200
+            assert participant.start().kind == "consent"
+            assert participant.consent(0).kind == "samples"
+            s = participant.advance(1)
+            assert (s.kind, s.index, s.condition_kind) == ("condition", 2, "rating")
+            assert post_label(participant, 1).stored
+            before, b0, b1, _, _ = timed_stage(participant)
 
         server.kill9()
         time.sleep(3.0)  # the participant waits on a dead server
         server = web.start()
 
-        with httpx.Client(base_url=server.base_url, timeout=20) as http:
-            after, a0, a1, wall0, wall1 = timed_get(http, f"{api}/stage")
-            assert after.status_code == 200, after.text
-            after_stage = after.json()
+        with ParticipantClient(f"{server.base_url}/p/{token}", timeout_s=20, backoff_s=()) as participant:
+            after, a0, a1, wall0, wall1 = timed_stage(participant)
             # Same stage, same stored start and end; one label given so far.
-            for key in ("index", "kind", "position", "started_at", "ends_at", "condition", "total"):
-                assert after_stage[key] == before_stage[key], key
-            assert after_stage["labels_given"] == 1
+            for key in ("index", "kind", "position", "started_at", "ends_at", "condition_kind", "classes", "total"):
+                assert getattr(after, key) == getattr(before, key), key
+            assert after.labels_given == 1
             # The timer went on while the server was down: seconds_left fell by the wall time
             # between the two requests (within the requests' own durations), not reset.
-            fell = before_stage["seconds_left"] - after_stage["seconds_left"]
+            assert before.seconds_left is not None and after.seconds_left is not None and after.ends_at
+            fell = before.seconds_left - after.seconds_left
             assert (a0 - b1) - 0.25 <= fell <= (a1 - b0) + 0.25, (fell, a0 - b1, a1 - b0)
             assert fell >= 3.0
-            ends_at = datetime.fromisoformat(after_stage["ends_at"])
-            assert (ends_at - wall1).total_seconds() - 0.25 <= after_stage["seconds_left"] \
+            ends_at = datetime.fromisoformat(after.ends_at)
+            assert (ends_at - wall1).total_seconds() - 0.25 <= after.seconds_left \
                 <= (ends_at - wall0).total_seconds() + 0.25
 
             # A reload of the page does not restart the timer either.
-            assert http.get(f"/p/{token}").status_code == 200
-            assert http.get(f"{api}/stage").json()["ends_at"] == before_stage["ends_at"]
+            assert participant.http.get(f"{server.base_url}/p/{token}").status_code == 200
+            assert participant.stage().ends_at == before.ends_at
 
             # Labels still post, and count; the condition is still running.
-            r = post_label(http, token, 2)
-            assert r.status_code == 201, r.text
-            assert r.json()["labels_given"] == 2
-            assert http.post(f"{api}/advance", json={"from_stage": 2}).status_code == 409
+            r = post_label(participant, 2)
+            assert r.stored and r.labels_given == 2, r
+            with pytest.raises(ParticipantApiError) as running:
+                participant.advance(2)
+            assert (running.value.status, running.value.code) == (409, "condition_running")
 
             # The restarted server ends the condition at the stored end time: move it to just ahead.
             with session_factory() as session:
-                participant = session.scalars(select(Participant).where(Participant.token == token)).one()
+                participant_row = session.scalars(select(Participant).where(Participant.token == token)).one()
                 assignment = session.scalars(
-                    select(Assignment).where(Assignment.participant_id == participant.id, Assignment.position == 0)
+                    select(Assignment).where(Assignment.participant_id == participant_row.id, Assignment.position == 0)
                 ).one()
                 assert assignment.started_at is not None and assignment.ends_at is not None
                 assert assignment.ends_at == ends_at
@@ -558,10 +545,10 @@ def test_a_timed_condition_goes_on_after_a_server_kill_with_the_right_timer(
                 assignment.ends_at = utcnow() + timedelta(seconds=1.5)
                 session.commit()
             time.sleep(2.0)
-            query = http.get(f"{api}/next")
-            assert query.status_code == 409 and "time is up" in query.json()["detail"]
-            s = http.post(f"{api}/advance", json={"from_stage": 2})
-            assert s.status_code == 200 and s.json()["kind"] == "questionnaire", s.text
+            with pytest.raises(ParticipantApiError) as time_up:
+                participant.next()
+            assert (time_up.value.status, time_up.value.code) == (409, "time_up")
+            assert participant.advance(2).kind == "questionnaire"
 
     with session_factory() as session:
         labels = list(session.scalars(select(Label).where(Label.run_id == run_id)))
@@ -589,32 +576,37 @@ def test_a_locked_sqlite_database_gives_503_and_retry_after_then_the_retry_succe
     assert path
     with TestClient(app, raise_server_exceptions=False) as client:
         api = f"/api/participant/{study.token}"
-        query_id = client.get(f"{api}/next").json()["query_id"]
-        body = {"id": uuid.uuid4().hex, "query_id": query_id, "rating": 2}
+        # No repeats by the client: the test sees the 503 itself, then repeats as a client would.
+        participant = ParticipantClient(f"/p/{study.token}", http=client, backoff_s=())
+        query = participant.next()
+        assert query is not None
+        label_id = new_client_id()
 
         locker = sqlite3.connect(path, isolation_level=None, timeout=0)
         try:
             locker.execute("BEGIN EXCLUSIVE")
             started = time.monotonic()
-            with caplog.at_level(logging.WARNING, logger="app.main"):
-                r = client.post(f"{api}/labels", json=body)
-            assert_clear_503(r)
+            with caplog.at_level(logging.WARNING, logger="app.main"), pytest.raises(ParticipantApiError) as busy:
+                participant.label(query, 2, client_id=label_id)
+            assert busy.value.code == "database_unavailable"
+            assert_clear_503(busy.value.response)
             assert time.monotonic() - started < 5, "the short busy timeout was not applied"
             # The operator's log says why.
             assert f"database error on POST {api}/labels: database is locked" in caplog.text
             # Reads go on in WAL mode: the participant still sees where they are.
-            assert client.get(f"{api}/stage").status_code == 200
+            assert participant.stage().kind == "condition"
             assert locker.execute("SELECT count(*) FROM label").fetchone() == (0,)
         finally:
             locker.execute("ROLLBACK")
             locker.close()
 
-        retry = client.post(f"{api}/labels", json=body)
-        assert retry.status_code == 201, retry.text
-        assert client.post(f"{api}/labels", json=body).status_code == 200  # a second retry stores nothing
+        retry = participant.label(query, 2, client_id=label_id)
+        assert retry.stored and retry.created, retry
+        again = participant.label(query, 2, client_id=label_id)
+        assert again.stored and not again.created  # a second retry stores nothing
     app.state.engine.dispose()
     with session_factory() as session:
-        assert [label.client_id for label in session.scalars(select(Label))] == [body["id"]]
+        assert [label.client_id for label in session.scalars(select(Label))] == [label_id]
 
 
 def test_an_unreachable_postgresql_server_gives_503_not_500() -> None:
@@ -649,9 +641,10 @@ def test_a_locked_postgresql_table_gives_503_not_a_request_that_hangs(
     app = create_app(settings)
     locker = sa.create_engine(settings.database_url)
     with TestClient(app, raise_server_exceptions=False) as client:
-        api = f"/api/participant/{study.token}"
-        query_id = client.get(f"{api}/next").json()["query_id"]
-        body = {"id": uuid.uuid4().hex, "query_id": query_id, "rating": 2}
+        participant = ParticipantClient(f"/p/{study.token}", http=client, backoff_s=())
+        query = participant.next()
+        assert query is not None
+        label_id = new_client_id()
         connection = locker.connect()
         transaction = connection.begin()
         # Blocks writes to the queries (as a long trainer transaction or a migration would), not reads.
@@ -660,15 +653,18 @@ def test_a_locked_postgresql_table_gives_503_not_a_request_that_hangs(
         release.start()
         try:
             started = time.monotonic()
-            r = client.post(f"{api}/labels", json=body)
+            with pytest.raises(ParticipantApiError) as busy:
+                participant.label(query, 2, client_id=label_id)
             took = time.monotonic() - started
         finally:
             release.cancel()
             if transaction.is_active:
                 transaction.rollback()
             connection.close()
-        assert took < answer_within_s, f"the request hung {took:.1f} s behind the lock (answered {r.status_code})"
-        assert_clear_503(r)
-        assert client.post(f"{api}/labels", json=body).status_code == 201
+        assert took < answer_within_s, f"the request hung {took:.1f} s behind the lock (answered {busy.value.status})"
+        assert busy.value.code == "database_unavailable"
+        assert_clear_503(busy.value.response)
+        retry = participant.label(query, 2, client_id=label_id)
+        assert retry.stored and retry.created
     app.state.engine.dispose()
     locker.dispose()

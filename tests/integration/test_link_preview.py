@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import RatingCondition
 from app.models import Assignment, Base, Participant, Run, RunStatus
 from app.settings import Settings
+from research.participant_client import ParticipantClient
 from tests.conftest import free_port, make_study
 from tests.integration.processes import start_server
 
@@ -50,11 +51,12 @@ def test_a_link_preview_changes_nothing_and_the_page_script_starts_the_participa
                 assert http.head(f"/p/{study.token}", headers=PREVIEW_HEADERS).status_code in (200, 405)
             assert snapshot(session_factory) == before
 
-            assert http.post(f"/api/participant/{study.token}/start").status_code == 200
+            participant = ParticipantClient(f"/p/{study.token}", http=http)  # as the page's script
+            assert participant.start().kind == "condition"
             with session_factory() as session:
                 assert session.get(Run, study.run_id).status == RunStatus.queued.value  # type: ignore[union-attr]
                 mine = session.scalars(select(Participant).where(Participant.token == study.token)).one()
                 assert mine.stage_started_at is not None and mine.assignments[0].started_at is not None
-            assert http.get(f"/api/participant/{study.token}/next").status_code == 200
+            assert participant.next() is not None
     finally:
         server.cleanup()
