@@ -328,6 +328,7 @@ def _link_row(settings: Settings, link: Any) -> dict[str, Any]:
         "url": enrolment.join_url(settings.base_url, link), "open": link.is_open, "enrolled": link.enrolled,
         "cap": link.cap, "parameters": ",".join(link.parameters), "completion_url": link.completion_url,
         "completion_code": link.completion_code, "declined_code": link.declined_code,
+        "failed_check_code": link.failed_check_code,
     }  # fmt: skip
 
 
@@ -349,7 +350,8 @@ def enrolment_open(settings: Settings, session: Session, args: argparse.Namespac
         if args.platform != "prolific" and values["completion_url"] == enrolment.PROLIFIC_COMPLETION_URL:
             values["completion_url"] = ""
     given = {"cap": args.cap, "parameters": args.params, "completion_url": args.completion_url,
-             "completion_code": args.completion_code, "declined_code": args.declined_code}  # fmt: skip
+             "completion_code": args.completion_code, "declined_code": args.declined_code,
+             "failed_check_code": args.failed_check_code}  # fmt: skip
     values.update({k: str(v) for k, v in given.items() if v is not None})
     link = enrolment.open_link(session, experiment=experiment, data=enrolment.parse_link(values), now=utcnow())
     _print_link(settings, link, args.json)
@@ -445,6 +447,7 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     opener.add_argument("--completion-url", help='where the last page sends people; "{code}" becomes their code')
     opener.add_argument("--completion-code")
     opener.add_argument("--declined-code", help="the code for who declines consent")
+    opener.add_argument("--failed-check-code", help="the code for who fails the attention checks")
     _json_flag(opener)
     opener.set_defaults(handler=enrolment_open)
     for name, text in (("close", "nobody new can join (who joined can come back)"), ("reopen", "open it again")):

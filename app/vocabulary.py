@@ -7,8 +7,9 @@ count differently (docs/study-protocol.md describes the quantities):
 - `FeedbackKind` and `condition_name`: a condition's kind and its short name (`rating-4`,
   `preference`);
 - which labels count: `given`, `skips`, `answered`, `practice_answers`, `undone`,
-  `trainable` (SQL predicates on `Label`) and `count_given` / `count_skips` (sums to use
-  with `answered()`);
+  `trainable`, `attention_answers` (SQL predicates on `Label`) and `count_given` /
+  `count_skips` (sums to use with `answered()`); answers to attention checks are none of
+  the others;
 - `ConditionState` and `active_time`: a condition's state and active window, and labels per
   minute over it;
 - `MetricName`: the metrics the trainer logs and the dashboard, export and plots read;
@@ -66,9 +67,16 @@ def undone() -> ColumnElement[bool]:
 
 
 def answered(*, practice: bool = False) -> tuple[ColumnElement[bool], ...]:
-    """Answers that stand, skips included: not undone, in the practice round or not.
+    """Answers that stand, skips included: not undone, in the practice round or not, and not
+    the answer to an attention check (those are `attention_answers()`, never labels).
     Sum `count_given()` and `count_skips()` over these to get both numbers in one query."""
-    return (Label.undone_at.is_(None), Label.practice.is_(practice))
+    return (Label.undone_at.is_(None), Label.practice.is_(practice), Label.attention_check.is_(False))
+
+
+def attention_answers() -> tuple[ColumnElement[bool], ...]:
+    """Answers to attention checks that stand, skips included (a skip does not pass): what a
+    participant's pass rate is over (app.services.attention). Never given, skips or trainable."""
+    return (Label.undone_at.is_(None), Label.practice.is_(False), Label.attention_check.is_(True))
 
 
 def given(*, practice: bool = False) -> tuple[ColumnElement[bool], ...]:

@@ -33,6 +33,8 @@ from app.models import (
     Segment,
 )
 from app.models import Query as QueryRow
+from app.services.attention import AttentionResult
+from app.services.attention import results as attention_results
 from app.services.consistency import Consistency, consistency_rows
 from app.vocabulary import (
     PREFERENCE,
@@ -123,6 +125,8 @@ class Dashboard:
     participants: int = 0
     # Per assignment, with re-shown clips on (the experiment's repeat_share): test–retest agreement.
     consistency: tuple[Consistency, ...] = ()
+    # Per participant, with attention checks on (the experiment's attention_share): checks passed.
+    attention: tuple[AttentionResult, ...] = ()
 
     @property
     def live(self) -> bool:
@@ -449,6 +453,9 @@ def build(session: Session, *, experiment_id: int, now: datetime, run_id: int | 
         consistency=tuple(consistency_rows(session, experiment_id=experiment_id, run_id=run_id))
         if experiment.repeat_share
         else (),
+        attention=tuple(attention_results(session, experiment=experiment))
+        if experiment.attention_share and run_id is None
+        else (),
     )
 
 
@@ -519,6 +526,12 @@ def fields(dashboard: Dashboard) -> dict[str, str]:
         p = f"a-{c.assignment_id}"
         out[f"{p}-repeats"] = _fmt_int(c.agreement.pairs)
         out[f"{p}-consistency"] = format_agreement(c.agreement)
+    for r in dashboard.attention:
+        p = f"att-{r.participant_id}"
+        out[f"{p}-answered"] = _fmt_int(r.answered)
+        out[f"{p}-passed"] = _fmt_int(r.passed)
+        out[f"{p}-rate"] = _fmt_percent(r.pass_rate)
+        out[f"{p}-state"] = "failed" if r.failed else ("–" if r.pass_rate is None or r.threshold is None else "passed")
     return out
 
 
@@ -649,6 +662,17 @@ def summary(dashboard: Dashboard) -> dict[str, Any]:
                 **{k: v for k, v in vars(c.agreement).items() if k != "kind"},
             }
             for c in dashboard.consistency
+        ],
+        "attention": [
+            {
+                "participant_id": r.participant_id,
+                "participant_code": r.participant_code,
+                "answered": r.answered,
+                "passed": r.passed,
+                "pass_rate": r.pass_rate,
+                "failed": r.failed,
+            }
+            for r in dashboard.attention
         ],
         "fields": fields(dashboard),
         "progress": progress(dashboard),

@@ -16,6 +16,7 @@ with them, and sends them to their own page, /p/{token}.
   code) and gives their place back.
 - The thanks page shows the completion code and sends them on to the completion URL, with
   "{code}" in it replaced by the code (Prolific: https://app.prolific.com/submissions/complete?cc={code}).
+  Who failed the attention checks (app.services.attention) gets the failed-check code instead.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from sqlalchemy.orm import Session
 
 from app.errors import Conflict, Invalid, NotFound, ServiceError
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus
-from app.services import flow
+from app.services import attention, flow
 from app.services.researcher import add_balanced_participant
 
 # The parameters each platform appends to a study's URL; the first identifies the person.
@@ -75,6 +76,7 @@ class LinkIn(BaseModel):
     completion_url: str | None = Field(default=None, max_length=2000)
     completion_code: str = Field(default="", max_length=100)
     declined_code: str = Field(default="", max_length=100)
+    failed_check_code: str = Field(default="", max_length=100)  # empty: the completion code
 
     @field_validator("parameters", mode="before")
     @classmethod
@@ -105,7 +107,7 @@ class LinkIn(BaseModel):
             raise ValueError("must be a web address starting with https:// (e.g. Prolific's completion URL)")
         return value
 
-    @field_validator("completion_code", "declined_code")
+    @field_validator("completion_code", "declined_code", "failed_check_code")
     @classmethod
     def _code(cls, value: str) -> str:
         if not _CODE.match(value):
@@ -125,6 +127,7 @@ FIELD_LABELS = {
     "completion_url": "Completion URL",
     "completion_code": "Completion code",
     "declined_code": "Code for who declines consent",
+    "failed_check_code": "Code for who fails the attention checks",
 }
 
 
@@ -173,6 +176,7 @@ def open_link(session: Session, *, experiment: Experiment, data: LinkIn, now: da
     link.completion_url = data.completion_url
     link.completion_code = data.completion_code
     link.declined_code = data.declined_code
+    link.failed_check_code = data.failed_check_code
     link.updated_at = now
     session.commit()
     return link
@@ -223,12 +227,13 @@ def link_panel(session: Session, *, experiment: Experiment, base_url: str) -> Li
     if link is None:
         values = {
             "cap": "", "parameters": ", ".join(PLATFORMS["prolific"]), "completion_url": PROLIFIC_COMPLETION_URL,
-            "completion_code": "", "declined_code": "",
+            "completion_code": "", "declined_code": "", "failed_check_code": "",
         }  # fmt: skip
         return LinkPanel(None, None, values, PLATFORMS)
     values = {
         "cap": str(link.cap), "parameters": ", ".join(link.parameters), "completion_url": link.completion_url or "",
         "completion_code": link.completion_code, "declined_code": link.declined_code,
+        "failed_check_code": link.failed_check_code,
     }  # fmt: skip
     return LinkPanel(link, join_url(base_url, link), values, PLATFORMS)
 
@@ -348,6 +353,7 @@ class Completion:
     code: str  # empty: the researcher set none for this ending
     declined: bool
     redirect_url: str | None
+    failed_checks: bool = False  # below the experiment's attention-check threshold
 
 
 def completion_url(template: str | None, code: str) -> str | None:
@@ -368,8 +374,16 @@ def completion(session: Session, *, participant: Participant) -> Completion | No
     if link is None:
         return None
     declined = participant.declined_at is not None
-    code = link.declined_code if declined else link.completion_code
-    return Completion(code=code, declined=declined, redirect_url=completion_url(link.completion_url, code))
+    failed = not declined and attention.result_for(session, participant=participant).failed
+    if declined:
+        code = link.declined_code
+    elif failed:
+        code = link.failed_check_code or link.completion_code  # none set: checks are only reported
+    else:
+        code = link.completion_code
+    return Completion(
+        code=code, declined=declined, redirect_url=completion_url(link.completion_url, code), failed_checks=failed
+    )
 
 
 # --- the export: every table with a row per participant gets these columns ------------------------

@@ -5,7 +5,9 @@ timing), `sessions` (one row per participant: condition order and, per condition
 start, end, finish, labels given and labels per minute), `questionnaires` (one row per
 answered item), `runs`, `metrics`, and `consistency` (one row per participant and condition:
 re-shown clips and test–retest agreement, app.services.consistency). In `labels`, a repeat
-names the query it re-shows and the label it repeats. Every table with a row per participant
+names the query it re-shows and the label it repeats, and an attention check's answer is marked
+(`attention_check`, `attention_passed`); `sessions` has each participant's checks answered and
+passed, pass rate and whether they failed (app.services.attention). Every table with a row per participant
 (`sessions`, `consistency`) ends with what self-enrolment stored: `external_id`, `declined_at`
 and a `url_<name>` column per URL parameter of the enrolment link (app.services.enrolment).
 
@@ -39,8 +41,9 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, aliased
 
 from app.errors import NotFound
-from app.services import consistency, enrolment
+from app.services import attention, consistency, enrolment
 from app.models import (
+    AttentionCheck,
     Assignment,
     Clip,
     Experiment,
@@ -124,6 +127,7 @@ LABEL_COLUMNS = [
     "query_id", "query_kind", "query_score", "clip_ids", "segment_ids", "rating", "rating_label",
     "preference", "cant_tell", "skipped", "practice", "undone_at", "shown_at", "client_shown_at",
     "answered_at", "response_ms", "true_return_a", "true_return_b", "repeat_of_query_id", "repeats_label_id",
+    "attention_check", "attention_passed",
 ]  # fmt: skip
 
 
@@ -148,7 +152,8 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
             Query.clip_a_id, Query.clip_b_id, clip_a.segment_id, clip_b.segment_id, Label.rating,
             Label.preference, Label.cant_tell, Label.skipped, Label.practice, Label.undone_at, Label.shown_at,
             Label.client_shown_at, Label.answered_at, Label.response_ms, seg_a.true_return, seg_b.true_return,
-            Query.repeat_of_query_id, repeats_label,
+            Query.repeat_of_query_id, repeats_label, Label.attention_check, AttentionCheck.expected_class,
+            AttentionCheck.clip_id,
         )
         .join(Run, Run.id == Label.run_id)
         .join(Participant, Participant.id == Label.participant_id)
@@ -157,6 +162,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
         .join(seg_a, seg_a.id == clip_a.segment_id)
         .outerjoin(clip_b, clip_b.id == Query.clip_b_id)
         .outerjoin(seg_b, seg_b.id == clip_b.segment_id)
+        .outerjoin(AttentionCheck, AttentionCheck.id == Query.attention_check_id)
         .where(Run.experiment_id == ctx.experiment.id)
         .order_by(Label.id)
     )  # fmt: skip
@@ -165,7 +171,8 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
         rows = []
         for (label_id, client_id, code, run_id, query_id, kind, score, clip_a_id, clip_b_id, seg_a_id, seg_b_id,
              rating, preference, cant_tell, skipped, practice, undone_at, shown_at, client_shown_at, answered_at,
-             response_ms, return_a, return_b, repeat_of, repeats_label_id) in batch:  # fmt: skip
+             response_ms, return_a, return_b, repeat_of, repeats_label_id, is_check, expected_class,
+             preferred_clip_id) in batch:  # fmt: skip
             run = ctx.runs[run_id]
             labels = run.class_labels
             rating_label = labels[rating] if rating is not None and 0 <= rating < len(labels) else None
@@ -174,7 +181,11 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
                 query_id, kind, score, _joined(clip_a_id, clip_b_id), _joined(seg_a_id, seg_b_id), rating,
                 rating_label, preference, cant_tell, skipped, practice, undone_at, shown_at, client_shown_at,
                 answered_at, response_ms, return_a if meaningful else None, return_b if meaningful else None,
-                repeat_of, repeats_label_id if repeat_of is not None else None,
+                repeat_of, repeats_label_id if repeat_of is not None else None, is_check,
+                attention.passes(
+                    kind=kind, expected_class=expected_class, preferred_clip_id=preferred_clip_id, clip_a_id=clip_a_id,
+                    clip_b_id=clip_b_id, rating=rating, preference=preference, skipped=skipped, cant_tell=cant_tell,
+                ) if is_check else None,
             ])  # fmt: skip
         yield rows
 
@@ -196,11 +207,15 @@ def _max_assignments(session: Session, ctx: _Context) -> int:
     return max(most, len(ctx.experiment.conditions))
 
 
+# Attention checks (app.services.attention), over all of the participant's conditions.
+_ATTENTION_COLUMNS = ["attention_checks", "attention_passed", "attention_pass_rate", "attention_failed"]
+
+
 def _session_columns(n: int) -> list[str]:
     columns = ["participant_code", "created_at", "stage_index", "stage_started_at", "condition_order"]
     for i in range(1, n + 1):
         columns += [f"condition_{i}_{name}" for name in _ASSIGNMENT_FIELDS]
-    return columns
+    return columns + _ATTENTION_COLUMNS
 
 
 def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) -> Iterator[list[list[Any]]]:
@@ -231,6 +246,7 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
         .where(Participant.experiment_id == ctx.experiment.id)
         .order_by(Participant.id, Assignment.position)
     )  # fmt: skip
+    checks = {r.participant_id: r for r in attention.results(session, experiment=ctx.experiment)}
     carry: list[Sequence[Any]] = []  # a participant's rows split across two batches
 
     def row(group: list[Sequence[Any]]) -> list[Any]:
@@ -247,6 +263,11 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
                 out += [run_id, conditions[i], started_at, ends_at, finished_at, labels, skipped, rate]
             else:
                 out += [None] * len(_ASSIGNMENT_FIELDS)
+        check = checks.get(group[0][0])
+        if check is not None:
+            out += [check.answered, check.passed, check.pass_rate, check.failed]
+        else:
+            out += [0, 0, None, False]
         external_id, url_params, declined_at = group[0][11:14]
         return out + enrolment.export_values(
             enrolled, external_id=external_id, url_params=url_params, declined_at=declined_at

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session, contains_eager
 from app.errors import Conflict, ErrorCode, Gone, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.schemas import LabelIn
-from app.services import consistency
+from app.services import attention, consistency
 from app.services.flow import LabellingTarget, labelling_target
 from app.vocabulary import PREFERENCE, RATING, given
 
@@ -163,6 +163,15 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
     attempts = 0
     while len(served) < 1 + ahead and attempts < _CLAIM_ATTEMPTS:
         order, shown = ((served[-1].serve_order or 0) + 1 if served else 1), (None if served else now)
+        if not target.practice and participant.experiment.attention_share:
+            # Now and then, a clip with a known answer (app.services.attention).
+            check = attention.make_check(
+                session, experiment=participant.experiment, participant=participant, run=target.run,
+                previous=served[-1] if served else None, serve_order=order, shown_at=shown,
+            )
+            if check is not None:
+                served.append(check)
+                continue
         if not target.practice and participant.experiment.repeat_share:
             # Rater consistency: now and then, a clip they labelled before (app.services.consistency).
             repeat = consistency.make_repeat(
@@ -277,6 +286,7 @@ def submit_label(session: Session, *, participant: Participant, data: LabelIn, n
         client_shown_at=data.client_shown_at,
         answered_at=now,
         response_ms=response_ms,
+        attention_check=query.attention_check_id is not None,  # kept apart by app.vocabulary
     )
     # The conditional update and the insert commit together: of two answers racing for one
     # query, exactly one is stored.

@@ -26,6 +26,8 @@ from app.conditions import (
 from app.errors import Conflict, Invalid, NotFound
 from app.models import Assignment, Clip, Experiment, Label, Participant, ResearcherAccount, Run, RunStatus, SampleVideo
 from app.schemas import holds_nul
+from app.services import attention
+from app.services.attention import MAX_ATTENTION_SHARE
 from app.services.consistency import MAX_REPEAT_SHARE
 from app.services.experiments import assign, create_participant, create_run, env_kwargs_problem
 from app.services.trainer_settings import TrainerConfigError, check_trainer_config
@@ -117,6 +119,10 @@ class ExperimentIn(BaseModel):
     # Rater consistency (app.services.consistency): the share of queries that re-show a clip.
     repeat_share: float = Field(default=0.0, ge=0, le=MAX_REPEAT_SHARE)
     repeats_train: bool = False
+    # Attention checks (app.services.attention): the share of queries that are checks, and the
+    # share of checks to pass (None: checks are only measured).
+    attention_share: float = Field(default=0.0, ge=0, le=MAX_ATTENTION_SHARE)
+    attention_min_pass_rate: float | None = Field(default=None, ge=0, le=1)
 
     @field_validator("env_kwargs", mode="before")
     @classmethod
@@ -133,7 +139,7 @@ class ExperimentIn(BaseModel):
                 raise ValueError('must be a JSON object, e.g. {"terminate_when_unhealthy": false}')
         return value
 
-    @field_validator("segment_steps", mode="before")
+    @field_validator("segment_steps", "attention_min_pass_rate", mode="before")
     @classmethod
     def _steps_blank(cls, value: Any) -> Any:
         return None if isinstance(value, str) and not value.strip() else value
@@ -197,6 +203,8 @@ FIELD_LABELS = {
     "trainer_config": "Trainer settings",
     "repeat_share": "Re-shown clips",
     "repeats_train": "Train on re-shown clips",
+    "attention_share": "Attention checks",
+    "attention_min_pass_rate": "Checks to pass",
 }
 
 
@@ -231,7 +239,8 @@ def _parse_condition_slot(form: Mapping[str, str], i: int) -> AnyCondition | Non
 _FORM_ORDER = ["name", "env_id", "env_kwargs", "instructions", "ground_truth_meaningful", "conditions"] + [
     f"condition_{i}" for i in range(MAX_CONDITIONS)
 ] + ["flow", "condition_minutes", "break_minutes", "practice_queries", "segment_seconds", "total_steps",
-     "queue_size", "retrain_every", "query_selection", "repeat_share", "repeats_train", "segment_steps", "trainer_config"]
+     "queue_size", "retrain_every", "query_selection", "repeat_share", "repeats_train", "attention_share",
+     "attention_min_pass_rate", "segment_steps", "trainer_config"]
 
 
 def _form_position(item: tuple[str, str]) -> int:
@@ -303,6 +312,9 @@ def form_values(experiment: Experiment | None) -> dict[str, Any]:
         values["env_kwargs"] = json.dumps(experiment.env_kwargs or {})
         values["trainer_config"] = json.dumps(experiment.trainer_config or {}, indent=1) if experiment.trainer_config else "{}"
         values["segment_steps"] = "" if experiment.segment_steps is None else experiment.segment_steps
+        values["attention_min_pass_rate"] = (
+            "" if experiment.attention_min_pass_rate is None else experiment.attention_min_pass_rate
+        )
         conditions = list(parse_conditions(experiment.conditions))
     for i in range(MAX_CONDITIONS):
         c = conditions[i] if i < len(conditions) else None
@@ -342,6 +354,8 @@ def _apply(experiment: Experiment, data: ExperimentIn) -> None:
     experiment.flow = data.flow
     experiment.repeat_share = data.repeat_share
     experiment.repeats_train = data.repeats_train
+    experiment.attention_share = data.attention_share
+    experiment.attention_min_pass_rate = data.attention_min_pass_rate
 
 
 def create_experiment(session: Session, *, data: ExperimentIn, created_by: ResearcherAccount | None = None) -> Experiment:
@@ -410,7 +424,7 @@ _COPIED = (
     "env_id", "env_kwargs", "instructions", "conditions", "segment_seconds", "segment_steps", "total_steps",
     "queue_size", "retrain_every", "query_selection", "flow", "condition_minutes", "break_minutes",
     "practice_queries", "questionnaire_after_condition", "questionnaire_final", "ground_truth_meaningful",
-    "trainer_config", "repeat_share", "repeats_train",
+    "trainer_config", "repeat_share", "repeats_train", "attention_share", "attention_min_pass_rate",
 )
 
 
