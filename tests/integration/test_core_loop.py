@@ -7,10 +7,8 @@ import os
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
-import httpx
 import pytest
 import torch
 from sqlalchemy import select
@@ -20,6 +18,7 @@ from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.models import Checkpoint, Clip, Experiment, Label, Metric, Run, Segment, utcnow
 from app.services.experiments import assign, create_participant, create_run
 from app.settings import Settings
+from research.participant_client import ParticipantClient, ServedQuery
 from tests.conftest import CLASSES
 from trainer.rl.reward_model import RewardEnsemble
 
@@ -55,21 +54,20 @@ def make_experiment(session_factory: sessionmaker[Session], kind: str) -> tuple[
         return run.id, participant.token
 
 
-def next_query(http: httpx.Client, token: str, deadline: float) -> dict:
+def next_query(participant: ParticipantClient, deadline: float) -> ServedQuery:
     while time.monotonic() < deadline:
-        r = http.get(f"/api/participant/{token}/next")
-        if r.status_code == 200:
-            return r.json()
-        assert r.status_code == 204
+        query = participant.next()
+        if query is not None:
+            return query
         time.sleep(0.1)
     raise AssertionError("no query was served in time")
 
 
-def answer(kind: str, i: int) -> dict:
+def answer(kind: str, i: int) -> int | float:
     """The scripted rater's i-th answer: cycles through every value of the condition."""
     if kind == "rating":
-        return {"rating": i % len(CLASSES)}
-    return {"preference": (0, 1, 0.5)[i % 3]}
+        return i % len(CLASSES)
+    return (0, 1, 0.5)[i % 3]
 
 
 @pytest.mark.slow
@@ -86,25 +84,26 @@ def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
     try:
         deadline = time.monotonic() + 600  # generous: a shared 2-core machine can be slow
         undone_label = None
-        with httpx.Client(base_url=live_server, timeout=30) as http:
+        with ParticipantClient(f"{live_server}/p/{token}") as participant:
             given = 0
             while given < N_LABELS:
-                query = next_query(http, token, deadline)
-                assert query["kind"] == kind
-                assert len(query["clips"]) == (1 if kind == "rating" else 2)
-                for ref in query["clips"]:
-                    clip = http.get(ref["url"])
-                    assert clip.status_code == 200 and clip.headers["content-type"] == "video/mp4"
-                r = http.post(
-                    f"/api/participant/{token}/labels",
-                    json={"id": uuid.uuid4().hex, "query_id": query["query_id"], **answer(kind, given)},
-                )
-                assert r.status_code == 201, r.text
+                query = next_query(participant, deadline)
+                assert query.kind == kind
+                assert len(query.clip_urls) == (1 if kind == "rating" else 2)
+                for url in query.clip_urls:
+                    clip = participant.media(url)
+                    assert clip.content_type == "video/mp4" and clip.content and not clip.partial
+                    # A <video> element asks for ranges: the first 100 bytes, of the whole size.
+                    head = participant.media(url, first_byte=0, last_byte=99)
+                    assert head.partial and head.content == clip.content[:100]
+                    assert head.content_range == f"bytes 0-99/{len(clip.content)}"
+                result = participant.label(query, answer(kind, given))
+                assert result.stored and result.created, result
                 given += 1
                 if given == 4 and undone_label is None:
-                    undo = http.delete(f"/api/participant/{token}/labels/last")
-                    assert undo.status_code == 200
-                    undone_label = undo.json()["id"]
+                    undone = participant.undo()  # the last label
+                    assert undone.undone and undone.client_id == result.client_id
+                    undone_label = undone.client_id
                     given -= 1
         output, _ = worker.communicate(timeout=max(1.0, deadline - time.monotonic()))
     finally:
