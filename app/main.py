@@ -18,7 +18,7 @@ from app import auth
 from app.db import make_engine, make_session_factory
 from app.errors import ErrorCode, ServiceError, error_body
 from app.middleware import BodySizeLimit, JsonBodyCheck, SecurityHeaders
-from app.routes import api_docs, clips, dashboard, enrolment, export, participant, researcher, study
+from app.routes import anchors, api_docs, clips, dashboard, enrolment, export, participant, researcher, study
 from app.services import export as export_service
 from app.services.researcher import MAX_SAMPLE_BYTES
 from app.settings import Settings, get_settings
@@ -105,6 +105,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(study.router)
     app.include_router(enrolment.router)
     app.include_router(researcher.router)
+    app.include_router(anchors.router)
     app.include_router(dashboard.router)
     app.include_router(export.router)
     if settings.api_docs:

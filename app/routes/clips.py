@@ -2,6 +2,7 @@
 
 GET /api/participant/{token}/clips/{ref}.mp4    a clip one of the participant's queries holds
 GET /api/participant/{token}/samples/{id}.mp4   a sample video of the participant's experiment
+GET /api/participant/{token}/anchors/{id}.mp4   a class anchor of the participant's experiment
 GET /clips/{ref}.mp4                            any clip, for a logged-in researcher
 """
 
@@ -106,5 +107,23 @@ def researcher_sample(
     experiment_id: int, sample_id: int, request: Request, db: SessionDep, researcher: ResearcherDep
 ) -> Response:
     video = clip_service.sample_for_experiment(db, experiment_id=experiment_id, sample_id=sample_id)
+    db.close()
+    return video_response(request, video, cache_control=_SAMPLE_CACHE)
+
+
+@router.get("/api/participant/{token}/anchors/{anchor_id}.mp4", response_class=Response)
+def participant_anchor(token: str, anchor_id: int, request: Request, db: SessionDep) -> Response:
+    """An example clip of a rating class (app.services.anchors) of the participant's experiment."""
+    participant = get_participant(db, token=token)
+    video = clip_service.anchor_for_experiment(db, experiment_id=participant.experiment_id, anchor_id=anchor_id)
+    db.close()
+    return video_response(request, video, cache_control=_SAMPLE_CACHE)
+
+
+@router.get("/experiments/{experiment_id}/anchors/{anchor_id}.mp4", response_class=Response, include_in_schema=False)
+def researcher_anchor(
+    experiment_id: int, anchor_id: int, request: Request, db: SessionDep, researcher: ResearcherDep
+) -> Response:
+    video = clip_service.anchor_for_experiment(db, experiment_id=experiment_id, anchor_id=anchor_id)
     db.close()
     return video_response(request, video, cache_control=_SAMPLE_CACHE)

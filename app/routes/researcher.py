@@ -22,7 +22,7 @@ from app.errors import Conflict, ErrorCode, Invalid, ServiceError
 from app.markdown import render_markdown
 from app.middleware import NO_STORE
 from app.models import Experiment, utcnow
-from app.services import accounts, login_limit, overview
+from app.services import accounts, anchors, attention, login_limit, overview
 from app.services import enrolment as enrolment_service
 from app.services import researcher as service
 
@@ -41,6 +41,10 @@ NOTICES = {
     "enrolment-opened": "The enrolment link is open: give it to the recruiting platform.",
     "enrolment-saved": "Enrolment settings saved.",
     "enrolment-closed": "The enrolment link is closed: nobody new can join; who joined can still come back.",
+    "anchor-added": "Class anchor added.",
+    "anchor-deleted": "Class anchor removed.",
+    "check-added": "Attention check added.",
+    "check-deleted": "Attention check removed.",
 }
 
 
@@ -221,6 +225,8 @@ def _experiment_page(
             "max_sample_mb": service.MAX_SAMPLE_BYTES // (1024 * 1024),
             "max_participants": service.MAX_PARTICIPANTS_AT_ONCE,
             "enrolment": enrolment_service.link_panel(db, experiment=experiment, base_url=settings.base_url),
+            "anchor_groups": anchors.groups(db, experiment=experiment),
+            "checks": attention.check_rows(db, experiment=experiment),
         },
         status_code=status_code,
         headers=NO_STORE,  # it lists every participant's link

@@ -13,7 +13,7 @@ from app.markdown import render_markdown
 from app.middleware import NO_STORE
 from app.models import utcnow
 from app.schemas import AdvanceIn, ConsentIn, QuestionnaireIn, StageOut
-from app.services import enrolment, flow, study
+from app.services import anchors, enrolment, flow, study
 from app.services.labelling import get_participant
 
 router = APIRouter()
@@ -53,6 +53,11 @@ def participant_page(token: str, request: Request, db: SessionDep) -> HTMLRespon
     }
     if stage.kind == "samples":
         context["samples"] = study.sample_videos(db, experiment_id=participant.experiment_id)
+        context["anchor_groups"] = anchors.for_samples(db, experiment=experiment)
+    if stage.condition is not None:  # the rating page's key (?) shows them again
+        context["anchors"] = anchors.for_condition(
+            db, experiment=experiment, kind=stage.condition.kind, n_classes=len(stage.condition.classes)
+        )
     if stage.kind in ("consent", "thanks"):  # a self-enrolled participant's way out: codes, redirect
         context["completion"] = enrolment.completion(db, participant=participant)
         context["completion_redirect_s"] = enrolment.REDIRECT_S

@@ -23,7 +23,7 @@ from sqlalchemy import func, or_, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.errors import NotFound
-from app.models import Clip, Participant, Query, SampleVideo
+from app.models import ClassAnchor, Clip, Participant, Query, SampleVideo
 
 _RANGE = re.compile(r"^bytes=(\d*)-(\d*)$")
 _REF = re.compile(r"^(\d{1,19})-([A-Za-z0-9_-]{22})$")
@@ -47,7 +47,7 @@ class ByteRange:
 class Video:
     """A stored video, without its bytes: what to stream, and how big it is."""
 
-    model: type[Clip] | type[SampleVideo]
+    model: type[Clip] | type[SampleVideo] | type[ClassAnchor]
     id: int
     size: int
     mime_type: str
@@ -93,12 +93,14 @@ def participant_sample_url(token: str, sample_id: int) -> str:
 # --- who may see which ----------------------------------------------------------------------
 
 
-def _video(session: Session, model: type[Clip] | type[SampleVideo], video_id: int, *where: object) -> Video:
+def _video(
+    session: Session, model: type[Clip] | type[SampleVideo] | type[ClassAnchor], video_id: int, *where: object
+) -> Video:
     row = session.execute(
         select(func.length(model.video), model.mime_type).where(model.id == video_id, *where)  # type: ignore[arg-type]
     ).first()
     if row is None:
-        raise NotFound("unknown clip" if model is Clip else "unknown sample video")
+        raise NotFound({Clip: "unknown clip", SampleVideo: "unknown sample video"}.get(model, "unknown anchor"))
     return Video(model, video_id, int(row[0] or 0), row[1])
 
 
@@ -122,6 +124,11 @@ def clip_for_researcher(session: Session, *, clip_id: int) -> Video:
 def sample_for_experiment(session: Session, *, experiment_id: int, sample_id: int) -> Video:
     """A sample video of this experiment (for its participants, and its researchers)."""
     return _video(session, SampleVideo, sample_id, SampleVideo.experiment_id == experiment_id)
+
+
+def anchor_for_experiment(session: Session, *, experiment_id: int, anchor_id: int) -> Video:
+    """A class anchor of this experiment (app.services.anchors), for its participants and researchers."""
+    return _video(session, ClassAnchor, anchor_id, ClassAnchor.experiment_id == experiment_id)
 
 
 # --- bytes ----------------------------------------------------------------------------------

@@ -449,6 +449,10 @@ def clone_experiment(
                 mime_type=sample.mime_type, segment_id=None,
             )
         )
+    from app.services import anchors  # (it uses this module's upload checks)
+
+    anchors.copy_anchors(session, source=experiment, target=copy)
+    attention.copy_checks(session, source=experiment, target=copy)
     session.commit()
     return copy
 

@@ -6,7 +6,7 @@
  *
  * This module ties the page together; each part has its own module: the outbox and its retries
  * (outbox.js, on retry.js, which study.js shares), the clip players and preloading (clips.js),
- * the stage and its timer (stage.js), the keys (keys.js).
+ * the stage and its timer (stage.js), the keys (keys.js), the class anchors' overlay (anchors.js).
  *
  * Opening the page starts the participant (POST start): the GET of the page only reads, so a
  * link preview starts nothing.
@@ -27,6 +27,7 @@
  * /advance and reload the page. The server's answers are told apart by their error `code`.
  */
 
+import { startAnchors } from "./anchors.js";
 import { Players, queryKey } from "./clips.js";
 import { Keys, onTap } from "./keys.js";
 import { Outbox, newLabelId } from "./outbox.js";
@@ -668,4 +669,7 @@ class Labeller {
 }
 
 const root = document.getElementById("rater");
-if (root) new Labeller(root).start();
+if (root) {
+  startAnchors(); // first: while its overlay is open, it keeps the keys from the labeller
+  new Labeller(root).start();
+}
