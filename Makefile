@@ -8,7 +8,7 @@ TORCH  ?= torch==2.13.0
 WORKERS ?= 1
 APT    := DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends
 
-.PHONY: run test system-deps test-deps clean bench bench-learning bench-load
+.PHONY: run test system-deps test-deps clean bench bench-learning bench-load bench-study
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -45,6 +45,11 @@ bench-learning: $(STAMP) system-deps
 
 bench-load: $(STAMP) system-deps
 	MUJOCO_GL=egl $(PY) -m benchmarks.load
+
+# The paper's human study replayed through the web app and workers (long: two 30-minute
+# conditions, then training to 1 M steps; see benchmarks/study.py).
+bench-study: $(STAMP) system-deps
+	MUJOCO_GL=egl $(PY) -m benchmarks.study
 
 clean:
 	rm -rf $(VENV) data .pytest_cache

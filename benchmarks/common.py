@@ -346,3 +346,25 @@ def wait_for_web_app(port: int, *, path: str = "/static/style.css", timeout_s: f
         except httpx.HTTPError:
             time.sleep(0.2)
     raise RuntimeError("the web app did not start")
+
+
+def update_marked_section(path: Path, heading: str, start_marker: str, end_marker: str, section: str) -> None:
+    """Replace what lies between `start_marker` and `end_marker` (markers included) with
+    `section`, which begins and ends with them; or append `## heading` and the section.
+
+    The heading stays outside the markers, so `update_section` rewriting another `## `
+    section up to the next heading never takes a start marker with it. Nothing else in the
+    file changes.
+    """
+    if not (section.lstrip().startswith(start_marker) and section.rstrip().endswith(end_marker)):
+        raise ValueError("the section must begin and end with its markers")
+    text = path.read_text() if path.exists() else DOCS_PREAMBLE
+    start, end = text.find(start_marker), text.find(end_marker)
+    if start >= 0 and end > start:
+        text = text[:start] + section.strip("\n") + text[end + len(end_marker):]
+    else:
+        text = text.rstrip("\n") + f"\n\n## {heading}\n\n" + section.strip("\n") + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text if text.endswith("\n") else text + "\n")
+    tmp.replace(path)
