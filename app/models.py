@@ -12,6 +12,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     Float,
@@ -468,8 +469,19 @@ class Metric(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
+class CheckpointStore(str, enum.Enum):
+    """Where a checkpoint's bytes live (setting CHECKPOINT_STORE, docs in README's scaling section)."""
+
+    database = "database"  # chunks in checkpoint_chunk: any worker on any host can resume
+    directory = "directory"  # files under the saving worker's DATA_DIR: that host only
+
+
 class Checkpoint(Base):
-    """A saved reward model (and policy) version of a run."""
+    """A saved reward model (and policy) version of a run.
+
+    Only the newest few versions of a run keep their bytes (CHECKPOINT_KEEP); older rows keep
+    their metadata (steps, labels) and get `pruned_at`.
+    """
 
     __tablename__ = "checkpoint"
     __table_args__ = (UniqueConstraint("run_id", "version", name="uq_checkpoint_version"),)
@@ -477,9 +489,28 @@ class Checkpoint(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
     version: Mapped[int] = mapped_column(Integer)
-    path: Mapped[str] = mapped_column(String(500))
+    store: Mapped[str] = mapped_column(String(20), default=CheckpointStore.directory.value, server_default="directory")
+    # The folder, in the directory store; None in the database store.
+    path: Mapped[str | None] = mapped_column(String(500), nullable=True)
+    # The packed checkpoint (a tar of its files) in the database store: its size and SHA-256.
+    size_bytes: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    pruned_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     env_steps: Mapped[int] = mapped_column(Integer)
     n_labels: Mapped[int] = mapped_column(Integer)
     # Exactly which labels this reward model was trained on.
     label_ids: Mapped[list[int]] = mapped_column(JSON, default=list)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class CheckpointChunk(Base):
+    """One piece of a database-stored checkpoint, in order of `seq`: pieces keep each row and
+    each read small (a checkpoint is several MB, mostly the candidate pool)."""
+
+    __tablename__ = "checkpoint_chunk"
+    __table_args__ = (UniqueConstraint("checkpoint_id", "seq", name="uq_checkpoint_chunk_seq"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    checkpoint_id: Mapped[int] = mapped_column(ForeignKey("checkpoint.id"), index=True)
+    seq: Mapped[int] = mapped_column(Integer)
+    data: Mapped[bytes] = mapped_column(LargeBinary)
