@@ -9,6 +9,8 @@ from typing import Annotated, Any
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from app.models import CheckpointStore
+
 
 class Settings(BaseSettings):
     """Process-wide configuration. Environment variables override each field by name."""
@@ -19,7 +21,21 @@ class Settings(BaseSettings):
         default="sqlite:///./data/rbrl.db",
         description="SQLAlchemy URL. SQLite by default; postgresql+psycopg://... for scale-out.",
     )
-    data_dir: Path = Field(default=Path("./data"), description="Checkpoints and other files live here.")
+    data_dir: Path = Field(
+        default=Path("./data"),
+        description="This process's files: the checkpoint cache (or the checkpoints, with CHECKPOINT_STORE=directory).",
+    )
+    # --- checkpoints (trainer.checkpoints; README "Scaling out") ---
+    checkpoint_store: CheckpointStore = Field(
+        default=CheckpointStore.database,
+        description=(
+            "Where the trainer keeps checkpoints: `database` (any worker on any host can resume a run; "
+            "the default, SQLite too) or `directory` (under the saving worker's DATA_DIR: one host only)."
+        ),
+    )
+    checkpoint_keep: int = Field(
+        default=3, ge=1, description="Checkpoint versions per run that keep their bytes; older ones keep only steps and labels."
+    )
     host: str = Field(default="127.0.0.1", description="Address the web app binds to.")
     port: int = Field(default=8000, description="Port the web app listens on.")
     public_url: str | None = Field(

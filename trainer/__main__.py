@@ -32,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     # Before the slow imports (torch, MuJoCo), so a Ctrl-C while starting stops cleanly too.
     signal.signal(signal.SIGINT, _request_stop)
     signal.signal(signal.SIGTERM, _request_stop)
+    from trainer.checkpoints import CheckpointOptions
     from trainer.rl.envs import route_mujoco_warnings
     from trainer.worker import work
 
@@ -45,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         worker_id=args.worker_id,
         poll_s=args.poll,
         max_runs=args.max_runs,
+        checkpoint_options=CheckpointOptions(store=settings.checkpoint_store, keep=settings.checkpoint_keep),
     )
     engine.dispose()
     return 0

@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import datetime, timedelta
+from typing import BinaryIO
 
 import numpy as np
-from sqlalchemy import case, func, or_, select, update
+from sqlalchemy import case, delete, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from app.models import (
     Assignment,
     Checkpoint,
+    CheckpointChunk,
+    CheckpointStore,
     Clip,
     Label,
     Metric,
@@ -288,13 +293,71 @@ def latest_checkpoint(session: Session, *, run_id: int) -> Checkpoint | None:
     )
 
 
+CHECKPOINT_CHUNK_BYTES = 4 * 1024 * 1024
+"""Bytes per checkpoint_chunk row: small enough to write and read one at a time on any backend."""
+
+
 def add_checkpoint(
-    session: Session, *, run_id: int, version: int, path: str, env_steps: int, label_ids: list[int]
+    session: Session,
+    *,
+    run_id: int,
+    version: int,
+    env_steps: int,
+    label_ids: list[int],
+    path: str | None = None,
+    packed: BinaryIO | None = None,
 ) -> Checkpoint:
+    """Record a checkpoint: a folder `path` (directory store) or the bytes read from `packed`
+    (database store, written in chunks with their size and SHA-256); one transaction."""
+    if (path is None) == (packed is None):
+        raise ValueError("a checkpoint is either a path or packed bytes")
     row = Checkpoint(
-        run_id=run_id, version=version, path=path, env_steps=env_steps, n_labels=len(label_ids),
-        label_ids=label_ids,
+        run_id=run_id, version=version, env_steps=env_steps, n_labels=len(label_ids), label_ids=label_ids,
+        store=(CheckpointStore.directory if packed is None else CheckpointStore.database).value, path=path,
     )
     session.add(row)
+    session.flush()
+    if packed is not None:
+        digest, size, seq = hashlib.sha256(), 0, 0
+        while data := packed.read(CHECKPOINT_CHUNK_BYTES):
+            chunk = CheckpointChunk(checkpoint_id=row.id, seq=seq, data=data)
+            session.add(chunk)
+            session.flush()
+            session.expunge(chunk)  # keep one chunk in memory at a time
+            digest.update(data)
+            size += len(data)
+            seq += 1
+        row.sha256, row.size_bytes = digest.hexdigest(), size
     session.commit()
     return row
+
+
+def checkpoint_chunks(session: Session, *, checkpoint_id: int) -> Iterator[bytes]:
+    """A database-stored checkpoint's bytes, chunk by chunk in order (one in memory at a time)."""
+    ids = session.scalars(
+        select(CheckpointChunk.id).where(CheckpointChunk.checkpoint_id == checkpoint_id).order_by(CheckpointChunk.seq)
+    ).all()
+    for chunk_id in ids:
+        data = session.scalar(select(CheckpointChunk.data).where(CheckpointChunk.id == chunk_id))
+        if data is not None:
+            yield data
+
+
+def prune_checkpoints(session: Session, *, run_id: int, keep: int) -> list[Checkpoint]:
+    """Drop the bytes of all but the run's newest `keep` intact checkpoints; their rows stay
+    (steps, labels) and get `pruned_at`. Returns the rows pruned now; commits."""
+    if keep < 1:
+        raise ValueError("keep at least one checkpoint")
+    old = list(session.scalars(
+        select(Checkpoint)
+        .where(Checkpoint.run_id == run_id, Checkpoint.pruned_at.is_(None))
+        .order_by(Checkpoint.version.desc())
+        .offset(keep)
+    ))
+    if old:
+        session.execute(delete(CheckpointChunk).where(CheckpointChunk.checkpoint_id.in_([c.id for c in old])))
+        now = utcnow()
+        for row in old:
+            row.pruned_at = now
+    session.commit()
+    return old

@@ -14,6 +14,7 @@ import copy
 import json
 import logging
 import os
+import shutil
 import socket
 import threading
 import time
@@ -31,7 +32,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from app.db import session_scope
 from app.models import Experiment, Run, RunStatus, utcnow
-from trainer import store
+from trainer import checkpoints, store
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.config import RunConfig, run_config_from_experiment
 from trainer.rl.envs import (
@@ -103,6 +104,7 @@ class FeedbackLoop:
         reward_env: LearnedRewardVecEnv,
         clips: ClipWriter,
         progress: _Progress,
+        checkpoint_options: checkpoints.CheckpointOptions = checkpoints.CheckpointOptions(),
         stop: threading.Event,
     ) -> None:
         self.session_factory = session_factory
@@ -114,6 +116,7 @@ class FeedbackLoop:
         self.reward_env = reward_env
         self.clips = clips
         self.progress = progress
+        self.checkpoint_options = checkpoint_options
         self.stop = stop
         self.rng = np.random.default_rng(config.seed)
         self.lease_lost = False
@@ -238,8 +241,9 @@ class FeedbackLoop:
     def save_checkpoint(self, session: Session, model: PPO, steps: int) -> None:
         """Save the policy, the reward model and what resuming needs, as the run's next version."""
         self.progress.version += 1
-        directory = self.config.checkpoint_dir / f"v{self.progress.version:05d}"
-        directory.mkdir(parents=True, exist_ok=True)
+        directory = checkpoints.version_dir(self.config.checkpoint_dir, self.progress.version)
+        shutil.rmtree(directory, ignore_errors=True)  # a version's folder holds this save only
+        directory.mkdir(parents=True)
         torch.save(self.ensemble.checkpoint_state(), directory / "reward_model.pt")
         model.save(directory / "ppo.zip")  # policy, its optimizer and the step count
         # What else a resumed run needs to go on as if never stopped.
@@ -251,11 +255,12 @@ class FeedbackLoop:
             (directory / "reward_scale.json").write_text(json.dumps(self.reward_env.scaler.state_dict()))
         (directory / "rng.json").write_text(json.dumps(self.rng.bit_generator.state))
         torch.save(torch.get_rng_state(), directory / "torch_rng.pt")
-        store.add_checkpoint(
+        checkpoints.save(
             session,
+            options=self.checkpoint_options,
             run_id=self.run_id,
             version=self.progress.version,
-            path=str(directory),
+            directory=directory,
             env_steps=steps,
             label_ids=list(self.progress.trained_label_ids),
         )
@@ -383,6 +388,7 @@ def train_run(
     worker_id: str,
     data_dir: Path,
     stop: threading.Event,
+    checkpoint_options: checkpoints.CheckpointOptions = checkpoints.CheckpointOptions(),
 ) -> RunStatus:
     """Train one claimed run until its total steps (done), a stop request (queued again) or lost lease."""
     with session_scope(session_factory) as session:
@@ -395,7 +401,12 @@ def train_run(
         steps_per_segment = experiment.segment_steps or segment_steps_for(experiment.segment_seconds or 1.5, dt)
         config = run_config_from_experiment(experiment, run, segment_steps=steps_per_segment, data_dir=data_dir)
         checkpoint = store.latest_checkpoint(session, run_id=run_id)
-        resume_from = Path(checkpoint.path) if checkpoint is not None else None
+        # Any worker resumes: the newest version, unpacked into this worker's cache (or its folder).
+        resume_from = (
+            checkpoints.unpack(session, checkpoint, checkpoint_dir=config.checkpoint_dir)
+            if checkpoint is not None
+            else None
+        )
         progress = _Progress()
         if checkpoint is not None:
             progress = _Progress(version=checkpoint.version, trained_label_ids=tuple(checkpoint.label_ids))
@@ -440,6 +451,7 @@ def train_run(
             reward_env=reward_env,
             clips=clips,
             progress=progress,
+            checkpoint_options=checkpoint_options,
             stop=stop,
         )
         if resume_from is not None:
@@ -483,6 +495,7 @@ def work(
     poll_s: float = 2.0,
     max_runs: int | None = None,
     lease_s: float = 120.0,
+    checkpoint_options: checkpoints.CheckpointOptions = checkpoints.CheckpointOptions(),
 ) -> int:
     """Claim and train runs until stopped (or `max_runs` runs have ended, done or failed).
 
@@ -500,7 +513,8 @@ def work(
         log.info("worker %s: claimed run %s", worker_id, run_id)
         try:
             status = train_run(
-                session_factory=session_factory, run_id=run_id, worker_id=worker_id, data_dir=data_dir, stop=stop
+                session_factory=session_factory, run_id=run_id, worker_id=worker_id, data_dir=data_dir, stop=stop,
+                checkpoint_options=checkpoint_options,
             )
             log.info("worker %s: run %s ended as %s", worker_id, run_id, status.value)
         except Exception as exc:
