@@ -39,7 +39,7 @@ from app.conditions import parse_conditions
 from app.db import make_engine, make_session_factory
 from app.errors import ServiceError
 from app.models import Experiment, Run, utcnow
-from app.services import accounts, enrolment, overview, researcher
+from app.services import accounts, capacity, enrolment, overview, researcher
 from app.settings import Settings, get_settings
 
 # The first words `python -m app` hands on to this module.
@@ -200,7 +200,24 @@ def _status_json(status: overview.StudyStatus) -> dict[str, Any]:
         "started_at": e.started_at.isoformat() if e.started_at else None,
         "participants": status.participants, "stages": dict(status.stages), "runs": status.runs,
         "labels": status.labels, "labels_by_condition": status.labels_by_condition,
+        **_capacity_json(status.capacity),
     }  # fmt: skip
+
+
+def _capacity_json(c: capacity.Capacity) -> dict[str, Any]:
+    return {
+        "workers": [{"id": w.worker_id, "alive": w.alive, "run": w.run_id, "seen_at": w.seen_at.isoformat()}
+                    for w in c.workers],
+        "workers_alive": c.alive, "training": c.training,
+        "labelling": [p.participant_code for p in c.labelling], "waiting": [p.participant_code for p in c.waiting],
+        "warning": c.warning,
+    }  # fmt: skip
+
+
+def _workers_line(c: capacity.Capacity) -> str:
+    alive = [w for w in c.workers if w.alive]
+    doing = [f"{w.worker_id} {'run ' + str(w.run_id) if w.run_id is not None else 'polling'}" for w in alive]
+    return f"{len(alive)} alive" + (": " + " · ".join(doing) if doing else "")
 
 
 def _counts(counts: Sequence[tuple[str, int]]) -> str:
@@ -229,6 +246,12 @@ def status(settings: Settings, session: Session, args: argparse.Namespace) -> in
         print(f"  participants  {s.participants}{_counts(s.stages)}")
         print(f"  runs          {sum(s.runs.values())}{_counts(list(s.runs.items()))}")
         print(f"  labels        {s.labels}{_counts(list(s.labels_by_condition.items()))}")
+        c = s.capacity
+        print(f"  workers       {_workers_line(c)}")
+        print(f"  training      {'runs ' + ', '.join(map(str, c.training)) if c.training else 'none of its runs'}")
+        print(f"  labelling     {len(c.labelling)}, waiting for clips {len(c.waiting)}")
+        if c.warning:
+            print(f"  WARNING       {c.warning}")
     return 0
 
 

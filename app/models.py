@@ -514,3 +514,18 @@ class CheckpointChunk(Base):
     checkpoint_id: Mapped[int] = mapped_column(ForeignKey("checkpoint.id"), index=True)
     seq: Mapped[int] = mapped_column(Integer)
     data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class WorkerHeartbeat(Base):
+    """A trainer worker's latest sign of life, written by trainer.worker.work every `beat_s` while
+    it polls and trains (a thread of its own, so a long rollout does not make it look dead).
+    The run's lease says who owns a run; this says which workers exist and what they do now."""
+
+    __tablename__ = "worker_heartbeat"
+
+    worker_id: Mapped[str] = mapped_column(String(200), primary_key=True)  # host:pid
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("run.id"), nullable=True)  # None: polling
+    beat_s: Mapped[float] = mapped_column(Float)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    seen_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, index=True)
+    stopped_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # stopped cleanly

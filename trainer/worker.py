@@ -35,6 +35,7 @@ from app.models import Experiment, Run, RunStatus, utcnow
 from trainer import checkpoints, store
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.config import RunConfig, run_config_from_experiment
+from trainer.heartbeat import Heartbeat
 from trainer.rl.envs import (
     PhysicsStateInfo,
     env_dt,
@@ -495,36 +496,45 @@ def work(
     poll_s: float = 2.0,
     max_runs: int | None = None,
     lease_s: float = 120.0,
+    heartbeat_s: float = 5.0,
     checkpoint_options: checkpoints.CheckpointOptions = checkpoints.CheckpointOptions(),
 ) -> int:
     """Claim and train runs until stopped (or `max_runs` runs have ended, done or failed).
 
     Returns the number of runs that ended here; runs given back (stop, yield) don't count.
+    Meanwhile a heartbeat every `heartbeat_s` says the worker is alive and what it trains
+    (trainer.heartbeat; the dashboard and `python -m app status` show it).
     """
     worker_id = worker_id or default_worker_id()
     trained = 0
-    while not stop.is_set() and (max_runs is None or trained < max_runs):
-        with session_scope(session_factory) as session:
-            run = store.claim_run(session, worker_id=worker_id, lease_s=lease_s)
-            run_id = run.id if run is not None else None
-        if run_id is None:
-            stop.wait(poll_s)
-            continue
-        log.info("worker %s: claimed run %s", worker_id, run_id)
-        try:
-            status = train_run(
-                session_factory=session_factory, run_id=run_id, worker_id=worker_id, data_dir=data_dir, stop=stop,
-                checkpoint_options=checkpoint_options,
-            )
-            log.info("worker %s: run %s ended as %s", worker_id, run_id, status.value)
-        except Exception as exc:
-            log.exception("run %s failed", run_id)
-            status = RunStatus.failed
+    heartbeat = Heartbeat(session_factory, worker_id=worker_id, beat_s=heartbeat_s).start()
+    try:
+        while not stop.is_set() and (max_runs is None or trained < max_runs):
             with session_scope(session_factory) as session:
-                store.finish_run(
-                    session, run_id=run_id, worker_id=worker_id, status=RunStatus.failed, error=repr(exc)[:2000]
+                run = store.claim_run(session, worker_id=worker_id, lease_s=lease_s)
+                run_id = run.id if run is not None else None
+            if run_id is None:
+                stop.wait(poll_s)
+                continue
+            log.info("worker %s: claimed run %s", worker_id, run_id)
+            heartbeat.set_run(run_id)
+            try:
+                status = train_run(
+                    session_factory=session_factory, run_id=run_id, worker_id=worker_id, data_dir=data_dir, stop=stop,
+                    checkpoint_options=checkpoint_options,
                 )
-        if status in (RunStatus.done, RunStatus.failed):
-            trained += 1
+                log.info("worker %s: run %s ended as %s", worker_id, run_id, status.value)
+            except Exception as exc:
+                log.exception("run %s failed", run_id)
+                status = RunStatus.failed
+                with session_scope(session_factory) as session:
+                    store.finish_run(
+                        session, run_id=run_id, worker_id=worker_id, status=RunStatus.failed, error=repr(exc)[:2000]
+                    )
+            heartbeat.set_run(None)
+            if status in (RunStatus.done, RunStatus.failed):
+                trained += 1
+    finally:
+        heartbeat.stop()
     return trained
 

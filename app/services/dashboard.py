@@ -35,6 +35,7 @@ from app.models import (
 from app.models import Query as QueryRow
 from app.services.attention import AttentionResult
 from app.services.attention import results as attention_results
+from app.services.capacity import Capacity, capacity
 from app.services.consistency import Consistency, consistency_rows
 from app.vocabulary import (
     PREFERENCE,
@@ -127,6 +128,8 @@ class Dashboard:
     consistency: tuple[Consistency, ...] = ()
     # Per participant, with attention checks on (the experiment's attention_share): checks passed.
     attention: tuple[AttentionResult, ...] = ()
+    # Workers alive, the runs they train, who labels and who waits for clips (app.services.capacity).
+    capacity: Capacity | None = None
 
     @property
     def live(self) -> bool:
@@ -456,6 +459,7 @@ def build(session: Session, *, experiment_id: int, now: datetime, run_id: int | 
         attention=tuple(attention_results(session, experiment=experiment))
         if experiment.attention_share and run_id is None
         else (),
+        capacity=capacity(session, now=now, experiment_id=experiment_id),
     )
 
 
@@ -488,6 +492,13 @@ def fields(dashboard: Dashboard) -> dict[str, str]:
     """Every number on the page, formatted, by the `data-key` of the element that shows it."""
     out: dict[str, str] = {"generated-at": dashboard.generated_at.strftime("%H:%M:%S UTC")}
     out["participants"] = _fmt_int(dashboard.participants)
+    if dashboard.capacity is not None:
+        c = dashboard.capacity
+        out["workers-alive"] = _fmt_int(c.alive)
+        out["training"] = ", ".join(str(r) for r in c.training) or "none"
+        out["labelling"] = _fmt_int(len(c.labelling))
+        out["waiting"] = _fmt_int(len(c.waiting))
+        out["capacity-warning"] = c.warning or ""
     for r in dashboard.runs:
         p = f"run-{r.run.id}"
         out[f"{p}-status"] = r.run.status
@@ -600,6 +611,19 @@ def summary(dashboard: Dashboard) -> dict[str, Any]:
         "live": dashboard.live,
         "layout": layout(dashboard),
         "participants": dashboard.participants,
+        "capacity": None
+        if dashboard.capacity is None
+        else {
+            "workers": [
+                {"id": w.worker_id, "alive": w.alive, "run_id": w.run_id, "seen_at": _iso(w.seen_at)}
+                for w in dashboard.capacity.workers
+            ],
+            "workers_alive": dashboard.capacity.alive,
+            "training": dashboard.capacity.training,
+            "labelling": [p.participant_code for p in dashboard.capacity.labelling],
+            "waiting": [p.participant_code for p in dashboard.capacity.waiting],
+            "warning": dashboard.capacity.warning,
+        },
         "runs": [
             {
                 "id": r.run.id,

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from app.conditions import parse_conditions
 from app.models import Checkpoint, Experiment, Label, Metric, Participant, Query, QueryStatus, Run, RunStatus
+from app.services.capacity import Capacity, capacity
 from app.services.researcher import participant_rows
 from app.vocabulary import given
 
@@ -74,6 +75,7 @@ class StudyStatus:
     runs: dict[str, int]  # run status -> runs, every status, in RunStatus order
     labels: int  # labels given for real (app.vocabulary.given)
     labels_by_condition: dict[str, int]  # condition name -> labels, in the experiment's order
+    capacity: Capacity  # workers alive, this study's runs they train, who labels and who waits
 
 
 def study_status(session: Session, *, experiment: Experiment, now: datetime) -> StudyStatus:
@@ -104,4 +106,5 @@ def study_status(session: Session, *, experiment: Experiment, now: datetime) -> 
         runs=runs,
         labels=sum(by_condition.values()),
         labels_by_condition=by_condition,
+        capacity=capacity(session, now=now, experiment_id=experiment.id),
     )

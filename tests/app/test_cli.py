@@ -274,6 +274,9 @@ def test_status_counts_participants_by_stage_runs_by_status_and_labels(
         "  participants  3: not started 2 · consent 1",
         "  runs          6: waiting 4 · queued 2",
         "  labels        0",
+        "  workers       0 alive",
+        "  training      none of its runs",
+        "  labelling     0, waiting for clips 0",
     ]
     code, _, err = run_cli(capsys, "status", "999")
     assert code == 2 and err == "error: no such experiment\n"

@@ -1,0 +1,65 @@
+"""The worker's heartbeat, written while `work()` polls and trains, read as alive or dead."""
+
+from __future__ import annotations
+
+import threading
+import time
+from datetime import timedelta
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.models import WorkerHeartbeat, utcnow
+from app.services import capacity
+from trainer.heartbeat import Heartbeat
+from trainer.worker import work
+
+
+def _row(session_factory: sessionmaker[Session], worker_id: str) -> WorkerHeartbeat | None:
+    with session_factory() as session:
+        return session.get(WorkerHeartbeat, worker_id)
+
+
+def test_the_heartbeat_keeps_coming_reports_its_run_and_stops(session_factory: sessionmaker[Session]) -> None:
+    beat = Heartbeat(session_factory, worker_id="w", beat_s=0.05).start()
+    first = _row(session_factory, "w")
+    assert first is not None and first.run_id is None and first.stopped_at is None
+    time.sleep(0.3)
+    later = _row(session_factory, "w")
+    assert later is not None and later.seen_at > first.seen_at
+    with session_factory() as session:
+        assert [w.alive for w in capacity.workers(session, now=utcnow())] == [True]
+    beat.stop()
+    with session_factory() as session:
+        (state,) = capacity.workers(session, now=utcnow())
+        assert not state.alive  # gone at once, not after missed beats
+
+
+def test_a_worker_that_stops_beating_is_dead_after_three_missed_beats(session_factory: sessionmaker[Session]) -> None:
+    beat = Heartbeat(session_factory, worker_id="w", beat_s=5)
+    beat.beat_now()  # never started: no more beats come, as from a killed process
+    row = _row(session_factory, "w")
+    assert row is not None
+    assert capacity.is_alive(row, row.seen_at + timedelta(seconds=15))
+    assert not capacity.is_alive(row, row.seen_at + timedelta(seconds=15.1))
+
+
+def test_work_beats_while_it_polls_and_says_so_when_it_stops(session_factory: sessionmaker[Session], tmp_path) -> None:
+    stop = threading.Event()
+    thread = threading.Thread(
+        target=work,
+        kwargs=dict(session_factory=session_factory, data_dir=tmp_path, stop=stop, worker_id="poller", poll_s=0.05,
+                    heartbeat_s=0.05),
+    )  # fmt: skip
+    thread.start()
+    try:
+        deadline = time.monotonic() + 20
+        while (row := _row(session_factory, "poller")) is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert row is not None and row.run_id is None  # polling: no run to train
+        with session_factory() as session:
+            assert [(w.worker_id, w.alive) for w in capacity.workers(session, now=utcnow())] == [("poller", True)]
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+    row = _row(session_factory, "poller")
+    assert row is not None and row.stopped_at is not None
