@@ -9,18 +9,16 @@ from datetime import datetime, timedelta
 from typing import BinaryIO
 
 import numpy as np
-from sqlalchemy import case, delete, func, or_, select, update
+from sqlalchemy import delete, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from app.models import (
-    Assignment,
     Checkpoint,
     CheckpointChunk,
     CheckpointStore,
     Clip,
     Label,
     Metric,
-    Participant,
     Query,
     QueryStatus,
     Run,
@@ -28,48 +26,42 @@ from app.models import (
     Segment,
     utcnow,
 )
+from app.services.capacity import NEED_NOW, NO_NEED, RunNeed, run_needs
 from app.services.consistency import trains_on_repeats
 from app.vocabulary import RATING, trainable
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData, array_from_bytes, array_to_bytes
 
 
-def _has_people(run_id_column):  # type: ignore[no-untyped-def]
-    """SQL: someone has started the study and has not finished this run's condition yet."""
-    return (
-        select(Assignment.id)
-        .join(Participant, Participant.id == Assignment.participant_id)
-        .where(
-            Assignment.run_id == run_id_column,
-            Assignment.finished_at.is_(None),
-            Participant.stage_started_at.is_not(None),
-        )
-        .exists()
+def _claimable(now: datetime):  # type: ignore[no-untyped-def]
+    """SQL: a queued run, or a running one whose worker's lease has expired."""
+    return or_(
+        Run.status == RunStatus.queued.value,
+        (Run.status == RunStatus.running.value) & (Run.lease_expires_at < now),
     )
+
+
+def _by_need(run_ids: list[int], needs: dict[int, RunNeed]) -> list[int]:
+    """Runs in claim order (app.services.capacity): people labelling it now, then a participant's
+    next condition, then later ones, each by arrival; runs nobody needs last, by id."""
+    return sorted(run_ids, key=lambda r: needs[r].key if r in needs else (NO_NEED, 0, r))
 
 
 def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime | None = None) -> Run | None:
     """Atomically take a queued run, or a running one whose worker's lease has expired.
 
-    Runs that people are labelling (or about to) come first: they must have clips ready.
-    The conditional UPDATE is the lock: of two workers racing for one run, one updates a row
-    and the other updates none and tries the next candidate.
+    The run people need soonest comes first (app.services.capacity.run_needs): a participant's
+    second condition must not take the worker while another participant waits for clips of
+    their current one. The conditional UPDATE is the lock: of two workers racing for one run,
+    one updates a row and the other updates none and tries the next candidate.
     """
     now = now or utcnow()
-    claimable = or_(
-        Run.status == RunStatus.queued.value,
-        (Run.status == RunStatus.running.value) & (Run.lease_expires_at < now),
-    )
-    order = (case((_has_people(Run.id), 0), else_=1), Run.id)
-    for _ in range(20):
-        # PostgreSQL: FOR UPDATE SKIP LOCKED lets concurrent workers pass over each other's
-        # candidate; SQLite has one writer and no row locks, so SQLAlchemy leaves it out there.
-        run_id = session.scalar(
-            select(Run.id).where(claimable).order_by(*order).limit(1).with_for_update(skip_locked=True)
-        )
-        if run_id is None:
-            session.commit()
-            return None
+    claimable = _claimable(now)
+    candidates = list(session.scalars(select(Run.id).where(claimable)))
+    if not candidates:
+        session.commit()
+        return None
+    for run_id in _by_need(candidates, run_needs(session, now=now)):
         result = session.execute(
             update(Run)
             .where(Run.id == run_id, claimable)
@@ -86,17 +78,20 @@ def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime
     return None
 
 
-def should_yield(session: Session, *, run_id: int) -> bool:
-    """True when nobody labels this run any more and a queued run has people waiting for clips.
+def should_yield(session: Session, *, run_id: int, now: datetime | None = None) -> bool:
+    """True when a run waiting for a worker is needed sooner than this one (the claim order).
 
     The worker then checkpoints and releases its run (it resumes later) and takes the other:
-    with fewer workers than runs, people's time goes first.
+    with fewer workers than runs, people's time goes first. Runs needed equally soon never
+    yield to each other, so two of them cannot take turns at the worker without end.
     """
-    if session.scalar(select(_has_people(run_id))):
+    now = now or utcnow()
+    needs = run_needs(session, now=now)
+    mine = needs[run_id].need if run_id in needs else NO_NEED
+    if mine == NEED_NOW:
         return False
-    return bool(session.scalar(select(
-        select(Run.id).where(Run.status == RunStatus.queued.value, _has_people(Run.id)).exists()
-    )))
+    waiting = session.scalars(select(Run.id).where(_claimable(now), Run.id != run_id))
+    return any(other in needs and needs[other].need < mine for other in waiting)
 
 
 def renew_lease(session: Session, *, run_id: int, worker_id: str, lease_s: float, env_steps: int) -> bool:

@@ -27,6 +27,7 @@ from app.vocabulary import condition_name
 NEED_NOW = 0
 NEED_NEXT = 1
 NEED_LATER = 2
+NO_NEED = 3  # nobody who has started will label the run
 
 # A worker that missed this many heartbeats in a row is taken for dead.
 MISSED_BEATS = 3

@@ -6,6 +6,7 @@ import uuid
 from datetime import timedelta
 
 from fastapi.testclient import TestClient
+from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import Run, RunStatus, utcnow
@@ -129,3 +130,60 @@ def test_concurrent_workers_claim_each_run_exactly_once(session_factory: session
         results = list(pool.map(claim_all, [f"w{i}" for i in range(6)]))
     claimed = [run_id for result in results for run_id in result]
     assert sorted(claimed) == sorted(run_ids)
+
+
+def _two_condition_participants(session_factory: sessionmaker[Session]) -> tuple[list[int], list[int]]:
+    """Two participants of a study (rating, then preference) who arrived in order, both in their
+    first condition now. Returns each one's runs, in their condition order."""
+    from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+    from app.models import Experiment
+    from app.services import flow
+    from app.services.experiments import assign, create_participant, create_run
+
+    conditions = [RatingCondition(n_classes=2), PreferenceCondition()]
+    with session_factory() as session:
+        experiment = Experiment(name="s", env_id="HalfCheetah-v5", flow="study", practice_queries=0,
+                                condition_minutes=10, conditions=dump_conditions(conditions))  # fmt: skip
+        session.add(experiment)
+        session.flush()
+        people = []
+        for _ in range(2):
+            participant = create_participant(session, experiment=experiment)
+            runs = [create_run(session, experiment=experiment, condition=c) for c in conditions]
+            for position, run in enumerate(runs):
+                assign(session, participant=participant, run=run, position=position)
+            people.append((participant, [r.id for r in runs]))
+        session.commit()
+        now = utcnow()
+        for participant, _ in people:
+            flow.start(session, participant=participant, now=now)
+            first = next(s.index for s in flow.stages_of(session, participant) if s.kind == "condition")
+            flow.enter_stage(session, participant=participant, index=first, now=now)
+        return people[0][1], people[1][1]
+
+
+def test_a_participants_current_condition_is_claimed_before_anyones_later_one(
+    session_factory: sessionmaker[Session],
+) -> None:
+    first, second = _two_condition_participants(session_factory)
+    # By id the first participant's second run comes before the second participant's current one.
+    assert first[1] < second[0]
+    with session_factory() as session:
+        claimed = [store.claim_run(session, worker_id=f"w{i}", lease_s=60).id for i in range(4)]
+    assert claimed == [first[0], second[0], first[1], second[1]]
+
+
+def test_a_later_condition_yields_to_a_current_one_and_current_ones_never_to_each_other(
+    session_factory: sessionmaker[Session],
+) -> None:
+    first, second = _two_condition_participants(session_factory)
+    with session_factory() as session:
+        # Two workers took the first participant's runs before anyone else needed a worker.
+        for run_id in first:
+            session.execute(update(Run).where(Run.id == run_id).values(status=RunStatus.running.value, worker_id="w"))
+        session.commit()
+        assert store.should_yield(session, run_id=first[1])  # the second participant waits
+        assert not store.should_yield(session, run_id=first[0])  # its participant labels it now
+        session.execute(update(Run).where(Run.id == second[0]).values(status=RunStatus.running.value, worker_id="x"))
+        session.commit()
+        assert not store.should_yield(session, run_id=first[1])  # nobody needs a worker sooner
