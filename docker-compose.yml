@@ -2,8 +2,9 @@
 #   SITE_ADDRESS=study.lab.example RESEARCHER_PASSWORD=... docker compose up --scale trainer=4
 # Only the proxy is published (443 HTTPS, 80 redirecting to it); the web app's plain HTTP stays
 # on the compose network, and it believes X-Forwarded-* from the proxy's fixed address only.
-# Workers claim runs from the database; checkpoints live on a shared volume so any worker
-# can resume any run. Trainer hosts with an NVIDIA GPU render clips on it (EGL on the NVIDIA
+# Workers claim runs from the database and keep checkpoints there (CHECKPOINT_STORE=database),
+# so any worker on any host can resume any run; rbrl-data is each host's own cache, never
+# shared and safe to lose (README "Scaling out"). Trainer hosts with an NVIDIA GPU render clips on it (EGL on the NVIDIA
 # driver): add -f docker-compose.gpu.yml.
 
 x-app: &app
@@ -12,9 +13,10 @@ x-app: &app
   environment:
     DATABASE_URL: postgresql+psycopg://rbrl:rbrl@postgres:5432/rbrl
     DATA_DIR: /data
+    CHECKPOINT_STORE: database  # the default, said here: rbrl-data below is only a cache
     MUJOCO_GL: egl
   volumes:
-    - rbrl-data:/data
+    - rbrl-data:/data  # per host: the newest checkpoint unpacked, and temporary files
 
 services:
   postgres:

@@ -1,52 +1,78 @@
-"""The worker stops cleanly, checkpoints, and another worker resumes the run where it stopped."""
+"""The worker stops cleanly, checkpoints, and another worker, on another host (another, empty
+DATA_DIR), resumes the run where it stopped, from the checkpoint in the database."""
 
 from __future__ import annotations
 
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import pytest
+import torch
+from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.conditions import RatingCondition, dump_conditions
-from app.models import Checkpoint, Experiment, Metric, Run
-from app.settings import Settings
-from app.services.experiments import create_run
-from trainer import store
-from trainer.rl.segments import load_pool
+from app.conditions import RatingCondition
+from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Experiment, Metric, Run
+from tests.conftest import make_study
+from trainer import checkpoints, store
+from trainer.checkpoints import CheckpointOptions
+from trainer.rl.render import EncodedClip
+from trainer.rl.segments import SegmentData, load_pool
 from trainer.worker import train_run
 
-pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
+pytestmark = pytest.mark.slow
+
+KEEP = 2
 
 
-def make_run(session_factory: sessionmaker[Session], total_steps: int) -> int:
+def make_labelled_run(
+    session_factory: sessionmaker[Session], client: TestClient, segment: SegmentData, clip: EncodedClip,
+    total_steps: int,
+) -> int:
+    """A short run with 5 labels already given, so its reward model trains before it stops."""
+    study = make_study(session_factory, condition=RatingCondition(n_classes=2), segment=segment, clip=clip)
     with session_factory() as session:
-        condition = RatingCondition(n_classes=2)
-        experiment = Experiment(
-            name="resume", env_id="HalfCheetah-v5", flow="open", conditions=dump_conditions([condition]),
-            total_steps=total_steps, queue_size=2,
-            trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}},
-        )
-        session.add(experiment)
-        session.flush()
-        run = create_run(session, experiment=experiment, condition=condition)
+        experiment = session.get(Experiment, study.experiment_id)
+        run = session.get(Run, study.run_id)
+        assert experiment is not None and run is not None
+        experiment.total_steps = run.total_steps = total_steps
+        experiment.queue_size, experiment.retrain_every = 2, 5
+        experiment.trainer_config = {"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}}
         session.commit()
-        return run.id
+    for rating in (0, 1, 1, 0, 1):
+        query_id = client.get(f"/api/participant/{study.token}/next").json()["query_id"]
+        r = client.post(f"/api/participant/{study.token}/labels",
+                        json={"id": uuid.uuid4().hex, "query_id": query_id, "rating": rating})
+        assert r.status_code < 300, r.text
+    return study.run_id
 
 
-def test_a_stopped_run_resumes_from_its_checkpoint(settings: Settings, session_factory: sessionmaker[Session]) -> None:
-    run_id = make_run(session_factory, total_steps=5120)
+def reward_weights(session_factory: sessionmaker[Session], checkpoint: Checkpoint, cache: Path) -> list[dict]:
+    with session_factory() as session:
+        folder = checkpoints.unpack(session, checkpoint, checkpoint_dir=cache)
+    return torch.load(folder / "reward_model.pt", weights_only=False)["members"]
+
+
+def test_a_stopped_run_resumes_on_another_host_from_its_checkpoint(
+    session_factory: sessionmaker[Session], client: TestClient, real_segment: SegmentData, real_clip: EncodedClip,
+    tmp_path: Path,
+) -> None:
+    run_id = make_labelled_run(session_factory, client, real_segment, real_clip, total_steps=5120)
+    options = CheckpointOptions(store=CheckpointStore.database, keep=KEEP)
+    host_a, host_b = tmp_path / "host-a", tmp_path / "host-b"
     stop = threading.Event()
     with session_factory() as session:
         assert store.claim_run(session, worker_id="a", lease_s=60).id == run_id
     first = threading.Thread(
         target=train_run,
-        kwargs=dict(session_factory=session_factory, run_id=run_id, worker_id="a", data_dir=settings.data_dir, stop=stop),
+        kwargs=dict(session_factory=session_factory, run_id=run_id, worker_id="a", data_dir=host_a, stop=stop,
+                    checkpoint_options=options),
     )
     first.start()
-    deadline = time.monotonic() + 180
+    deadline = time.monotonic() + 240
     while time.monotonic() < deadline:
         with session_factory() as session:
             if session.get(Run, run_id).env_steps >= 1536:
@@ -61,23 +87,46 @@ def test_a_stopped_run_resumes_from_its_checkpoint(settings: Settings, session_f
         checkpoint = store.latest_checkpoint(session, run_id=run_id)
         assert run.status == "queued" and run.worker_id is None
         assert checkpoint is not None and checkpoint.env_steps == run.env_steps
-        stopped_at = run.env_steps
+        assert checkpoint.store == "database" and checkpoint.n_labels == 5  # its reward model has trained
+        stopped_at, stopped_version = run.env_steps, checkpoint.version
+        session.expunge(checkpoint)
     assert 1536 <= stopped_at < 5120
-    assert len(load_pool(Path(checkpoint.path) / "pool.npz")) > 0
+    trained = reward_weights(session_factory, checkpoint, tmp_path / "inspect-a")
+    assert len(load_pool(checkpoints.version_dir(tmp_path / "inspect-a", stopped_version) / "pool.npz")) > 0
 
+    assert not host_b.exists()
     with session_factory() as session:
         assert store.claim_run(session, worker_id="b", lease_s=60).id == run_id
-    status = train_run(session_factory=session_factory, run_id=run_id, worker_id="b", data_dir=settings.data_dir,
-                       stop=threading.Event())
+    status = train_run(session_factory=session_factory, run_id=run_id, worker_id="b", data_dir=host_b,
+                       stop=threading.Event(), checkpoint_options=options)
     assert status.value == "done"
     with session_factory() as session:
         steps = session.scalars(
             select(Metric.step).where(Metric.run_id == run_id, Metric.name == "env_steps").order_by(Metric.id)
         ).all()
-        versions = session.scalars(select(Checkpoint.version).where(Checkpoint.run_id == run_id)).all()
+        rows = session.scalars(select(Checkpoint).where(Checkpoint.run_id == run_id).order_by(Checkpoint.version)).all()
+        with_bytes = set(session.scalars(
+            select(CheckpointChunk.checkpoint_id).where(CheckpointChunk.checkpoint_id.in_([r.id for r in rows]))
+        ).all())
+        for row in rows:
+            session.expunge(row)
         assert session.get(Run, run_id).env_steps >= 5120  # whole rollouts: a stop mid-rollout shifts them
     resumed = [step for step in steps if step > stopped_at]
-    # The second worker went on from the checkpoint: no step count went backwards.
+    # The second worker went on from the checkpoint: the same env step, no step count went backwards.
     assert resumed and resumed[0] == stopped_at + 512
     assert steps == sorted(steps)
-    assert versions == sorted(set(versions))
+    versions = [r.version for r in rows]
+    assert versions == list(range(1, len(rows) + 1)) and versions[-1] > stopped_version
+    # No new labels came: b trained no more, so its final reward model is the one it resumed
+    # with, a's weights (not a fresh model's).
+    final = rows[-1]
+    assert final.label_ids == checkpoint.label_ids
+    for got, want in zip(reward_weights(session_factory, final, tmp_path / "inspect-b"), trained, strict=True):
+        assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+    # Only the newest versions keep their bytes; the others keep their steps and labels.
+    assert with_bytes == {r.id for r in rows[-KEEP:]}
+    assert all(r.pruned_at is not None and r.env_steps > 0 for r in rows[:-KEEP])
+    # b's DATA_DIR is a cache of the newest version only.
+    assert [p.name for p in (host_b / "checkpoints" / f"run-{run_id}").iterdir() if p.is_dir()] == [
+        checkpoints.version_dir(Path(), versions[-1]).name
+    ]
