@@ -113,8 +113,11 @@ def unpack(session: Session, checkpoint: Checkpoint, *, checkpoint_dir: Path) ->
         packed.seek(0)
         staging = Path(tempfile.mkdtemp(dir=checkpoint_dir, prefix=".unpack-"))
         try:
-            with tarfile.open(fileobj=packed, mode="r") as archive:
-                archive.extractall(staging, filter="data")  # plain files only, inside `staging`
+            try:
+                with tarfile.open(fileobj=packed, mode="r") as archive:
+                    archive.extractall(staging, filter="data")  # plain files only, inside `staging`
+            except tarfile.TarError as exc:
+                raise CheckpointUnavailable(f"{name} cannot be unpacked: {exc}") from exc
             staging.rename(folder)
         finally:
             shutil.rmtree(staging, ignore_errors=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import threading
 from pathlib import Path
 
@@ -118,6 +119,13 @@ def test_corrupt_or_missing_bytes_are_refused_with_the_checkpoints_name(
         session.commit()
     with pytest.raises(CheckpointUnavailable, match=rf"checkpoint v1 of run {study.run_id} .*missing from the database"):
         unpack(session_factory, row, host_b)
+
+    # Intact bytes that are no checkpoint archive (written by something else) are refused too.
+    with session_factory() as session:
+        store.add_checkpoint(session, run_id=study.run_id, version=2, env_steps=2000, label_ids=[],
+                             packed=io.BytesIO(b"not a tar archive" * 100))
+    with pytest.raises(CheckpointUnavailable, match=rf"checkpoint v2 of run {study.run_id} .*cannot be unpacked"):
+        unpack(session_factory, latest(session_factory, study.run_id), host_b)
 
 
 def test_a_directory_checkpoint_resumes_on_its_own_host_only(
