@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import Final
 
 from sqlalchemy import ColumnElement, case, func
@@ -129,12 +129,15 @@ class ConditionState(str, enum.Enum):
 @dataclass(frozen=True)
 class ActiveTime:
     """A condition's active window: from its start to the earliest of now, its end (if timed)
-    and its finish (when the participant moved on)."""
+    and its finish (when the participant moved on), less the time it stood still with no clip
+    on offer (its pauses): the clock counts only time with a clip on offer."""
 
     state: ConditionState
     started_at: datetime | None
     until: datetime | None  # None while not started
-    minutes: float
+    minutes: float  # active minutes: the window less its pauses
+    paused_minutes: float = 0.0  # pauses within the window, the one going on included
+    paused: bool = False  # standing still now, for want of clips
 
     @property
     def over(self) -> bool:
@@ -150,21 +153,44 @@ class ActiveTime:
         return self.labels_per_minute(labels) if self.over else None
 
 
+def current_end(ends_at: datetime | None, paused_since: datetime | None, now: datetime) -> datetime | None:
+    """A timed condition's end as of now: the stored end (finished pauses already moved it on)
+    plus the pause going on, if any; the clock stands still while no clip is on offer."""
+    if ends_at is None or paused_since is None:
+        return ends_at
+    return ends_at + max(timedelta(0), now - paused_since)
+
+
 def active_time(
-    *, started_at: datetime | None, ends_at: datetime | None, finished_at: datetime | None, now: datetime
+    *,
+    started_at: datetime | None,
+    ends_at: datetime | None,
+    finished_at: datetime | None,
+    now: datetime,
+    paused_s: float = 0.0,
+    paused_since: datetime | None = None,
 ) -> ActiveTime:
-    """The one rule for a condition's state and active window (dashboard, export, pages)."""
+    """The one rule for a condition's state and active window (dashboard, export, pages).
+
+    `paused_s` are the finished pauses (each moved `ends_at` on by its length) and
+    `paused_since` the start of the one going on (app.services.labelling pauses and resumes).
+    """
     if started_at is None:
         return ActiveTime(ConditionState.not_started, None, None, 0.0)
+    end = current_end(ends_at, paused_since if finished_at is None else None, now)
     if finished_at is not None:
         state = ConditionState.finished
-    elif ends_at is not None and now >= ends_at:
+    elif end is not None and now >= end:
         state = ConditionState.time_up
     else:
         state = ConditionState.labelling
-    until = min(t for t in (now, ends_at, finished_at) if t is not None)
-    minutes = max(0.0, (until - started_at).total_seconds() / 60)
-    return ActiveTime(state, started_at, until, minutes)
+    until = min(t for t in (now, end, finished_at) if t is not None)
+    ongoing = max(0.0, (until - paused_since).total_seconds()) if paused_since is not None else 0.0
+    paused = paused_s + ongoing
+    minutes = max(0.0, ((until - started_at).total_seconds() - paused) / 60)
+    return ActiveTime(
+        state, started_at, until, minutes, paused / 60, paused_since is not None and state is ConditionState.labelling
+    )
 
 
 # --- metric names ----------------------------------------------------------------------------
@@ -181,6 +207,11 @@ class MetricName:
     REWARD_ACCURACY: Final = "reward_accuracy"
     LABELS_USED: Final = "labels_used"  # labels the newest reward model trained on
     REWARD_TRAIN_SECONDS: Final = "reward_train_seconds"
+    # Per rollout: the mean env return of the episodes that ended in it, and how many did.
+    ROLLOUT_TRUE_RETURN: Final = "rollout_true_return"
+    ROLLOUT_EPISODES: Final = "rollout_episodes"
+    # After each retraining: Spearman of predicted vs true return over unlabelled candidates.
+    REWARD_SPEARMAN: Final = "reward_spearman"
 
 
 # The reward model's metrics, as the dashboard's plot shows them.

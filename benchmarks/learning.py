@@ -50,8 +50,8 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_ENVS = ("HalfCheetah-v5", "Walker2d-v5")
-DEFAULT_CLASSES = (2, 3, 4, 5, 6)
+DEFAULT_ENVS = ("HalfCheetah-v5", "Hopper-v5")
+DEFAULT_CLASSES = (2, 3, 4, 6)
 # The paper's Walker (DeepMind Control) never ends an episode early. Walker2d-v5 by default ends
 # one when the walker falls; with a learned reward that leaks the task through the episode length
 # and, since segments never cross an episode's end, the reward model would never see a fall.
@@ -65,8 +65,8 @@ RUN_FIELDS = (
     "labels_used", "queries_asked", "reward_accuracy", "reward_spearman", "wall_s",
 )
 ROUND_FIELDS = (
-    "env", "condition", "seed", "env_steps", "queries", "labels", "labels_total", "reward_loss",
-    "reward_accuracy", "reward_epochs", "reward_spearman", "class_counts", "train_s",
+    "env", "condition", "seed", "env_steps", "labels_total", "reward_loss", "reward_accuracy",
+    "reward_spearman", "class_counts", "train_s",
 )
 
 
@@ -84,41 +84,42 @@ class Size:
     labels_per_round: int
     first_feedback: int
     feedback_every: int
-    n_envs: int
-    reward_epochs: int
     final_rollouts: int
     """Final return = episode-weighted mean over this many last rollouts in which episodes ended."""
 
 
-# Sized from measurements on the 2-core machine (docs/benchmarks.md, "Learning"): PPO there ran
-# 100–700 env steps/s per job depending on the neighbours' load, and retraining the ensemble on
-# 100 labels took 10–80 s; 42 runs took 52 minutes with two jobs. Far smaller than the paper.
+# The RbRL authors' schedule (their Walker scripts: 1,000 labels, 100 every 20,000 steps) on
+# 1 M steps, the size at which published PPO figures are given (docs/benchmarks.md, "Learning").
 DEFAULT_SIZE = Size(
-    envs=DEFAULT_ENVS, classes=DEFAULT_CLASSES, preference=True, ceiling=True, seeds=3, steps=30_720,
-    label_budget=100, labels_per_round=50, first_feedback=4096, feedback_every=10_240, n_envs=4,
-    reward_epochs=20, final_rollouts=2,
+    envs=DEFAULT_ENVS, classes=DEFAULT_CLASSES, preference=True, ceiling=True, seeds=3, steps=1_000_000,
+    label_budget=1000, labels_per_round=100, first_feedback=4096, feedback_every=20_000, final_rollouts=10,
 )
 QUICK_SIZE = Size(
-    envs=("HalfCheetah-v5",), classes=(4,), preference=True, ceiling=False, seeds=1, steps=4096,
-    label_budget=20, labels_per_round=10, first_feedback=2048, feedback_every=2048, n_envs=4,
-    reward_epochs=20, final_rollouts=1,
+    envs=("HalfCheetah-v5",), classes=(4,), preference=True, ceiling=True, seeds=1, steps=3072,
+    label_budget=12, labels_per_round=6, first_feedback=512, feedback_every=1024, final_rollouts=1,
 )
+# Small networks and one epoch: the quick size checks the wiring, not the learning.
+QUICK_PPO = {"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1}
+QUICK_REWARD = {"hidden_size": 32, "n_hidden_layers": 2, "epochs": 5}
 
 
 def condition_label(condition: str) -> str:
-    if condition.startswith("rating-n"):
-        rest = condition[len("rating-n"):]
+    if condition.startswith("rating-"):
+        rest = condition[len("rating-"):]
         n, _, option = rest.partition("+")
         return f"RbRL n={n}" + (f" ({option})" if option else "")
     return {"preference": "PbRL", "true-reward": "PPO, true reward"}.get(condition, condition)
 
 
-def build_configs(size: Size, *, terminate: bool, seed0: int = 0, reward_options: Sequence[str] = ()) -> list[Any]:
-    """Every run of the benchmark, seed-major (all conditions of seed 0 first), PbRL first."""
-    from trainer.rl.reward_model import RewardModelConfig
+def build_configs(
+    size: Size, *, terminate: bool, seed0: int = 0, reward_options: Sequence[str] = (), quick: bool = False,
+    via: str = "store",
+) -> list[Any]:
+    """Every run of the benchmark, seed-major (all conditions of seed 0 first), the ceiling first."""
     from research.synthetic import SyntheticConfig
 
-    reward = RewardModelConfig(epochs=size.reward_epochs)
+    reward = dict(QUICK_REWARD) if quick else {}
+    ppo = dict(QUICK_PPO) if quick else {}
     overrides = [_parse_override(option) for option in reward_options]
     configs = []
     for seed in range(seed0, seed0 + size.seeds):
@@ -127,18 +128,19 @@ def build_configs(size: Size, *, terminate: bool, seed0: int = 0, reward_options
             common = dict(
                 env_id=env_id, env_kwargs=kwargs, total_steps=size.steps, label_budget=size.label_budget,
                 labels_per_round=size.labels_per_round, first_feedback_steps=size.first_feedback,
-                feedback_every=size.feedback_every, n_envs=size.n_envs, seed=seed, reward=reward,
+                feedback_every=size.feedback_every, seed=seed, reward=reward, ppo=ppo, via=via,
             )
+            if size.ceiling:
+                configs.append(SyntheticConfig(feedback="true-reward", **common))
             if size.preference:
                 configs.append(SyntheticConfig(feedback="preference", **common))
             for n in size.classes:
                 configs.append(SyntheticConfig(feedback="rating", n_classes=n, **common))
             for key, value in overrides:
                 for n in size.classes:
-                    options = dataclasses.replace(reward, **{key: value})
-                    configs.append(SyntheticConfig(feedback="rating", n_classes=n, **{**common, "reward": options}))
-            if size.ceiling:
-                configs.append(SyntheticConfig(feedback="true-reward", **common))
+                    configs.append(
+                        SyntheticConfig(feedback="rating", n_classes=n, **{**common, "reward": {**reward, key: value}})
+                    )
     return configs
 
 
@@ -157,46 +159,35 @@ def _parse_override(option: str) -> tuple[str, Any]:
 
 
 def condition_of(config: Any) -> str:
-    """The config's condition, with any reward-model option that differs from the benchmark's."""
+    """The config's condition, with any reward-model option the benchmark set on it."""
     name = config.condition
-    if config.feedback == "rating":
-        from trainer.rl.reward_model import RewardModelConfig
-
-        base = dataclasses.asdict(RewardModelConfig(epochs=config.reward.epochs))
-        changed = [f"{k}={v}" for k, v in dataclasses.asdict(config.reward).items() if base[k] != v]
-        if changed:
-            name += "+" + ",".join(changed)
+    options = {k: v for k, v in config.reward.items() if k not in QUICK_REWARD}
+    if config.feedback == "rating" and options:
+        name += "+" + ",".join(f"{k}={v}" for k, v in options.items())
     return name
+
+
+def run_dir(work: Path, config: Any) -> Path:
+    """Where one run keeps its database, checkpoints and rows, so that it can resume."""
+    return work / config.env_id / condition_of(config) / f"seed-{config.seed}"
 
 
 # ---------------------------------------------------------------------------------------------
 # Running
 
 
-def run_one(config: Any) -> dict[str, Any]:
-    """One run (in a worker process): its rollout rows and rounds as plain dicts."""
+def run_one(config: Any, work: Path) -> dict[str, Any]:
+    """One run (in a worker process), resumed from its folder under `work`: rows and rounds as dicts."""
     import torch
 
     from research.synthetic import run_synthetic
 
     torch.set_num_threads(1)
-    result = run_synthetic(config, np.random.default_rng(1_000 + config.seed))
+    result = run_synthetic(config, run_dir(work, config))
     key = {"env": config.env_id, "condition": condition_of(config), "seed": config.seed}
     rows = [{**key, **dataclasses.asdict(row)} for row in result.rows]
     rounds = [
-        {
-            **key,
-            "env_steps": r.env_steps,
-            "queries": r.queries,
-            "labels": r.labels,
-            "labels_total": r.labels_total,
-            "reward_loss": r.report.loss if r.report else math.nan,
-            "reward_accuracy": r.report.accuracy if r.report else math.nan,
-            "reward_epochs": r.report.epochs if r.report else 0,
-            "reward_spearman": r.reward_spearman,
-            "class_counts": " ".join(str(c) for c in r.class_counts),
-            "train_s": r.train_s,
-        }
+        {**key, **dataclasses.asdict(r), "class_counts": " ".join(str(c) for c in r.class_counts)}
         for r in result.rounds
     ]
     return {**key, "rows": rows, "rounds": rounds, "wall_s": result.wall_s}
@@ -209,13 +200,14 @@ def _worker_init() -> None:
 
 
 def run_all(
-    configs: Sequence[Any], *, jobs: int, on_done: Callable[[dict[str, Any], int, int], None] | None = None
+    configs: Sequence[Any], *, jobs: int, work: Path,
+    on_done: Callable[[dict[str, Any], int, int], None] | None = None,
 ) -> list[dict[str, Any]]:
     """All runs on `jobs` processes (in this process when jobs == 1), in config order."""
     results: list[dict[str, Any] | None] = [None] * len(configs)
     if jobs <= 1:
         for i, config in enumerate(configs):
-            results[i] = run_one(config)
+            results[i] = run_one(config, work)
             if on_done:
                 on_done(results[i], sum(r is not None for r in results), len(configs))
     else:
@@ -224,7 +216,7 @@ def run_all(
             os.environ.setdefault(var, "1")
         context = multiprocessing.get_context("spawn")
         with futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_worker_init) as pool:
-            pending = {pool.submit(run_one, config): i for i, config in enumerate(configs)}
+            pending = {pool.submit(run_one, config, work): i for i, config in enumerate(configs)}
             for future in futures.as_completed(pending):
                 i = pending[future]
                 results[i] = future.result()
@@ -319,8 +311,8 @@ def _mean_se(values: Sequence[float]) -> tuple[float, float]:
 
 
 def _condition_order(condition: str) -> tuple[int, int, str]:
-    if condition.startswith("rating-n"):
-        n = int(condition[len("rating-n"):].split("+")[0])
+    if condition.startswith("rating-"):
+        n = int(condition[len("rating-"):].split("+")[0])
         return (0, n, condition)
     return (1 if condition == "preference" else 2, 0, condition)
 
@@ -354,7 +346,7 @@ def summarize(runs: Sequence[dict[str, Any]], *, last: int) -> list[dict[str, An
                 "reward_spearman": _mean_se([r["reward_spearman"] for r in last_rows])[0],
                 "reward_spearman_se": _mean_se([r["reward_spearman"] for r in last_rows])[1],
                 "largest_class": _mean_se([_largest_class_share(r) for r in members])[0]
-                if condition.startswith("rating-n")
+                if condition.startswith("rating-")
                 else math.nan,
                 "wall_s": float(np.mean([r["wall_s"] for r in members])),
                 "steps": int(max(r["rows"][-1]["env_steps"] for r in members)),
@@ -407,7 +399,7 @@ def learning_curves(runs: Sequence[dict[str, Any]], bin_steps: int) -> dict[tupl
 def plot(runs: Sequence[dict[str, Any]], out_dir: Path, *, bin_steps: int) -> list[Path]:
     """learning-<env>.png per env: mean ± SE over seeds of the ground-truth return.
 
-    Runs with a reward-model option (conditions "rating-n4+...") go to a second figure,
+    Runs with a reward-model option (conditions "rating-4+...") go to a second figure,
     learning-<env>-options.png, beside the plain runs of the same n.
     """
     import matplotlib
@@ -420,7 +412,7 @@ def plot(runs: Sequence[dict[str, Any]], out_dir: Path, *, bin_steps: int) -> li
     paths = []
     for env in sorted({env for env, _ in curves}):
         conditions = sorted((c for e, c in curves if e == env), key=_condition_order)
-        ratings = sorted({c.split("+")[0] for c in conditions if c.startswith("rating-n")}, key=_condition_order)
+        ratings = sorted({c.split("+")[0] for c in conditions if c.startswith("rating-")}, key=_condition_order)
         options = sorted({c.split("+", 1)[1] for c in conditions if "+" in c})
         figures = [("", [c for c in conditions if "+" not in c])]
         if options:
@@ -430,7 +422,7 @@ def plot(runs: Sequence[dict[str, Any]], out_dir: Path, *, bin_steps: int) -> li
             fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
             for condition in shown:
                 x, mean, se, n_runs = curves[(env, condition)]
-                if condition.startswith("rating-n"):
+                if condition.startswith("rating-"):
                     shade = ratings.index(condition.split("+")[0]) / max(len(ratings) - 1, 1)
                     variant = condition.split("+", 1)[1] if "+" in condition else None
                     ls = ["-.", ":", (0, (5, 1))][options.index(variant) % 3] if variant else "-"
@@ -510,12 +502,16 @@ def markdown_section(
 ) -> str:
     lines = [SECTION_START, ""]
     lines += [
-        "The paper's synthetic experiment (§5), sized for a 2-core machine: RbRL with n rating classes and "
-        "PbRL, each labelled by an oracle teacher (`research.teachers`: ratings bin the true segment return over "
-        "`DEFAULT_RANGES`; preferences pick the larger true return), with the same label budget and feedback "
-        "schedule (a preference label is one pair of 50-step segments) and the same PPO steps and "
-        "hyperparameters, against PPO on the env's own reward (the ceiling). Queries are chosen by ensemble "
-        "disagreement over a candidate pool 5× the queries needed (`research.synthetic.run_synthetic`).",
+        "The paper's synthetic experiment (§5) run through the product: each learned-reward run is a run of "
+        "the worker (`trainer.worker`: its query selection, clip process, retraining and checkpoints) on a "
+        "SQLite database of its own, whose queries an oracle teacher answers as a participant through the web "
+        "app's own labelling service (`research.synthetic.run_synthetic`; ratings bin the true segment return "
+        "over `research.teachers.DEFAULT_RANGES`; preferences pick the larger true return). Every condition has "
+        "the same label budget and schedule (a preference label is one pair of 50-step segments), the same PPO "
+        "steps and the same PPO settings (each env's rl-baselines3-zoo preset, `trainer.config.PPO_PRESETS`), "
+        "against PPO on the env's own reward (the ceiling). At each rollout end the learner waits until the "
+        "teacher has given what the schedule allows by then, and for the retraining those labels start, so the "
+        "labels come at the same env steps on any machine.",
         "",
         "Commands that produced the files (with their wall time and the machine's 1-minute load average "
         "while they ran; later ones added runs with `--merge`):",
@@ -528,17 +524,17 @@ def markdown_section(
     if size is not None:
         lines += [
             f"- Size: {', '.join(size.envs)}; {size.seeds} seeds; {size.steps:,} PPO env steps per run "
-            f"({size.n_envs} envs × {2048 // size.n_envs} steps per 2,048-step rollout, otherwise "
-            "`trainer.config.PPOConfig`: SB3's MuJoCo defaults); "
+            "(each env's zoo preset); "
             f"label budget {size.label_budget} ({size.labels_per_round} per round, first round at "
-            f"{size.first_feedback:,} steps, then every {size.feedback_every:,}); reward ensemble "
-            f"`RewardModelConfig` defaults but at most {size.reward_epochs} epochs per round. "
-            "The paper trains 4 M steps with 1,000–2,000 labels: this is a small fraction of that.",
+            f"{size.first_feedback:,} steps, then every {size.feedback_every:,}); the worker's default "
+            "reward ensemble (`RewardModelConfig`), retrained once per round. "
+            "The paper trains 4 M steps with 1,000–2,000 labels.",
         ]
     if not terminate:
         lines.append(
-            "- Walker2d-v5 runs with `terminate_when_unhealthy=False` (fixed 1,000-step episodes, like the "
-            "paper's DeepMind Control Walker): the true return still pays the healthy bonus only while upright."
+            "- Walker2d-v5 and Hopper-v5 run with `terminate_when_unhealthy=False` in every condition (fixed "
+            "1,000-step episodes, like the paper's DeepMind Control tasks): a learned reward cannot lean on the "
+            "episode's length, and the true return still pays the healthy bonus only while upright."
         )
     lines += [
         "- Final return: episode-weighted mean ground-truth return over each run's last "
@@ -644,8 +640,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--per-round", type=int, help="queries per feedback round")
     p.add_argument("--feedback-every", type=int, help="env steps between feedback rounds")
     p.add_argument("--first-feedback", type=int, help="env steps before the first round")
-    p.add_argument("--n-envs", type=int, help="env copies per run (a rollout stays 2,048 steps)")
-    p.add_argument("--reward-epochs", type=int, help="most reward-model epochs per round")
+    p.add_argument("--via", choices=("store", "http"), default="store",
+                   help="the teacher answers through the web app's services in process (default) or its HTTP API")
+    p.add_argument("--work", type=Path, help="where each run keeps what resuming needs (default data/learning)")
+    p.add_argument("--conditions", nargs="+", metavar="NAME",
+                   help="run only these conditions (e.g. true-reward preference rating-4)")
     p.add_argument("--no-preference", action="store_true", help="leave PbRL out")
     p.add_argument("--no-ceiling", action="store_true", help="leave PPO on the true reward out")
     p.add_argument(
@@ -676,8 +675,6 @@ def size_from_args(args: argparse.Namespace) -> Size:
         "labels_per_round": args.per_round,
         "feedback_every": args.feedback_every,
         "first_feedback": args.first_feedback,
-        "n_envs": args.n_envs,
-        "reward_epochs": args.reward_epochs,
     }
     size = dataclasses.replace(base, **{k: v for k, v in changes.items() if v is not None})
     if args.no_preference:
@@ -711,13 +708,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         from trainer.rl.envs import route_mujoco_warnings
 
         route_mujoco_warnings()
-        configs = build_configs(size, terminate=args.terminate, seed0=args.seed0, reward_options=args.reward_option)
+        configs = build_configs(
+            size, terminate=args.terminate, seed0=args.seed0, reward_options=args.reward_option, quick=args.quick,
+            via=args.via,
+        )
+        if args.conditions:
+            configs = [c for c in configs if condition_of(c) in args.conditions]
+        work = args.work or (out / "runs" if args.quick else ROOT / "data" / "learning")
         kept: list[dict[str, Any]] = []
         if args.merge and runs_csv.exists():
             kept = read_runs(runs_csv)
             kept_rounds = read_rounds(rounds_csv) if rounds_csv.exists() else []
             for run in kept:
                 run["rounds"] = [r for r in kept_rounds if _key(r) == _key(run)]
+            # A run that stopped short resumes from its folder; a finished one is kept.
+            kept = [run for run in kept if run["rows"] and run["rows"][-1]["env_steps"] >= size.steps]
             have = {_key(run) for run in kept}
             configs = [c for c in configs if (c.env_id, condition_of(c), c.seed) not in have]
         print(f"{len(configs)} runs on {args.jobs} job(s), {len(kept)} kept; writing {runs_csv}", flush=True)
@@ -744,7 +749,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
 
         try:
-            runs = kept + run_all(configs, jobs=args.jobs, on_done=on_done)
+            runs = kept + run_all(configs, jobs=args.jobs, work=work, on_done=on_done)
         finally:
             sampling.set()
         write_rows(runs_csv, (row for r in runs for row in r["rows"]), RUN_FIELDS)

@@ -2,15 +2,16 @@
 
     python -m benchmarks.trainer [--steps 61440] [--repeats 3] [--pace 14]
 
-Both sides: HalfCheetah-v5, the same PPO hyperparameters (trainer.config.PPOConfig), one env,
-one torch thread, on this machine, interleaved (plain, learned, plain, learned, ...). The
-learned-reward run is the real worker (`trainer.worker.train_run`) with everything as
-configured by default: reward model in the loop, segment recording, query selection by
-disagreement, retraining every 10 labels, and clips rendered and encoded in the run's clip
-process, while a scripted rater labels through the real web app (its own process) at
-`--pace` labels per minute (the paper's people gave 14 ratings a minute). The default size
-(30 rollouts, about 1.5 minutes a learned run here) is long enough for that rater's labels to
-retrain the reward model during the measured window; the count is printed.
+Both sides: HalfCheetah-v5, the same PPO settings (the worker's default for the env, its zoo
+preset in `trainer.config.PPO_PRESETS`), one env, one torch thread, on this machine,
+interleaved (plain, learned, plain, learned, ...). The learned-reward run is the real worker
+(`trainer.worker.train_run`) with everything as configured by default: reward model in the
+loop, segment recording, query selection by disagreement, retraining every 10 labels, and clips
+rendered and encoded in the run's clip process, while a scripted rater labels through the real
+web app (its own process) at `--pace` labels per minute (the paper's people gave 14 ratings a
+minute). The default size (30 rollouts, about 1.5 minutes a learned run here) is long enough
+for that rater's labels to retrain the reward model during the measured window; the count is
+printed.
 
 Throughput on both sides is env steps between the first and the last rollout end divided by
 the time between them, so set-up (imports, spawning, the first clips) counts on neither side.
@@ -60,8 +61,8 @@ def _plain_ppo(steps: int, seed: int) -> Rate:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
 
-    from trainer.config import PPOConfig
-    from trainer.rl.ppo import make_ppo
+    from trainer.config import ppo_config
+    from trainer.rl.ppo import make_ppo, normalize_for_ppo
 
     class Clock(BaseCallback):
         def __init__(self) -> None:
@@ -74,10 +75,11 @@ def _plain_ppo(steps: int, seed: int) -> Rate:
         def _on_rollout_end(self) -> None:
             self.marks.append(_mark(self.model.num_timesteps))
 
-    ppo = PPOConfig()
+    ppo = ppo_config("HalfCheetah-v5")  # the worker's default for the env: its zoo preset
     torch.set_num_threads(ppo.torch_threads)
-    # SB3's own env stack (gym.make + Monitor in a DummyVecEnv), nothing of the trainer's.
-    venv = make_vec_env("HalfCheetah-v5", n_envs=1, seed=seed)
+    # SB3's own env stack (gym.make + Monitor in a DummyVecEnv, VecNormalize as the preset
+    # says), nothing of the trainer's.
+    venv = normalize_for_ppo(make_vec_env("HalfCheetah-v5", n_envs=ppo.n_envs, seed=seed), ppo, learned_reward=False)
     model = make_ppo(venv, ppo, seed=seed)
     clock = Clock()
     model.learn(total_timesteps=steps, callback=clock)

@@ -1,45 +1,41 @@
-"""Synthetic feedback experiments: PPO on a learned reward, labelled in-process by an oracle.
+"""Synthetic feedback experiments through the worker's own loop.
 
-The in-process sibling of the worker's `FeedbackLoop` (trainer/worker.py), without database,
-clips or people: between PPO rollouts, once the schedule says so, it
+A learned-reward run here is a real run of the product: an experiment and a run in a SQLite
+database of the run's own folder, trained by the worker (`trainer.worker.work`: its feedback
+loop picks queries, its clip process renders and queues them, it retrains the reward ensemble
+and checkpoints), while a synthetic teacher (research.teachers) answers the queries as a
+participant, either in process through the web app's own service functions or through the
+HTTP API of a web app served for the run (`via="http"`). The label schedule only caps how
+many answers the teacher has given by each env step; which queries, and when the reward model
+retrains, is the worker's business, as with people.
 
-  1. picks queries from the SegmentRecorder's pool by ensemble disagreement (or uniformly):
-     single segments for ratings, disjoint random pairs ranked by preference disagreement
-     for preferences;
-  2. labels them with a synthetic teacher (research.teachers) from each segment's true return;
-  3. retrains the reward ensemble on all labels so far and swaps a RewardSnapshot of it
-     into the learner's LearnedRewardVecEnv.
+A "true-reward" run is plain PPO on the env's own reward with the same PPO settings: the
+ceiling the learned-reward runs are measured against.
 
-A "true-reward" run is plain PPO on the env's own reward with the same hyperparameters: the
-ceiling the learned-reward runs are measured against. Every run records, per rollout, the
-ground-truth episode return (Monitor sits under the reward swap, so it is the env's own).
+Every run is resumable: its folder holds the database and checkpoints (learned reward) or the
+policy, normalisation statistics and rows so far (true reward); running the same config on
+the same folder again goes on from there.
 
-    result = run_synthetic(SyntheticConfig("HalfCheetah-v5", feedback="rating", n_classes=4),
-                           np.random.default_rng(0))
+    result = run_synthetic(SyntheticConfig("HalfCheetah-v5", feedback="rating", n_classes=4), Path("runs/a"))
 """
 
 from __future__ import annotations
 
 import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
 
+import bisect
+import json
 import math
+import threading
 import time
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecEnv
 
-from trainer.config import PPOConfig
-from trainer.rl.envs import make_vec_env, obs_act_dims, route_mujoco_warnings
-from trainer.rl.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer, RewardSnapshot
-from trainer.rl.ppo import make_ppo
-from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
-from trainer.rl.segments import SegmentData, SegmentRecorder, stack_segments
-from trainer.rl.selection import preference_disagreement, rating_disagreement, select_top, select_uniform
+from app.vocabulary import PREFERENCE, RATING, MetricName, condition_name
 from research.teachers import (
     DEFAULT_RANGES,
     PreferenceNoise,
@@ -47,10 +43,14 @@ from research.teachers import (
     RatingNoise,
     RatingRange,
     RatingTeacher,
+    ScriptedRater,
+    TeacherStats,
+    label_queries,
 )
 
-FEEDBACK_KINDS = ("rating", "preference", "true-reward")
-QUERY_SELECTIONS = ("disagreement", "uniform")
+TRUE_REWARD = "true-reward"
+FEEDBACK_KINDS = (RATING, PREFERENCE, TRUE_REWARD)
+VIAS = ("store", "http")
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class SyntheticConfig:
     """One synthetic experiment run: env, feedback kind, label budget and schedule, learner."""
 
     env_id: str
-    feedback: str = "rating"
+    feedback: str = RATING
     """"rating" (RbRL), "preference" (PbRL) or "true-reward" (PPO on the env's reward: the ceiling)."""
     n_classes: int | None = None
     """Rating classes n; required for "rating", ignored otherwise."""
@@ -66,51 +66,55 @@ class SyntheticConfig:
     segment_steps: int = 50
     """Steps per queried segment (the paper's 50)."""
     total_steps: int = 100_000
-    """PPO env steps of the run."""
     label_budget: int = 400
-    """Total queries the teacher is asked over the run; a preference query (one pair) counts as one."""
+    """Answers the teacher gives over the run (skips count); a preference (one pair) is one."""
     labels_per_round: int = 50
-    """Queries due at each feedback round; a round short of candidates leaves the rest due later."""
+    """Answers allowed at each round of the schedule."""
     first_feedback_steps: int = 2048
-    """The first feedback round is at the first rollout end at or after this many env steps."""
+    """The first round opens at this many env steps."""
     feedback_every: int = 10_000
-    """Later rounds follow at the first rollout end at least this many env steps after the last."""
+    """Later rounds open every this many env steps."""
     query_selection: str = "disagreement"
-    """"disagreement" (ensemble std) or "uniform"."""
-    candidates_multiple: int = 5
-    """Disagreement is ranked over up to this many × the queries needed (newest segments first)."""
-    pool_size: int = 2000
-    """Newest unqueried segments kept as candidates."""
-    n_envs: int = 1
-    """Parallel env copies stepped together (DummyVecEnv, one process). A rollout stays
-    `ppo.n_steps` env steps in all: `ppo.n_steps // n_envs` steps of each copy."""
     seed: int = 0
-    """Seeds the env, PPO and the reward ensemble's initial weights."""
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    reward: RewardModelConfig = field(default_factory=RewardModelConfig)
+    ppo: Mapping[str, Any] = field(default_factory=dict)
+    """A `preset` and PPOConfig overrides (trainer.config.ppo_config); the env's preset by default."""
+    reward: Mapping[str, Any] = field(default_factory=dict)
+    """RewardModelConfig overrides; the worker's defaults otherwise."""
+    run: Mapping[str, Any] = field(default_factory=dict)
+    """RunConfig overrides (e.g. queue_size, pool_size, checkpoint_every)."""
     rating_range: RatingRange | None = None
     """The rating teacher's per-step range; None takes research.teachers.DEFAULT_RANGES[env_id]."""
     rating_noise: RatingNoise = field(default_factory=RatingNoise)
     preference_noise: PreferenceNoise = field(default_factory=PreferenceNoise)
+    via: str = "store"
+    """How the teacher reaches the run: "store" (the web app's services, in process) or "http"."""
 
     def __post_init__(self) -> None:
         if self.feedback not in FEEDBACK_KINDS:
             raise ValueError(f"feedback must be one of {FEEDBACK_KINDS}, got {self.feedback!r}")
-        if self.feedback == "rating" and (self.n_classes is None or self.n_classes < 2):
+        if self.feedback == RATING and (self.n_classes is None or self.n_classes < 2):
             raise ValueError(f"rating feedback needs n_classes >= 2, got {self.n_classes}")
-        if self.query_selection not in QUERY_SELECTIONS:
-            raise ValueError(f"query_selection must be one of {QUERY_SELECTIONS}, got {self.query_selection!r}")
-        if self.label_budget < 0 or self.labels_per_round < 1 or self.candidates_multiple < 1:
-            raise ValueError("need label_budget >= 0, labels_per_round >= 1 and candidates_multiple >= 1")
+        if self.via not in VIAS:
+            raise ValueError(f"via must be one of {VIAS}, got {self.via!r}")
+        if self.label_budget < 0 or self.labels_per_round < 1:
+            raise ValueError("need label_budget >= 0 and labels_per_round >= 1")
         if self.segment_steps < 1 or self.total_steps < 1 or self.feedback_every < 1:
             raise ValueError("segment_steps, total_steps and feedback_every must be positive")
-        if self.n_envs < 1 or self.ppo.n_steps % self.n_envs:
-            raise ValueError(f"n_envs must be positive and divide ppo.n_steps ({self.ppo.n_steps}), got {self.n_envs}")
 
     @property
     def condition(self) -> str:
-        """A short name: "rating-n4", "preference" or "true-reward"."""
-        return f"rating-n{self.n_classes}" if self.feedback == "rating" else self.feedback
+        """The condition's name, as the product names it: "rating-4", "preference", or "true-reward"."""
+        if self.feedback == TRUE_REWARD:
+            return TRUE_REWARD
+        return condition_name(self.feedback, self.n_classes)
+
+    def labels_allowed(self, env_steps: int) -> int:
+        """Answers the schedule allows by `env_steps`: a round's worth at the first round and at
+        every `feedback_every` steps after it, up to the budget."""
+        if env_steps < self.first_feedback_steps:
+            return 0
+        rounds = 1 + (env_steps - self.first_feedback_steps) // self.feedback_every
+        return min(self.label_budget, rounds * self.labels_per_round)
 
     def teacher_range(self) -> RatingRange:
         if self.rating_range is not None:
@@ -120,46 +124,48 @@ class SyntheticConfig:
         except KeyError:
             raise ValueError(f"no default rating range for {self.env_id}: pass rating_range") from None
 
+    def rater(self) -> ScriptedRater:
+        if self.feedback == RATING:
+            return ScriptedRater(rating=RatingTeacher(self.teacher_range(), self.rating_noise), n_classes=self.n_classes)
+        return ScriptedRater(preference=PreferenceTeacher(self.preference_noise))
+
 
 @dataclass(frozen=True)
 class RolloutRow:
-    """Progress at the end of one PPO rollout (after that rollout's feedback round, if any)."""
+    """Progress at the end of one PPO rollout."""
 
     env_steps: int
     true_return: float
     """Mean ground-truth return of the episodes that ended during this rollout; NaN if none did."""
     episodes: int
-    """How many episodes ended during this rollout."""
     true_return_last100: float
-    """SB3's own smoothing: mean over its ep_info_buffer (the last ≤ 100 episodes)."""
+    """SB3's own smoothing: mean over the last ≤ 100 episodes."""
     labels_used: int
-    """Labels answered so far (skips excluded); the reward model trains on all of them."""
+    """Labels the newest reward model had trained on."""
     queries_asked: int
-    """Queries put to the teacher so far; bounded by the label budget."""
+    """Answers the teacher had given (skips count)."""
     reward_accuracy: float
-    """Training-label accuracy of the ensemble mean after the latest retraining; NaN before."""
+    """Training-label accuracy of the newest reward model; NaN before the first."""
     reward_spearman: float
-    """Spearman correlation of predicted vs true segment returns over the unlabelled pool after
-    the latest retraining (held out: none of them was a label); NaN before."""
+    """Spearman of predicted vs true returns over unlabelled candidates, after the newest
+    retraining (held out: none of them was a label); NaN before."""
     wall_s: float
-    """Seconds since the run started."""
+    """Seconds since the run started (time the run was stopped between resumes not counted
+    for true-reward runs; counted for learned-reward runs, whose times come from the database)."""
 
 
 @dataclass(frozen=True)
 class FeedbackRound:
-    """One round of queries, labels and reward-model retraining."""
+    """One retraining of the reward model, as the worker logged it."""
 
     env_steps: int
-    queries: int
-    labels: int
-    """Answered in this round (queries minus skips)."""
     labels_total: int
-    report: TrainReport | None
+    reward_loss: float
+    reward_accuracy: float
     reward_spearman: float
     class_counts: tuple[int, ...]
-    """Ratings: how many of all labels so far are in each class. Preferences: (a, b, equal)."""
+    """Ratings: trainable labels so far per class. Preferences: (a, b, equal)."""
     train_s: float
-    """Seconds the round took: selection, labels, retraining and the Spearman check."""
 
 
 @dataclass
@@ -168,11 +174,7 @@ class SyntheticResult:
     rows: list[RolloutRow]
     rounds: list[FeedbackRound]
     wall_s: float
-    model: PPO | None = field(default=None, repr=False, compare=False)
-    """The trained learner (its rollout_buffer holds the last rollout), dropped when pickled."""
-    ensemble: RewardEnsemble | None = field(default=None, repr=False, compare=False)
-    snapshot: RewardSnapshot | None = field(default=None, repr=False, compare=False)
-    """The reward the learner saw during its last rollout."""
+    teacher: TeacherStats | None = None
 
     @property
     def labels_used(self) -> int:
@@ -182,304 +184,374 @@ class SyntheticResult:
     def queries_asked(self) -> int:
         return self.rows[-1].queries_asked if self.rows else 0
 
-    def without_models(self) -> SyntheticResult:
-        """A copy with only plain data, cheap to send between processes."""
-        return SyntheticResult(self.config, self.rows, self.rounds, self.wall_s)
+
+def run_synthetic(config: SyntheticConfig, workdir: Path, *, stop: threading.Event | None = None) -> SyntheticResult:
+    """Train one run to `config.total_steps` (or until `stop`), resuming from `workdir` if it holds one."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    stop = stop or threading.Event()
+    if config.feedback == TRUE_REWARD:
+        return _run_true_reward(config, workdir, stop)
+    return _run_with_teacher(config, workdir, stop)
 
 
-def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Spearman rank correlation (ties get their average rank); NaN for < 2 points or no spread."""
-    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    if x.shape != y.shape or x.ndim != 1:
-        raise ValueError(f"need two (N,) arrays, got {x.shape} and {y.shape}")
-    if x.size < 2:
-        return float("nan")
-    rx, ry = _average_ranks(x), _average_ranks(y)
-    rx, ry = rx - rx.mean(), ry - ry.mean()
-    denominator = math.sqrt(float((rx**2).sum() * (ry**2).sum()))
-    return float((rx * ry).sum() / denominator) if denominator > 0 else float("nan")
+# ---------------------------------------------------------------------------------------------
+# PPO on the true reward
 
 
-def _average_ranks(a: np.ndarray) -> np.ndarray:
-    order = np.argsort(a, kind="stable")
-    ranks = np.empty(a.size)
-    ranks[order] = np.arange(a.size, dtype=np.float64)
-    _, inverse, counts = np.unique(a, return_inverse=True, return_counts=True)
-    return (np.bincount(inverse, weights=ranks) / counts)[inverse]
+def _run_true_reward(config: SyntheticConfig, workdir: Path, stop: threading.Event) -> SyntheticResult:
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecNormalize
 
+    from trainer.config import RunConfig, ppo_config
+    from trainer.rl.envs import make_vec_env, route_mujoco_warnings
+    from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo
 
-class _Labels:
-    """Every label of the run so far, as the arrays the ensemble trains on."""
-
-    def __init__(self) -> None:
-        self.obs: list[np.ndarray] = []
-        self.act: list[np.ndarray] = []
-        self.ratings: list[int] = []
-        self.obs_b: list[np.ndarray] = []
-        self.act_b: list[np.ndarray] = []
-        self.preferences: list[float] = []
-
-    def __len__(self) -> int:
-        return len(self.obs)
-
-
-class SyntheticFeedback:
-    """The feedback schedule of one run: queries, oracle labels, retraining, snapshot swap."""
-
-    def __init__(
-        self,
-        config: SyntheticConfig,
-        *,
-        ensemble: RewardEnsemble,
-        recorder: SegmentRecorder,
-        reward_env: LearnedRewardVecEnv,
-        rng: np.random.Generator,
-    ) -> None:
-        self.config = config
-        self.ensemble = ensemble
-        self.recorder = recorder
-        self.reward_env = reward_env
-        self.rng = rng
-        self.labels = _Labels()
-        self._labels_trained = 0
-        self.queries_asked = 0
-        self.rounds: list[FeedbackRound] = []
-        self.next_round_at = config.first_feedback_steps
-        self.rounds_due = 0
-        self.snapshot = RewardSnapshot.from_ensemble(ensemble)
-        reward_env.set_reward_fn(self.snapshot)
-        # The reward the learner saw during the rollout that just ended (before its round).
-        self.rollout_snapshot = self.snapshot
-        self.rating_teacher = RatingTeacher(config.teacher_range(), config.rating_noise)
-        self.preference_teacher = PreferenceTeacher(config.preference_noise)
-
-    @property
-    def last_accuracy(self) -> float:
-        reports = [r.report for r in self.rounds if r.report is not None]
-        return reports[-1].accuracy if reports else float("nan")
-
-    @property
-    def last_spearman(self) -> float:
-        trained = [r.reward_spearman for r in self.rounds if r.report is not None]
-        return trained[-1] if trained else float("nan")
-
-    def maybe_round(self, env_steps: int) -> FeedbackRound | None:
-        """Run a feedback round if one is due at this rollout end."""
-        self.rollout_snapshot = self.snapshot
-        if env_steps < self.next_round_at:
-            return None
-        self.next_round_at = env_steps + self.config.feedback_every
-        self.rounds_due += 1
-        # Rounds short of candidates leave their queries due for the next round.
-        due = min(self.config.label_budget, self.rounds_due * self.config.labels_per_round) - self.queries_asked
-        if due <= 0:
-            return None
-        return self.run_round(env_steps, due)
-
-    def run_round(self, env_steps: int, n_queries: int) -> FeedbackRound:
-        started = time.perf_counter()
-        if self.config.feedback == "rating":
-            queries, labels = self._rate(n_queries)
-        else:
-            queries, labels = self._prefer(n_queries)
-        self.queries_asked += queries
-        report = None
-        if len(self.labels) > 0 and labels > 0:
-            report = self._retrain()
-            self.snapshot = RewardSnapshot.from_ensemble(self.ensemble)
-            # Between rollouts: the new reward labels the next rollout.
-            self.reward_env.set_reward_fn(self.snapshot)
-        record = FeedbackRound(
-            env_steps=env_steps,
-            queries=queries,
-            labels=labels,
-            labels_total=len(self.labels),
-            report=report,
-            reward_spearman=self._pool_spearman() if report is not None else float("nan"),
-            class_counts=self._class_counts(),
-            train_s=time.perf_counter() - started,
-        )
-        self.rounds.append(record)
-        return record
-
-    # -- queries ---------------------------------------------------------------------------
-
-    def _member_returns(self, segments: list[SegmentData]) -> np.ndarray:
-        return self.ensemble.member_segment_returns(*stack_segments(segments))  # (M, N)
-
-    def _rate(self, needed: int) -> tuple[int, int]:
-        """Ask for `needed` ratings (fewer if the pool is short); returns (asked, answered)."""
-        needed = min(needed, len(self.recorder.pool))
-        if needed == 0:
-            return 0, 0
-        offset, candidates = self.recorder.newest(needed * self.config.candidates_multiple)
-        if self.config.query_selection == "uniform":
-            chosen = select_uniform(len(candidates), needed, self.rng)
-        else:
-            chosen = select_top(rating_disagreement(self._member_returns(candidates)), needed)
-        segments = self.recorder.take([offset + int(i) for i in chosen])
-        ratings = self.rating_teacher.rate_returns(
-            np.array([s.true_return for s in segments]),
-            np.array([s.n_steps for s in segments]),
-            self.config.n_classes,  # type: ignore[arg-type]
-            self.rng,
-        )
-        answered = 0
-        for segment, rating in zip(segments, ratings):
-            if rating < 0:  # skipped
-                continue
-            self.labels.obs.append(segment.observations)
-            self.labels.act.append(segment.actions)
-            self.labels.ratings.append(int(rating))
-            answered += 1
-        return len(segments), answered
-
-    def _prefer(self, needed: int) -> tuple[int, int]:
-        """Ask for `needed` preferences over disjoint pairs; returns (asked, answered)."""
-        needed = min(needed, len(self.recorder.pool) // 2)
-        if needed == 0:
-            return 0, 0
-        offset, candidates = self.recorder.newest(2 * needed * self.config.candidates_multiple)
-        # Disjoint random pairs of candidates; disagreement ranks them.
-        order = self.rng.permutation(len(candidates))
-        pairs = order[: len(order) // 2 * 2].reshape(-1, 2)
-        if self.config.query_selection == "uniform":
-            chosen = select_uniform(len(pairs), needed, self.rng)
-        else:
-            returns = self._member_returns(candidates)
-            chosen = select_top(preference_disagreement(returns[:, pairs[:, 0]], returns[:, pairs[:, 1]]), needed)
-        segments = self.recorder.take([offset + int(j) for i in chosen for j in pairs[i]])
-        seg_a, seg_b = segments[0::2], segments[1::2]
-        answers = self.preference_teacher.prefer_returns(
-            np.array([s.true_return for s in seg_a]),
-            np.array([s.true_return for s in seg_b]),
-            np.array([s.n_steps for s in seg_a]),
-            self.rng,
-            n_steps_b=np.array([s.n_steps for s in seg_b]),
-        )
-        answered = 0
-        for a, b, answer in zip(seg_a, seg_b, answers):
-            if np.isnan(answer):  # skipped
-                continue
-            self.labels.obs.append(a.observations)
-            self.labels.act.append(a.actions)
-            self.labels.obs_b.append(b.observations)
-            self.labels.act_b.append(b.actions)
-            self.labels.preferences.append(float(answer))
-            answered += 1
-        return len(seg_a), answered
-
-    # -- reward model ----------------------------------------------------------------------
-
-    def _retrain(self) -> TrainReport:
-        labels = self.labels
-        # Labels are only ever appended: those past the last round's count are new.
-        new = np.arange(len(labels)) >= self._labels_trained
-        self._labels_trained = len(labels)
-        if self.config.feedback == "rating":
-            return self.ensemble.train_ratings(
-                np.stack(labels.obs), np.stack(labels.act), np.array(labels.ratings),
-                self.config.n_classes,  # type: ignore[arg-type]
-                self.rng, new=new,
-            )
-        return self.ensemble.train_preferences(
-            np.stack(labels.obs), np.stack(labels.act), np.stack(labels.obs_b), np.stack(labels.act_b),
-            np.array(labels.preferences), self.rng, new=new,
-        )
-
-    def _pool_spearman(self) -> float:
-        """Held-out check: predicted vs true returns over (up to 500 of) the unlabelled pool."""
-        _, segments = self.recorder.newest(500)
-        if len(segments) < 2:
-            return float("nan")
-        predicted = self._member_returns(segments).mean(axis=0)
-        return spearman(predicted, np.array([s.true_return for s in segments]))
-
-    def _class_counts(self) -> tuple[int, ...]:
-        if self.config.feedback == "rating":
-            counts = np.bincount(np.array(self.labels.ratings, dtype=np.int64), minlength=self.config.n_classes)
-            return tuple(int(c) for c in counts)
-        prefs = np.array(self.labels.preferences)
-        return (int((prefs == 0).sum()), int((prefs == 1).sum()), int((prefs == 0.5).sum()))
-
-
-class _SyntheticCallback(BaseCallback):
-    """Collects finished episodes during a rollout; runs the feedback schedule at its end."""
-
-    def __init__(self, feedback: SyntheticFeedback | None, started: float) -> None:
-        super().__init__()
-        self.feedback = feedback
-        self.started = started
-        self.rows: list[RolloutRow] = []
-        self._episode_returns: list[float] = []
-
-    def _on_step(self) -> bool:
-        for info in self.locals.get("infos", ()):
-            episode = info.get("episode")
-            if episode is not None:  # Monitor, under the reward swap: the env's own return
-                self._episode_returns.append(float(episode["r"]))
-        return True
-
-    def _on_rollout_end(self) -> None:
-        steps = int(self.model.num_timesteps)
-        feedback = self.feedback
-        if feedback is not None:
-            feedback.maybe_round(steps)
-        buffer = list(self.model.ep_info_buffer or [])
-        self.rows.append(
-            RolloutRow(
-                env_steps=steps,
-                true_return=float(np.mean(self._episode_returns)) if self._episode_returns else float("nan"),
-                episodes=len(self._episode_returns),
-                true_return_last100=float(np.mean([e["r"] for e in buffer])) if buffer else float("nan"),
-                labels_used=len(feedback.labels) if feedback else 0,
-                queries_asked=feedback.queries_asked if feedback else 0,
-                reward_accuracy=feedback.last_accuracy if feedback else float("nan"),
-                reward_spearman=feedback.last_spearman if feedback else float("nan"),
-                wall_s=time.perf_counter() - self.started,
-            )
-        )
-        self._episode_returns = []
-
-
-def run_synthetic(config: SyntheticConfig, rng: np.random.Generator) -> SyntheticResult:
-    """Train PPO for `config.total_steps` with synthetic feedback (or the true reward).
-
-    Args:
-        config: the run.
-        rng: source of query selection, pairing, teacher noise and the ensemble's shuffles.
-    Returns:
-        per-rollout rows, per-round records, the wall time, and the trained learner.
-    """
-    started = time.perf_counter()
     route_mujoco_warnings()
-    torch.set_num_threads(config.ppo.torch_threads)
-    venv = make_vec_env(config.env_id, dict(config.env_kwargs), seed=config.seed, n_envs=config.n_envs)
-    feedback: SyntheticFeedback | None = None
-    ensemble: RewardEnsemble | None = None
-    if config.feedback == "true-reward":
-        env: VecEnv = venv
+    ppo = ppo_config(config.env_id, dict(config.ppo))
+    checkpoint_every = int(config.run.get("checkpoint_every", RunConfig.checkpoint_every))
+    torch.set_num_threads(ppo.torch_threads)
+    venv = make_vec_env(config.env_id, dict(config.env_kwargs), seed=config.seed, n_envs=ppo.n_envs)
+    rows_path, model_path, stats_path = workdir / "rows.json", workdir / "ppo.zip", workdir / "vecnormalize.pkl"
+    rows: list[RolloutRow] = []
+    if model_path.exists():
+        env = normalize_for_ppo(venv, ppo, learned_reward=False)
+        if isinstance(env, VecNormalize):
+            env = VecNormalize.load(str(stats_path), venv)
+        model = load_ppo(model_path, env, ppo)
+        rows = [RolloutRow(**r) for r in json.loads(rows_path.read_text()) if r["env_steps"] <= model.num_timesteps]
     else:
-        obs_dim, act_dim = obs_act_dims(venv)
-        recorder = SegmentRecorder(venv, segment_steps=config.segment_steps, pool_size=config.pool_size)
-        ensemble = RewardEnsemble(obs_dim, act_dim, config.reward, seed=config.seed)
-        # Until the first labels the learner sees the untrained ensemble's reward, as in the worker.
-        reward_env = LearnedRewardVecEnv(recorder, RewardSnapshot.from_ensemble(ensemble))
-        feedback = SyntheticFeedback(config, ensemble=ensemble, recorder=recorder, reward_env=reward_env, rng=rng)
-        env = reward_env
-    buffer_class = RelabellingRolloutBuffer if feedback is not None else None
-    model = make_ppo(env, config.ppo, seed=config.seed, rollout_buffer_class=buffer_class)
-    if feedback is not None:
-        feedback.reward_env.attach(model)
-    callback = _SyntheticCallback(feedback, started)
-    model.learn(total_timesteps=config.total_steps, callback=callback)
+        env = normalize_for_ppo(venv, ppo, learned_reward=False)
+        model = make_ppo(env, ppo, seed=config.seed)
+    offset = rows[-1].wall_s if rows else 0.0
+    started = time.perf_counter()
+
+    class Rows(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.returns: list[float] = []
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                if "episode" in info:  # Monitor, under VecNormalize: the env's own return
+                    self.returns.append(float(info["episode"]["r"]))
+            return not stop.is_set()
+
+        def _on_rollout_end(self) -> None:
+            buffer = list(self.model.ep_info_buffer or [])
+            rows.append(
+                RolloutRow(
+                    env_steps=int(self.model.num_timesteps),
+                    true_return=float(np.mean(self.returns)) if self.returns else math.nan,
+                    episodes=len(self.returns),
+                    true_return_last100=float(np.mean([e["r"] for e in buffer])) if buffer else math.nan,
+                    labels_used=0, queries_asked=0, reward_accuracy=math.nan, reward_spearman=math.nan,
+                    wall_s=offset + time.perf_counter() - started,
+                )
+            )
+            self.returns = []
+
+    callback = Rows()
+    while model.num_timesteps < config.total_steps and not stop.is_set():
+        chunk = min(checkpoint_every, config.total_steps - model.num_timesteps)
+        model.learn(total_timesteps=chunk, callback=callback, reset_num_timesteps=False)
+        # A checkpoint that resuming trusts: the model, its statistics, then the rows up to it.
+        model.save(model_path)
+        if isinstance(env, VecNormalize):
+            env.save(str(stats_path))
+        _write_json(rows_path, [asdict(r) for r in rows if r.env_steps <= model.num_timesteps])
     env.close()
+    return SyntheticResult(config=config, rows=rows, rounds=[], wall_s=rows[-1].wall_s if rows else 0.0)
+
+
+def _write_json(path: Path, value: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(value))
+    tmp.replace(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# A learned reward, taught through the worker's loop
+
+
+@dataclass(frozen=True)
+class _Study:
+    run_id: int
+    token: str
+
+
+def _set_up(session: Any, config: SyntheticConfig) -> _Study:
+    """The run's experiment, run and participant: made on first use, found on a resume."""
+    from sqlalchemy import select
+
+    from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+    from app.models import Experiment, Participant, Run, utcnow
+    from app.services.experiments import assign, create_participant, create_run
+
+    experiment = session.scalar(select(Experiment).limit(1))
+    if experiment is None:
+        condition = (
+            RatingCondition(n_classes=config.n_classes)
+            if config.feedback == RATING
+            else PreferenceCondition()
+        )
+        experiment = Experiment(
+            name=f"synthetic {config.env_id} {config.condition} seed {config.seed}",
+            env_id=config.env_id,
+            env_kwargs=dict(config.env_kwargs),
+            flow="open",
+            conditions=dump_conditions([condition]),
+            segment_seconds=None,
+            segment_steps=config.segment_steps,
+            total_steps=config.total_steps,
+            # One retraining per round of the schedule, as in the authors' experiments.
+            retrain_every=config.labels_per_round,
+            query_selection=config.query_selection,
+            trainer_config={
+                "ppo": dict(config.ppo),
+                "reward": dict(config.reward),
+                # Retraining by env steps, not by the clock: on any machine the same.
+                "retrain_blocking": True,
+                "retrain_idle_s": 1e9,
+                **dict(config.run),
+            },
+        )
+        session.add(experiment)
+        session.flush()
+        run = create_run(session, experiment=experiment, condition=condition, seed=config.seed)
+        participant = create_participant(session, experiment=experiment)
+        assign(session, participant=participant, run=run, position=0, started_at=utcnow())
+        return _Study(run.id, participant.token)
+    run = session.scalar(select(Run).where(Run.experiment_id == experiment.id))
+    participant = session.scalar(select(Participant).where(Participant.experiment_id == experiment.id))
+    return _Study(run.id, participant.token)
+
+
+def _run_with_teacher(config: SyntheticConfig, workdir: Path, stop: threading.Event) -> SyntheticResult:
+    from sqlalchemy import update
+
+    from app.db import make_engine, make_session_factory, session_scope
+    from app.migrate import upgrade
+    from app.models import Run, RunStatus
+    from research.participant_client import InProcessParticipant, ParticipantClient
+    from trainer.rl.envs import route_mujoco_warnings
+    from trainer.worker import work
+
+    route_mujoco_warnings()
+    database_url = f"sqlite:///{workdir / 'run.db'}"
+    upgrade(database_url)
+    engine = make_engine(database_url)
+    factory = make_session_factory(engine)
+    with session_scope(factory) as session:
+        study = _set_up(session, config)
+        # Only this process trains this database's run: one left running was stopped mid-way.
+        session.execute(
+            update(Run)
+            .where(Run.id == study.run_id, Run.status == RunStatus.running.value)
+            .values(status=RunStatus.queued.value, worker_id=None, lease_expires_at=None)
+        )
+    started = time.perf_counter()
+    teacher_stats: TeacherStats | None = None
+    if _run_status(factory, study.run_id) != RunStatus.done.value:
+        server = _WebApp(database_url) if config.via == "http" else None
+        participant = (
+            ParticipantClient(f"{server.url}/p/{study.token}")
+            if server is not None
+            else InProcessParticipant(factory, study.token)
+        )
+        if isinstance(participant, ParticipantClient):
+            participant.start()
+        finished = threading.Event()
+        answered_before = _answers_given(factory, study.run_id)
+        teacher_rng = np.random.default_rng([config.seed, answered_before])
+
+        def allowance() -> int:
+            return config.labels_allowed(_run_steps(factory, study.run_id)) - answered_before
+
+        outcome: dict[str, TeacherStats] = {}
+
+        def teach() -> None:
+            outcome["stats"] = label_queries(
+                participant, factory, config.rater(), rng=teacher_rng, allowance=allowance,
+                done=lambda: finished.is_set() or stop.is_set(),
+            )
+
+        def gate(loop: Any, steps: int) -> None:
+            """Hold the learner at a rollout end until the teacher has given what is due by now,
+            or has nothing left to answer: labels come at the same env steps on any machine."""
+            due = config.labels_allowed(steps)
+            while not stop.is_set() and teacher.is_alive() and _answers_given(factory, study.run_id) < due:
+                if not loop.clips.alive:
+                    raise RuntimeError("the clip process has stopped: no queries can come")
+                if loop.clips.in_flight == 0 and _open_queries(factory, study.run_id) == 0:
+                    return
+                time.sleep(0.02)
+
+        teacher = threading.Thread(target=teach, name="synthetic-teacher", daemon=True)
+        teacher.start()
+        try:
+            work(session_factory=factory, data_dir=workdir, stop=stop, max_runs=1, poll_s=0.2, rollout_gate=gate)
+        finally:
+            finished.set()
+            teacher.join()
+            if isinstance(participant, ParticipantClient):
+                participant.close()
+            if server is not None:
+                server.close()
+        teacher_stats = outcome.get("stats")
+    rows, rounds = _history(factory, study.run_id, config)
+    engine.dispose()
     return SyntheticResult(
-        config=config,
-        rows=callback.rows,
-        rounds=feedback.rounds if feedback else [],
-        wall_s=time.perf_counter() - started,
-        model=model,
-        ensemble=ensemble,
-        snapshot=feedback.rollout_snapshot if feedback else None,
+        config=config, rows=rows, rounds=rounds, wall_s=rows[-1].wall_s if rows else time.perf_counter() - started,
+        teacher=teacher_stats,
     )
+
+
+def _run_status(factory: Any, run_id: int) -> str:
+    from app.models import Run
+
+    with factory() as session:
+        return str(session.get(Run, run_id).status)
+
+
+def _run_steps(factory: Any, run_id: int) -> int:
+    from sqlalchemy import select
+
+    from app.models import Run
+
+    with factory() as session:
+        return int(session.scalar(select(Run.env_steps).where(Run.id == run_id)) or 0)
+
+
+def _answers_given(factory: Any, run_id: int) -> int:
+    from sqlalchemy import func, select
+
+    from app.models import Label
+    from app.vocabulary import answered
+
+    with factory() as session:
+        return int(session.scalar(select(func.count(Label.id)).where(Label.run_id == run_id, *answered())) or 0)
+
+
+def _open_queries(factory: Any, run_id: int) -> int:
+    """Queries waiting for an answer: queued, or on the teacher's screen."""
+    from sqlalchemy import func, select
+
+    from app.models import Query, QueryStatus
+
+    with factory() as session:
+        return int(
+            session.scalar(
+                select(func.count(Query.id)).where(
+                    Query.run_id == run_id, Query.status.in_([QueryStatus.pending.value, QueryStatus.served.value])
+                )
+            )
+            or 0
+        )
+
+
+def _history(factory: Any, run_id: int, config: SyntheticConfig) -> tuple[list[RolloutRow], list[FeedbackRound]]:
+    """Per-rollout rows and per-retraining rounds, from what the worker logged and the labels given."""
+    from sqlalchemy import select
+
+    from app.models import Label, Metric
+    from app.vocabulary import answered, trainable
+
+    with factory() as session:
+        metrics = session.execute(
+            select(Metric.step, Metric.name, Metric.value, Metric.created_at).where(Metric.run_id == run_id)
+            .order_by(Metric.id)
+        ).all()
+        answers = sorted(
+            t for (t,) in session.execute(select(Label.answered_at).where(Label.run_id == run_id, *answered()))
+        )
+        kept = session.execute(
+            select(Label.answered_at, Label.rating, Label.preference).where(Label.run_id == run_id, *trainable())
+        ).all()
+    if not metrics:
+        return [], []
+    t0 = metrics[0].created_at
+    # Everything logged at one rollout end carries its step: the rollout's own figures first,
+    # then (after the teacher's answers) any retraining. A row shows the state at the end of
+    # it all, so answers are counted up to the next rollout end's first metric.
+    by_step: dict[int, list[Any]] = {}
+    for metric in metrics:
+        by_step.setdefault(metric.step, []).append(metric)
+    steps = sorted(by_step)
+    latest: dict[str, float] = {}
+    rows: list[RolloutRow] = []
+    rounds: list[FeedbackRound] = []
+    for i, step in enumerate(steps):
+        logged = {m.name: m for m in by_step[step]}
+        latest.update({m.name: m.value for m in by_step[step]})
+        if MetricName.REWARD_LOSS in logged:
+            trained_at = logged[MetricName.REWARD_LOSS].created_at
+            rounds.append(
+                FeedbackRound(
+                    env_steps=step,
+                    labels_total=int(latest.get(MetricName.LABELS_USED, 0)),
+                    reward_loss=logged[MetricName.REWARD_LOSS].value,
+                    reward_accuracy=latest.get(MetricName.REWARD_ACCURACY, math.nan),
+                    reward_spearman=logged[MetricName.REWARD_SPEARMAN].value
+                    if MetricName.REWARD_SPEARMAN in logged
+                    else math.nan,
+                    class_counts=_class_counts(config, [k for k in kept if k[0] <= trained_at]),
+                    train_s=latest.get(MetricName.REWARD_TRAIN_SECONDS, math.nan),
+                )
+            )
+        if MetricName.ROLLOUT_EPISODES in logged:
+            episodes = int(logged[MetricName.ROLLOUT_EPISODES].value)
+            cutoff = by_step[steps[i + 1]][0].created_at if i + 1 < len(steps) else None
+            rows.append(
+                RolloutRow(
+                    env_steps=step,
+                    true_return=logged[MetricName.ROLLOUT_TRUE_RETURN].value if episodes else math.nan,
+                    episodes=episodes,
+                    true_return_last100=latest.get(MetricName.TRUE_EPISODE_RETURN, math.nan),
+                    labels_used=int(latest.get(MetricName.LABELS_USED, 0)),
+                    queries_asked=len(answers) if cutoff is None else bisect.bisect_right(answers, cutoff),
+                    reward_accuracy=latest.get(MetricName.REWARD_ACCURACY, math.nan),
+                    reward_spearman=latest.get(MetricName.REWARD_SPEARMAN, math.nan),
+                    wall_s=(logged[MetricName.ROLLOUT_EPISODES].created_at - t0).total_seconds(),
+                )
+            )
+    return rows, rounds
+
+
+def _class_counts(config: SyntheticConfig, labels: list[Any]) -> tuple[int, ...]:
+    if config.feedback == RATING:
+        assert config.n_classes is not None
+        counts = np.bincount([int(r) for _, r, _ in labels], minlength=config.n_classes)
+        return tuple(int(c) for c in counts)
+    prefs = np.array([p for _, _, p in labels], dtype=float)
+    return (int((prefs == 0).sum()), int((prefs == 1).sum()), int((prefs == 0.5).sum()))
+
+
+class _WebApp:
+    """The web app served on a free local port, in a thread of this process, for `via="http"`."""
+
+    def __init__(self, database_url: str) -> None:
+        import socket
+
+        import uvicorn
+
+        from app.main import create_app
+        from app.settings import Settings
+
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            port = probe.getsockname()[1]
+        app = create_app(Settings(database_url=database_url, researcher_password="synthetic-benchmark"))
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, name="synthetic-web", daemon=True)
+        self.thread.start()
+        self.url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("the web app did not start")
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=10)

@@ -1,8 +1,9 @@
 """Measure the synthetic rating teacher's per-step reward range [lo, hi] of an environment.
 
 lo is a low percentile of the per-step mean true reward over segments of a uniformly random
-policy; hi is a high percentile over segments of a PPO policy trained on the true reward for a
-bounded number of steps. The numbers in `research.teachers.DEFAULT_RANGES` come from this
+policy; hi is a high percentile over segments of a PPO policy trained on the true reward: for a
+bounded number of steps here, or (`--expert`) the policy a learning-benchmark true-reward run
+saved, so that the classes span what good behaviour earns at the benchmark's size. The numbers in `research.teachers.DEFAULT_RANGES` come from this
 script; docs/teachers.md gives the command, the machine and the table.
 
     python -m research.teacher_ranges --env HalfCheetah-v5 --ppo-steps 150000
@@ -24,6 +25,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -121,11 +123,33 @@ def train_ppo(env_id: str, env_kwargs: dict[str, Any], *, steps: int, seed: int)
     return model
 
 
+def load_expert(run_dir: Path, env_id: str, env_kwargs: dict[str, Any]) -> Policy:
+    """The policy a learning-benchmark true-reward run saved in `run_dir` (research.synthetic):
+    its PPO and, where it normalised observations, their statistics, frozen."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    model = PPO.load(run_dir / "ppo.zip", device="cpu")
+    stats = run_dir / "vecnormalize.pkl"
+    normalize: VecNormalize | None = None
+    if stats.exists():
+        normalize = VecNormalize.load(str(stats), DummyVecEnv([lambda: gym.make(env_id, **env_kwargs)]))
+        normalize.training = False
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        seen = normalize.normalize_obs(obs) if normalize is not None else obs
+        return model.predict(seen, deterministic=False)[0]
+
+    policy.steps = int(model.num_timesteps)  # type: ignore[attr-defined]
+    return policy
+
+
 def measure(
     env_id: str,
     *,
     env_kwargs: dict[str, Any] | None = None,
     ppo_steps: int,
+    expert: Path | None = None,
     eval_steps: int = 10_000,
     segment_steps: int = 50,
     min_steps: int = 10,
@@ -143,12 +167,18 @@ def measure(
     random_means = segment_means(random_episodes, segment_steps, min_steps)
 
     start = time.monotonic()
-    model = train_ppo(env_id, env_kwargs, steps=ppo_steps, seed=seed)
+    if expert is not None:
+        trained: Policy = load_expert(expert, env_id, env_kwargs)
+        ppo_steps = trained.steps  # type: ignore[attr-defined]
+    else:
+        model = train_ppo(env_id, env_kwargs, steps=ppo_steps, seed=seed)
+
+        def trained(obs: np.ndarray) -> np.ndarray:
+            return model.predict(obs, deterministic=False)[0]
+
     train_seconds = time.monotonic() - start
     # Stochastic actions, as the training rollouts the teacher rates are sampled.
-    trained_episodes = collect_episodes(
-        env, lambda obs: model.predict(obs, deterministic=False)[0], n_steps=eval_steps, seed=seed + 1
-    )
+    trained_episodes = collect_episodes(env, trained, n_steps=eval_steps, seed=seed + 1)
     trained_means = segment_means(trained_episodes, segment_steps, min_steps)
     env.close()
 
@@ -197,6 +227,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env", action="append", help=f"env id, repeatable (default: {', '.join(DEFAULT_ENVS)})")
     parser.add_argument("--env-kwargs", default="{}", help="JSON kwargs for gym.make, e.g. '{\"terminate_when_unhealthy\": false}'")
     parser.add_argument("--ppo-steps", type=int, default=150_000)
+    parser.add_argument(
+        "--expert", type=Path,
+        help="a learning-benchmark true-reward run folder (ppo.zip, vecnormalize.pkl): rate against what it earns "
+        "instead of training PPO here",
+    )
     parser.add_argument("--eval-steps", type=int, default=10_000, help="env steps per policy to cut segments from")
     parser.add_argument("--segment-steps", type=int, default=50)
     parser.add_argument("--min-steps", type=int, default=10, help="shortest episode tail kept as a segment")
@@ -219,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
             env_id,
             env_kwargs=json.loads(args.env_kwargs),
             ppo_steps=args.ppo_steps,
+            expert=args.expert,
             eval_steps=args.eval_steps,
             segment_steps=args.segment_steps,
             min_steps=args.min_steps,

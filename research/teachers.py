@@ -5,8 +5,9 @@ per-environment range (docs/teachers.md); a preference teacher picks the segment
 true return. Both take the noise models of BPref (Lee et al. 2021) — stochastic, myopic,
 mistake, skip and (for preferences) equal — as described in docs/teachers.md.
 
-`label_through_api` drives the real participant web API with such a teacher, looking up each
-clip's ground truth in the database; `python -m research.teachers --participant-url ...` runs it.
+`label_queries` answers a participant's queries with such a teacher, looking up each query's
+ground truth in the database, either through the web API (`label_through_api`; `python -m
+research.teachers --participant-url ...` runs it) or in process (research.participant_client).
 """
 
 from __future__ import annotations
@@ -18,9 +19,8 @@ import logging
 import math
 import sys
 import time
-import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import httpx
 import numpy as np
@@ -28,7 +28,13 @@ import torch
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.models import Clip, Segment
+from app.models import Clip, Query, Segment
+from research.participant_client import (
+    InProcessParticipant,
+    ParticipantClient,
+    ServedQuery,
+    split_participant_url,  # noqa: F401  (re-exported: the command line's link parsing)
+)
 from trainer.rl.losses import rating_probabilities
 
 log = logging.getLogger(__name__)
@@ -62,9 +68,11 @@ class RatingRange:
 # (for Ant-v5 and Swimmer-v5 the PPO policy was hardly better than random), so a learning agent
 # soon earns the top class. Pass your own RatingRange for other settings or env kwargs.
 DEFAULT_RANGES: dict[str, RatingRange] = {
-    "HalfCheetah-v5": RatingRange(lo=-0.737, hi=0.312),
+    # hi: rl-baselines3-zoo's tuned PPO at 1 M steps, per step (docs/teachers.md, "Ranges that
+    # do not saturate"); lo: a random policy's segments, measured.
+    "HalfCheetah-v5": RatingRange(lo=-0.737, hi=5.819),
     "Walker2d-v5": RatingRange(lo=-0.338, hi=2.997),
-    "Hopper-v5": RatingRange(lo=0.374, hi=4.276),
+    "Hopper-v5": RatingRange(lo=-0.784, hi=2.410),
     "Swimmer-v5": RatingRange(lo=-0.204, hi=0.105),
     "Ant-v5": RatingRange(lo=-0.794, hi=0.225),
 }
@@ -409,11 +417,15 @@ class TeacherStats:
     skips: int = 0
     conflicts: int = 0  # 409s: the query was answered or taken meanwhile
     retries: int = 0  # requests repeated after a 5xx or a connection error
-    empty_polls: int = 0  # 204s: nothing ready
+    empty_polls: int = 0  # nothing ready
     elapsed_s: float = 0.0
-    stopped: str = ""  # "max_labels", "deadline" or "queue_empty"
+    stopped: str = ""  # "max_labels", "deadline", "queue_empty" or "done"
     # query_id -> answer sent: a class, a preference, or None for a skip.
     answers: dict[int, int | float | None] = field(default_factory=dict)
+
+    @property
+    def answered(self) -> int:
+        return self.labels + self.skips
 
 
 @dataclass(frozen=True)
@@ -422,84 +434,40 @@ class GroundTruth:
     n_steps: int
 
 
-def ground_truth(session: Session, clip_ids: list[int]) -> list[GroundTruth]:
-    """Each clip's segment's true return and length, in `clip_ids` order (reads only)."""
+def ground_truth(session: Session, query_id: int) -> list[GroundTruth]:
+    """The true return and length of each segment a query shows, in clip order (reads only)."""
+    query = session.get(Query, query_id)
+    if query is None:
+        raise LookupError(f"query {query_id} is not in the database")
+    clip_ids = [query.clip_a_id] + ([query.clip_b_id] if query.clip_b_id is not None else [])
     rows = session.execute(
         select(Clip.id, Segment.true_return, Segment.n_steps)
         .join(Segment, Segment.id == Clip.segment_id)
         .where(Clip.id.in_(clip_ids))
     ).all()
     by_id = {row[0]: GroundTruth(row[1], int(row[2])) for row in rows}
-    missing = [cid for cid in clip_ids if cid not in by_id]
-    if missing:
-        raise LookupError(f"clips {missing} are not in the database")
     return [by_id[cid] for cid in clip_ids]
 
 
-def split_participant_url(participant_url: str) -> tuple[str, str]:
-    """'http://host:port[/prefix]/p/<token>' -> ('http://host:port[/prefix]', token).
-
-    A relative '/p/<token>' gives base '' (for a client with its own base_url).
-    """
-    head, sep, token = participant_url.rstrip("/").rpartition("/p/")
-    if not sep or not token or "/" in token:
-        raise ValueError(f"not a participant link (…/p/<token>): {participant_url!r}")
-    return head, token
-
-
-_RETRY_BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 4.0)
-
-
-def _request(
-    http: httpx.Client, method: str, url: str, stats: TeacherStats, *, json: dict[str, Any] | None = None
-) -> httpx.Response:
-    """Send, repeating the identical request on a 5xx or a connection error (a label's id makes a
-    repeated POST idempotent); other statuses are returned."""
-    for attempt in range(len(_RETRY_BACKOFF_S) + 1):
-        try:
-            response = http.request(method, url, json=json)
-        except httpx.TransportError as exc:
-            if attempt == len(_RETRY_BACKOFF_S):
-                raise
-            log.warning("%s %s failed (%s); retrying", method, url, exc)
-            wait = _RETRY_BACKOFF_S[attempt]
-        else:
-            if response.status_code < 500 or attempt == len(_RETRY_BACKOFF_S):
-                return response
-            log.warning("%s %s: %d; retrying", method, url, response.status_code)
-            wait = _retry_after(response, _RETRY_BACKOFF_S[attempt])
-        stats.retries += 1
-        time.sleep(wait)
-    raise AssertionError("unreachable")
-
-
-def _retry_after(response: httpx.Response, default: float) -> float:
-    try:
-        return max(0.0, float(response.headers["retry-after"]))
-    except (KeyError, ValueError):
-        return default
-
-
-def _answer(
-    query: dict[str, Any], truths: list[GroundTruth], rater: ScriptedRater, rng: np.random.Generator
+def answer_query(
+    query: ServedQuery, truths: list[GroundTruth], rater: ScriptedRater, rng: np.random.Generator
 ) -> int | float | None:
     """The teacher's answer to one served query; None is a skip."""
     if any(t.true_return is None for t in truths):
-        log.warning("query %s: a segment has no true return; skipping", query["query_id"])
+        log.warning("query %s: a segment has no true return; skipping", query.query_id)
         return None
-    kind = query["kind"]
-    if kind == "rating":
+    if query.kind == "rating":
         if rater.rating is None:
-            raise RuntimeError(f"query {query['query_id']} is a rating query and no rating teacher is set")
-        n_classes = rater.n_classes or len(query.get("classes") or [])
+            raise RuntimeError(f"query {query.query_id} is a rating query and no rating teacher is set")
+        n_classes = rater.n_classes or len(query.classes)
         if n_classes < 2:
             raise RuntimeError("the API gave fewer than 2 classes; pass n_classes")
         (truth,) = truths
         rating = int(rater.rating.rate_returns(np.array([truth.true_return]), truth.n_steps, n_classes, rng)[0])
         return None if rating == SKIP_RATING else rating
-    if kind == "preference":
+    if query.kind == "preference":
         if rater.preference is None:
-            raise RuntimeError(f"query {query['query_id']} is a preference query and no preference teacher is set")
+            raise RuntimeError(f"query {query.query_id} is a preference query and no preference teacher is set")
         a, b = truths
         answer = float(
             rater.preference.prefer_returns(
@@ -507,7 +475,84 @@ def _answer(
             )[0]
         )
         return None if math.isnan(answer) else answer
-    raise RuntimeError(f"unknown query kind {kind!r}")
+    raise RuntimeError(f"unknown query kind {query.kind!r}")
+
+
+def as_rater(teacher: ScriptedRater | RatingTeacher | PreferenceTeacher) -> ScriptedRater:
+    if isinstance(teacher, ScriptedRater):
+        return teacher
+    return ScriptedRater(rating=teacher) if isinstance(teacher, RatingTeacher) else ScriptedRater(preference=teacher)
+
+
+def label_queries(
+    participant: ParticipantClient | InProcessParticipant,
+    session_factory: sessionmaker[Session],
+    teacher: ScriptedRater | RatingTeacher | PreferenceTeacher,
+    *,
+    rng: np.random.Generator,
+    max_labels: int | None = None,
+    deadline_s: float | None = None,
+    allowance: Callable[[], int | None] | None = None,
+    done: Callable[[], bool] | None = None,
+    watch_s: Callable[[ServedQuery], float] | None = None,
+) -> TeacherStats:
+    """Answer a participant's queries with a teacher until a limit is reached.
+
+    The teacher answers from the ground truth of each query's segments (read from
+    `session_factory`). Stops after `max_labels` answers (skips count), when `deadline_s`
+    seconds have passed, when `done()` says so, or — with none of the last two — at the first
+    empty queue; otherwise an empty queue waits and asks again. `allowance()` caps the answers
+    given so far (a label schedule; None: no cap now); `watch_s(query)` is how long to watch a
+    query's clips before answering (a person's pace).
+    """
+    rater = as_rater(teacher)
+    stats = TeacherStats()
+    start = time.monotonic()
+    deadline = None if deadline_s is None else start + deadline_s
+    waits = deadline is not None or done is not None
+    try:
+        while True:
+            if max_labels is not None and stats.answered >= max_labels:
+                stats.stopped = "max_labels"
+                break
+            if deadline is not None and time.monotonic() >= deadline:
+                stats.stopped = "deadline"
+                break
+            if done is not None and done():
+                stats.stopped = "done"
+                break
+            cap = allowance() if allowance is not None else None
+            if cap is not None and stats.answered >= cap:
+                time.sleep(participant.retry_after_s)
+                continue
+            query = participant.next()
+            if query is None:
+                if not waits:
+                    stats.stopped = "queue_empty"
+                    break
+                pause = participant.retry_after_s
+                time.sleep(max(0.0, min(pause, deadline - time.monotonic())) if deadline is not None else pause)
+                continue
+            with session_factory() as session:
+                truths = ground_truth(session, query.query_id)
+            answer = answer_query(query, truths, rater, rng)
+            if watch_s is not None:
+                time.sleep(max(0.0, watch_s(query)))
+            result = participant.label(query, answer)
+            if not result.stored:
+                stats.conflicts += 1
+                continue
+            stats.answers[query.query_id] = answer
+            if answer is None:
+                stats.skips += 1
+            else:
+                stats.labels += 1
+            log.debug("query %s: %s", query.query_id, answer)
+    finally:
+        stats.elapsed_s = time.monotonic() - start
+        stats.retries = participant.stats.retries
+        stats.empty_polls = participant.stats.empty_polls
+    return stats
 
 
 def label_through_api(
@@ -520,78 +565,12 @@ def label_through_api(
     rng: np.random.Generator,
     http: httpx.Client | None = None,
 ) -> TeacherStats:
-    """Label as a participant through the real web API until a limit is reached.
-
-    GET /api/participant/{token}/next serves a query; the teacher answers from the clips'
-    ground truth (Clip.segment_id -> Segment.true_return, n_steps, read from `session_factory`);
-    POST /api/participant/{token}/labels stores it under a fresh client id, repeated with the
-    same id after a 5xx or a lost connection. Stops after `max_labels` answers (skips count),
-    when `deadline_s` seconds have passed, or — when no deadline is given — at the first 204
-    (queue empty); with a deadline a 204 waits Retry-After seconds and asks again.
-
-    Args:
-        participant_url: the participant's link, '…/p/<token>' (relative with an injected client).
-        session_factory: sessions on the study database; only read.
-        teacher: a ScriptedRater, or one teacher for studies of that kind only.
-        http: client to use (a FastAPI TestClient in tests); by default one is made and closed.
-    """
-    rater = teacher if isinstance(teacher, ScriptedRater) else (
-        ScriptedRater(rating=teacher) if isinstance(teacher, RatingTeacher) else ScriptedRater(preference=teacher)
-    )
-    base, token = split_participant_url(participant_url)
-    next_url = f"{base}/api/participant/{token}/next"
-    labels_url = f"{base}/api/participant/{token}/labels"
-    own_http = http is None
-    client = http if http is not None else httpx.Client(timeout=30.0)
-    stats = TeacherStats()
-    start = time.monotonic()
-    deadline = None if deadline_s is None else start + deadline_s
-    try:
-        while True:
-            if max_labels is not None and stats.labels + stats.skips >= max_labels:
-                stats.stopped = "max_labels"
-                break
-            if deadline is not None and time.monotonic() >= deadline:
-                stats.stopped = "deadline"
-                break
-            response = _request(client, "GET", next_url, stats)
-            if response.status_code == 204:
-                stats.empty_polls += 1
-                if deadline is None:
-                    stats.stopped = "queue_empty"
-                    break
-                time.sleep(max(0.0, min(_retry_after(response, 2.0), deadline - time.monotonic())))
-                continue
-            response.raise_for_status()
-            query = response.json()
-            clip_ids = [int(c["id"]) for c in query["clips"]]
-            with session_factory() as session:
-                truths = ground_truth(session, clip_ids)
-            answer = _answer(query, truths, rater, rng)
-            body: dict[str, Any] = {"id": uuid.uuid4().hex, "query_id": query["query_id"]}
-            if answer is None:
-                body["skip"] = True
-            elif query["kind"] == "rating":
-                body["rating"] = answer
-            else:
-                body["preference"] = answer
-            posted = _request(client, "POST", labels_url, stats, json=body)
-            if posted.status_code == 409:
-                log.warning("query %s: %s", query["query_id"], posted.text)
-                stats.conflicts += 1
-                continue
-            posted.raise_for_status()
-            stats.answers[int(query["query_id"])] = answer
-            if answer is None:
-                stats.skips += 1
-            else:
-                stats.labels += 1
-            log.debug("query %s: %s", query["query_id"], answer)
-    finally:
-        stats.elapsed_s = time.monotonic() - start
-        if own_http:
-            client.close()
-    return stats
+    """Label as a participant through the real web API (research.participant_client) until a
+    limit is reached; see `label_queries`. `http`: a client to use (a FastAPI TestClient in
+    tests); by default one is made and closed."""
+    with ParticipantClient(participant_url, http=http) as client:
+        client.start()
+        return label_queries(client, session_factory, teacher, rng=rng, max_labels=max_labels, deadline_s=deadline_s)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -132,6 +132,10 @@ class ClipWriter:
         self._in_flight += 1
 
     @property
+    def alive(self) -> bool:
+        return self._process.is_alive()
+
+    @property
     def in_flight(self) -> int:
         """Jobs submitted and not yet written to the database."""
         while True:

@@ -126,6 +126,9 @@ class RunConfig:
     """Retrain the reward model after this many new labels."""
     retrain_idle_s: float = 30.0
     """...or once the newest untrained label is this old, so a few last labels still count."""
+    retrain_blocking: bool = False
+    """Wait for each retraining before the next rollout, instead of training in the background
+    while PPO goes on: for benchmarks, so that results do not depend on the machine's speed."""
     pool_size: int = 500
     """Newest candidate segments kept in memory for query selection."""
     query_selection: str = "disagreement"
@@ -135,6 +138,9 @@ class RunConfig:
     """Disagreement is ranked over up to this many × the queries needed."""
     seed: int = 0
     checkpoint_dir: Path = Path("./data/checkpoints")
+    checkpoint_every: int = 102_400
+    """Env steps between checkpoints when no retraining makes one (so a long run resumes near
+    where it stopped)."""
     final_video_seconds: float = 10.0
     """Length of the finished policy's video on the researcher's run page."""
     lease_s: float = 120.0

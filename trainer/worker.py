@@ -13,11 +13,13 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import math
 import os
 import shutil
 import socket
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +34,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from app.db import session_scope
 from app.models import Experiment, Run, RunStatus, utcnow
+from app.vocabulary import DEFAULT_SEGMENT_SECONDS, MetricName
 from trainer import checkpoints, store
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.config import RunConfig, run_config_from_experiment
@@ -49,6 +52,7 @@ from trainer.rl.learned_reward import (
     ReturnScaler,
     RewardSnapshot,
 )
+from trainer.rl.evaluation import held_out_spearman
 from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo
 from trainer.rl.render import SegmentRenderer
 from trainer.rl.reward_model import RewardEnsemble, TrainReport
@@ -87,7 +91,14 @@ class _Retrained:
 class _Progress:
     version: int = 0
     trained_label_ids: tuple[int, ...] = ()
-    episodes_logged: int = 0
+    checkpoint_steps: int = 0
+    """Env steps at the newest checkpoint."""
+
+
+RolloutGate = Callable[["FeedbackLoop", int], None]
+"""Called at each rollout end (with the env steps) once the queue is topped up, before the
+reward model retrains: a synthetic teacher answers there, so that its labels come at the same
+env steps on any machine (research/synthetic.py). People never wait for it: none is set."""
 
 
 class FeedbackLoop:
@@ -107,8 +118,10 @@ class FeedbackLoop:
         progress: _Progress,
         checkpoint_options: checkpoints.CheckpointOptions = checkpoints.CheckpointOptions(),
         stop: threading.Event,
+        rollout_gate: RolloutGate | None = None,
     ) -> None:
         self.session_factory = session_factory
+        self.rollout_gate = rollout_gate
         self.run_id = run_id
         self.worker_id = worker_id
         self.config = config
@@ -128,6 +141,8 @@ class FeedbackLoop:
         self._retraining: Future[_Retrained] | None = None
         # The labels the current ensemble was trained on (entropy selection needs them).
         self.labelled: store.RatingLabels | store.PreferenceLabels | None = None
+        # The env's own returns of the episodes that ended in the current rollout.
+        self.rollout_returns: list[float] = []
 
     def between_rollouts(self, model: PPO) -> None:
         steps = int(model.num_timesteps)
@@ -139,10 +154,16 @@ class FeedbackLoop:
                 self.lease_lost = True
                 return
             self._log_progress(session, model, steps)
-            self.finish_retrain(session, model, steps, wait=False)
-            if self._retraining is None and self._should_retrain(session):
-                self._start_retrain(session)
             self._top_up_queries(session)
+            if self.rollout_gate is not None:
+                session.commit()
+                self.rollout_gate(self, steps)
+            self.finish_retrain(session, model, steps, wait=False)
+            if self._retraining is None and self._should_retrain(session) and self._start_retrain(session):
+                if self.config.retrain_blocking:
+                    self.finish_retrain(session, model, steps, wait=True)
+            if steps - self.progress.checkpoint_steps >= self.config.checkpoint_every:
+                self.save_checkpoint(session, model, steps)
             self.yield_run = store.should_yield(session, run_id=self.run_id)
             if self.yield_run:
                 log.info("run %s: nobody labels it now and another run has people waiting: yielding", self.run_id)
@@ -207,17 +228,18 @@ class FeedbackLoop:
         # We are between rollouts: the new reward labels the next rollout.
         self.reward_env.set_reward_fn(RewardSnapshot.from_ensemble(self.ensemble))
         self.save_checkpoint(session, model, steps)
-        store.log_metrics(
-            session,
-            run_id=self.run_id,
-            step=steps,
-            values={
-                "reward_loss": done.report.loss,
-                "reward_accuracy": done.report.accuracy,
-                "labels_used": done.report.n_labels,
-                "reward_train_seconds": done.seconds,
-            },
-        )
+        values = {
+            MetricName.REWARD_LOSS: done.report.loss,
+            MetricName.REWARD_ACCURACY: done.report.accuracy,
+            MetricName.LABELS_USED: done.report.n_labels,
+            MetricName.REWARD_TRAIN_SECONDS: done.seconds,
+        }
+        # Candidates are unlabelled until taken: a held-out check of the new model (none
+        # while fewer than two, or all of one true return).
+        held_out = held_out_spearman(self.ensemble, self.recorder.newest(500)[1])
+        if math.isfinite(held_out):
+            values[MetricName.REWARD_SPEARMAN] = held_out
+        store.log_metrics(session, run_id=self.run_id, step=steps, values=values)
         log.info(
             "run %s: reward model v%d on %d labels: loss %.3f, accuracy %.2f (%.1f s)",
             self.run_id, self.progress.version, done.report.n_labels, done.report.loss, done.report.accuracy,
@@ -242,6 +264,7 @@ class FeedbackLoop:
     def save_checkpoint(self, session: Session, model: PPO, steps: int) -> None:
         """Save the policy, the reward model and what resuming needs, as the run's next version."""
         self.progress.version += 1
+        self.progress.checkpoint_steps = steps
         directory = checkpoints.version_dir(self.config.checkpoint_dir, self.progress.version)
         shutil.rmtree(directory, ignore_errors=True)  # a version's folder holds this save only
         directory.mkdir(parents=True)
@@ -327,12 +350,16 @@ class FeedbackLoop:
     # -- metrics ------------------------------------------------------------------------
 
     def _log_progress(self, session: Session, model: PPO, steps: int) -> None:
-        values: dict[str, float] = {"env_steps": float(steps)}
+        values: dict[str, float] = {MetricName.ENV_STEPS: float(steps)}
         episodes = list(model.ep_info_buffer or [])
         if episodes:
             # Monitor sits under the reward swap, so these are the env's own returns.
-            values["true_episode_return"] = float(np.mean([e["r"] for e in episodes]))
-            values["episode_length"] = float(np.mean([e["l"] for e in episodes]))
+            values[MetricName.TRUE_EPISODE_RETURN] = float(np.mean([e["r"] for e in episodes]))
+            values[MetricName.EPISODE_LENGTH] = float(np.mean([e["l"] for e in episodes]))
+        if self.rollout_returns:
+            values[MetricName.ROLLOUT_TRUE_RETURN] = float(np.mean(self.rollout_returns))
+        values[MetricName.ROLLOUT_EPISODES] = float(len(self.rollout_returns))  # last: closes the rollout's row
+        self.rollout_returns = []
         store.log_metrics(session, run_id=self.run_id, step=steps, values=values)
 
 
@@ -342,6 +369,10 @@ class _FeedbackCallback(BaseCallback):
         self.loop = loop
 
     def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            episode = info.get("episode")
+            if episode is not None:  # Monitor, under the reward swap: the env's own return
+                self.loop.rollout_returns.append(float(episode["r"]))
         return not (self.loop.stop.is_set() or self.loop.lease_lost or self.loop.yield_run)
 
     def _on_rollout_end(self) -> None:
@@ -390,6 +421,7 @@ def train_run(
     data_dir: Path,
     stop: threading.Event,
     checkpoint_options: checkpoints.CheckpointOptions = checkpoints.CheckpointOptions(),
+    rollout_gate: RolloutGate | None = None,
 ) -> RunStatus:
     """Train one claimed run until its total steps (done), a stop request (queued again) or lost lease."""
     with session_scope(session_factory) as session:
@@ -399,7 +431,9 @@ def train_run(
         experiment = session.get(Experiment, run.experiment_id)
         assert experiment is not None
         dt = env_dt(experiment.env_id, experiment.env_kwargs)
-        steps_per_segment = experiment.segment_steps or segment_steps_for(experiment.segment_seconds or 1.5, dt)
+        steps_per_segment = experiment.segment_steps or segment_steps_for(
+            experiment.segment_seconds or DEFAULT_SEGMENT_SECONDS, dt
+        )
         config = run_config_from_experiment(experiment, run, segment_steps=steps_per_segment, data_dir=data_dir)
         checkpoint = store.latest_checkpoint(session, run_id=run_id)
         # Any worker resumes: the newest version, unpacked into this worker's cache (or its folder).
@@ -410,7 +444,11 @@ def train_run(
         )
         progress = _Progress()
         if checkpoint is not None:
-            progress = _Progress(version=checkpoint.version, trained_label_ids=tuple(checkpoint.label_ids))
+            progress = _Progress(
+                version=checkpoint.version,
+                trained_label_ids=tuple(checkpoint.label_ids),
+                checkpoint_steps=checkpoint.env_steps,
+            )
 
     torch.set_num_threads(config.ppo.torch_threads)
     ppo = config.ppo
@@ -454,6 +492,7 @@ def train_run(
             progress=progress,
             checkpoint_options=checkpoint_options,
             stop=stop,
+            rollout_gate=rollout_gate,
         )
         if resume_from is not None:
             loop.rng.bit_generator.state = json.loads((resume_from / "rng.json").read_text())
@@ -496,8 +535,9 @@ def work(
     poll_s: float = 2.0,
     max_runs: int | None = None,
     lease_s: float = 120.0,
-    heartbeat_s: float = 5.0,
     checkpoint_options: checkpoints.CheckpointOptions = checkpoints.CheckpointOptions(),
+    heartbeat_s: float = 5.0,
+    rollout_gate: RolloutGate | None = None,
 ) -> int:
     """Claim and train runs until stopped (or `max_runs` runs have ended, done or failed).
 
@@ -522,6 +562,7 @@ def work(
                 status = train_run(
                     session_factory=session_factory, run_id=run_id, worker_id=worker_id, data_dir=data_dir, stop=stop,
                     checkpoint_options=checkpoint_options,
+                    rollout_gate=rollout_gate,
                 )
                 log.info("worker %s: run %s ended as %s", worker_id, run_id, status.value)
             except Exception as exc:

@@ -30,44 +30,61 @@ def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
         return list(reader.fieldnames or []), list(reader)
 
 
+LEARNED = ("preference", f"rating-{learning.QUICK_SIZE.classes[0]}")
+
+
 def test_runs_csv_has_the_header_and_rows_per_condition(quick: Path) -> None:
     header, rows = read_csv(quick / "learning-runs.csv")
     assert header == list(learning.RUN_FIELDS)
     size = learning.QUICK_SIZE
-    rollouts = size.steps // 2048
+    rollout = learning.QUICK_PPO["n_steps"]
     by_condition: dict[str, list[dict[str, str]]] = {}
     for row in rows:
         by_condition.setdefault(row["condition"], []).append(row)
-    assert set(by_condition) == {"preference", f"rating-n{size.classes[0]}"}
+    assert set(by_condition) == {"true-reward", *LEARNED}
     for condition, runs in by_condition.items():
-        assert [int(r["env_steps"]) for r in runs] == [2048 * (i + 1) for i in range(rollouts)], condition
+        steps = [int(r["env_steps"]) for r in runs]
+        assert steps == [rollout * (i + 1) for i in range(size.steps // rollout)], condition
         assert all(r["env"] == "HalfCheetah-v5" and r["seed"] == "0" for r in runs)
-        labels = [int(r["labels_used"]) for r in runs]
-        assert labels == sorted(labels) and 0 < labels[-1] <= size.label_budget
         # Ground truth: at least one rollout saw episodes end, with a finite true return.
         returns = [float(r["true_return"]) for r in runs if int(r["episodes"]) > 0]
         assert returns and all(math.isfinite(x) for x in returns)
-        assert all(0.0 <= float(r["reward_accuracy"]) <= 1.0 for r in runs)
+        labels = [int(r["labels_used"]) for r in runs]
+        if condition == "true-reward":
+            assert set(labels) == {0}
+            continue
+        assert labels == sorted(labels) and 0 < labels[-1] <= size.label_budget
+        assert int(runs[-1]["queries_asked"]) == size.label_budget
+        assert all(0.0 <= float(r["reward_accuracy"]) <= 1.0 for r in runs if r["reward_accuracy"])
 
 
-def test_rounds_csv_records_every_feedback_round(quick: Path) -> None:
+def test_rounds_csv_records_every_retraining(quick: Path) -> None:
     header, rows = read_csv(quick / "learning-rounds.csv")
     assert header == list(learning.ROUND_FIELDS)
-    for condition in ("preference", f"rating-n{learning.QUICK_SIZE.classes[0]}"):
+    for condition in LEARNED:
         rounds = [r for r in rows if r["condition"] == condition]
         assert len(rounds) >= 2
         totals = [int(r["labels_total"]) for r in rounds]
         assert totals == sorted(totals) and totals[-1] <= learning.QUICK_SIZE.label_budget
         counts = [int(c) for c in rounds[-1]["class_counts"].split()]
         assert sum(counts) == totals[-1]
+    assert not [r for r in rows if r["condition"] == "true-reward"]
 
 
 def test_reward_model_quality_is_reported(quick: Path) -> None:
-    # Spearman of predicted vs true returns over unlabelled pool segments, after each round
+    # Spearman of predicted vs true returns over unlabelled candidates, after each retraining
     # (that it exceeds 0.5 after a few rounds is checked in tests/research/test_synthetic.py).
     _, rows = read_csv(quick / "learning-rounds.csv")
-    assert rows and all(-1.0 <= float(r["reward_spearman"]) <= 1.0 for r in rows)
-    assert all(0.0 <= float(r["reward_accuracy"]) <= 1.0 and int(r["reward_epochs"]) >= 1 for r in rows)
+    assert rows and all(0.0 <= float(r["reward_accuracy"]) <= 1.0 for r in rows)
+    assert all(-1.0 <= float(r["reward_spearman"]) <= 1.0 for r in rows if r["reward_spearman"])
+    assert any(r["reward_spearman"] for r in rows)
+
+
+def test_a_second_run_with_merge_keeps_finished_runs(quick: Path) -> None:
+    before = (quick / "learning-runs.csv").read_text()
+    args = ["--quick", "--jobs", "1", "--out", str(quick), "--no-markdown", "--merge"]
+    assert learning.main(args) == 0
+    assert (quick / "learning-runs.csv").read_text() == before
 
 
 def test_png_is_a_real_image(quick: Path) -> None:
@@ -84,7 +101,7 @@ def test_markdown_section_replaces_only_its_own_part(quick: Path) -> None:
     body = text[text.index(learning.SECTION_START) : text.index(learning.SECTION_END)]
     assert "python -m benchmarks.learning --quick" in body
     table = [line for line in body.splitlines() if line.startswith("|")]
-    assert table[0].startswith("| condition |") and len(table) == 2 + 2  # header, rule, 2 conditions
+    assert table[0].startswith("| condition |") and len(table) == 2 + 3  # header, rule, 3 conditions
     assert all(line.count("|") == table[0].count("|") for line in table)
     assert "nan" not in body.lower()
     assert "![HalfCheetah-v5 learning curves](learning-HalfCheetah-v5.png)" in body
@@ -115,11 +132,11 @@ def test_summary_final_return_and_ceiling_fraction() -> None:
         ]
         return {"env": "E", "condition": condition, "seed": seed, "rows": rows, "wall_s": 2.0}
 
-    runs = [run("true-reward", 0, 300.0), run("true-reward", 1, 500.0), run("rating-n2", 0, 100.0), run("rating-n2", 1, 300.0)]
+    runs = [run("true-reward", 0, 300.0), run("true-reward", 1, 500.0), run("rating-2", 0, 100.0), run("rating-2", 1, 300.0)]
     summary = {s["condition"]: s for s in learning.summarize(runs, last=1)}
     assert summary["true-reward"]["final_mean"] == pytest.approx(400.0)
     assert summary["true-reward"]["final_se"] == pytest.approx(100.0)  # std 141.4 / √2
-    assert summary["rating-n2"]["fraction"] == pytest.approx(0.5)
+    assert summary["rating-2"]["fraction"] == pytest.approx(0.5)
     # Start −100 (first rollouts): (200 − (−100)) / (400 − (−100)).
-    assert summary["rating-n2"]["normalized"] == pytest.approx(0.6)
-    assert [s["condition"] for s in learning.summarize(runs, last=1)] == ["rating-n2", "true-reward"]
+    assert summary["rating-2"]["normalized"] == pytest.approx(0.6)
+    assert [s["condition"] for s in learning.summarize(runs, last=1)] == ["rating-2", "true-reward"]

@@ -1,30 +1,30 @@
-"""The in-process synthetic feedback loop: budget, retraining, the learner's reward, true returns."""
+"""A synthetic teacher wired to the worker's own feedback loop, in process and over HTTP."""
 
 from __future__ import annotations
 
 import math
+import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from trainer.config import PPOConfig
-from trainer.rl.learned_reward import RewardSnapshot
-from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig
-from research.synthetic import SyntheticConfig, run_synthetic, spearman
+from research.synthetic import SyntheticConfig, SyntheticResult, run_synthetic
+from research.teachers import RatingRange
 
-# Tiny and quick; the loop is the same as at the benchmark's size. Two env copies × 256 steps
-# make a 512-step rollout; HalfCheetah's 1,000-step episodes end once per copy by 2,048 steps.
+# Tiny and quick; the loop is the worker's, as at the benchmark's size. 512-step rollouts;
+# HalfCheetah's 1,000-step episodes end about every other rollout.
 TINY = dict(
     env_id="HalfCheetah-v5",
-    total_steps=2048,
-    n_envs=2,
+    total_steps=3072,
     label_budget=12,
     labels_per_round=5,
     first_feedback_steps=512,
-    feedback_every=512,
-    ppo=PPOConfig(n_steps=512, batch_size=256, n_epochs=1),
-    reward=RewardModelConfig(hidden_size=32, n_hidden_layers=2, epochs=5),
+    feedback_every=1024,
+    ppo={"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1},
+    reward={"hidden_size": 32, "n_hidden_layers": 2, "epochs": 5},
 )
 
 
@@ -37,148 +37,133 @@ def one_torch_thread():
 
 
 @pytest.fixture(scope="module")
-def rating_result():
-    return run_synthetic(SyntheticConfig(feedback="rating", n_classes=3, **TINY), np.random.default_rng(0))
+def rating_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, SyntheticResult]:
+    """The same rating run taught in process and through the HTTP API."""
+    return {
+        via: run_synthetic(
+            SyntheticConfig(feedback="rating", n_classes=3, via=via, **TINY), tmp_path_factory.mktemp(via)
+        )
+        for via in ("store", "http")
+    }
 
 
 @pytest.fixture(scope="module")
-def preference_result():
-    return run_synthetic(SyntheticConfig(feedback="preference", **TINY), np.random.default_rng(0))
+def preference_run(tmp_path_factory: pytest.TempPathFactory) -> SyntheticResult:
+    return run_synthetic(SyntheticConfig(feedback="preference", **TINY), tmp_path_factory.mktemp("preference"))
 
 
-@pytest.mark.parametrize("which", ["rating_result", "preference_result"])
-def test_labels_respect_the_budget_and_the_schedule(which: str, request: pytest.FixtureRequest) -> None:
-    result = request.getfixturevalue(which)
-    # Rounds at 512, 1024 and 1536 steps ask 5, 5 and the budget's last 2; none at 2048.
-    assert [r.env_steps for r in result.rounds] == [512, 1024, 1536]
-    assert [r.queries for r in result.rounds] == [5, 5, 2]
-    assert result.queries_asked == 12 and result.labels_used == 12
-    assert [row.labels_used for row in result.rows] == [5, 10, 12, 12]
-    assert [row.env_steps for row in result.rows] == [512, 1024, 1536, 2048]
-    assert sum(r.labels for r in result.rounds) == result.rounds[-1].labels_total == 12
+def test_in_process_and_http_teachers_give_the_same_labels_to_the_same_loop(
+    rating_runs: dict[str, SyntheticResult],
+) -> None:
+    store, http = rating_runs["store"], rating_runs["http"]
+    assert store.teacher is not None and http.teacher is not None
+    assert store.teacher.answers and store.teacher.answers == http.teacher.answers
+    assert [r.class_counts for r in store.rounds] == [r.class_counts for r in http.rounds]
+    assert [r.reward_loss for r in store.rounds] == pytest.approx([r.reward_loss for r in http.rounds])
 
 
-@pytest.mark.parametrize("which", ["rating_result", "preference_result"])
-def test_reward_model_retrains_every_round_and_reports_accuracy(which: str, request: pytest.FixtureRequest) -> None:
-    result = request.getfixturevalue(which)
-    reports = [r.report for r in result.rounds]
-    assert all(report is not None for report in reports)
-    assert [report.n_labels for report in reports] == [5, 10, 12]
-    assert all(0.0 <= report.accuracy <= 1.0 and math.isfinite(report.loss) for report in reports)
-    assert all(0.0 <= row.reward_accuracy <= 1.0 for row in result.rows)
-    assert -1.0 <= result.rows[-1].reward_spearman <= 1.0
+@pytest.mark.parametrize("which", ["rating", "preference"])
+def test_answers_follow_the_schedule_in_env_steps(
+    which: str, rating_runs: dict[str, SyntheticResult], preference_run: SyntheticResult
+) -> None:
+    result = rating_runs["store"] if which == "rating" else preference_run
+    config = result.config
+    assert [row.env_steps for row in result.rows] == list(range(512, 3072 + 1, 512))
+    # The learner waits at each rollout end for what is due, so the answers given by then are
+    # exactly the schedule's: 5 at 512 steps, 10 at 1,536, the budget's 12 at 2,560.
+    assert [row.queries_asked for row in result.rows] == [config.labels_allowed(row.env_steps) for row in result.rows]
+    assert result.queries_asked == 12 and result.teacher is not None and result.teacher.answered == 12
 
 
-def test_class_counts_cover_every_label(rating_result, preference_result) -> None:
-    ratings = rating_result.rounds[-1].class_counts
-    assert len(ratings) == 3 and sum(ratings) == 12
-    a_better, b_better, equal = preference_result.rounds[-1].class_counts
-    assert a_better + b_better + equal == 12
+@pytest.mark.parametrize("which", ["rating", "preference"])
+def test_every_label_reaches_the_reward_model(
+    which: str, rating_runs: dict[str, SyntheticResult], preference_run: SyntheticResult
+) -> None:
+    result = rating_runs["store"] if which == "rating" else preference_run
+    totals = [r.labels_total for r in result.rounds]
+    assert totals == sorted(totals) and totals[-1] == 12  # the run's end trains on the last ones
+    assert sum(result.rounds[-1].class_counts) == 12
+    assert all(0.0 <= r.reward_accuracy <= 1.0 and math.isfinite(r.reward_loss) for r in result.rounds)
+    # Ground truth is recorded: episodes ended, with finite returns.
+    assert any(row.episodes > 0 and math.isfinite(row.true_return) for row in result.rows)
 
 
-@pytest.mark.parametrize("which", ["rating_result", "preference_result"])
-def test_rollout_buffer_holds_the_learned_reward_not_the_envs(which: str, request: pytest.FixtureRequest) -> None:
-    result = request.getfixturevalue(which)
-    buffer = result.model.rollout_buffer
-    n_steps, n_envs = buffer.rewards.shape
-    # PPO's training pass flattened observations and actions env-major (SB3's swap_and_flatten);
-    # rewards and episode starts keep their (n_steps, n_envs) layout.
-    assert buffer.generator_ready
-    obs = buffer.observations.reshape(n_envs * n_steps, -1)
-    # The env got the clipped actions; the buffer keeps the policy's raw samples.
-    space = result.model.action_space
-    act = np.clip(buffer.actions.reshape(n_envs * n_steps, -1), space.low, space.high)
-    expected = result.snapshot(obs, act)
-    rewards = buffer.rewards.T.reshape(-1)
-    # SB3 adds γ·V(terminal obs) to the reward of a time-limit truncation: leave those steps out.
-    truncated = np.zeros_like(buffer.rewards, dtype=bool)
-    truncated[:-1] = buffer.episode_starts[1:] > 0
-    keep = ~truncated.T.reshape(-1)
-    assert keep.sum() == n_envs * n_steps - 2  # one truncation per env copy in the last rollout
-    np.testing.assert_allclose(rewards[keep], expected[keep], rtol=1e-5, atol=1e-6)
-    # ...and the reward it saw is the retrained one, not the initial ensemble's.
-    initial = RewardSnapshot.from_ensemble(RewardEnsemble(obs.shape[1], act.shape[1], TINY["reward"], seed=0))
-    assert not np.allclose(initial(obs, act), expected, atol=1e-3)
-    assert np.all(np.abs(rewards[keep]) <= 1.0)  # tanh output, unlike HalfCheetah's reward
+def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
+    config = SyntheticConfig(feedback="rating", n_classes=2, **TINY)
+    stop = threading.Event()
+
+    def stop_midway() -> None:
+        from app.db import make_engine, make_session_factory
+        from research.synthetic import _run_steps
+
+        factory = None
+        while not stop.is_set():
+            time.sleep(0.1)
+            if factory is None and (tmp_path / "run.db").exists():
+                factory = make_session_factory(make_engine(f"sqlite:///{tmp_path / 'run.db'}"))
+            if factory is not None and _run_steps(factory, 1) >= 1536:
+                stop.set()
+
+    watcher = threading.Thread(target=stop_midway, daemon=True)
+    watcher.start()
+    first = run_synthetic(config, tmp_path, stop=stop)
+    watcher.join()
+    assert first.rows[-1].env_steps < config.total_steps
+    assert first.teacher is not None
+    second = run_synthetic(config, tmp_path)
+    steps = [row.env_steps for row in second.rows]
+    # A stop ends PPO mid-rollout (at the step it came), so later rollouts end a step or so off
+    # the 512 grid; the run still goes to its total and never counts a step twice.
+    assert steps == sorted(set(steps)) and config.total_steps <= steps[-1] < config.total_steps + 512
+    assert second.teacher is not None
+    # Nothing asked twice: the answers before the stop count toward the schedule after it.
+    assert first.teacher.answered + second.teacher.answered == 12
+    assert second.rounds[-1].labels_total == 12
 
 
-@pytest.mark.parametrize("which", ["rating_result", "preference_result"])
-def test_true_episode_returns_are_recorded(which: str, request: pytest.FixtureRequest) -> None:
-    result = request.getfixturevalue(which)
-    # Each of the two copies ends its first 1,000-step episode in the last rollout (1,536–2,048).
-    assert [row.episodes for row in result.rows] == [0, 0, 0, 2]
-    assert all(math.isnan(row.true_return) for row in result.rows[:3])
-    # Monitor sits under the reward swap: these are HalfCheetah's own returns.
-    episodes = list(result.model.ep_info_buffer)
-    assert len(episodes) == 2 and all(e["l"] == 1000 for e in episodes)
-    assert result.rows[-1].true_return == pytest.approx(np.mean([e["r"] for e in episodes]))
-    assert result.rows[-1].true_return_last100 == pytest.approx(result.rows[-1].true_return)
-
-
-def test_true_reward_ceiling_runs_without_a_reward_model() -> None:
-    config = SyntheticConfig(feedback="true-reward", **TINY)
-    result = run_synthetic(config, np.random.default_rng(0))
-    assert result.rounds == [] and result.ensemble is None and result.snapshot is None
-    assert [row.labels_used for row in result.rows] == [0, 0, 0, 0]
-    assert result.rows[-1].episodes == 2 and math.isfinite(result.rows[-1].true_return)
-    # PPO on the env's own reward: the buffer's rewards are HalfCheetah's, not bounded by tanh.
-    assert np.abs(result.model.rollout_buffer.rewards).max() > 1.0
-
-
-def test_a_short_pool_leaves_queries_due_for_later_rounds() -> None:
-    # 8 pairs due at 512 steps but only 10 segments (5 pairs) in the pool: the other 3 are due
-    # at the next round (1,536 steps), which then asks 11 and finds 10 pairs among 20 segments.
-    config = SyntheticConfig(
-        feedback="preference",
-        **{**TINY, "total_steps": 1536, "label_budget": 16, "labels_per_round": 8, "feedback_every": 1024},
-    )
-    result = run_synthetic(config, np.random.default_rng(1))
-    assert [(r.env_steps, r.queries) for r in result.rounds] == [(512, 5), (1536, 10)]
-    assert result.queries_asked == 15
-
-
-def test_skipped_queries_count_against_the_budget_but_train_nothing() -> None:
-    from research.teachers import RatingNoise
-
-    # A teacher that skips everything: every query is asked, none becomes a label.
-    config = SyntheticConfig(
-        feedback="rating", n_classes=2, rating_noise=RatingNoise(skip_below=1e9), **{**TINY, "total_steps": 1024}
-    )
-    result = run_synthetic(config, np.random.default_rng(0))
-    assert result.queries_asked == 10 and result.labels_used == 0
-    assert all(r.report is None for r in result.rounds)
-    assert all(math.isnan(row.reward_accuracy) for row in result.rows)
+def test_true_reward_runs_resume_from_their_folder(tmp_path: Path) -> None:
+    short = SyntheticConfig(feedback="true-reward", **{**TINY, "total_steps": 1024})
+    first = run_synthetic(short, tmp_path)
+    assert [row.env_steps for row in first.rows] == [512, 1024] and first.rounds == []
+    longer = run_synthetic(SyntheticConfig(feedback="true-reward", **TINY), tmp_path)
+    assert [row.env_steps for row in longer.rows] == list(range(512, 3072 + 1, 512))
+    # The first two rollouts are read back, not rerun: the same steps at the same times.
+    assert [(r.env_steps, r.wall_s) for r in longer.rows[:2]] == [(r.env_steps, r.wall_s) for r in first.rows]
+    assert all(row.labels_used == 0 for row in longer.rows)
 
 
 def test_config_is_checked() -> None:
     with pytest.raises(ValueError, match="n_classes"):
         SyntheticConfig("HalfCheetah-v5", feedback="rating")
     with pytest.raises(ValueError, match="feedback"):
-        SyntheticConfig("HalfCheetah-v5", feedback="demonstration")
-    with pytest.raises(ValueError, match="n_envs"):
-        SyntheticConfig("HalfCheetah-v5", feedback="preference", n_envs=3)
+        SyntheticConfig("HalfCheetah-v5", feedback="thumbs")
+    with pytest.raises(ValueError, match="via"):
+        SyntheticConfig("HalfCheetah-v5", feedback="preference", via="carrier pigeon")
     with pytest.raises(ValueError, match="rating range"):
         SyntheticConfig("CartPole-v1", feedback="rating", n_classes=2).teacher_range()
-    assert SyntheticConfig("HalfCheetah-v5", feedback="rating", n_classes=5).condition == "rating-n5"
+    # The product's own condition names.
+    assert SyntheticConfig("HalfCheetah-v5", feedback="rating", n_classes=5).condition == "rating-5"
+    assert SyntheticConfig("HalfCheetah-v5", feedback="preference").condition == "preference"
 
 
-def test_spearman_matches_hand_computed_values() -> None:
-    assert spearman(np.array([1.0, 2.0, 3.0]), np.array([10.0, 30.0, 20.0])) == pytest.approx(0.5)
-    assert spearman(np.arange(5.0), -np.arange(5.0) ** 3) == pytest.approx(-1.0)
-    # Ties take their average rank: ranks (0.5, 0.5, 2) vs (0, 1, 2).
-    x, y = np.array([1.0, 1.0, 2.0]), np.array([1.0, 2.0, 3.0])
-    rx, ry = np.array([-0.5, -0.5, 1.0]), np.array([-1.0, 0.0, 1.0])
-    assert spearman(x, y) == pytest.approx((rx @ ry) / np.sqrt((rx @ rx) * (ry @ ry)))
-    assert math.isnan(spearman(np.ones(4), np.arange(4.0)))
-    assert math.isnan(spearman(np.ones(1), np.ones(1)))
+def test_the_schedule_opens_a_round_at_the_first_step_and_every_interval_up_to_the_budget() -> None:
+    config = SyntheticConfig(
+        "HalfCheetah-v5", feedback="preference", label_budget=250, labels_per_round=100,
+        first_feedback_steps=4096, feedback_every=20_000,
+    )
+    assert [config.labels_allowed(s) for s in (0, 4095, 4096, 24_095, 24_096, 44_096, 10**6)] == [
+        0, 0, 100, 100, 200, 250, 250,
+    ]
 
 
 @pytest.mark.parametrize("feedback", ["rating", "preference"])
-def test_learned_reward_ranks_unseen_halfcheetah_segments_like_the_true_reward(feedback: str) -> None:
-    # After a few rounds, predicted returns of unlabelled pool segments correlate with their true
-    # returns (the issue's smoke criterion). Short 5-step segments give many labels in few steps.
-    # Measured: 0.72–0.85 after the last of 8 rounds over seeds 0–3 (0.5 is passed by round 5 or 6).
+def test_learned_reward_ranks_unseen_halfcheetah_segments_like_the_true_reward(feedback: str, tmp_path: Path) -> None:
+    # After a few rounds, predicted returns of unlabelled candidates correlate with their true
+    # returns (the worker's held-out check). Short 5-step segments give many labels in few steps.
+    # The classes span what an untrained policy does (the benchmark's range spans up to a
+    # trained one, so at this size every rating would be the lowest class).
     config = SyntheticConfig(
+        rating_range=RatingRange(lo=-0.8, hi=0.4),
         feedback=feedback,
         n_classes=4 if feedback == "rating" else None,
         **{
@@ -187,10 +172,12 @@ def test_learned_reward_ranks_unseen_halfcheetah_segments_like_the_true_reward(f
             "total_steps": 4096,
             "label_budget": 320,
             "labels_per_round": 40,
-            "candidates_multiple": 1,
-            "reward": RewardModelConfig(hidden_size=64, n_hidden_layers=2, epochs=30),
+            "first_feedback_steps": 512,
+            "feedback_every": 512,
+            "run": {"queue_size": 40, "candidates_multiple": 1},
+            "reward": {"hidden_size": 64, "n_hidden_layers": 2, "epochs": 30},
         },
     )
-    result = run_synthetic(config, np.random.default_rng(0))
+    result = run_synthetic(config, tmp_path)
     assert result.rounds[-1].labels_total == 320
-    assert result.rows[-1].reward_spearman > 0.5, [r.reward_spearman for r in result.rounds]
+    assert result.rounds[-1].reward_spearman > 0.5, [r.reward_spearman for r in result.rounds]

@@ -281,14 +281,14 @@ def test_max_labels_and_skips_through_the_api(
 
 
 class FlakyClient:
-    """Forwards to the app, but loses the first POST's response and answers the second with a 503."""
+    """Forwards to the app, but loses the first label POST's response and answers the second with a 503."""
 
     def __init__(self, inner: TestClient) -> None:
         self.inner = inner
         self.posts: list[dict[str, Any]] = []
 
     def request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
-        if method == "POST":
+        if method == "POST" and url.endswith("/labels"):
             self.posts.append(kwargs["json"])
             if len(self.posts) == 1:
                 self.inner.request(method, url, **kwargs)  # stored, but the reply is lost
