@@ -271,7 +271,19 @@ def export(settings: Settings, session: Session, args: argparse.Namespace) -> in
             for chunk in export_service.iter_csv(session, experiment_id=args.experiment, table=table, now=now):
                 f.write(chunk)
         print(out / f"{table}.csv")
+    # The experiment page's export log says who took the data: from the shell, the login user.
+    accounts.record_export(
+        session, experiment_id=args.experiment, researcher_id=None,
+        what=f"all tables, shell ({_login_name()})", now=now,
+    )
     return 0
+
+
+def _login_name() -> str:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):  # no user name in the environment or the password database
+        return "unknown user"
 
 
 def runs_list(settings: Settings, session: Session, args: argparse.Namespace) -> int:

@@ -113,6 +113,18 @@ def test_export_writes_every_table_as_the_web_export_does(
         assert (tmp_path / "csv" / f"{table}.csv").read_bytes() == web.content
 
 
+def test_an_export_from_the_shell_is_in_the_experiments_export_log(
+    env: Settings, study, session_factory: sessionmaker[Session], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.services.accounts import export_history
+
+    code, _, _ = run_cli(capsys, "export", str(study.experiment_id), "--out", str(tmp_path / "csv"))
+    assert code == 0
+    with session_factory() as session:
+        (record,) = export_history(session, experiment_id=study.experiment_id)
+        assert record.researcher_id is None and record.what.startswith("all tables, shell (")
+
+
 def count_experiments(session_factory: sessionmaker[Session]) -> int:
     with session_factory() as session:
         return session.scalar(select(func.count(Experiment.id))) or 0
