@@ -28,6 +28,7 @@ import torch
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.consistency import Agreement, retest_agreement
 from app.models import Clip, Query, Segment
 from research.participant_client import (
     InProcessParticipant,
@@ -407,6 +408,32 @@ class ScriptedRater:
     preference: PreferenceTeacher | None = None
     # Number of rating classes; None takes it from each query's `classes`.
     n_classes: int | None = None
+
+
+def teacher_consistency(
+    teacher: RatingTeacher | PreferenceTeacher,
+    returns: np.ndarray,
+    n_steps: int,
+    rng: np.random.Generator,
+    *,
+    n_classes: int | None = None,
+    returns_b: np.ndarray | None = None,
+) -> Agreement:
+    """A synthetic teacher's test–retest agreement, by the rule a participant's is measured
+    (app.consistency): every segment (or pair, with `returns_b`) answered twice, each time with
+    the teacher's own noise; pairs with a skip in them are left out, as a skipped repeat is.
+    So a researcher can set a real rater's κ beside a simulated one's."""
+    if isinstance(teacher, RatingTeacher):
+        if n_classes is None:
+            raise ValueError("a rating teacher needs n_classes")
+        first, again = (teacher.rate_returns(returns, n_steps, n_classes, rng) for _ in range(2))
+        pairs = [(int(a), int(b)) for a, b in zip(first, again) if a != SKIP_RATING and b != SKIP_RATING]
+        return retest_agreement("rating", pairs, n_classes=n_classes)
+    if returns_b is None:
+        raise ValueError("a preference teacher needs returns_b: the second segment of each pair")
+    first, again = (teacher.prefer_returns(returns, returns_b, n_steps, rng) for _ in range(2))
+    decided = [(float(a), float(b)) for a, b in zip(first, again) if not (math.isnan(a) or math.isnan(b))]
+    return retest_agreement("preference", decided)
 
 
 @dataclass

@@ -367,3 +367,23 @@ def test_command_line_labels_through_a_live_server(
     ]
     assert main(argv) == 0
     assert len(stored_ratings(session_factory)) == 3
+
+
+def test_a_teachers_consistency_is_measured_as_a_participants_is() -> None:
+    """A noiseless teacher repeats itself exactly; mistakes lower its κ and agreement, by the
+    same rule (app.consistency) the dashboard applies to people."""
+    from research.teachers import teacher_consistency
+
+    returns = np.linspace(0.5, 49.5, 400)  # 50-step segments spread over RANGE
+    exact = teacher_consistency(RatingTeacher(RANGE), returns, 50, rng(), n_classes=4)
+    assert exact.pairs == 400 and exact.agreement == 1.0 and exact.kappa == pytest.approx(1.0)
+    noisy = teacher_consistency(RatingTeacher(RANGE, RatingNoise(mistake=0.3)), returns, 50, rng(), n_classes=4)
+    assert noisy.pairs == 400 and noisy.agreement is not None and noisy.kappa is not None
+    # Each answer is off by one class with probability 0.3 (an end class has one neighbour, so
+    # a mistake there can repeat the other answer): the two answers agree in 58–75 % of pairs.
+    assert 0.5 < noisy.agreement < 0.8 and 0.5 < noisy.kappa < exact.kappa
+    flips = teacher_consistency(
+        PreferenceTeacher(PreferenceNoise(mistake=0.2)), returns, 50, rng(), returns_b=returns[::-1].copy()
+    )
+    # Flipped with probability 0.2 each time: the same side 0.2² + 0.8² = 68 % of the time.
+    assert flips.kind == "preference" and 0.6 < (flips.agreement or 0) < 0.76
