@@ -386,7 +386,8 @@ def enrolment_open(settings: Settings, session: Session, args: argparse.Namespac
             values["completion_url"] = ""
     given = {"cap": args.cap, "parameters": args.params, "completion_url": args.completion_url,
              "completion_code": args.completion_code, "declined_code": args.declined_code,
-             "failed_check_code": args.failed_check_code}  # fmt: skip
+             "failed_check_code": args.failed_check_code, "full_code": args.full_code,
+             "max_wait_minutes": args.max_wait_minutes}  # fmt: skip
     values.update({k: str(v) for k, v in given.items() if v is not None})
     link = enrolment.open_link(session, experiment=experiment, data=enrolment.parse_link(values), now=utcnow())
     _print_link(settings, link, args.json)
@@ -483,6 +484,8 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     opener.add_argument("--completion-code")
     opener.add_argument("--declined-code", help="the code for who declines consent")
     opener.add_argument("--failed-check-code", help="the code for who fails the attention checks")
+    opener.add_argument("--full-code", help="the code for who waits too long for clips (the study is full right now)")
+    opener.add_argument("--max-wait-minutes", help="the longest wait for clips before a first label (default 10)")
     _json_flag(opener)
     opener.set_defaults(handler=enrolment_open)
     for name, text in (("close", "nobody new can join (who joined can come back)"), ("reopen", "open it again")):

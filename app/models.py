@@ -221,6 +221,9 @@ class Participant(Base):
     external_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
     url_params: Mapped[dict[str, str] | None] = mapped_column(JSON, nullable=True)
     declined_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # declined consent
+    # Waited longer than the link's max_wait_minutes for clips before labelling anything
+    # (app.services.admission): sent to the end with the "study is full right now" code.
+    turned_away_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
     experiment: Mapped[Experiment] = relationship()
     assignments: Mapped[list[Assignment]] = relationship(
@@ -241,6 +244,12 @@ class Assignment(Base):
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     ends_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # None: untimed
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    # The clock counts only time with a clip on offer (app.vocabulary.active_time): seconds the
+    # condition stood still for want of clips, and since when it stands still now (None: running).
+    # Each finished pause moves ends_at on by its length.
+    paused_s: Mapped[float] = mapped_column(Float, default=0.0, server_default=text("0"))
+    paused_since: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    pauses: Mapped[int] = mapped_column(Integer, default=0, server_default=text("0"))
 
     participant: Mapped[Participant] = relationship(back_populates="assignments")
     run: Mapped[Run] = relationship()
@@ -337,6 +346,10 @@ class EnrolmentLink(Base):
     declined_code: Mapped[str] = mapped_column(String(100), default="")  # for who declines consent
     # For who fails the attention checks (app.services.attention); empty: the completion code.
     failed_check_code: Mapped[str] = mapped_column(String(100), default="", server_default=text("''"))
+    # Over capacity (no clips for them within max_wait_minutes, before their first label): this
+    # code ("study is full right now"); empty: the declined code.
+    full_code: Mapped[str] = mapped_column(String(100), default="", server_default=text("''"))
+    max_wait_minutes: Mapped[float] = mapped_column(Float, default=10.0, server_default=text("10"))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 

@@ -64,14 +64,28 @@ def participant_status(token: str, db: SessionDep) -> ParticipantOut:
 @router.get(
     "/api/participant/{token}/next",
     response_model=NextQueryOut,
-    responses={204: {"description": "Nothing ready yet; ask again after Retry-After seconds."}},
+    responses={
+        204: {
+            "description": "Nothing ready yet; ask again after Retry-After seconds. The condition's clock stands "
+            "still meanwhile. Wait-Workers: trainer workers alive; Wait-Place: the participant's run's place in "
+            "line for a worker (absent: a worker trains it now); Wait-Estimate-S: the estimated wait (absent: "
+            "cannot be told)."
+        }
+    },
 )
 def next_query(token: str, db: WriterSessionDep, key: ClipKeyDep) -> NextQueryOut | Response:
     participant = labelling.get_participant(db, token=token)
     result = labelling.next_queries(db, participant=participant, now=utcnow(), ahead=1)
     target, queries = result.target, result.queries
     if not queries:
-        return Response(status_code=204, headers={"Retry-After": str(RETRY_AFTER_S)})
+        headers = {"Retry-After": str(RETRY_AFTER_S)}
+        if result.wait is not None:  # why nothing is ready, for the waiting page
+            headers["Wait-Workers"] = str(result.wait.workers_alive)
+            if result.wait.place is not None:
+                headers["Wait-Place"] = str(result.wait.place)
+            if result.wait.estimated_wait_s is not None:
+                headers["Wait-Estimate-S"] = f"{result.wait.estimated_wait_s:.0f}"
+        return Response(status_code=204, headers=headers)
     query = queries[0]
     assert query.shown_at is not None  # set when it comes on screen
     return NextQueryOut(

@@ -129,7 +129,7 @@ def run_needs(session: Session, *, now: datetime, experiment_id: int | None = No
     return _needs_and_labellers(session, experiment_id=experiment_id, now=now)[0]
 
 
-def _has_clip(session: Session, *, participant_id: int, run_id: int) -> bool:
+def has_clip(session: Session, *, participant_id: int, run_id: int) -> bool:
     served = select(Query.id).where(
         Query.run_id == run_id, Query.participant_id == participant_id, Query.status == QueryStatus.served.value
     )
@@ -152,7 +152,7 @@ def labellers(session: Session, *, now: datetime, experiment_id: int | None = No
                 run_id=run.id,
                 condition=condition_name(run.feedback_kind, run.n_classes),
                 practice=practice,
-                waiting=not _has_clip(session, participant_id=participant.id, run_id=run.id),
+                waiting=not has_clip(session, participant_id=participant.id, run_id=run.id),
             )
         )
     return out

@@ -229,7 +229,8 @@ def labelling_rates(
     for assignment, code, stage_index, kind, n_classes in rows:
         labels, skipped = counts.get((assignment.participant_id, assignment.run_id), (0, 0))
         active = active_time(
-            started_at=assignment.started_at, ends_at=assignment.ends_at, finished_at=assignment.finished_at, now=now
+            started_at=assignment.started_at, ends_at=assignment.ends_at, finished_at=assignment.finished_at, now=now,
+            paused_s=assignment.paused_s or 0.0, paused_since=assignment.paused_since,
         )
         rates.append(
             AssignmentRate(

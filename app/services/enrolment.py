@@ -37,7 +37,7 @@ from sqlalchemy.orm import Session
 
 from app.errors import Conflict, Invalid, NotFound, ServiceError
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus
-from app.services import attention, flow
+from app.services import admission, attention, flow
 from app.services.researcher import add_balanced_participant
 
 # The parameters each platform appends to a study's URL; the first identifies the person.
@@ -77,6 +77,9 @@ class LinkIn(BaseModel):
     completion_code: str = Field(default="", max_length=100)
     declined_code: str = Field(default="", max_length=100)
     failed_check_code: str = Field(default="", max_length=100)  # empty: the completion code
+    full_code: str = Field(default="", max_length=100)  # turned away over capacity; empty: the declined code
+    # How long someone may wait for clips before their first label (app.services.admission).
+    max_wait_minutes: float = Field(default=10.0, gt=0, le=24 * 60)
 
     @field_validator("parameters", mode="before")
     @classmethod
@@ -107,12 +110,17 @@ class LinkIn(BaseModel):
             raise ValueError("must be a web address starting with https:// (e.g. Prolific's completion URL)")
         return value
 
-    @field_validator("completion_code", "declined_code", "failed_check_code")
+    @field_validator("completion_code", "declined_code", "failed_check_code", "full_code")
     @classmethod
     def _code(cls, value: str) -> str:
         if not _CODE.match(value):
             raise ValueError("a code is letters, digits, - and _ only")
         return value
+
+    @field_validator("max_wait_minutes", mode="before")
+    @classmethod
+    def _default_wait(cls, value: Any) -> Any:
+        return 10.0 if isinstance(value, str) and not value.strip() else value  # a form left empty
 
     @model_validator(mode="after")
     def _code_for_url(self) -> LinkIn:
@@ -128,6 +136,8 @@ FIELD_LABELS = {
     "completion_code": "Completion code",
     "declined_code": "Code for who declines consent",
     "failed_check_code": "Code for who fails the attention checks",
+    "full_code": "Code for who arrives while the study is full (no clips for them in time)",
+    "max_wait_minutes": "Longest wait for clips before the first label (minutes)",
 }
 
 
@@ -177,6 +187,8 @@ def open_link(session: Session, *, experiment: Experiment, data: LinkIn, now: da
     link.completion_code = data.completion_code
     link.declined_code = data.declined_code
     link.failed_check_code = data.failed_check_code
+    link.full_code = data.full_code
+    link.max_wait_minutes = data.max_wait_minutes
     link.updated_at = now
     session.commit()
     return link
@@ -227,13 +239,15 @@ def link_panel(session: Session, *, experiment: Experiment, base_url: str) -> Li
     if link is None:
         values = {
             "cap": "", "parameters": ", ".join(PLATFORMS["prolific"]), "completion_url": PROLIFIC_COMPLETION_URL,
-            "completion_code": "", "declined_code": "", "failed_check_code": "",
+            "completion_code": "", "declined_code": "", "failed_check_code": "", "full_code": "",
+            "max_wait_minutes": "10",
         }  # fmt: skip
         return LinkPanel(None, None, values, PLATFORMS)
     values = {
         "cap": str(link.cap), "parameters": ", ".join(link.parameters), "completion_url": link.completion_url or "",
         "completion_code": link.completion_code, "declined_code": link.declined_code,
-        "failed_check_code": link.failed_check_code,
+        "failed_check_code": link.failed_check_code, "full_code": link.full_code,
+        "max_wait_minutes": f"{link.max_wait_minutes:g}",
     }  # fmt: skip
     return LinkPanel(link, join_url(base_url, link), values, PLATFORMS)
 
@@ -322,9 +336,27 @@ def decline(session: Session, *, participant: Participant, from_stage: int, now:
     state = flow.current_state(session, participant=participant)
     if state.stage.kind != "consent" or state.stage.index != from_stage:
         raise Conflict("consent can only be declined on the consent page, before the study begins")
-    stages = flow.stages_of(session, participant)
     participant.declined_at = now
-    participant.stage_index = stages[-1].index  # the thanks page, with the declined code
+    _leave(session, participant=participant, now=now)
+
+
+def turn_away(session: Session, *, participant: Participant, now: datetime) -> None:
+    """Over capacity (app.services.admission): the participant waited longer than the link's
+    max_wait_minutes for clips before giving a label, so they leave for the last page with the
+    "study is full right now" code; runs and place are given back as on a decline (commits)."""
+    if participant.turned_away_at is not None or participant.declined_at is not None:
+        return
+    for assignment in participant.assignments:
+        if assignment.started_at is not None and assignment.finished_at is None:
+            admission.end_pause(assignment, now)
+            assignment.finished_at = now
+    participant.turned_away_at = now
+    _leave(session, participant=participant, now=now)
+
+
+def _leave(session: Session, *, participant: Participant, now: datetime) -> None:
+    stages = flow.stages_of(session, participant)
+    participant.stage_index = stages[-1].index  # the thanks page, with its code
     participant.stage_started_at = now
     run_ids = [a.run_id for a in participant.assignments]
     session.execute(
@@ -354,6 +386,7 @@ class Completion:
     declined: bool
     redirect_url: str | None
     failed_checks: bool = False  # below the experiment's attention-check threshold
+    full: bool = False  # turned away over capacity: the study is full right now
 
 
 def completion_url(template: str | None, code: str) -> str | None:
@@ -374,15 +407,19 @@ def completion(session: Session, *, participant: Participant) -> Completion | No
     if link is None:
         return None
     declined = participant.declined_at is not None
-    failed = not declined and attention.result_for(session, participant=participant).failed
-    if declined:
+    full = participant.turned_away_at is not None
+    failed = not declined and not full and attention.result_for(session, participant=participant).failed
+    if full:
+        code = link.full_code or link.declined_code  # none set: as if they had not taken part
+    elif declined:
         code = link.declined_code
     elif failed:
         code = link.failed_check_code or link.completion_code  # none set: checks are only reported
     else:
         code = link.completion_code
     return Completion(
-        code=code, declined=declined, redirect_url=completion_url(link.completion_url, code), failed_checks=failed
+        code=code, declined=declined, redirect_url=completion_url(link.completion_url, code), failed_checks=failed,
+        full=full,
     )
 
 

@@ -192,6 +192,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
 
 _ASSIGNMENT_FIELDS = (
     "run_id", "condition", "started_at", "ends_at", "finished_at", "labels", "skipped", "labels_per_minute",
+    "pauses", "paused_minutes",  # the clock stood still with no clip on offer (app.services.admission)
 )  # fmt: skip
 
 
@@ -238,6 +239,7 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
             Participant.stage_started_at, Assignment.run_id, Assignment.started_at, Assignment.ends_at,
             Assignment.finished_at, counts.c.labels, counts.c.skipped,
             Participant.external_id, Participant.url_params, Participant.declined_at,
+            Assignment.pauses, Assignment.paused_s, Assignment.paused_since,
         )
         .outerjoin(Assignment, Assignment.participant_id == Participant.id)
         .outerjoin(
@@ -257,10 +259,15 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
         for i in range(n):
             if i < len(assignments):
                 run_id, started_at, ends_at, finished_at, labels, skipped = assignments[i][5:11]
+                pauses, paused_s, paused_since = assignments[i][14:17]
                 labels, skipped = int(labels or 0), int(skipped or 0)
-                active = active_time(started_at=started_at, ends_at=ends_at, finished_at=finished_at, now=ctx.now)
+                active = active_time(
+                    started_at=started_at, ends_at=ends_at, finished_at=finished_at, now=ctx.now,
+                    paused_s=paused_s or 0.0, paused_since=paused_since,
+                )  # fmt: skip
                 rate = active.final_labels_per_minute(labels)
-                out += [run_id, conditions[i], started_at, ends_at, finished_at, labels, skipped, rate]
+                out += [run_id, conditions[i], started_at, ends_at, finished_at, labels, skipped, rate,
+                        int(pauses or 0), active.paused_minutes if started_at is not None else None]  # fmt: skip
             else:
                 out += [None] * len(_ASSIGNMENT_FIELDS)
         check = checks.get(group[0][0])

@@ -19,8 +19,9 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from app.errors import Conflict, ErrorCode, NotFound
-from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus
-from app.vocabulary import practice_answers
+from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus, utcnow
+from app.services import admission
+from app.vocabulary import current_end, practice_answers
 
 StageKind = Literal["consent", "samples", "practice", "condition", "questionnaire", "break", "thanks"]
 
@@ -94,7 +95,9 @@ def practice_labels_given(session: Session, *, participant: Participant, run_id:
     ) or 0
 
 
-def current_state(session: Session, *, participant: Participant) -> StageState:
+def current_state(session: Session, *, participant: Participant, now: datetime | None = None) -> StageState:
+    """The participant's stage now; a condition's end as of `now` (default: the clock's now), which
+    a pause going on moves on (app.vocabulary.current_end)."""
     experiment = _experiment(session, participant)
     assignments = _assignments(session, participant)
     stages = stages_for(experiment, len(assignments))
@@ -105,7 +108,7 @@ def current_state(session: Session, *, participant: Participant) -> StageState:
     ends_at = None
     practice_left = None
     if stage.kind == "condition" and assignment is not None:
-        ends_at = assignment.ends_at
+        ends_at = current_end(assignment.ends_at, assignment.paused_since, now or utcnow())
     elif stage.kind == "break" and participant.stage_started_at is not None:
         ends_at = participant.stage_started_at + timedelta(minutes=experiment.break_minutes)
     elif stage.kind == "practice" and assignment is not None:
@@ -146,6 +149,8 @@ def _begin_stage(session: Session, *, participant: Participant, now: datetime) -
             assignment.started_at = now
             if experiment.flow == "study":
                 assignment.ends_at = now + timedelta(minutes=experiment.condition_minutes)
+            # No clip on offer yet: the clock stands still until one is (app.services.admission).
+            admission.update_clock(session, participant=participant, assignment=assignment, now=now)
 
 
 def enter_stage(session: Session, *, participant: Participant, index: int, now: datetime) -> None:
@@ -156,6 +161,7 @@ def enter_stage(session: Session, *, participant: Participant, index: int, now: 
     assignments = _assignments(session, participant)
     previous = stages_for(experiment, len(assignments))[participant.stage_index]
     if previous.kind == "condition" and previous.position is not None:
+        admission.end_pause(assignments[previous.position], now)
         assignments[previous.position].finished_at = now  # the participant moved on
     participant.stage_index = index
     _begin_stage(session, participant=participant, now=now)
@@ -174,7 +180,7 @@ def advance(session: Session, *, participant: Participant, from_index: int, now:
         raise Conflict(
             f"the participant is at stage {participant.stage_index}, not {from_index}", code=ErrorCode.stage_mismatch
         )
-    state = current_state(session, participant=participant)
+    state = current_state(session, participant=participant, now=now)
     _may_leave(state, now)
     if from_index + 1 >= len(stages_of(session, participant)):
         raise Conflict("this is the last stage", code=ErrorCode.last_stage)
@@ -218,7 +224,7 @@ def labelling_target(
 
     An undo is allowed after the last practice label, so that label can still be taken back.
     """
-    state = current_state(session, participant=participant)
+    state = current_state(session, participant=participant, now=now)
     if state.stage.kind not in ("practice", "condition") or state.assignment is None:
         raise Conflict("no labelling condition is open for this participant", code=ErrorCode.no_labelling_stage)
     run = state.assignment.run

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session, contains_eager
 from app.errors import Conflict, ErrorCode, Gone, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.schemas import LabelIn
-from app.services import attention, consistency
+from app.services import admission, attention, consistency
 from app.services.flow import LabellingTarget, labelling_target
 from app.vocabulary import PREFERENCE, RATING, given
 
@@ -123,6 +123,7 @@ class NextQueries:
     target: LabellingTarget  # where labels go now
     queries: list[Query]  # on screen now first, then the ones to preload; empty: nothing ready
     labels_given: int
+    wait: admission.WaitInfo | None = None  # nothing ready: their place in line, the estimated wait
 
 
 def get_participant(session: Session, *, token: str) -> Participant:
@@ -193,9 +194,21 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
             attempts += 1  # another participant took it
     if served and served[0].shown_at is None:
         served[0].shown_at = now  # the preloaded query comes on screen now
+    if not target.practice:
+        # The clock counts only time with a clip on offer (app.services.admission).
+        admission.set_offer(target.assignment, offered=bool(served), now=now)
     labels_given = count_labels(session, participant=participant, run_id=target.run.id, practice=target.practice)
+    wait = None
+    if not served:
+        since = participant.stage_started_at if target.practice else target.assignment.paused_since
+        if admission.should_turn_away(session, participant=participant, since=since, now=now):
+            from app.services.enrolment import turn_away  # enrolment builds on the flow, as this does
+
+            turn_away(session, participant=participant, now=now)  # their next request finds the end
+            return NextQueries(target, [], labels_given)
+        wait = admission.wait_info(session, participant=participant, run_id=target.run.id, since=since, now=now)
     session.commit()
-    return NextQueries(target, served, labels_given)
+    return NextQueries(target, served, labels_given, wait)
 
 
 def _promote_next(session: Session, *, participant: Participant, run_id: int, now: datetime) -> None:

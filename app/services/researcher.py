@@ -37,6 +37,7 @@ from app.vocabulary import (
     RATING,
     ConditionState,
     active_time,
+    current_end,
     answered,
     condition_name,
     count_given,
@@ -727,7 +728,7 @@ def participant_rows(session: Session, *, experiment: Experiment, now: datetime)
             labels, skips = label_counts.get((participant.id, run.id), (0, 0))
             active = active_time(
                 started_at=assignment.started_at, ends_at=assignment.ends_at, finished_at=assignment.finished_at,
-                now=now,
+                now=now, paused_s=assignment.paused_s or 0.0, paused_since=assignment.paused_since,
             )
             progress.append(
                 ConditionProgress(
@@ -736,8 +737,9 @@ def participant_rows(session: Session, *, experiment: Experiment, now: datetime)
                     ends_at=assignment.ends_at, finished_at=assignment.finished_at, state=active.state,
                 )
             )
-            if active.state is ConditionState.labelling and assignment.ends_at is not None:
-                seconds_left = (assignment.ends_at - now).total_seconds()
+            end = current_end(assignment.ends_at, assignment.paused_since, now)
+            if active.state is ConditionState.labelling and end is not None:
+                seconds_left = (end - now).total_seconds()
         names = [c.name for c in progress]
         stage = _stage_name(experiment, participant, len(progress), names)
         rows.append(ParticipantRow(participant, stage, progress, seconds_left))

@@ -18,7 +18,7 @@ from app.services.labelling import count_labels
 
 
 def stage_out(session: Session, *, participant: Participant, now: datetime) -> StageOut:
-    state = flow.current_state(session, participant=participant)
+    state = flow.current_state(session, participant=participant, now=now)
     condition = None
     labels_given = 0
     if state.assignment is not None:

@@ -34,6 +34,24 @@ import { Outbox, newLabelId } from "./outbox.js";
 import { RETRY_MIN_MS, backoff, readError, retryAfterMs, send, sleep, untilAnswered } from "./retry.js";
 import { Countdown, fetchStage, leaveStage } from "./stage.js";
 
+/**
+ * What the waiting page says while no clip is ready, from the server's Wait-* headers
+ * (app.services.admission): the clock stands still, their place in line, the estimated wait.
+ */
+function waitingText(response) {
+  const place = response.headers.get("Wait-Place");
+  const estimate = Number(response.headers.get("Wait-Estimate-S"));
+  const workers = response.headers.get("Wait-Workers");
+  if (place === null) return "Preparing the next clip… Your time stands still until it is ready.";
+  let text = `Waiting for a trainer to make clips for you: you are number ${place} in line`;
+  if (workers === "0") text += " (no trainer is running right now)";
+  else if (response.headers.has("Wait-Estimate-S")) {
+    const minutes = Math.max(1, Math.round(estimate / 60));
+    text += `, about ${minutes} minute${minutes === 1 ? "" : "s"}`;
+  }
+  return `${text}. Your time stands still meanwhile.`;
+}
+
 const DEFAULT_POLL_MS = 2000;
 const UPCOMING_POLL_MS = 4000; // ask again for an upcoming query when the server had none
 const MAX_RESPONSE_MS = 24 * 3600 * 1000; // the API's upper bound
@@ -318,7 +336,7 @@ class Labeller {
       if (response === null) return null;
       if (response.status === 204) {
         this.clearProblem();
-        return { status: 204, retryMs: retryAfterMs(response, DEFAULT_POLL_MS) };
+        return { status: 204, retryMs: retryAfterMs(response, DEFAULT_POLL_MS), wait: waitingText(response) };
       }
       if (!response.ok) return { status: response.status, error: await readError(response) };
       try {
@@ -334,7 +352,7 @@ class Labeller {
   handleNext(result) {
     if (this.phase === "time-up" || this.phase === "stale" || this.fatal) return; // decided meanwhile
     if (result.status === 200) this.reconcile(result.body);
-    else if (result.status === 204) this.showWaiting(result.retryMs);
+    else if (result.status === 204) this.showWaiting(result.retryMs, result.wait);
     else if (["time_up", "practice_finished", "study_closed", "participant_not_found"].includes(result.error.code)) {
       this.refused(result.error, "Cannot load a clip");
     } else if (result.status === 409) this.showStale(); // no labelling here any more: the stage moved on
@@ -435,10 +453,10 @@ class Labeller {
     this.render();
   }
 
-  showWaiting(pollMs) {
+  showWaiting(pollMs, text = "Preparing the next clip…") {
     this.current = null;
-    this.blank("Preparing the next clip…");
-    this.say("Preparing the next clip…", true);
+    this.blank(text);
+    this.say(text, true);
     this.phase = "waiting";
     this.schedulePoll(pollMs);
     this.render();

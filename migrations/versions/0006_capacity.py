@@ -1,5 +1,7 @@
-"""Worker heartbeats: one row per trainer worker, refreshed while it polls and trains, so the
-dashboard and `status` show which workers are alive and what they train.
+"""Capacity: worker heartbeats (one row per trainer worker, refreshed while it polls and trains,
+so the dashboard and `status` show which workers are alive and what they train); a condition's
+pauses for want of clips; who was turned away over capacity, and the enrolment link's code and
+maximum wait for them.
 
 Revision ID: 0006
 Revises: 0005
@@ -29,8 +31,26 @@ def upgrade() -> None:
         sa.PrimaryKeyConstraint("worker_id"),
     )
     op.create_index("ix_worker_heartbeat_seen_at", "worker_heartbeat", ["seen_at"])
+    with op.batch_alter_table("assignment", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("paused_s", sa.Float(), server_default="0", nullable=False))
+        batch_op.add_column(sa.Column("paused_since", sa.DateTime(), nullable=True))
+        batch_op.add_column(sa.Column("pauses", sa.Integer(), server_default="0", nullable=False))
+    with op.batch_alter_table("participant", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("turned_away_at", sa.DateTime(), nullable=True))
+    with op.batch_alter_table("enrolment_link", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("full_code", sa.String(length=100), server_default=sa.text("''"), nullable=False))
+        batch_op.add_column(sa.Column("max_wait_minutes", sa.Float(), server_default="10", nullable=False))
 
 
 def downgrade() -> None:
+    with op.batch_alter_table("enrolment_link", schema=None) as batch_op:
+        batch_op.drop_column("max_wait_minutes")
+        batch_op.drop_column("full_code")
+    with op.batch_alter_table("participant", schema=None) as batch_op:
+        batch_op.drop_column("turned_away_at")
+    with op.batch_alter_table("assignment", schema=None) as batch_op:
+        batch_op.drop_column("pauses")
+        batch_op.drop_column("paused_since")
+        batch_op.drop_column("paused_s")
     op.drop_index("ix_worker_heartbeat_seen_at", table_name="worker_heartbeat")
     op.drop_table("worker_heartbeat")
