@@ -33,6 +33,7 @@ from sqlalchemy.orm import Session
 from app.conditions import RatingCondition, parse_conditions
 from app.errors import Conflict, Invalid, NotFound
 from app.models import AttentionCheck, Clip, Experiment, Label, Participant, Query, QueryStatus, Run, Segment
+from app.services.consistency import last_answered_query
 from app.vocabulary import PREFERENCE, RATING, answered, attention_answers, condition_name
 
 MAX_ATTENTION_SHARE = 0.5  # above this, two checks in a row could not be avoided
@@ -204,13 +205,7 @@ def make_check(
     if not checks:
         return None
     if previous is None:
-        previous = session.scalar(
-            select(Query)
-            .join(Label, Label.query_id == Query.id)
-            .where(Label.participant_id == participant.id, Label.run_id == run.id, Label.undone_at.is_(None))
-            .order_by(Label.answered_at.desc(), Label.id.desc())
-            .limit(1)
-        )
+        previous = last_answered_query(session, participant=participant, run=run)
     if previous is not None and previous.attention_check_id is not None:
         return None  # never two in a row
     shown = dict(

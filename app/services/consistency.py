@@ -54,6 +54,18 @@ def _standing(participant_id: int, run_id: int) -> tuple[ColumnElement[bool], ..
     return (Label.participant_id == participant_id, Label.run_id == run_id, *given())
 
 
+def last_answered_query(session: Session, *, participant: Participant, run: Run) -> Query | None:
+    """The query of the participant's newest standing label in this run: the one "just labelled"
+    that neither a repeat nor an attention check may follow."""
+    return session.scalar(
+        select(Query)
+        .join(Label, Label.query_id == Query.id)
+        .where(Label.participant_id == participant.id, Label.run_id == run.id, Label.undone_at.is_(None))
+        .order_by(Label.answered_at.desc(), Label.id.desc())
+        .limit(1)
+    )
+
+
 def make_repeat(
     session: Session,
     *,
@@ -75,13 +87,7 @@ def make_repeat(
     if share <= 0:
         return None
     if previous is None:
-        previous = session.scalar(
-            select(Query)
-            .join(Label, Label.query_id == Query.id)
-            .where(Label.participant_id == participant.id, Label.run_id == run.id, Label.undone_at.is_(None))
-            .order_by(Label.answered_at.desc(), Label.id.desc())
-            .limit(1)
-        )
+        previous = last_answered_query(session, participant=participant, run=run)
     if previous is not None and previous.repeat_of_query_id is not None:
         return None  # never two in a row
     repeats = session.scalar(
