@@ -69,6 +69,26 @@ Answer = int | float | None
 
 
 @dataclass(frozen=True)
+class Waiting:
+    """Why nothing was ready (the next endpoint's Wait-* headers, app.services.admission)."""
+
+    workers_alive: int | None
+    place: int | None  # the run's place in line for a worker; None: a worker trains it now
+    estimated_wait_s: float | None  # None: cannot be told
+
+    @classmethod
+    def from_response(cls, response: httpx.Response) -> Waiting:
+        def number(name: str) -> float | None:
+            value = response.headers.get(name)
+            return float(value) if value is not None else None
+
+        workers, place = number("Wait-Workers"), number("Wait-Place")
+        return cls(
+            None if workers is None else int(workers), None if place is None else int(place), number("Wait-Estimate-S")
+        )
+
+
+@dataclass(frozen=True)
 class ServedQuery:
     """A query on the participant's screen."""
 
@@ -222,6 +242,8 @@ class ParticipantClient:
         self.stats = RequestStats()
         self.retry_after_s = 2.0
         """The server's last Retry-After when nothing was ready."""
+        self.waiting: Waiting | None = None
+        """Why nothing was ready at the last `next` (None once a query came)."""
 
     def _wait_before(self, attempt: int) -> float | None:
         """The wait before repeat number `attempt` (0-based), or None: give up."""
@@ -298,7 +320,9 @@ class ParticipantClient:
         if response.status_code == 204:
             self.stats.empty_polls += 1
             self.retry_after_s = retry_after(response, 2.0)
+            self.waiting = Waiting.from_response(response)
             return None
+        self.waiting = None
         body = response.json()
         upcoming = body.get("upcoming")
         return ServedQuery(

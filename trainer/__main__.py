@@ -20,6 +20,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-runs", type=int, default=None, help="exit after this many runs have ended")
     parser.add_argument("--poll", type=float, default=2.0, help="seconds between looks for a queued run")
     parser.add_argument("--worker-id", default=None)
+    parser.add_argument("--heartbeat", type=float, default=5.0,
+                        help="seconds between the worker's signs of life (dead after 3 missed)")
     args = parser.parse_args(argv)
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s trainer %(levelname)s %(message)s")
@@ -46,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         worker_id=args.worker_id,
         poll_s=args.poll,
         max_runs=args.max_runs,
+        heartbeat_s=args.heartbeat,
         checkpoint_options=CheckpointOptions(store=settings.checkpoint_store, keep=settings.checkpoint_keep),
     )
     engine.dispose()

@@ -256,7 +256,7 @@ def test_mouse_click_rates_and_s_skips(rater: Rater, study: Study, session_facto
     assert labels_of(session_factory, study.token)[-1].undone_at is not None
 
 
-def test_empty_queue_says_preparing_and_recovers(
+def test_empty_queue_says_why_it_waits_and_recovers(
     rater: Rater,
     study: Study,
     live_server: str,
@@ -271,7 +271,11 @@ def test_empty_queue_says_preparing_and_recovers(
     expect(page.locator("#stage")).to_have_attribute("data-upcoming-id", "")
 
     page.keyboard.press("2")
-    expect(page.get_by_role("status")).to_have_text("Preparing the next clip…")
+    # No worker trains the run (none runs in this test): their place in line, and the clock stands still.
+    expect(page.get_by_role("status")).to_have_text(
+        "Waiting for a trainer to make clips for you: you are number 1 in line (no trainer is running right now)."
+        " Your time stands still meanwhile."
+    )
     expect(page.locator("#rater")).to_have_attribute("data-state", "waiting")
     expect(page.locator("#stage .stage-overlay")).to_be_visible()
     expect(page.locator("#stage")).to_have_attribute("data-query-id", "")

@@ -186,11 +186,11 @@ class RestartableServer:
 
 
 def start_worker(*, database_url: str, data_dir: Path, worker_id: str, log_path: Path,
-                 max_runs: int | None = 1, poll_s: float = 0.2) -> Process:
+                 max_runs: int | None = 1, poll_s: float = 0.2, heartbeat_s: float = 5.0) -> Process:
     """`python -m trainer` with its own worker id."""
     command = [
         sys.executable, "-m", "trainer", "--database-url", database_url, "--data-dir", str(data_dir),
-        "--worker-id", worker_id, "--poll", str(poll_s),
+        "--worker-id", worker_id, "--poll", str(poll_s), "--heartbeat", str(heartbeat_s),
     ]
     if max_runs is not None:
         command += ["--max-runs", str(max_runs)]
