@@ -457,6 +457,8 @@ class Labeller {
     this.current = null;
     this.blank(text);
     this.say(text, true);
+    // The server's clock stands still while nothing is on offer: show its time left, not ours.
+    if (this.countdown.deadline !== null) this.countdown.sync();
     this.phase = "waiting";
     this.schedulePoll(pollMs);
     this.render();
