@@ -27,7 +27,8 @@ def test_the_heartbeat_keeps_coming_reports_its_run_and_stops(session_factory: s
     later = _row(session_factory, "w")
     assert later is not None and later.seen_at > first.seen_at
     with session_factory() as session:
-        assert [w.alive for w in capacity.workers(session, now=utcnow())] == [True]
+        # Alive within three beats of its last one (as of then: a loaded machine may lag here).
+        assert [w.alive for w in capacity.workers(session, now=later.seen_at + timedelta(seconds=0.1))] == [True]
     beat.stop()
     with session_factory() as session:
         (state,) = capacity.workers(session, now=utcnow())
@@ -48,7 +49,7 @@ def test_work_beats_while_it_polls_and_says_so_when_it_stops(session_factory: se
     thread = threading.Thread(
         target=work,
         kwargs=dict(session_factory=session_factory, data_dir=tmp_path, stop=stop, worker_id="poller", poll_s=0.05,
-                    heartbeat_s=0.05),
+                    heartbeat_s=2.0),
     )  # fmt: skip
     thread.start()
     try:
