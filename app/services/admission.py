@@ -11,7 +11,7 @@ worker that stopped used up first.
 
 While waiting, the page shows their place in line and an estimated wait (`wait_info`). A
 self-enrolled participant who waited longer than the link's max_wait_minutes before giving any
-real label is turned away with its "study is full right now" code (app.services.enrolment).
+label (practice included) is turned away with its "study is full right now" code (app.services.enrolment).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from app.models import Assignment, EnrolmentLink, Label, Participant
 from app.services import capacity
-from app.vocabulary import current_end, given
+from app.vocabulary import current_end
 
 
 def pause(assignment: Assignment, now: datetime) -> None:
@@ -135,11 +135,12 @@ def wait_info(
 
 
 def should_turn_away(session: Session, *, participant: Participant, since: datetime | None, now: datetime) -> bool:
-    """A self-enrolled participant waited longer than the link allows before any real label."""
+    """A self-enrolled participant waited longer than the link allows before labelling anything
+    (practice and undone labels count too: who has worked is never sent away as "full")."""
     if participant.external_id is None or since is None:
         return False
     link = session.scalar(select(EnrolmentLink).where(EnrolmentLink.experiment_id == participant.experiment_id))
     if link is None or now - since < timedelta(minutes=link.max_wait_minutes):
         return False
-    labels = session.scalar(select(func.count(Label.id)).where(Label.participant_id == participant.id, *given()))
+    labels = session.scalar(select(func.count(Label.id)).where(Label.participant_id == participant.id))
     return not labels

@@ -21,6 +21,7 @@ from datetime import datetime, timedelta
 from sqlalchemy import select
 from sqlalchemy.orm import Session, selectinload
 
+from app.errors import NotFound
 from app.models import Assignment, Participant, Query, QueryStatus, Run, RunStatus, WorkerHeartbeat
 from app.vocabulary import condition_name
 
@@ -88,7 +89,7 @@ def _current(session: Session, participant: Participant):  # type: ignore[no-unt
 
     try:
         return current_state(session, participant=participant)
-    except Exception:  # a participant past their stages (NotFound): no need for anyone
+    except NotFound:  # a participant past their stages: no need for anyone
         return None
 
 
@@ -214,7 +215,10 @@ class Capacity:
         untrained = sorted({p.run_id for p in waiting} - set(self.training))
         if untrained:
             runs = ", ".join(str(r) for r in untrained)
-            return f"{who}: run{'s' if len(untrained) != 1 else ''} {runs} not being trained ({self.alive} worker{'s' if self.alive != 1 else ''} alive, all busy)"
+            free = sum(w.alive and w.run_id is None for w in self.workers)
+            workers = f"{self.alive} worker{'s' if self.alive != 1 else ''} alive"
+            busy = f"{free} free: taking one" if free else "all busy"
+            return f"{who}: run{'s' if len(untrained) != 1 else ''} {runs} not being trained ({workers}, {busy})"
         return f"{who}: their runs are training but have no clips ready yet"
 
 

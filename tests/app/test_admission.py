@@ -136,3 +136,25 @@ def test_a_recruit_who_waits_too_long_is_told_the_study_is_full(session_factory:
         link = session.query(EnrolmentLink).one()
         assert link.enrolled == 0  # the place is given back
         assert session.query(Label).count() == 0
+
+
+def test_who_has_labelled_anything_is_never_turned_away(
+    session_factory: sessionmaker[Session], real_segment, real_clip
+) -> None:
+    now = utcnow()
+    with session_factory() as session:
+        experiment, (participant,) = _arrive(session, n=1, external=True)
+        session.add(EnrolmentLink(experiment_id=experiment.id, slug="s", cap=10, enrolled=1, parameters=["PROLIFIC_PID"],
+                                  full_code="FULL", max_wait_minutes=1))  # fmt: skip
+        session.commit()
+        assignment = _enter_condition(session, participant, now)
+        (query_id,) = add_rating_queries(session, run_id=assignment.run_id, segment=real_segment, clip=real_clip, n=1)
+        assert labelling.next_queries(session, participant=participant, now=now).queries
+        _label(session, participant, query_id, now)
+        assert labelling.next_queries(session, participant=participant, now=now).queries == []  # the page asks at once
+        later = now + timedelta(hours=1)  # the queue ran dry long ago
+        assert labelling.next_queries(session, participant=participant, now=later).queries == []
+        assert labelling.next_queries(session, participant=participant, now=later + timedelta(hours=1)).wait is not None
+        session.refresh(participant)
+        assert participant.turned_away_at is None
+        assert flow.current_state(session, participant=participant).stage.kind == "condition"
