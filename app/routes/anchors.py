@@ -51,7 +51,6 @@ def _act(
     try:
         action(experiment)
     except ServiceError as exc:
-        db.rollback()
         return _experiment_page(request, db, experiment, error=exc.message, status_code=exc.status_code)
     return RedirectResponse(f"/experiments/{experiment_id}?notice={notice}#{anchor}", status_code=303)
 

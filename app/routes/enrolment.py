@@ -41,7 +41,6 @@ def join(slug: str, request: Request, db: WriterSessionDep) -> Response:
     try:
         arrival = enrolment.enrol(db, slug=slug, params=dict(request.query_params), now=utcnow())
     except ServiceError as exc:
-        db.rollback()
         return _refused(request, exc)
     return RedirectResponse(f"/p/{arrival.participant.token}", status_code=303, headers=_NO_STORE)
 
@@ -69,7 +68,6 @@ def open_link(
     try:
         link = enrolment.open_link(db, experiment=experiment, data=enrolment.parse_link(data), now=utcnow())
     except ServiceError as exc:
-        db.rollback()
         return researcher_pages._experiment_page(  # the page with what is wrong, nothing stored
             request, db, experiment, error=exc.message, status_code=exc.status_code
         )
@@ -82,7 +80,6 @@ def _set_open(request: Request, db: SessionDep, experiment_id: int, *, is_open: 
     try:
         enrolment.set_open(db, experiment=experiment, is_open=is_open, now=utcnow())
     except ServiceError as exc:
-        db.rollback()
         return researcher_pages._experiment_page(request, db, experiment, error=exc.message, status_code=exc.status_code)
     notice = "enrolment-opened" if is_open else "enrolment-closed"
     return RedirectResponse(f"/experiments/{experiment_id}?notice={notice}#enrolment", status_code=303)

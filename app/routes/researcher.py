@@ -269,7 +269,6 @@ def edit_experiment(
     try:
         service.update_experiment(db, experiment=experiment, data=data)
     except Conflict as exc:
-        db.rollback()
         return _form_page(request, experiment=experiment, values=fields, refusal=exc.message, status_code=409)
     return _redirect(f"/experiments/{experiment.id}?notice=saved")
 
@@ -324,7 +323,6 @@ def upload_sample(
             caption=str(form.get("caption") or ""),
         )
     except ServiceError as exc:
-        db.rollback()
         return _experiment_page(request, db, experiment, error=exc.message, status_code=exc.status_code)
     return _redirect(f"/experiments/{experiment_id}?notice=sample-added#samples")
 
@@ -343,7 +341,6 @@ def sample_from_clip(
             caption=str(form.get("caption") or ""),
         )
     except ServiceError as exc:
-        db.rollback()
         return _experiment_page(request, db, experiment, error=exc.message, status_code=exc.status_code)
     return _redirect(f"/experiments/{experiment_id}?notice=sample-added#samples")
 
@@ -356,7 +353,6 @@ def delete_sample(
     try:
         service.delete_sample(db, experiment=experiment, sample_id=sample_id)
     except Conflict as exc:
-        db.rollback()
         return _experiment_page(request, db, experiment, error=exc.message, status_code=409)
     return _redirect(f"/experiments/{experiment_id}?notice=sample-deleted#samples")
 
@@ -378,7 +374,6 @@ def add_participants(
             request, db, experiment, error="Enter how many participants to add, as a whole number.", status_code=422
         )
     except ServiceError as exc:
-        db.rollback()
         return _experiment_page(request, db, experiment, error=exc.message, status_code=exc.status_code)
     return _redirect(f"/experiments/{experiment_id}?notice=participants-added#participants")
 

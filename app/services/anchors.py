@@ -23,7 +23,7 @@ from app.conditions import RatingCondition, parse_conditions
 from app.errors import Conflict, Invalid, NotFound
 from app.models import ClassAnchor, Experiment
 from app.schemas import holds_nul
-from app.services import researcher
+from app.services import nothing_on_refusal, researcher
 from app.services.attention import clip_of_task
 from app.vocabulary import RATING, condition_name
 
@@ -76,6 +76,7 @@ def _check(session: Session, experiment: Experiment, condition: str, class_index
         raise Invalid(f"a class has at most {MAX_PER_CLASS} anchors: remove one first")
 
 
+@nothing_on_refusal
 def add_anchor(
     session: Session, *, experiment: Experiment, condition: str, class_index: int, video: bytes, caption: str,
     now: datetime,
@@ -100,6 +101,7 @@ def add_anchor(
     return anchor
 
 
+@nothing_on_refusal
 def add_anchor_from_clip(
     session: Session, *, experiment: Experiment, condition: str, class_index: int, clip_id: int, caption: str,
     now: datetime,
@@ -127,6 +129,7 @@ def list_anchors(session: Session, *, experiment_id: int) -> list[ClassAnchor]:
     )
 
 
+@nothing_on_refusal
 def delete_anchor(session: Session, *, experiment: Experiment, anchor_id: int) -> None:
     refusal = researcher.edit_refusal(session, experiment)
     if refusal:

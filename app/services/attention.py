@@ -33,6 +33,7 @@ from sqlalchemy.orm import Session
 from app.conditions import RatingCondition, parse_conditions
 from app.errors import Conflict, Invalid, NotFound
 from app.models import AttentionCheck, Clip, Experiment, Label, Participant, Query, QueryStatus, Run, Segment
+from app.services import nothing_on_refusal
 from app.services.consistency import last_answered_query
 from app.vocabulary import PREFERENCE, RATING, answered, attention_answers, condition_name
 
@@ -77,6 +78,7 @@ def condition_of(experiment: Experiment, name: str) -> RatingCondition | None:
     raise Invalid(f"this experiment has no condition {name!r}; its conditions: {names}")
 
 
+@nothing_on_refusal
 def add_rating_check(
     session: Session, *, experiment: Experiment, condition: str, clip_id: int, expected_class: int, now: datetime
 ) -> AttentionCheck:
@@ -97,6 +99,7 @@ def add_rating_check(
     return check
 
 
+@nothing_on_refusal
 def add_preference_check(
     session: Session, *, experiment: Experiment, preferred_clip_id: int, other_clip_id: int, now: datetime
 ) -> AttentionCheck:
@@ -149,6 +152,7 @@ def check_rows(session: Session, *, experiment: Experiment) -> list[CheckRow]:
     return rows
 
 
+@nothing_on_refusal
 def delete_check(session: Session, *, experiment: Experiment, check_id: int) -> None:
     """Remove a check (commits); only before the experiment starts, when no query holds it."""
     _refuse_once_started(session, experiment)

@@ -37,7 +37,7 @@ from sqlalchemy.orm import Session
 
 from app.errors import Conflict, Invalid, NotFound, ServiceError
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus
-from app.services import admission, attention, flow
+from app.services import admission, attention, flow, nothing_on_refusal
 from app.services.researcher import add_balanced_participant
 
 # The parameters each platform appends to a study's URL; the first identifies the person.
@@ -166,6 +166,7 @@ def get_link(session: Session, *, experiment_id: int) -> EnrolmentLink | None:
     return session.scalar(select(EnrolmentLink).where(EnrolmentLink.experiment_id == experiment_id))
 
 
+@nothing_on_refusal
 def open_link(session: Session, *, experiment: Experiment, data: LinkIn, now: datetime) -> EnrolmentLink:
     """Make and open the experiment's enrolment link, or change the settings of the one it has
     (the same slug; open or closed as it was) (commits). Its URL parameters are fixed once
@@ -194,6 +195,7 @@ def open_link(session: Session, *, experiment: Experiment, data: LinkIn, now: da
     return link
 
 
+@nothing_on_refusal
 def set_open(session: Session, *, experiment: Experiment, is_open: bool, now: datetime) -> EnrolmentLink:
     """Close the link (arrivals see "this study is closed"; who enrolled can still come back), or
     reopen it with its settings (commits)."""
@@ -274,6 +276,7 @@ def _clean_value(name: str, value: str) -> str:
     return value
 
 
+@nothing_on_refusal
 def enrol(
     session: Session, *, slug: str, params: Mapping[str, str], now: datetime, rng: random.Random | None = None
 ) -> Arrival:

@@ -26,7 +26,7 @@ from app.conditions import (
 from app.errors import Conflict, Invalid, NotFound
 from app.models import Assignment, Clip, Experiment, Label, Participant, ResearcherAccount, Run, RunStatus, SampleVideo
 from app.schemas import holds_nul
-from app.services import attention
+from app.services import attention, nothing_on_refusal
 from app.services.attention import MAX_ATTENTION_SHARE
 from app.services.consistency import MAX_REPEAT_SHARE
 from app.services.experiments import assign, create_participant, create_run, env_kwargs_problem
@@ -383,6 +383,7 @@ def edit_refusal(session: Session, experiment: Experiment) -> str | None:
     return None
 
 
+@nothing_on_refusal
 def update_experiment(session: Session, *, experiment: Experiment, data: ExperimentIn) -> Experiment:
     """Change an experiment that has not started (commits); Conflict once it has.
 
@@ -480,6 +481,7 @@ def is_mp4(data: bytes) -> bool:
     return size == 1 or 16 <= size <= min(len(data), 4096)
 
 
+@nothing_on_refusal
 def add_sample(
     session: Session, *, experiment: Experiment, video: bytes, desired: bool, caption: str
 ) -> SampleVideo:
@@ -504,6 +506,7 @@ def add_sample(
     return sample
 
 
+@nothing_on_refusal
 def add_sample_from_clip(
     session: Session, *, experiment: Experiment, clip_id: int, desired: bool, caption: str
 ) -> SampleVideo:
@@ -535,6 +538,7 @@ def get_sample(session: Session, *, experiment: Experiment, sample_id: int) -> S
     return sample
 
 
+@nothing_on_refusal
 def delete_sample(session: Session, *, experiment: Experiment, sample_id: int) -> None:
     refusal = edit_refusal(session, experiment)
     if refusal:
@@ -581,6 +585,7 @@ def order_counts(session: Session, *, experiment: Experiment) -> Counter[tuple[i
     return counts
 
 
+@nothing_on_refusal
 def add_participants(
     session: Session, *, experiment: Experiment, n: int, rng: random.Random
 ) -> list[Participant]:
