@@ -11,7 +11,6 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
-from sqlalchemy import select
 from starlette.datastructures import FormData, UploadFile
 
 from app import auth
@@ -384,7 +383,7 @@ def add_participants(
 @router.get("/api/researcher/experiments")
 def api_experiments(db: SessionDep, researcher: ResearcherDep) -> list[dict[str, Any]]:
     """Every experiment, archived ones included."""
-    experiments = db.scalars(select(Experiment).order_by(Experiment.id))
+    experiments = service.all_experiments(db)
     return [
         {
             "id": e.id, "name": e.name, "env_id": e.env_id, "flow": e.flow, "archived": e.archived,

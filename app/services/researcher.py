@@ -383,6 +383,11 @@ def edit_refusal(session: Session, experiment: Experiment) -> str | None:
     return None
 
 
+def all_experiments(session: Session) -> list[Experiment]:
+    """Every experiment, archived ones included, oldest first."""
+    return list(session.scalars(select(Experiment).order_by(Experiment.id)))
+
+
 @nothing_on_refusal
 def update_experiment(session: Session, *, experiment: Experiment, data: ExperimentIn) -> Experiment:
     """Change an experiment that has not started (commits); Conflict once it has.
