@@ -159,13 +159,17 @@ def test_login_page_sets_an_anonymous_session_that_grants_nothing(client: TestCl
 def test_signing_key_is_shared_by_every_web_process(
     settings: Settings, session_factory: sessionmaker[Session], researcher_client: TestClient
 ) -> None:
-    with session_factory() as session:
-        assert len(session.scalars(select(ServerSecret)).all()) == 1
+    def signing_keys() -> list[ServerSecret]:
+        with session_factory() as session:
+            return list(session.scalars(select(ServerSecret).where(ServerSecret.name == auth.SIGNING_SECRET_NAME)))
+
+    (key,) = signing_keys()
     other = create_app(settings)  # a second process on the same database
     try:
         with TestClient(other) as second:
             second.cookies.set(auth.SESSION_COOKIE, researcher_client.cookies[auth.SESSION_COOKIE])
             assert second.get("/", follow_redirects=False).status_code == 200
+        assert [k.value for k in signing_keys()] == [key.value]  # the second one made none of its own
     finally:
         other.state.engine.dispose()
 

@@ -20,6 +20,7 @@ from app.services.experiments import assign, create_participant, create_run
 from app.settings import Settings
 from research.participant_client import ParticipantClient, ServedQuery
 from tests.conftest import CLASSES
+from trainer import checkpoints as trainer_checkpoints
 from trainer.rl.reward_model import RewardEnsemble
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -73,7 +74,7 @@ def answer(kind: str, i: int) -> int | float:
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["rating", "preference"])
 def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
-    settings: Settings, session_factory: sessionmaker[Session], live_server: str, kind: str
+    settings: Settings, session_factory: sessionmaker[Session], live_server: str, kind: str, tmp_path: Path
 ) -> None:
     run_id, token = make_experiment(session_factory, kind)
     env = {**os.environ, "MUJOCO_GL": "egl", "DATABASE_URL": settings.database_url, "DATA_DIR": str(settings.data_dir)}
@@ -139,12 +140,14 @@ def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
     assert undone[0] not in final.label_ids
     assert labels_used[-1] == N_LABELS
     assert true_returns, "the env's own episode return is logged for evaluation"
-    # The checkpoint on disk is a usable reward model and PPO policy.
-    state = torch.load(Path(final.path) / "reward_model.pt", weights_only=False)
+    # The stored checkpoint is a usable reward model and PPO policy, for any worker to resume.
+    with session_factory() as session:
+        folder = trainer_checkpoints.unpack(session, final, checkpoint_dir=tmp_path / "another-worker")
+    state = torch.load(folder / "reward_model.pt", weights_only=False)
     assert RewardEnsemble.from_checkpoint_state(state).predict_reward(
         torch.zeros(2, 17).numpy(), torch.zeros(2, 6).numpy()
     ).shape == (2,)
-    assert (Path(final.path) / "ppo.zip").is_file()
+    assert (folder / "ppo.zip").is_file()
     # The finished policy's video, for the researcher's run page.
     with session_factory() as session:
         (video,) = session.execute(
