@@ -23,7 +23,7 @@ from research.participant_client import ParticipantClient
 from tests.conftest import CLASSES, free_port
 from tests.integration.processes import start_server, start_worker, wait_for
 
-pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
+pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite", "postgresql"], indirect=True)]
 
 MINUTES = 3
 BEAT_S = 0.5
