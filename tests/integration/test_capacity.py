@@ -1,8 +1,8 @@
 """Capacity on real processes: participants arriving together with fewer trainer workers than
 runs wait in line (told their place and wait) with their clocks standing still, the next worker
 takes the next in line, and a worker killed mid-condition leaves its participant waiting, their
-clock paused. One run of the web server and `python -m trainer` processes (SQLite: the database
-rules are tested on both backends in tests/app/test_capacity.py and test_admission.py)."""
+clock paused. The web server and `python -m trainer` processes, on SQLite and on PostgreSQL (the
+rules themselves are tested in tests/app/test_capacity.py and test_admission.py)."""
 
 from __future__ import annotations
 
