@@ -363,7 +363,8 @@ def _link_row(settings: Settings, link: Any) -> dict[str, Any]:
         "url": enrolment.join_url(settings.base_url, link), "open": link.is_open, "enrolled": link.enrolled,
         "cap": link.cap, "parameters": ",".join(link.parameters), "completion_url": link.completion_url,
         "completion_code": link.completion_code, "declined_code": link.declined_code,
-        "failed_check_code": link.failed_check_code,
+        "failed_check_code": link.failed_check_code, "full_code": link.full_code,
+        "max_wait_minutes": link.max_wait_minutes,
     }  # fmt: skip
 
 

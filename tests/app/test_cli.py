@@ -356,4 +356,7 @@ def test_the_enrolment_link_from_the_shell(
     assert cli.main(["enrolment", "open", eid, "--platform", "mturk", "--json"]) == 0
     mturk = json.loads(capsys.readouterr().out)
     assert mturk["parameters"] == ["workerId", "assignmentId", "hitId"] and mturk["completion_url"] is None
+    assert cli.main(["enrolment", "open", eid, "--full-code", "FULL1", "--max-wait-minutes", "4", "--json"]) == 0
+    full = json.loads(capsys.readouterr().out)
+    assert (full["full_code"], full["max_wait_minutes"]) == ("FULL1", 4.0)
     assert app_main.main(["enrolment", "show", eid]) == 0  # also as `python -m app enrolment ...`
