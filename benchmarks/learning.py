@@ -530,7 +530,7 @@ def markdown_section(
             "reward ensemble (`RewardModelConfig`), retrained once per round. "
             "The paper trains 4 M steps with 1,000–2,000 labels.",
         ]
-    if not terminate:
+    if not terminate and (size is None or any(env in NO_TERMINATION for env in size.envs)):
         lines.append(
             "- Walker2d-v5 and Hopper-v5 run with `terminate_when_unhealthy=False` in every condition (fixed "
             "1,000-step episodes, like the paper's DeepMind Control tasks): a learned reward cannot lean on the "
