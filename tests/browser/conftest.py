@@ -135,12 +135,15 @@ def open_page(browser: Browser, base_url: str, token: str, viewport: dict | None
     page.route("**/p/*", with_csp)
     page.on("console", lambda m: result.errors.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda e: result.errors.append(str(e)))
+    # Chromium's console names no URL for a failed load: these say which request it was.
+    failed: list[str] = []
+    page.on("response", lambda r: failed.append(f"{r.status} {r.request.method} {r.url}") if r.status >= 400 else None)
     try:
         yield result
     finally:
         page.unroute_all(behavior="ignoreErrors")
         context.close()
-    assert result.errors == []
+    assert result.errors == [], f"responses of 400 or more: {failed}"
 
 
 def labels_of(session_factory: sessionmaker[Session], token: str) -> list[Label]:
