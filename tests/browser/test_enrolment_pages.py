@@ -6,7 +6,7 @@ own code; a full study says so."""
 from __future__ import annotations
 
 import re
-from urllib.parse import urlencode
+from urllib.parse import urlencode, urlsplit
 
 import pytest
 from sqlalchemy import select
@@ -68,10 +68,14 @@ def stub_platform(page: Page, seen: list[str]) -> None:
     """Prolific's completion page, answered here (the test machine reaches nothing outside)."""
 
     def fulfil(route: Route) -> None:
+        if not route.request.url.startswith(COMPLETE):  # what the page itself asks for, its icon
+            route.fulfill(status=204)
+            return
         seen.append(route.request.url)
         route.fulfill(status=200, content_type="text/html", body="<!doctype html><title>Prolific</title><h1>Submitted</h1>")
 
-    page.route(f"{COMPLETE}*", fulfil)
+    # The whole host: a request past the stub would be a name Chromium cannot resolve here.
+    page.route(f"{urlsplit(COMPLETE).scheme}://{urlsplit(COMPLETE).netloc}/**", fulfil)
 
 
 def consent(page: Page) -> None:
