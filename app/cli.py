@@ -150,12 +150,9 @@ def experiments_list(settings: Settings, session: Session, args: argparse.Namesp
         {"id": e.id, "name": e.name, "env_id": e.env_id, "flow": e.flow,
          "conditions": ", ".join(c.name for c in parse_conditions(e.conditions)),
          "started_at": e.started_at.isoformat() if e.started_at else None, "archived": e.archived}
-        for e in session.scalars(select(Experiment).order_by(Experiment.id))
+        for e in researcher.all_experiments(session)
     ]  # fmt: skip
-    if args.json:
-        _print_json(rows)
-    else:
-        _print_rows(rows)
+    _print_table(rows, as_json=args.json)
     return 0
 
 
@@ -163,10 +160,7 @@ def participants_add(settings: Settings, session: Session, args: argparse.Namesp
     experiment = researcher.get_experiment(session, args.experiment)
     added = researcher.add_participants(session, experiment=experiment, n=args.n, rng=random.Random(args.seed))
     rows = [{"code": p.code, "url": f"{settings.base_url}/p/{p.token}"} for p in added]
-    if args.json:
-        _print_json(rows)
-    else:
-        _print_rows(rows)
+    _print_table(rows, as_json=args.json)
     return 0
 
 
@@ -323,10 +317,7 @@ def researchers_list(settings: Settings, session: Session, args: argparse.Namesp
          "last_seen_at": r.last_seen_at.isoformat() if r.last_seen_at else None}
         for r in accounts.account_rows(session, policy=accounts.SessionPolicy.from_settings(settings), now=utcnow())
     ]  # fmt: skip
-    if args.json:
-        _print_json(rows)
-    else:
-        _print_rows(rows)
+    _print_table(rows, as_json=args.json)
     return 0
 
 
@@ -366,6 +357,14 @@ def _link_row(settings: Settings, link: Any) -> dict[str, Any]:
         "failed_check_code": link.failed_check_code, "full_code": link.full_code,
         "max_wait_minutes": link.max_wait_minutes,
     }  # fmt: skip
+
+
+def _print_table(rows: list[dict[str, Any]], *, as_json: bool) -> None:
+    """Rows as JSON (--json) or as tab-separated lines with a header."""
+    if as_json:
+        _print_json(rows)
+    else:
+        _print_rows(rows)
 
 
 def _print_link(settings: Settings, link: Any, as_json: bool) -> None:
