@@ -72,10 +72,14 @@ def stub_platform(page: Page, seen: list[str]) -> None:
             route.fulfill(status=204)
             return
         seen.append(route.request.url)
-        route.fulfill(status=200, content_type="text/html", body="<!doctype html><title>Prolific</title><h1>Submitted</h1>")
+        # The page names its icon inline: Chromium fetches a page's default /favicon.ico outside
+        # Playwright's routing, and that lookup of a name nothing resolves here was logged as an error.
+        body = '<!doctype html><title>Prolific</title><link rel="icon" href="data:,"><h1>Submitted</h1>'
+        route.fulfill(status=200, content_type="text/html", body=body)
 
-    # The whole host: a request past the stub would be a name Chromium cannot resolve here.
-    page.route(f"{urlsplit(COMPLETE).scheme}://{urlsplit(COMPLETE).netloc}/**", fulfil)
+    # The whole host, for the whole context: a request past the stub would be a name Chromium
+    # cannot resolve here.
+    page.context.route(f"{urlsplit(COMPLETE).scheme}://{urlsplit(COMPLETE).netloc}/**", fulfil)
 
 
 def consent(page: Page) -> None:
