@@ -12,8 +12,8 @@ import time
 
 from app import cli
 from app.db import make_engine, make_session_factory
+from app.experiments.experiments import ensure_demo
 from app.migrate import upgrade
-from app.services.experiments import ensure_demo
 from app.settings import Settings, get_settings
 
 # How long Ctrl-C waits for the trainer to finish its rollout and save a checkpoint.

@@ -35,11 +35,14 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from sqlalchemy.orm import Session
 
+from app.accounts import accounts
 from app.conditions import parse_conditions
 from app.db import make_engine, make_session_factory
+from app.enrolment import enrolment
 from app.errors import ServiceError
+from app.experiments import overview, researcher
 from app.models import Experiment, Run, utcnow
-from app.services import accounts, capacity, enrolment, overview, researcher
+from app.participants import capacity
 from app.settings import Settings, get_settings
 
 # The first words `python -m app` hands on to this module.
@@ -251,7 +254,7 @@ def status(settings: Settings, session: Session, args: argparse.Namespace) -> in
 
 def export(settings: Settings, session: Session, args: argparse.Namespace) -> int:
     """Every table as a CSV file in a folder, streamed as the web export is, all as of one moment."""
-    from app.services import export as export_service
+    from app.export import export as export_service
 
     export_service.check_export(session, experiment_id=args.experiment)
     out = Path(args.out)

@@ -8,8 +8,12 @@ listed in the README's API section.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from enum import StrEnum
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
+
+from sqlalchemy.orm import Session
 
 
 class ErrorCode(StrEnum):
@@ -102,3 +106,26 @@ def error_body(detail: Any, code: ErrorCode, *, fields: dict[str, dict[str, str]
     if fields:
         body["fields"] = fields
     return body
+
+
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def nothing_on_refusal(service: Callable[P, R]) -> Callable[P, R]:
+    """A service function (session first) whose refusal changes nothing: on a ServiceError the
+    session is rolled back before the error goes on, so whatever the function had added or
+    changed before it found the problem is gone, and the page that shows the error reads the
+    database as it was."""
+
+    @functools.wraps(service)
+    def refusing(*args: P.args, **kwargs: P.kwargs) -> R:
+        session: Any = args[0] if args else None
+        try:
+            return service(*args, **kwargs)
+        except ServiceError:
+            if isinstance(session, Session):
+                session.rollback()
+            raise
+
+    return refusing

@@ -14,13 +14,22 @@ from fastapi.templating import Jinja2Templates
 from sqlalchemy.exc import DataError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app import auth
+from app import api_docs
+from app.accounts import auth
+from app.accounts import routes as accounts_routes
+from app.clips import routes as clips_routes
+from app.dashboard import routes as dashboard_routes
 from app.db import make_engine, make_session_factory
+from app.enrolment import routes as enrolment_routes
 from app.errors import ErrorCode, ServiceError, error_body
+from app.experiments import routes as experiments_routes
+from app.experiments.researcher import MAX_SAMPLE_BYTES
+from app.export import export as export_service
+from app.export import routes as export_routes
 from app.middleware import BodySizeLimit, JsonBodyCheck, SecurityHeaders
-from app.routes import anchors, api_docs, clips, dashboard, enrolment, export, participant, researcher, study
-from app.services import export as export_service
-from app.services.researcher import MAX_SAMPLE_BYTES
+from app.participants import pages as participant_pages
+from app.participants import routes as participant_routes
+from app.raters import routes as raters_routes
 from app.settings import Settings, get_settings
 
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
@@ -76,7 +85,7 @@ def install_error_handlers(app: FastAPI) -> None:
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     # FastAPI's own /docs and /redoc need a CDN and inline script, which the CSP forbids: off;
-    # API_DOCS=true serves our own page with local assets instead (app/routes/api_docs.py).
+    # API_DOCS=true serves our own page with local assets instead (app/api_docs.py).
     app = FastAPI(title="RbRL studio", version="0.1.0", docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.engine = make_engine(
@@ -89,7 +98,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # The export links on the researcher's pages name the service's tables, so they cannot drift.
     app.state.templates.env.globals["export_tables"] = export_service.TABLES
     auth.install(app)  # researcher login: signing key, account, handlers, csrf_field() in templates
-    clips.install(app)  # the clip URL key; clip_url() in templates
+    clips_routes.install(app)  # the clip URL key; clip_url() in templates
     install_error_handlers(app)
 
     # Inside the size limit: every JSON body is checked once here (non-finite numbers, NUL in text).
@@ -100,14 +109,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.add_middleware(SecurityHeaders)
     app.mount("/static", StaticFiles(directory=str(FRONTEND / "static")), name="static")
-    app.include_router(participant.router)
-    app.include_router(clips.router)
-    app.include_router(study.router)
-    app.include_router(enrolment.router)
-    app.include_router(researcher.router)
-    app.include_router(anchors.router)
-    app.include_router(dashboard.router)
-    app.include_router(export.router)
+    # One router per feature (README, "Layout").
+    for router in (
+        participant_routes.router, clips_routes.router, participant_pages.router, enrolment_routes.router,
+        accounts_routes.router, experiments_routes.router, raters_routes.router, dashboard_routes.router,
+        export_routes.router,
+    ):
+        app.include_router(router)
     if settings.api_docs:
         app.include_router(api_docs.router)
     return app

@@ -113,12 +113,12 @@ class Experiment(Base):
 
     runs: Mapped[list[Run]] = relationship(back_populates="experiment")
     created_by: Mapped[ResearcherAccount | None] = relationship()
-    # Rater consistency (app.services.consistency): the share of a participant's queries in a
+    # Rater consistency (app.raters.repeats): the share of a participant's queries in a
     # condition that re-show a clip they labelled before (0: none), and whether the answers to
     # those repeats also train the reward model (else only the first answer does).
     repeat_share: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     repeats_train: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
-    # Attention checks (app.services.attention): the share of a participant's queries in a
+    # Attention checks (app.raters.attention): the share of a participant's queries in a
     # condition that are checks with a known answer (0: none), and the share of checks passed
     # below which the participant fails them (None: checks are only measured).
     attention_share: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
@@ -211,18 +211,18 @@ class Participant(Base):
     token: Mapped[str] = mapped_column(String(64), unique=True, index=True)
     code: Mapped[str] = mapped_column(String(16), unique=True)  # short, for the researcher to read out
     experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
-    # Where the participant is in the flow (see app.services.flow) and since when.
+    # Where the participant is in the flow (see app.participants.flow) and since when.
     stage_index: Mapped[int] = mapped_column(Integer, default=0)
     stage_started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
-    # Self-enrolled through the experiment's link (app.services.enrolment): the recruiting
+    # Self-enrolled through the experiment's link (app.enrolment.enrolment): the recruiting
     # platform's id for them (e.g. PROLIFIC_PID) and the URL parameters it sent; None when
     # added by the researcher. One participant per external id: the constraint settles races.
     external_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
     url_params: Mapped[dict[str, str] | None] = mapped_column(JSON, nullable=True)
     declined_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # declined consent
     # Waited longer than the link's max_wait_minutes for clips before labelling anything
-    # (app.services.admission): sent to the end with the "study is full right now" code.
+    # (app.participants.admission): sent to the end with the "study is full right now" code.
     turned_away_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
     experiment: Mapped[Experiment] = relationship()
@@ -285,7 +285,7 @@ class Query(Base):
     repeat_of_query_id: Mapped[int | None] = mapped_column(
         ForeignKey("query.id", name="fk_query_repeat_of_query_id"), nullable=True
     )
-    # An attention check (app.services.attention): made by the web app for one participant, with
+    # An attention check (app.raters.attention): made by the web app for one participant, with
     # the check's clips; its label has a known right answer and never trains or counts.
     attention_check_id: Mapped[int | None] = mapped_column(
         ForeignKey("attention_check.id", name="fk_query_attention_check_id"), nullable=True
@@ -344,7 +344,7 @@ class EnrolmentLink(Base):
     completion_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)
     completion_code: Mapped[str] = mapped_column(String(100), default="")
     declined_code: Mapped[str] = mapped_column(String(100), default="")  # for who declines consent
-    # For who fails the attention checks (app.services.attention); empty: the completion code.
+    # For who fails the attention checks (app.raters.attention); empty: the completion code.
     failed_check_code: Mapped[str] = mapped_column(String(100), default="", server_default=text("''"))
     # Over capacity (no clips for them within max_wait_minutes, before their first label): this
     # code ("study is full right now"); empty: the declined code.
@@ -356,7 +356,7 @@ class EnrolmentLink(Base):
 
 class ClassAnchor(Base):
     """An example clip of one rating class ("this is *very bad*"), shown in the sample-videos stage
-    and on the rating page's key (app.services.anchors). The video is a copy: of a clip the trainer
+    and on the rating page's key (app.raters.anchors). The video is a copy: of a clip the trainer
     rendered (`clip_id` says which) or of an uploaded MP4."""
 
     __tablename__ = "class_anchor"
@@ -373,7 +373,7 @@ class ClassAnchor(Base):
 
 
 class AttentionCheck(Base):
-    """A clip with a known answer (app.services.attention): in a rating condition it must be rated
+    """A clip with a known answer (app.raters.attention): in a rating condition it must be rated
     in `expected_class`; in a preference condition `clip_id` must be preferred to `other_clip_id`."""
 
     __tablename__ = "attention_check"
@@ -435,7 +435,7 @@ class ResearcherSession(Base):
 
 class LoginThrottle(Base):
     """Failed-login counters, shared by every web process: one row per limited key (an
-    account and address, an address, an account). See app.services.login_limit."""
+    account and address, an address, an account). See app.accounts.login_limit."""
 
     __tablename__ = "login_throttle"
 

@@ -75,7 +75,7 @@ def answered(*, practice: bool = False) -> tuple[ColumnElement[bool], ...]:
 
 def attention_answers() -> tuple[ColumnElement[bool], ...]:
     """Answers to attention checks that stand, skips included (a skip does not pass): what a
-    participant's pass rate is over (app.services.attention). Never given, skips or trainable."""
+    participant's pass rate is over (app.raters.attention). Never given, skips or trainable."""
     return (Label.undone_at.is_(None), Label.practice.is_(False), Label.attention_check.is_(True))
 
 
@@ -173,7 +173,7 @@ def active_time(
     """The one rule for a condition's state and active window (dashboard, export, pages).
 
     `paused_s` are the finished pauses (each moved `ends_at` on by its length) and
-    `paused_since` the start of the one going on (app.services.labelling pauses and resumes).
+    `paused_since` the start of the one going on (app.participants.labelling pauses and resumes).
     """
     if started_at is None:
         return ActiveTime(ConditionState.not_started, None, None, 0.0)

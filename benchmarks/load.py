@@ -182,10 +182,10 @@ def setup(database_url: str, n_participants: int, queries_per_participant: int) 
 
     from app.conditions import RatingCondition, dump_conditions
     from app.db import make_engine, make_session_factory
+    from app.experiments.experiments import assign, create_participant, create_run
     from app.migrate import upgrade
     from app.models import Experiment, Query, QueryStatus, utcnow
-    from app.services.experiments import assign, create_participant, create_run
-    from app.services.flow import stages_for
+    from app.participants.flow import stages_for
     from trainer import store
     from trainer.rl.render import RenderConfig, SegmentRenderer
 

@@ -33,8 +33,6 @@ steps, small networks): it checks the wiring, not the learning.
 
 from __future__ import annotations
 
-import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
-
 import argparse
 import csv
 import datetime as dt
@@ -51,6 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
 from benchmarks.common import command_line, update_marked_section, wait_for_web_app
 from benchmarks.learning import _mean_se, _num, _pm, final_return, machine_info, read_runs
 from benchmarks.load import _stop
@@ -272,9 +271,9 @@ def set_up(database_url: str, settings: Settings) -> tuple[int, list[str]]:
     """The experiment and its two participants (one per condition order)."""
     from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
     from app.db import make_engine, make_session_factory
+    from app.experiments.researcher import add_participants
     from app.migrate import upgrade
     from app.models import Experiment
-    from app.services.researcher import add_participants
 
     upgrade(database_url)
     engine = make_engine(database_url)
@@ -297,7 +296,14 @@ def set_up(database_url: str, settings: Settings) -> tuple[int, list[str]]:
 
 
 def make_rater(env_id: str, mistake: float) -> Any:
-    from research.teachers import DEFAULT_RANGES, PreferenceNoise, PreferenceTeacher, RatingNoise, RatingTeacher, ScriptedRater
+    from research.teachers import (
+        DEFAULT_RANGES,
+        PreferenceNoise,
+        PreferenceTeacher,
+        RatingNoise,
+        RatingTeacher,
+        ScriptedRater,
+    )
 
     return ScriptedRater(
         rating=RatingTeacher(DEFAULT_RANGES[env_id], RatingNoise(mistake=mistake)),

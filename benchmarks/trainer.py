@@ -160,9 +160,9 @@ def _learned(steps: int, seed: int, pace: float, without: frozenset[str] = froze
 
     from app.conditions import RatingCondition, dump_conditions
     from app.db import make_engine, make_session_factory
+    from app.experiments.experiments import assign, create_participant, create_run
     from app.migrate import upgrade
     from app.models import Clip, Experiment, Label, Metric, utcnow
-    from app.services.experiments import assign, create_participant, create_run
     from research.harness import free_port
     from trainer import store, worker
     from trainer.worker import FeedbackLoop, default_worker_id, train_run

@@ -9,7 +9,7 @@ it uses:
   idempotent); any other refusal raises `ParticipantApiError` with the API's machine `code`
   (README, "Error codes"). Besides labelling it walks the study flow (`start`, `stage`,
   `consent`, `advance`, `questionnaire`), undoes, and fetches clips and sample videos.
-- `InProcessParticipant` calls the web app's own service functions (app.services.labelling)
+- `InProcessParticipant` calls the web app's own service functions (app.participants.labelling)
   on a database session: the same rules and the same rows as over HTTP, without a server.
   The learning benchmark uses it to answer the worker's queries.
 """
@@ -19,8 +19,7 @@ from __future__ import annotations
 import logging
 import time
 import uuid
-from collections.abc import Sequence
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -70,7 +69,7 @@ Answer = int | float | None
 
 @dataclass(frozen=True)
 class Waiting:
-    """Why nothing was ready (the next endpoint's Wait-* headers, app.services.admission)."""
+    """Why nothing was ready (the next endpoint's Wait-* headers, app.participants.admission)."""
 
     workers_alive: int | None
     place: int | None  # the run's place in line for a worker; None: a worker trains it now
@@ -431,14 +430,16 @@ class InProcessParticipant:
     def next(self) -> ServedQuery | None:
         return self._retrying(self._next)
 
-    def label(self, query: ServedQuery, answer: Answer, *, client_id: str | None = None) -> LabelResult:
+    def label(
+        self, query: ServedQuery, answer: Answer, *, client_id: str | None = None, response_ms: float | None = None
+    ) -> LabelResult:
         # One client id for every try: a repeated call after a lost commit is stored once.
         client_id = client_id or new_client_id()
-        return self._retrying(lambda: self._label(query, answer, client_id))
+        return self._retrying(lambda: self._label(query, answer, client_id, response_ms))
 
     def _next(self) -> ServedQuery | None:
         from app.models import utcnow
-        from app.services import labelling
+        from app.participants import labelling
 
         with self.session_factory() as session:
             participant = labelling.get_participant(session, token=self.token)
@@ -458,15 +459,12 @@ class InProcessParticipant:
                 labels_given=result.labels_given,
             )
 
-    def label(
-        self, query: ServedQuery, answer: Answer, *, client_id: str | None = None, response_ms: float | None = None
-    ) -> LabelResult:
+    def _label(self, query: ServedQuery, answer: Answer, client_id: str, response_ms: float | None) -> LabelResult:
         from app.errors import Conflict
         from app.models import utcnow
+        from app.participants import labelling
         from app.schemas import LabelIn
-        from app.services import labelling
 
-        client_id = client_id or new_client_id()
         data = LabelIn(**_label_body(query.query_id, answer, query.kind, client_id, response_ms))
         with self.session_factory() as session:
             participant = labelling.get_participant(session, token=self.token)

@@ -21,8 +21,6 @@ the same folder again goes on from there.
 
 from __future__ import annotations
 
-import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
-
 import bisect
 import json
 import math
@@ -35,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
 from app.vocabulary import PREFERENCE, RATING, MetricName, condition_name
 from research.teachers import (
     DEFAULT_RANGES,
@@ -285,8 +284,8 @@ def _set_up(session: Any, config: SyntheticConfig) -> _Study:
     from sqlalchemy import select
 
     from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+    from app.experiments.experiments import assign, create_participant, create_run
     from app.models import Experiment, Participant, Run, utcnow
-    from app.services.experiments import assign, create_participant, create_run
 
     experiment = session.scalar(select(Experiment).limit(1))
     if experiment is None:

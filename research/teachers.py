@@ -12,8 +12,6 @@ research.teachers --participant-url ...` runs it) or in process (research.partic
 
 from __future__ import annotations
 
-import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
-
 import argparse
 import logging
 import math
@@ -28,8 +26,9 @@ import torch
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.consistency import Agreement, retest_agreement
+import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
 from app.models import Clip, Query, Segment
+from app.raters.agreement import Agreement, retest_agreement
 from research.participant_client import (
     InProcessParticipant,
     ParticipantClient,
@@ -420,7 +419,7 @@ def teacher_consistency(
     returns_b: np.ndarray | None = None,
 ) -> Agreement:
     """A synthetic teacher's test–retest agreement, by the rule a participant's is measured
-    (app.consistency): every segment (or pair, with `returns_b`) answered twice, each time with
+    (app.raters.agreement): every segment (or pair, with `returns_b`) answered twice, each time with
     the teacher's own noise; pairs with a skip in them are left out, as a skipped repeat is.
     So a researcher can set a real rater's κ beside a simulated one's."""
     if isinstance(teacher, RatingTeacher):

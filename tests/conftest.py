@@ -21,19 +21,19 @@ import uvicorn  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
 from sqlalchemy.orm import Session, sessionmaker  # noqa: E402
 
+from app.conditions import PreferenceCondition, RatingCondition, dump_conditions  # noqa: E402
 from app.db import make_engine, make_session_factory  # noqa: E402
+from app.experiments.experiments import assign, create_participant, create_run  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.migrate import upgrade  # noqa: E402
-from app.conditions import PreferenceCondition, RatingCondition, dump_conditions  # noqa: E402
 from app.models import Experiment, Participant, Run, utcnow  # noqa: E402
-from app.services.experiments import assign, create_participant, create_run  # noqa: E402
 from app.settings import Settings  # noqa: E402
+from research.harness import free_port, record_segment  # noqa: E402,F401  (tests import them from here)
+from research.postgres import PostgresServer  # noqa: E402
 from trainer import store  # noqa: E402
 from trainer.rl.envs import route_mujoco_warnings  # noqa: E402
 from trainer.rl.render import EncodedClip, RenderConfig, SegmentRenderer  # noqa: E402
 from trainer.rl.segments import SegmentData  # noqa: E402
-from research.harness import free_port, record_segment  # noqa: E402,F401  (tests import them from here)
-from research.postgres import PostgresServer  # noqa: E402
 
 CLASSES = ["very bad", "bad", "good", "very good"]
 

@@ -3,7 +3,7 @@
 A thread rather than the feedback loop: between rollouts can be minutes apart on a busy
 host, and a worker waiting for a run has no loop at all. A beat that fails (the database is
 briefly away) is only logged: the next one tries again, and readers see the worker as dead
-after app.services.capacity.MISSED_BEATS missed beats.
+after app.participants.capacity.MISSED_BEATS missed beats.
 """
 
 from __future__ import annotations

@@ -26,8 +26,8 @@ from app.models import (
     Segment,
     utcnow,
 )
-from app.services.capacity import NEED_NOW, NO_NEED, RunNeed, run_needs
-from app.services.consistency import trains_on_repeats
+from app.participants.capacity import NEED_NOW, NO_NEED, RunNeed, run_needs
+from app.raters.repeats import trains_on_repeats
 from app.vocabulary import RATING, trainable
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData, array_from_bytes, array_to_bytes
@@ -42,7 +42,7 @@ def _claimable(now: datetime):  # type: ignore[no-untyped-def]
 
 
 def _by_need(run_ids: list[int], needs: dict[int, RunNeed]) -> list[int]:
-    """Runs in claim order (app.services.capacity): people labelling it now, then a participant's
+    """Runs in claim order (app.participants.capacity): people labelling it now, then a participant's
     next condition, then later ones, each by arrival; runs nobody needs last, by id."""
     return sorted(run_ids, key=lambda r: needs[r].key if r in needs else (NO_NEED, 0, r))
 
@@ -50,7 +50,7 @@ def _by_need(run_ids: list[int], needs: dict[int, RunNeed]) -> list[int]:
 def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime | None = None) -> Run | None:
     """Atomically take a queued run, or a running one whose worker's lease has expired.
 
-    The run people need soonest comes first (app.services.capacity.run_needs): a participant's
+    The run people need soonest comes first (app.participants.capacity.run_needs): a participant's
     second condition must not take the worker while another participant waits for clips of
     their current one. The conditional UPDATE is the lock: of two workers racing for one run,
     one updates a row and the other updates none and tries the next candidate.
@@ -206,7 +206,7 @@ class PreferenceLabels:
 
 def _trainable(run_id: int):  # type: ignore[no-untyped-def]
     """This run's labels that train (app.vocabulary.trainable); answers to re-shown clips only if
-    the experiment says so (app.services.consistency.trains_on_repeats)."""
+    the experiment says so (app.raters.repeats.trains_on_repeats)."""
     return (Label.run_id == run_id, *trainable(), trains_on_repeats(run_id))
 
 

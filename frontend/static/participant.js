@@ -36,7 +36,7 @@ import { Countdown, fetchStage, leaveStage } from "./stage.js";
 
 /**
  * What the waiting page says while no clip is ready, from the server's Wait-* headers
- * (app.services.admission): the clock stands still, their place in line, the estimated wait.
+ * (app.participants.admission): the clock stands still, their place in line, the estimated wait.
  */
 function waitingText(response) {
   const place = response.headers.get("Wait-Place");

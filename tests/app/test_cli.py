@@ -15,9 +15,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app import __main__ as app_main
 from app import cli
+from app.export import export as export_service
 from app.models import Assignment, Experiment, Label, Participant, Run, utcnow
-from app.services import export as export_service
-from app.services import flow
+from app.participants import flow
 from app.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -116,7 +116,7 @@ def test_export_writes_every_table_as_the_web_export_does(
 def test_an_export_from_the_shell_is_in_the_experiments_export_log(
     env: Settings, study, session_factory: sessionmaker[Session], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from app.services.accounts import export_history
+    from app.accounts.accounts import export_history
 
     code, _, _ = run_cli(capsys, "export", str(study.experiment_id), "--out", str(tmp_path / "csv"))
     assert code == 0

@@ -32,12 +32,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app import cli
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+from app.experiments.researcher import add_participants
 from app.main import create_app
 from app.models import Assignment, Experiment, Label, Participant, Query, Run
-from app.services import flow
-from app.services.researcher import add_participants
+from app.participants import flow
 from app.settings import Settings
-from tests.app.test_flow import open_link
+from tests.app.participants.test_flow import open_link
 from tests.conftest import add_preference_queries, add_rating_queries
 
 CONDITION_MINUTES = 3.0

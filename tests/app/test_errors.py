@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import RatingCondition
 from app.errors import ErrorCode
 from app.models import Assignment, Participant, utcnow
-from tests.app.test_flow import NASA_TLX, advance, label, make_study_participant, shift_clock
+from tests.app.participants.test_flow import NASA_TLX, advance, label, make_study_participant, shift_clock
 from tests.conftest import Study, make_study
 
 README = Path(__file__).resolve().parents[2] / "README.md"

@@ -27,9 +27,9 @@ from sqlalchemy import LargeBinary, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+from app.experiments.experiments import create_participant
 from app.main import create_app
 from app.models import Base, Clip, Experiment, Label, Participant, Query, SampleVideo
-from app.services.experiments import create_participant
 from app.settings import Settings
 from tests.app.conftest import login, set_test_password
 from tests.conftest import CLASSES, assign_conditions, make_study

@@ -6,9 +6,8 @@ import pytest
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.errors import Invalid
+from app.errors import Invalid, nothing_on_refusal
 from app.models import Experiment
-from app.services import nothing_on_refusal
 
 
 @nothing_on_refusal

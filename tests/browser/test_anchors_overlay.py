@@ -9,17 +9,16 @@ import time
 from datetime import timedelta
 
 import pytest
+from playwright.sync_api import Browser, expect  # noqa: E402
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition
 from app.models import Experiment, Query, utcnow
-from app.services import anchors
+from app.raters import anchors
 from tests.browser.conftest import labels_of, open_page
 from tests.conftest import CLASSES, make_study
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData
-
-from playwright.sync_api import Browser, expect  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 

@@ -9,16 +9,15 @@ import re
 from urllib.parse import urlencode, urlsplit
 
 import pytest
+from playwright.sync_api import Browser, Page, Route, expect  # noqa: E402
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
+from app.enrolment import enrolment
 from app.models import Experiment, Participant, SampleVideo, utcnow
-from app.services import enrolment
 from tests.browser.conftest import TIMEOUT_MS, labels_of, open_page
 from tests.conftest import CLASSES, add_rating_queries
-
-from playwright.sync_api import Browser, Page, Route, expect  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 

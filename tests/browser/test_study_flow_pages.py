@@ -10,17 +10,16 @@ import re
 
 import httpx
 import pytest
+from playwright.sync_api import Browser, Page, Route, expect  # noqa: E402
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+from app.experiments.experiments import create_participant
 from app.models import Assignment, Experiment, Participant, QuestionnaireResponse, SampleVideo
-from app.services.experiments import create_participant
-from tests.app.test_flow import NASA_TLX, shift_clock
+from tests.app.participants.test_flow import NASA_TLX, shift_clock
 from tests.browser.conftest import DESKTOP, PHONE, SCREENSHOTS, open_page
 from tests.conftest import CLASSES, assign_conditions
-
-from playwright.sync_api import Browser, Page, Route, expect  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 

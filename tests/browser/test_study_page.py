@@ -8,13 +8,14 @@ import uuid
 
 import httpx
 import pytest
+from playwright.sync_api import Browser, Route, expect  # noqa: E402
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+from app.experiments.experiments import assign, create_participant, create_run
 from app.models import Experiment, Participant
-from app.services.experiments import assign, create_participant, create_run
-from tests.app.test_flow import shift_clock
+from tests.app.participants.test_flow import shift_clock
 from tests.browser.conftest import (
     PHONE,
     SCREENSHOTS,
@@ -24,8 +25,6 @@ from tests.browser.conftest import (
     open_page,
 )
 from tests.conftest import CLASSES, add_preference_queries, add_rating_queries
-
-from playwright.sync_api import Browser, Route, expect  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 

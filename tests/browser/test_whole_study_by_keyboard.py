@@ -27,7 +27,8 @@ from playwright.sync_api import Browser, Page, Response, expect
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition
-from app.services import export, researcher
+from app.experiments import researcher
+from app.export import export
 from tests.app.conftest import PASSWORD, set_test_password
 from tests.browser.conftest import TIMEOUT_MS, Rater, open_page
 from tests.conftest import CLASSES, add_preference_queries, add_rating_queries

@@ -2,7 +2,7 @@
 runs wait in line (told their place and wait) with their clocks standing still, the next worker
 takes the next in line, and a worker killed mid-condition leaves its participant waiting, their
 clock paused. The web server and `python -m trainer` processes, on SQLite and on PostgreSQL (the
-rules themselves are tested in tests/app/test_capacity.py and test_admission.py)."""
+rules themselves are tested in tests/app/participants/test_capacity.py and test_admission.py)."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
+from app.experiments.experiments import assign, create_participant, create_run
 from app.models import Assignment, Experiment, Participant, utcnow
-from app.services import capacity
-from app.services.experiments import assign, create_participant, create_run
+from app.participants import capacity
 from app.settings import Settings
 from research.participant_client import ParticipantClient
 from tests.conftest import CLASSES, free_port

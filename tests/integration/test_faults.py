@@ -29,6 +29,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+from app.experiments.experiments import assign, create_participant, create_run
 from app.main import create_app
 from app.models import (
     Assignment,
@@ -40,7 +41,6 @@ from app.models import (
     Run,
     utcnow,
 )
-from app.services.experiments import assign, create_participant, create_run
 from app.settings import Settings
 from research.participant_client import (
     LabelResult,

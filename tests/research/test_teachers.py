@@ -15,10 +15,6 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import Label
 from app.settings import Settings
-from tests.conftest import Study
-from trainer import store
-from trainer.rl.render import EncodedClip
-from trainer.rl.segments import SegmentData
 from research.teacher_ranges import segment_means
 from research.teachers import (
     DEFAULT_RANGES,
@@ -34,6 +30,10 @@ from research.teachers import (
     oracle_rating,
     split_participant_url,
 )
+from tests.conftest import Study
+from trainer import store
+from trainer.rl.render import EncodedClip
+from trainer.rl.segments import SegmentData
 
 N = 20_000  # samples for rate checks: a proportion's standard error is at most 0.0036
 
@@ -371,7 +371,7 @@ def test_command_line_labels_through_a_live_server(
 
 def test_a_teachers_consistency_is_measured_as_a_participants_is() -> None:
     """A noiseless teacher repeats itself exactly; mistakes lower its κ and agreement, by the
-    same rule (app.consistency) the dashboard applies to people."""
+    same rule (app.raters.agreement) the dashboard applies to people."""
     from research.teachers import teacher_consistency
 
     returns = np.linspace(0.5, 49.5, 400)  # 50-step segments spread over RANGE

@@ -9,7 +9,7 @@ from datetime import timedelta
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import WorkerHeartbeat, utcnow
-from app.services import capacity
+from app.participants import capacity
 from trainer.heartbeat import Heartbeat
 from trainer.worker import work
 

@@ -10,8 +10,8 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import Run, RunStatus, utcnow
-from trainer import store
 from tests.conftest import Study
+from trainer import store
 
 
 def test_a_queued_run_is_claimed_by_one_worker_only(session_factory: sessionmaker[Session], study: Study) -> None:
@@ -78,8 +78,8 @@ def test_only_current_real_labels_train(
 def _people_study(session_factory: sessionmaker[Session], *, started: bool) -> int:
     """A study run whose participant has (or has not) started; returns the run id."""
     from app.conditions import RatingCondition, dump_conditions
+    from app.experiments.experiments import assign, create_participant, create_run
     from app.models import Experiment
-    from app.services.experiments import assign, create_participant, create_run
 
     with session_factory() as session:
         experiment = Experiment(name="s", env_id="HalfCheetah-v5", conditions=dump_conditions([RatingCondition(n_classes=2)]))
@@ -136,9 +136,9 @@ def _two_condition_participants(session_factory: sessionmaker[Session]) -> tuple
     """Two participants of a study (rating, then preference) who arrived in order, both in their
     first condition now. Returns each one's runs, in their condition order."""
     from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
+    from app.experiments.experiments import assign, create_participant, create_run
     from app.models import Experiment
-    from app.services import flow
-    from app.services.experiments import assign, create_participant, create_run
+    from app.participants import flow
 
     conditions = [RatingCondition(n_classes=2), PreferenceCondition()]
     with session_factory() as session:

@@ -1,0 +1,1 @@
+"""Clip and sample videos: who may see which, and serving them (clips, routes)."""

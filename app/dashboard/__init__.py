@@ -1,0 +1,1 @@
+"""The researcher's live dashboard: its figures (dashboard) and plots, and the pages (routes)."""

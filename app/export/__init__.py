@@ -1,0 +1,1 @@
+"""CSV export: the tables (export) and their downloads (routes)."""

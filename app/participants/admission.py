@@ -1,0 +1,146 @@
+"""Admission: a condition's clock runs only while a clip is on offer, and who waits is told why.
+
+A participant enters a timed condition when the flow says so, but its clock (Assignment's
+ends_at) stands still from the moment no clip is on offer to them (none served to them, none
+pending in their run): at entry, before the first clip (not admitted yet), or when the queue
+runs dry mid-condition (a worker died, a busy host). Each pause is counted (`pauses`,
+`paused_s`) and moves the end on by its length; app.vocabulary.active_time leaves pauses out of
+the active minutes and labels per minute. Clips come only from a worker training the run, so
+"a clip on offer" is "a worker trains their run and clips are ready", with any clips left by a
+worker that stopped used up first.
+
+While waiting, the page shows their place in line and an estimated wait (`wait_info`). A
+self-enrolled participant who waited longer than the link's max_wait_minutes before giving any
+label (practice included) is turned away with its "study is full right now" code (app.enrolment.enrolment).
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.models import Assignment, EnrolmentLink, Label, Participant
+from app.participants import capacity
+from app.vocabulary import current_end
+
+
+def pause(assignment: Assignment, now: datetime) -> None:
+    """No clip on offer: the clock stands still from now (a pause going on stays as it is)."""
+    if assignment.paused_since is None:
+        assignment.paused_since = now
+        assignment.pauses = (assignment.pauses or 0) + 1
+
+
+def end_pause(assignment: Assignment, now: datetime) -> None:
+    """Count the pause going on (if any) without moving the end: the condition is over."""
+    if assignment.paused_since is not None:
+        assignment.paused_s = (assignment.paused_s or 0.0) + max(0.0, (now - assignment.paused_since).total_seconds())
+        assignment.paused_since = None
+
+
+def resume(assignment: Assignment, now: datetime) -> None:
+    """A clip is on offer again: the clock runs, its end moved on by the pause."""
+    if assignment.paused_since is None:
+        return
+    assignment.ends_at = current_end(assignment.ends_at, assignment.paused_since, now)
+    end_pause(assignment, now)
+
+
+def set_offer(assignment: Assignment, *, offered: bool, now: datetime) -> None:
+    """Run or stop a started, unfinished condition's clock by whether a clip is on offer."""
+    if assignment.started_at is None or assignment.finished_at is not None:
+        return
+    if offered:
+        resume(assignment, now)
+    else:
+        pause(assignment, now)
+
+
+def update_clock(session: Session, *, participant: Participant, assignment: Assignment, now: datetime) -> None:
+    set_offer(
+        assignment, offered=capacity.has_clip(session, participant_id=participant.id, run_id=assignment.run_id), now=now
+    )
+
+
+# --- waiting: place in line, estimated wait, and the maximum wait -----------------------------------
+
+
+@dataclass(frozen=True)
+class WaitInfo:
+    """What the waiting page says."""
+
+    since: datetime | None  # waiting since (the pause, or the practice stage's start)
+    place: int | None  # 1: theirs is the next run a worker takes; None: a worker trains it now
+    workers_alive: int
+    estimated_wait_s: float | None  # None: cannot be told (no worker alive, or untimed conditions)
+    max_wait_s: float | None  # self-enrolled: turned away after this long; None: no limit
+
+
+def _run_free_at(session: Session, run_id: int, needs: dict[int, capacity.RunNeed], now: datetime) -> datetime | None:
+    """When a worker training this run will be free: now if nobody labels it now (it yields at its
+    next rollout), else when the last of its labellers' conditions ends; None if untimed."""
+    need = needs.get(run_id)
+    if need is None or need.need != capacity.NEED_NOW:
+        return now
+    ends = [
+        current_end(a.ends_at, a.paused_since, now)
+        for a in session.scalars(
+            select(Assignment).where(
+                Assignment.run_id == run_id, Assignment.finished_at.is_(None), Assignment.started_at.is_not(None)
+            )
+        )
+    ]
+    if not ends or any(e is None for e in ends):
+        return None
+    return max(max(e for e in ends if e is not None), now)
+
+
+def wait_info(
+    session: Session, *, participant: Participant, run_id: int, since: datetime | None, now: datetime
+) -> WaitInfo:
+    """Place in line and an estimated wait, from what is known: the live workers, what they train
+    and when it frees them, the runs ahead of theirs in the claim order (app.participants.capacity),
+    and the condition length each of those will hold a worker for."""
+    state = capacity.capacity(session, now=now)
+    needs = capacity.run_needs(session, now=now)
+    link = session.scalar(select(EnrolmentLink).where(EnrolmentLink.experiment_id == participant.experiment_id))
+    max_wait_s = link.max_wait_minutes * 60 if link is not None and participant.external_id is not None else None
+    if run_id in state.training:
+        return WaitInfo(since, None, state.alive, None, max_wait_s)
+    waiting_runs = sorted(
+        {p.run_id for p in state.waiting if p.run_id not in state.training} | {run_id},
+        key=lambda r: needs[r].key if r in needs else (capacity.NO_NEED, participant.id, r),
+    )
+    place = waiting_runs.index(run_id) + 1
+    if state.alive == 0:
+        return WaitInfo(since, place, 0, None, max_wait_s)
+    free: list[datetime] = []
+    for worker in state.workers:
+        if not worker.alive:
+            continue
+        at = now if worker.run_id is None else _run_free_at(session, worker.run_id, needs, now)
+        if at is None:
+            return WaitInfo(since, place, state.alive, None, max_wait_s)
+        free.append(at)
+    heapq.heapify(free)
+    hold = timedelta(minutes=participant.experiment.condition_minutes)
+    for _ in range(place - 1):  # each run ahead holds the next free worker for one condition
+        heapq.heappush(free, heapq.heappop(free) + hold)
+    start = heapq.heappop(free)
+    return WaitInfo(since, place, state.alive, max(0.0, (start - now).total_seconds()), max_wait_s)
+
+
+def should_turn_away(session: Session, *, participant: Participant, since: datetime | None, now: datetime) -> bool:
+    """A self-enrolled participant waited longer than the link allows before labelling anything
+    (practice and undone labels count too: who has worked is never sent away as "full")."""
+    if participant.external_id is None or since is None:
+        return False
+    link = session.scalar(select(EnrolmentLink).where(EnrolmentLink.experiment_id == participant.experiment_id))
+    if link is None or now - since < timedelta(minutes=link.max_wait_minutes):
+        return False
+    labels = session.scalar(select(func.count(Label.id)).where(Label.participant_id == participant.id))
+    return not labels

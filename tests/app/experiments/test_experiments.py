@@ -1,0 +1,193 @@
+"""What an experiment may hold: env options checked against the env's signature, and no NUL in
+any text, the same from the web form and from the CLI's experiment file."""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import pytest
+import yaml
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from app import cli
+from app.experiments.experiments import env_kwargs_problem
+from app.models import Experiment, SampleVideo
+from tests.app.conftest import page_csrf
+from tests.app.experiments.test_researcher import create, experiment_form
+
+# Each is refused, with a message naming the option.
+BAD_OPTIONS = [
+    ({"ctrl_cost_weight": float("nan")}, "option ctrl_cost_weight must be a number"),
+    ({"ctrl_cost_weight": "abc"}, 'option ctrl_cost_weight must be a number, not "abc"'),
+    ({"ctrl_cost_weight": 1e300}, "option ctrl_cost_weight must be a number from -1,000,000 to 1,000,000"),
+    ({"ctrl_cost_weight": [[[1]]]}, "option ctrl_cost_weight must be a number"),
+    ({"xml_file": "/etc/passwd"}, 'option xml_file names a file, and may only be the env\'s own "hopper.xml"'),
+    ({"xml_file": "../hopper.xml"}, "option xml_file names a file"),
+    ({"frame_skip": 2.5}, "option frame_skip must be a whole number, not 2.5"),
+    ({"frame_skip": True}, "option frame_skip must be a whole number, not true"),
+    ({"terminate_when_unhealthy": "no"}, 'option terminate_when_unhealthy must be true or false, not "no"'),
+    ({"healthy_z_range": [0.7]}, "option healthy_z_range must be a list of 2 values"),
+    ({"healthy_z_range": [0.7, "high"]}, "option healthy_z_range item 2 must be a number"),
+    ({"default_camera_config": {"distance": 3, "zoom": 2}}, 'option default_camera_config has no key "zoom"'),
+    ({"default_camera_config": {"lookat": [0, 0, "up"]}}, 'key "lookat" item 3 must be a number'),
+]
+GOOD_OPTIONS = [
+    {},
+    {"terminate_when_unhealthy": False, "ctrl_cost_weight": 0.01, "frame_skip": 4, "forward_reward_weight": 2},
+    {"healthy_z_range": [0.5, 1000], "xml_file": "hopper.xml"},
+    {"default_camera_config": {"distance": 3, "elevation": -20, "lookat": [0, 0, 1.1], "trackbodyid": 1}},
+]
+
+
+@pytest.mark.parametrize(("options", "message"), BAD_OPTIONS)
+def test_a_bad_env_option_is_named(options: dict[str, Any], message: str) -> None:
+    problem = env_kwargs_problem("Hopper-v5", gymnasium.spec("Hopper-v5"), options)
+    assert problem is not None and problem.startswith("Hopper-v5 ") and message in problem, problem
+
+
+@pytest.mark.parametrize("options", GOOD_OPTIONS)
+def test_options_of_the_env_s_own_types_are_taken(options: dict[str, Any]) -> None:
+    assert env_kwargs_problem("Hopper-v5", gymnasium.spec("Hopper-v5"), options) is None
+
+
+def test_unannotated_envs_are_checked_by_their_defaults_and_unions_by_each_member() -> None:
+    # The v4 envs have no annotations: the default's type is the option's.
+    v4 = gymnasium.spec("Hopper-v4")
+    assert env_kwargs_problem("Hopper-v4", v4, {"healthy_z_range": [0.5, 2], "ctrl_cost_weight": 1}) is None
+    assert "must be a number" in (env_kwargs_problem("Hopper-v4", v4, {"ctrl_cost_weight": "x"}) or "")
+    ant = gymnasium.spec("Ant-v5")  # main_body: int | str
+    assert env_kwargs_problem("Ant-v5", ant, {"main_body": "torso"}) is None
+    assert "must be a whole number or text, not [1]" in (env_kwargs_problem("Ant-v5", ant, {"main_body": [1]}) or "")
+
+
+def _count(session_factory: sessionmaker[Session]) -> int:
+    with session_factory() as session:
+        return session.scalar(select(func.count(Experiment.id))) or 0
+
+
+def _post_form(client: TestClient, **overrides: str) -> Any:
+    token = page_csrf(client, "/experiments/new")
+    return client.post("/experiments/new", data={"csrf_token": token, **experiment_form(**overrides)})
+
+
+@pytest.mark.parametrize(("options", "message"), BAD_OPTIONS[:5])
+def test_the_form_refuses_a_bad_env_option_with_a_422_naming_it(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], options: dict[str, Any], message: str
+) -> None:
+    response = _post_form(researcher_client, env_kwargs=json.dumps(options))
+    assert response.status_code == 422, response.text
+    assert 'id="env_kwargs-error"' in response.text
+    assert message in html.unescape(response.text)
+    assert _count(session_factory) == 0
+
+
+@pytest.mark.parametrize("depth", [900, 5000])
+def test_deeply_nested_env_options_are_a_422_not_a_500(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], depth: int
+) -> None:
+    deep = '{"ctrl_cost_weight": ' + "[" * depth + "]" * depth + "}"
+    response = _post_form(researcher_client, env_kwargs=deep)
+    assert response.status_code == 422, response.text
+    assert 'id="env_kwargs-error"' in response.text
+    assert _count(session_factory) == 0
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [
+        ({"name": "Hopper\x00backflip"}, "name"),
+        ({"instructions": "Make it \x00flip."}, "instructions"),
+        ({"condition_0_class_labels": "bad\x00, good"}, "conditions"),
+        ({"env_kwargs": '{"xml_file": "hopper.xml\\u0000"}'}, "env_kwargs"),
+    ],
+)
+def test_the_form_refuses_nul_in_any_text(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], overrides: dict[str, str], field: str
+) -> None:
+    response = _post_form(researcher_client, **overrides)
+    assert response.status_code == 422, response.text
+    assert f'id="{field}-error"' in response.text and "NUL" in response.text
+    assert _count(session_factory) == 0
+
+
+@pytest.fixture
+def cli_env(settings: Any, monkeypatch: pytest.MonkeyPatch) -> Any:
+    monkeypatch.setenv("DATABASE_URL", settings.database_url)
+    return settings
+
+
+SPEC = {
+    "name": "Hopper backflip", "env_id": "Hopper-v5", "conditions": [{"kind": "preference"}],
+}
+
+
+def _create_from_file(
+    tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str], suffix: str = ".json"
+) -> tuple[int, str]:
+    path = tmp_path / f"experiment{suffix}"
+    path.write_text(text, encoding="utf-8")
+    code = cli.main(["experiments", "create", "--file", str(path)])
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err
+    if code != 0:
+        assert out == ""
+    return code, err
+
+
+@pytest.mark.parametrize(("options", "message"), BAD_OPTIONS)
+def test_the_cli_refuses_a_bad_env_option_with_the_form_s_message(
+    cli_env: Any, session_factory: sessionmaker[Session], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    options: dict[str, Any], message: str,
+) -> None:
+    text = yaml.safe_dump({**SPEC, "env_kwargs": options})  # NaN as .nan, 1e300 as 1.0e+300: YAML's numbers
+    code, err = _create_from_file(tmp_path, text, capsys, suffix=".yaml")
+    assert code == 2
+    assert message in err, err
+    assert _count(session_factory) == 0
+
+
+@pytest.mark.parametrize(("depth", "message"), [(200, "must be a number"), (5000, "nested far too deep")])
+def test_the_cli_refuses_deeply_nested_options(
+    cli_env: Any, session_factory: sessionmaker[Session], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    depth: int, message: str,
+) -> None:
+    text = json.dumps(SPEC)[:-1] + ', "env_kwargs": {"ctrl_cost_weight": ' + "[" * depth + "]" * depth + "}}"
+    code, err = _create_from_file(tmp_path, text, capsys)
+    assert code == 2 and message in err, err
+    assert _count(session_factory) == 0
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [{"name": "a\x00b"}, {"instructions": "x\x00"}, {"conditions": [{"kind": "rating", "n_classes": 2,
+                                                                       "class_labels": ["bad\x00", "good"]}]}],
+)
+def test_the_cli_refuses_nul_in_any_text(
+    cli_env: Any, session_factory: sessionmaker[Session], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    fields: dict[str, Any],
+) -> None:
+    code, err = _create_from_file(tmp_path, json.dumps({**SPEC, **fields}), capsys)
+    assert code == 2 and "NUL" in err, err
+    assert _count(session_factory) == 0
+
+
+def test_a_sample_video_caption_with_nul_is_a_422_and_stores_nothing(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], real_clip: Any
+) -> None:
+    experiment_id = create(researcher_client)
+    token = page_csrf(researcher_client, f"/experiments/{experiment_id}")
+    response = researcher_client.post(
+        f"/experiments/{experiment_id}/samples",
+        data={"csrf_token": token, "desired": "desired", "caption": "a clean\x00 backflip"},
+        files={"video": ("a.mp4", real_clip.video, "video/mp4")},
+        follow_redirects=False,
+    )
+    assert response.status_code == 422 and "NUL" in response.text
+    with session_factory() as session:
+        assert session.scalar(select(func.count(SampleVideo.id))) == 0

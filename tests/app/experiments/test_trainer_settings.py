@@ -1,0 +1,97 @@
+"""An experiment's trainer settings: set in the form or the experiment file, refused at creation
+when the trainer would refuse them, shown on the experiment page, and built by the trainer."""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session, sessionmaker
+
+from app import cli
+from app.experiments.trainer_settings import TrainerConfigError, check_trainer_config
+from app.models import Experiment, Run
+from app.settings import Settings
+from tests.app.conftest import page_csrf
+from tests.app.experiments.test_researcher import count, create, experiment_form, get
+from trainer.config import run_config_from_experiment
+
+EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "paper-study.yaml"
+
+
+@pytest.mark.parametrize(
+    ("settings_", "key", "message"),
+    [
+        ({"ppo": {"learning_rate": "fast"}}, "ppo.learning_rate", "must be float"),
+        ({"ppo": {"n_steps": True}}, "ppo.n_steps", "must be int"),
+        ({"ppo": {"learning_rat": 0.1}}, "ppo.learning_rat", "unknown PPOConfig settings"),
+        ({"reward": {"n_members": 2.5}}, "reward.n_members", "must be int"),
+        ({"render": "big"}, "render", "must be a JSON object"),
+        ({"pool_siz": 10}, "pool_siz", "is not a trainer setting"),
+        ({"total_steps": 10}, "total_steps", "experiment's own fields"),
+    ],
+)
+def test_a_setting_the_trainer_refuses_is_named(settings_: dict, key: str, message: str) -> None:
+    with pytest.raises(TrainerConfigError, match=message) as caught:
+        check_trainer_config(settings_, env_id="HalfCheetah-v5")
+    assert caught.value.key == key
+
+
+def test_settings_the_trainer_takes_are_kept() -> None:
+    good = {"ppo": {"learning_rate": 1e-4, "n_epochs": 5, "gamma": 1}, "reward": {"n_members": 5}, "pool_size": 100}
+    assert check_trainer_config(good, env_id="HalfCheetah-v5") == good
+    assert check_trainer_config({}, env_id="HalfCheetah-v5") == {}
+
+
+def test_the_form_refuses_a_bad_setting_and_stores_nothing(
+    researcher_client: TestClient, session_factory: sessionmaker[Session]
+) -> None:
+    before = count(session_factory, Experiment)
+    token = page_csrf(researcher_client, "/experiments/new")
+    form = experiment_form(trainer_config='{"ppo": {"learning_rate": "fast"}}')
+    response = researcher_client.post("/experiments/new", data={"csrf_token": token, **form})
+    assert response.status_code == 422
+    assert 'id="trainer_config-error"' in response.text
+    assert "ppo.learning_rate: must be float" in html.unescape(response.text)
+    assert "<details class=\"card advanced\" open>" in response.text  # the error is not hidden
+    assert count(session_factory, Experiment) == before
+
+
+def test_settings_from_the_form_are_stored_shown_and_built_by_the_trainer(
+    researcher_client: TestClient, session_factory: sessionmaker[Session]
+) -> None:
+    settings_ = {"ppo": {"learning_rate": 0.0001}, "reward": {"n_members": 5}}
+    experiment_id = create(researcher_client, trainer_config=json.dumps(settings_), segment_steps="40")
+    experiment = get(session_factory, experiment_id)
+    assert (experiment.trainer_config, experiment.segment_steps) == (settings_, 40)
+    page = html.unescape(researcher_client.get(f"/experiments/{experiment_id}").text)
+    assert json.dumps(settings_, separators=(",", ":")) in page.replace(": ", ":").replace(", ", ",")
+    assert "40 steps" in page
+    run = Run(id=1, feedback_kind="rating", n_classes=2, total_steps=10_000, seed=0)
+    built = run_config_from_experiment(experiment, run, segment_steps=40, data_dir=Path("/tmp"))
+    assert (built.ppo.learning_rate, built.reward.n_members) == (0.0001, 5)
+    edit_page = researcher_client.get(f"/experiments/{experiment_id}/edit").text
+    assert "learning_rate" in html.unescape(edit_page)  # the edit form shows what is set
+
+
+def test_the_cli_refuses_a_bad_setting_with_exit_status_2(
+    settings: Settings, session_factory: sessionmaker[Session], monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str], tmp_path: Path,
+) -> None:
+    monkeypatch.setenv("DATABASE_URL", settings.database_url)
+    data = yaml.safe_load(EXAMPLE.read_text())
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({**data, "trainer_config": {"reward": {"n_members": "five"}}}))
+    assert cli.main(["experiments", "create", "--file", str(bad)]) == 2
+    assert "trainer_config: reward.n_members: must be int" in capsys.readouterr().err
+    assert count(session_factory, Experiment) == 0
+
+    good = tmp_path / "good.yaml"
+    good.write_text(yaml.safe_dump({**data, "trainer_config": {"reward": {"n_members": 5}}}))
+    assert cli.main(["experiments", "create", "--file", str(good)]) == 0
+    experiment_id = int(capsys.readouterr().out.strip())
+    assert get(session_factory, experiment_id).trainer_config == {"reward": {"n_members": 5}}
