@@ -69,8 +69,11 @@ class RatingRange:
 # soon earns the top class. Pass your own RatingRange for other settings or env kwargs.
 DEFAULT_RANGES: dict[str, RatingRange] = {
     # hi: rl-baselines3-zoo's tuned PPO at 1 M steps, per step (docs/teachers.md, "Ranges that
-    # do not saturate"); lo: a random policy's segments, measured.
-    "HalfCheetah-v5": RatingRange(lo=-0.737, hi=5.819),
+    # do not saturate"); lo: a random policy's segments, measured. HalfCheetah's lo is −hi:
+    # running backwards as well as tuned PPO runs forwards, since with the random policy's lo every
+    # segment PPO produced early on was in the lowest class (docs/teachers.md, "A floor under
+    # what the learner does").
+    "HalfCheetah-v5": RatingRange(lo=-5.819, hi=5.819),
     "Walker2d-v5": RatingRange(lo=-0.338, hi=2.997),
     "Hopper-v5": RatingRange(lo=-0.784, hi=2.410),
     "Swimmer-v5": RatingRange(lo=-0.204, hi=0.105),
