@@ -6,7 +6,8 @@
  *
  * This module ties the page together; each part has its own module: the outbox and its retries
  * (outbox.js, on retry.js, which study.js shares), the clip players and preloading (clips.js),
- * the stage and its timer (stage.js), the keys (keys.js), the class anchors' overlay (anchors.js).
+ * the stage and its timer (stage.js), the keys (keys.js), the class anchors' overlay (anchors.js),
+ * what the page says: status, problem line, counter, done panel (screen.js).
  *
  * Opening the page starts the participant (POST start): the GET of the page only reads, so a
  * link preview starts nothing.
@@ -31,6 +32,7 @@ import { startAnchors } from "./anchors.js";
 import { Players, queryKey } from "./clips.js";
 import { Keys, onTap } from "./keys.js";
 import { Outbox, newLabelId } from "./outbox.js";
+import { Screen } from "./screen.js";
 import { RETRY_MIN_MS, backoff, readError, retryAfterMs, send, sleep, untilAnswered } from "./retry.js";
 import { Countdown, fetchStage, leaveStage } from "./stage.js";
 
@@ -66,31 +68,23 @@ class Labeller {
     this.practiceLeft = this.practice ? Number(root.dataset.practiceLeft || 0) : null;
 
     this.stage = root.querySelector("#stage");
-    this.overlayText = root.querySelector(".stage-overlay-text");
-    this.counter = root.querySelector("#counter");
-    this.practiceCount = root.querySelector("#practice-left");
-    this.status = root.querySelector("#status");
-    this.problem = root.querySelector("#problem");
-    this.done = root.querySelector("#done");
-    this.doneTitle = root.querySelector("#done-title");
-    this.doneText = root.querySelector("#done-text");
-    this.doneButton = root.querySelector("#done-button");
+    this.screen = new Screen(root);
     this.answerButtons = [...root.querySelectorAll("button.answer")];
     this.undoButton = root.querySelector("#undo");
     this.skipButton = root.querySelector("#skip");
 
     this.players = new Players(this.stage, this.kind, {
       onPlaying: (video) => this.onPlaying(video),
-      onRefused: () => this.say("Tap the clip to play it."),
+      onRefused: () => this.screen.say("Tap the clip to play it."),
     });
     this.outbox = new Outbox(this.api, this.stageIndex, {
-      onRetry: (message) => this.showProblem(message),
-      onAnswer: () => this.clearProblem(),
+      onRetry: (message) => this.screen.showProblem(message),
+      onAnswer: () => this.screen.clearProblem(),
     });
     this.countdown = new Countdown(root, this.api, {
       onTimeUp: () => this.showTimeUp(),
       onSync: (stage) => this.stillHere(stage),
-      say: (text) => this.say(text),
+      say: (text) => this.screen.say(text),
       paused: () => this.phase === "time-up" || this.phase === "stale" || this.fatal,
     });
 
@@ -102,9 +96,6 @@ class Labeller {
     this.syncAgain = false;
     this.pollTimer = 0;
     this.advancing = false;
-    this.problemSticky = false;
-    this.statusTransient = true;
-    this.counterSet = false;
     this.fatal = false;
 
     const keys = new Keys();
@@ -120,12 +111,12 @@ class Labeller {
     keys.bind(this.skipButton);
     onTap(this.skipButton, () => this.answer(this.skipButton));
     onTap(this.undoButton, () => this.requestUndo());
-    this.doneButton.addEventListener("click", () => this.onDoneButton());
+    this.screen.doneButton.addEventListener("click", () => this.onDoneButton());
     keys.listen({
       answer: (button) => this.answer(button),
       undo: () => this.requestUndo(),
       done: () => this.onDoneButton(),
-      doneShown: () => !this.done.hidden,
+      doneShown: () => !this.screen.done.hidden,
     });
     document.addEventListener("visibilitychange", () => {
       if (!document.hidden) this.kick(); // e.g. poll at once when coming back to a waiting page
@@ -138,7 +129,7 @@ class Labeller {
     this.countdown.start();
     this.refreshCounter();
     if (this.practice && this.practiceLeft <= 0) this.showPracticeDone();
-    if (this.outbox.length) this.say("Sending your last answers…", true);
+    if (this.outbox.length) this.screen.say("Sending your last answers…", true);
     this.render();
     if (await this.startParticipant()) this.kick();
   }
@@ -147,10 +138,10 @@ class Labeller {
   async startParticipant() {
     const response = await untilAnswered(() => send(`${this.api}/start`, "POST"), {
       onRetry: (busy) =>
-        this.showProblem(busy ? "The server is busy — trying again…" : "Connection problem — trying again…"),
+        this.screen.showProblem(busy ? "The server is busy — trying again…" : "Connection problem — trying again…"),
     });
     if (response.ok) {
-      this.clearProblem();
+      this.screen.clearProblem();
       return true;
     }
     this.refused(await readError(response), "Cannot start");
@@ -183,8 +174,8 @@ class Labeller {
       if (ms >= 0 && ms <= MAX_RESPONSE_MS) body.response_ms = ms;
     }
     const name = button === this.skipButton ? null : button.querySelector(".answer-label")?.textContent.trim() || null;
-    this.clearProblem(true);
-    this.flash(button);
+    this.screen.clearProblem(true);
+    this.screen.flash(button);
     this.enqueue({ type: "label", body, name });
     const { query_id, kind, clips } = current.query;
     this.outbox.remember(body.id, { query_id, kind, clips });
@@ -207,8 +198,8 @@ class Labeller {
 
   requestUndo() {
     if (this.fatal || this.phase === "time-up" || this.phase === "stale") return;
-    this.clearProblem(true);
-    this.flash(this.undoButton);
+    this.screen.clearProblem(true);
+    this.screen.flash(this.undoButton);
     const last = this.outbox.takeLast();
     if (!last) {
       // Nothing given on this page (e.g. storage was cleared): undo whatever the server has last.
@@ -264,7 +255,7 @@ class Labeller {
       }
     } catch (err) {
       console.error(err);
-      this.showProblem("Something went wrong. Please reload the page; your answers are kept.", true);
+      this.screen.showProblem("Something went wrong. Please reload the page; your answers are kept.", true);
     } finally {
       this.syncing = false;
       this.render();
@@ -279,24 +270,24 @@ class Labeller {
         this.refused(refused, "Your answer was not stored", true);
         return;
       }
-      this.setCounter(answer && answer.labels_given);
-      if (item.body.skip) this.say("Skipped.");
-      else if (item.name) this.say(`Saved “${item.name}”.`);
+      this.screen.setCounter(answer && answer.labels_given);
+      if (item.body.skip) this.screen.say("Skipped.");
+      else if (item.name) this.screen.say(`Saved “${item.name}”.`);
       return;
     }
     if (refused) {
-      if (refused.code === "nothing_to_undo" || refused.code === "label_not_found") this.say("There is nothing to undo.");
+      if (refused.code === "nothing_to_undo" || refused.code === "label_not_found") this.screen.say("There is nothing to undo.");
       else this.refused(refused, "Could not undo", true);
       return;
     }
     if (offline) {
-      this.showProblem("Could not undo because of a connection problem. Press Undo to try again.", true);
+      this.screen.showProblem("Could not undo because of a connection problem. Press Undo to try again.", true);
       return;
     }
-    this.setCounter(answer && answer.labels_given);
+    this.screen.setCounter(answer && answer.labels_given);
     if (this.practice && item.type === "undo-last") this.setPracticeLeft(this.practiceLeft + 1);
     const what = this.kind === "preference" ? "Compare these clips again." : "Rate this clip again.";
-    this.say(answer && answer.skipped ? "Skip undone. Here is that clip again." : `Undone. ${what}`);
+    this.screen.say(answer && answer.skipped ? "Skip undone. Here is that clip again." : `Undone. ${what}`);
   }
 
   /**
@@ -320,7 +311,7 @@ class Labeller {
         this.fail(`This link does not work (${error.message}).`);
         return;
       default:
-        if (mild) this.showProblem(`${what}: ${error.message}.`, true);
+        if (mild) this.screen.showProblem(`${what}: ${error.message}.`, true);
         else this.fail(`${what}: ${error.message}.`);
     }
   }
@@ -331,17 +322,17 @@ class Labeller {
       const response = await untilAnswered(() => send(`${this.api}/next`), {
         stop: () => version !== this.version,
         onRetry: (busy) =>
-          this.showProblem(busy ? "The server is busy — trying again…" : "Connection problem — trying again…"),
+          this.screen.showProblem(busy ? "The server is busy — trying again…" : "Connection problem — trying again…"),
       });
       if (response === null) return null;
       if (response.status === 204) {
-        this.clearProblem();
+        this.screen.clearProblem();
         return { status: 204, retryMs: retryAfterMs(response, DEFAULT_POLL_MS), wait: waitingText(response) };
       }
       if (!response.ok) return { status: response.status, error: await readError(response) };
       try {
         const body = await response.json();
-        this.clearProblem();
+        this.screen.clearProblem();
         return { status: 200, body };
       } catch {
         await sleep(delay); // a broken answer: ask again
@@ -361,7 +352,7 @@ class Labeller {
 
   /** Make the page show what the server says: its current query, and preload its upcoming one. */
   reconcile(next) {
-    this.setCounter(next.labels_given);
+    this.screen.setCounter(next.labels_given);
     if (!this.valid(next) || (next.upcoming && !this.valid(next.upcoming))) {
       this.fail(
         this.kind === "preference"
@@ -418,7 +409,7 @@ class Labeller {
       if (this.current !== entry || entry.shown) return;
       if (this.phase !== "loading" && this.phase !== "waiting") return; // e.g. time is up meanwhile
       this.present(entry, false);
-      if (!ok) this.showProblem("This clip could not be loaded. Press S to skip it.", true);
+      if (!ok) this.screen.showProblem("This clip could not be loaded. Press S to skip it.", true);
     });
   }
 
@@ -429,11 +420,11 @@ class Labeller {
     this.stage.dataset.queryId = String(entry.query.query_id);
     this.stage.dataset.preloaded = String(preloaded);
     this.stage.classList.remove("is-empty");
-    this.overlayText.textContent = "";
-    if (this.statusTransient) {
-      this.say(this.kind === "preference" ? "Watch both clips, then choose." : "Rate this clip.");
+    this.screen.overlay("");
+    if (this.screen.statusTransient) {
+      this.screen.say(this.kind === "preference" ? "Watch both clips, then choose." : "Rate this clip.");
     }
-    this.unflash();
+    this.screen.unflash();
     this.phase = "ready";
     this.render();
   }
@@ -449,14 +440,14 @@ class Labeller {
   /** The answered clip stays on screen, dimmed, until the next one can play. */
   showLoading(text) {
     this.phase = "loading";
-    if (text) this.say(text, true);
+    if (text) this.screen.say(text, true);
     this.render();
   }
 
   showWaiting(pollMs, text = "Preparing the next clip…") {
     this.current = null;
     this.blank(text);
-    this.say(text, true);
+    this.screen.say(text, true);
     // The server's clock stands still while nothing is on offer: show its time left, not ours.
     if (this.countdown.deadline !== null) this.countdown.sync();
     this.phase = "waiting";
@@ -470,8 +461,8 @@ class Labeller {
     this.stage.dataset.queryId = "";
     this.stage.dataset.preloaded = "";
     this.stage.classList.add("is-empty");
-    this.overlayText.textContent = text;
-    this.unflash();
+    this.screen.overlay(text);
+    this.screen.unflash();
   }
 
   schedulePoll(ms) {
@@ -492,7 +483,7 @@ class Labeller {
   setPracticeLeft(value) {
     if (!this.practice) return;
     this.practiceLeft = Math.max(0, value);
-    if (this.practiceCount) this.practiceCount.textContent = String(this.practiceLeft);
+    this.screen.setPracticeLeft(this.practiceLeft);
   }
 
   /** Whether the server still has the participant in this page's stage; if not, say so. */
@@ -515,12 +506,12 @@ class Labeller {
     this.current = null;
     this.blank("");
     this.phase = "practice-done";
-    this.showDone(
+    this.screen.showDone(
       "Practice done",
       "Well done! Press Start when you are ready for the real round: from then on, your labels teach the robot.",
       "Start",
     );
-    this.say("Practice done. Press Start to begin.");
+    this.screen.say("Practice done. Press Start to begin.");
     this.render();
   }
 
@@ -532,8 +523,8 @@ class Labeller {
     this.blank("");
     this.phase = "time-up";
     this.clearPoll();
-    this.showDone("Time is up", "Thank you! This part is over. Press Continue to go on.", "Continue");
-    this.say("Time is up.");
+    this.screen.showDone("Time is up", "Thank you! This part is over. Press Continue to go on.", "Continue");
+    this.screen.say("Time is up.");
     this.render();
   }
 
@@ -545,16 +536,8 @@ class Labeller {
     this.blank("");
     this.phase = "stale";
     this.clearPoll();
-    this.showDone("This part is over", "Press Continue to go on.", "Continue");
+    this.screen.showDone("This part is over", "Press Continue to go on.", "Continue");
     this.render();
-  }
-
-  showDone(title, text, button) {
-    this.doneTitle.textContent = title;
-    this.doneText.textContent = text;
-    this.doneButton.textContent = button;
-    this.doneButton.setAttribute("aria-disabled", "false");
-    this.done.hidden = false;
   }
 
   onDoneButton() {
@@ -569,10 +552,10 @@ class Labeller {
   /** Leave this stage: send what is pending, POST advance, reload (the server shows what is next). */
   async advance() {
     this.advancing = true;
-    const label = this.doneButton.textContent;
-    this.doneButton.setAttribute("aria-disabled", "true");
-    this.doneButton.textContent = "Please wait…";
-    this.clearProblem(true);
+    const label = this.screen.doneButton.textContent;
+    this.screen.doneButton.setAttribute("aria-disabled", "true");
+    this.screen.doneButton.textContent = "Please wait…";
+    this.screen.clearProblem(true);
     try {
       while (this.outbox.length || this.syncing) {
         if (!this.syncing) this.kick(); // what is pending goes first, or it would be refused
@@ -580,15 +563,15 @@ class Labeller {
       }
       if (this.phase !== "practice-done" && this.phase !== "time-up") return; // an undo came back
       const outcome = await leaveStage(this.api, this.stageIndex, {
-        onProblem: (text, sticky) => this.showProblem(text, sticky),
+        onProblem: (text, sticky) => this.screen.showProblem(text, sticky),
       });
       if (outcome === "moved") window.location.reload();
       else if (outcome === "running") await this.resumeIfRunning();
     } finally {
       this.advancing = false;
-      if (!this.done.hidden) {
-        this.doneButton.textContent = label;
-        this.doneButton.setAttribute("aria-disabled", "false");
+      if (!this.screen.done.hidden) {
+        this.screen.doneButton.textContent = label;
+        this.screen.doneButton.setAttribute("aria-disabled", "false");
       }
     }
   }
@@ -597,10 +580,10 @@ class Labeller {
   async resumeIfRunning() {
     const stage = await fetchStage(this.api);
     if (!stage || typeof stage.seconds_left !== "number" || stage.seconds_left <= 0) {
-      this.showProblem("The server has not ended this part yet. Please try again in a moment.", true);
+      this.screen.showProblem("The server has not ended this part yet. Please try again in a moment.", true);
       return;
     }
-    this.done.hidden = true;
+    this.screen.done.hidden = true;
     this.phase = "loading";
     this.countdown.set(stage.seconds_left);
     this.kick();
@@ -608,24 +591,13 @@ class Labeller {
 
   // --- view --------------------------------------------------------------------------------
 
-  flash(button) {
-    this.unflash();
-    if (button) button.classList.add("is-chosen");
-    clearTimeout(this.flashTimer);
-    this.flashTimer = setTimeout(() => this.unflash(), 180);
-  }
-
-  unflash() {
-    for (const button of this.root.querySelectorAll(".is-chosen")) button.classList.remove("is-chosen");
-  }
-
   /** The counter before the first query arrives (e.g. when none is ready). */
   async refreshCounter() {
     try {
       const response = await send(this.api);
-      if (response.ok && !this.counterSet) {
+      if (response.ok && !this.screen.counterSet) {
         const body = await response.json();
-        if (!this.counterSet) this.setCounter(body.labels_given);
+        if (!this.screen.counterSet) this.screen.setCounter(body.labels_given);
       }
     } catch {
       // the next answer brings the count anyway
@@ -639,36 +611,9 @@ class Labeller {
     this.upcoming = null;
     this.clearPoll();
     this.blank("");
-    this.showProblem(message, true);
-    this.say("");
+    this.screen.showProblem(message, true);
+    this.screen.say("");
     this.render();
-  }
-
-  setCounter(value) {
-    if (typeof value !== "number") return;
-    this.counterSet = true;
-    this.counter.textContent = String(value);
-  }
-
-  /** The polite live status line. A transient text is replaced once a clip shows. */
-  say(text, transient = false) {
-    this.statusTransient = transient;
-    if (this.status.textContent !== text) this.status.textContent = text;
-  }
-
-  /** A problem line; a sticky one stays until the participant's next action. */
-  showProblem(text, sticky = false) {
-    if (this.problemSticky && !sticky) return;
-    this.problemSticky = sticky;
-    this.problem.textContent = text;
-    this.problem.hidden = false;
-  }
-
-  clearProblem(sticky = false) {
-    if (this.problemSticky && !sticky) return;
-    this.problemSticky = false;
-    this.problem.hidden = true;
-    this.problem.textContent = "";
   }
 
   render() {
@@ -679,7 +624,7 @@ class Labeller {
     this.stage.dataset.upcomingId = upcoming ? String(upcoming.query.query_id) : "";
     this.stage.dataset.upcomingReady = String(Boolean(upcoming && upcoming.set.playable));
     this.stage.classList.toggle("is-busy", this.phase === "loading" && this.players.front !== null);
-    if (this.phase !== "practice-done" && this.phase !== "time-up" && this.phase !== "stale") this.done.hidden = true;
+    if (this.phase !== "practice-done" && this.phase !== "time-up" && this.phase !== "stale") this.screen.done.hidden = true;
     for (const button of [...this.answerButtons, this.skipButton]) {
       button.setAttribute("aria-disabled", String(!canAnswer));
     }
