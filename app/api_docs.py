@@ -11,9 +11,11 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
 
+from app import pages
+
 router = APIRouter()
 
 
 @router.get("/docs", response_class=HTMLResponse, include_in_schema=False)
 def api_docs(request: Request) -> HTMLResponse:
-    return request.app.state.templates.TemplateResponse(request, "api_docs.html", {})  # type: ignore[no-any-return]
+    return pages.render(request, "api_docs.html", {})

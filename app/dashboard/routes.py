@@ -16,6 +16,7 @@ from typing import Any
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import HTMLResponse
 
+from app import pages
 from app.accounts.auth import ResearcherDep
 from app.dashboard import dashboard as service
 from app.dashboard import plots
@@ -38,7 +39,7 @@ _SVG_HEADERS = {
 
 
 def _page(request: Request, name: str, board: service.Dashboard, **context: Any) -> HTMLResponse:
-    return request.app.state.templates.TemplateResponse(  # type: ignore[no-any-return]
+    return pages.render(
         request,
         name,
         {

@@ -12,6 +12,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
+from app import pages
 from app.accounts.auth import ResearcherCsrfDep
 from app.deps import SessionDep, WriterSessionDep
 from app.enrolment import enrolment
@@ -30,10 +31,10 @@ _NO_STORE = {"Cache-Control": "no-store"}
 
 def _refused(request: Request, exc: ServiceError) -> HTMLResponse:
     reason = {409: "full", 410: "closed", 404: "unknown"}.get(exc.status_code, "invalid")
-    return request.app.state.templates.TemplateResponse(  # type: ignore[no-any-return]
+    return pages.render(
         request, "study/join.html", {"reason": reason, "message": exc.message},
         status_code=exc.status_code, headers=_NO_STORE,
-    )
+    )  # fmt: skip
 
 
 @router.get("/join/{slug}", include_in_schema=False)
@@ -64,7 +65,7 @@ def open_link(
     experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: FormDep
 ) -> Response:
     experiment = researcher_service.get_experiment(db, experiment_id)
-    fields = {key: value for key, value in form.items() if isinstance(value, str)}
+    fields = pages.form_texts(form)
     data = {key: fields.get(key, "") for key in enrolment.FIELD_LABELS}
     try:
         link = enrolment.open_link(db, experiment=experiment, data=enrolment.parse_link(data), now=utcnow())

@@ -6,6 +6,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
 
+from app import pages
 from app import questionnaire as questionnaires
 from app.deps import SessionDep, WriterSessionDep
 from app.enrolment import enrolment
@@ -35,11 +36,10 @@ _TEMPLATES = {
 def participant_page(token: str, request: Request, db: SessionDep) -> HTMLResponse:
     """Show the participant's stage. Only reads: a link preview (a chat app fetching the link)
     must not start anyone's study; the page's script starts it (POST .../start)."""
-    templates = request.app.state.templates
     try:
         participant = get_participant(db, token=token)
     except (NotFound, Gone) as exc:
-        return templates.TemplateResponse(  # type: ignore[no-any-return]
+        return pages.render(
             request, "study/unavailable.html", {"code": exc.code}, status_code=exc.status_code, headers=NO_STORE
         )
     now = utcnow()
@@ -72,9 +72,7 @@ def participant_page(token: str, request: Request, db: SessionDep) -> HTMLRespon
             for item in definition.items
             if isinstance(item, questionnaires.ChoiceItem)
         }
-    return templates.TemplateResponse(  # type: ignore[no-any-return]
-        request, _TEMPLATES[stage.kind], context, headers=NO_STORE
-    )
+    return pages.render(request, _TEMPLATES[stage.kind], context, headers=NO_STORE)
 
 
 @router.post("/api/participant/{token}/start", response_model=StageOut)
