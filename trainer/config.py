@@ -7,8 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from trainer.rl.render import RenderConfig
-from trainer.rl.reward_model import RewardModelConfig
+from trainer.rl.configs import RenderConfig, RewardModelConfig
 
 T = TypeVar("T")
 QUERY_SELECTIONS = ("disagreement", "entropy", "uniform")

@@ -58,7 +58,7 @@ def check_trainer_config(trainer_config: Any, *, env_id: str) -> dict[str, Any]:
         raise TrainerConfigError("", 'must be a JSON object, e.g. {"ppo": {"learning_rate": 0.0001}}')
     if not trainer_config:
         return {}
-    from trainer import config as trainer  # deferred: it imports torch, which only this check needs
+    from trainer import config as trainer  # deferred: the web app needs it only for this check
 
     top = _fields(trainer.RunConfig)
     sections = {name: hint for name, hint in top.items() if dataclasses.is_dataclass(hint)}

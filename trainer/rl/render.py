@@ -27,6 +27,8 @@ import gymnasium  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from trainer.rl.configs import RenderConfig  # noqa: E402
+
 __all__ = [
     "EncodedClip",
     "RenderConfig",
@@ -42,46 +44,6 @@ _X264_CRF = 23
 X264_PRESET = "veryfast"
 # Side of the squares a floor plane is drawn with (see SegmentRenderer.__init__).
 _MIN_PLANE_GRID_M = 2.0
-
-
-@dataclass(frozen=True)
-class RenderConfig:
-    """How clips are rendered.
-
-    The defaults are chosen so a clip renders and encodes at least 5x faster than real
-    time on one CPU core through llvmpipe (docs/benchmarks.md, "Clip pipeline"; one frame
-    of each setting is in docs/render-settings/): no shadows and no multisampling. On a
-    GPU host, or for nicer clips at about half the speed, set e.g. shadow_size=1024 and
-    msaa_samples=4 in an experiment's trainer_config "render" section.
-
-    ``shadow_size`` is the shadow-map side in pixels (0 turns shadows off); on
-    llvmpipe shadows dominate the cost (HalfCheetah 256x256, one renderer: about
-    50 frames/s at 1024, 33 at 2048, 13 at MuJoCo's default 4096, 125 with none).
-
-    ``msaa_samples``: thin limbs alias and shimmer in motion without it, and 4x costs
-    about 1.6x per frame on llvmpipe (82 -> 50 frames/s at 256x256 with 1024 shadows).
-    llvmpipe gives the same image for 2, 4 and 8 (it appears to support 4x only); 0
-    turns multisampling off.
-
-    Width and height must be even: H.264 in yuv420p subsamples chroma by 2.
-    """
-
-    width: int = 256
-    height: int = 256
-    shadow_size: int = 0
-    reflections: bool = False
-    msaa_samples: int = 0
-    max_fps: float = 30.0
-
-    def __post_init__(self) -> None:
-        if self.width <= 0 or self.height <= 0 or self.width % 2 or self.height % 2:
-            raise ValueError(f"width and height must be positive and even, got {self.width}x{self.height}")
-        if self.shadow_size < 0:
-            raise ValueError(f"shadow_size must be >= 0, got {self.shadow_size}")
-        if self.msaa_samples < 0:
-            raise ValueError(f"msaa_samples must be >= 0, got {self.msaa_samples}")
-        if not self.max_fps > 0:
-            raise ValueError(f"max_fps must be > 0, got {self.max_fps}")
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,8 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from trainer.rl.configs import RewardModelConfig
 from trainer.rl.losses import (
     normalize_returns,
     preference_loss,
@@ -29,39 +30,6 @@ from trainer.rl.losses import (
 
 # Segments per forward pass when evaluating; bounds memory for large candidate pools.
 _EVAL_CHUNK = 1024
-
-
-@dataclass(frozen=True)
-class RewardModelConfig:
-    """Hyper-parameters of the reward ensemble and its training."""
-
-    n_members: int = 3
-    """Ensemble size; disagreement between members drives query selection."""
-    hidden_size: int = 256
-    """Width of each hidden layer."""
-    n_hidden_layers: int = 3
-    """Number of hidden layers of each member's MLP."""
-    lr: float = 3e-4
-    """Adam learning rate."""
-    batch_size: int = 128
-    """Labels (segments or pairs) per minibatch; also the batch rating boundaries are fitted to."""
-    epochs: int = 50
-    """Most epochs over all labels in one retraining round."""
-    target_accuracy: float = 0.97
-    """Stop a round early once training-label accuracy reaches this (as BPref does)."""
-    gamma: float = 1.0
-    """Discount of rewards within a segment return; 1 sums them (the authors' code)."""
-    k: float = 30.0
-    """Sharpness of the rating class probabilities Q."""
-    class_balance: str = "none"
-    """Against skewed ratings (the paper's open problem): "none", "inverse_frequency" (weight
-    each label's loss by 1 / its class's share) or "balanced_sampling" (draw minibatches with
-    every class equally likely)."""
-    replay_size: int | None = 512
-    """Most labels per epoch in a round that has old labels: all labels new since the last
-    round, topped up with a fresh random sample of the older ones each epoch. Keeps a round's
-    cost from growing with the study (all 2,000 labels every epoch took 10 s of CPU a round).
-    None: every epoch goes over all labels, as in the authors' code."""
 
 
 @dataclass(frozen=True)

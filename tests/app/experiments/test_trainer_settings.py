@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import html
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -95,3 +97,18 @@ def test_the_cli_refuses_a_bad_setting_with_exit_status_2(
     assert cli.main(["experiments", "create", "--file", str(good)]) == 0
     experiment_id = int(capsys.readouterr().out.strip())
     assert get(session_factory, experiment_id).trainer_config == {"reward": {"n_members": 5}}
+
+
+def test_checking_settings_leaves_torch_and_mujoco_out_of_the_web_process() -> None:
+    """A web process checks a trainer_config at creation; the trainer's heavy libraries (about
+    240 MB and 3 s to import) stay out of it."""
+    script = (
+        "import sys\n"
+        "from app.experiments.trainer_settings import check_trainer_config\n"
+        "check_trainer_config({'ppo': {'learning_rate': 0.0001}, 'reward': {'epochs': 5}, 'render': {'width': 128}},"
+        " env_id='HalfCheetah-v5')\n"
+        "print(sorted(m for m in ('torch', 'mujoco', 'av', 'stable_baselines3', 'gymnasium') if m in sys.modules))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=EXAMPLE.parents[1])
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
