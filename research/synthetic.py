@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import bisect
 import json
+import logging
 import math
 import threading
 import time
@@ -51,6 +52,8 @@ TRUE_REWARD = "true-reward"
 FEEDBACK_KINDS = (RATING, PREFERENCE, TRUE_REWARD)
 VIAS = ("store", "http")
 
+
+log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SyntheticConfig:
@@ -338,6 +341,7 @@ def _run_with_teacher(config: SyntheticConfig, workdir: Path, stop: threading.Ev
 
     route_mujoco_warnings()
     database_url = f"sqlite:///{workdir / 'run.db'}"
+    _start_afresh_unless_resumable(workdir)
     upgrade(database_url)
     engine = make_engine(database_url)
     factory = make_session_factory(engine)
@@ -404,6 +408,30 @@ def _run_with_teacher(config: SyntheticConfig, workdir: Path, stop: threading.Ev
         config=config, rows=rows, rounds=rounds, wall_s=rows[-1].wall_s if rows else time.perf_counter() - started,
         teacher=teacher_stats,
     )
+
+
+def _start_afresh_unless_resumable(workdir: Path) -> None:
+    """Remove a run's database if the run can only start over: not done and no checkpoint (its
+    process was killed before the first one). PPO would begin again at step 0 while the labels
+    given to the lost policy's segments stayed, more than the schedule allows that early, so
+    the run would not be the benchmark's. (A worker that was stopped saves a checkpoint first.)"""
+    import sqlite3
+
+    db = workdir / "run.db"
+    if not db.exists():
+        return
+    with sqlite3.connect(db) as con:
+        try:
+            done = con.execute("SELECT count(*) FROM run WHERE status = 'done'").fetchone()[0]
+            saved = con.execute("SELECT count(*) FROM checkpoint").fetchone()[0]
+        except sqlite3.OperationalError:  # no tables yet: nothing was stored
+            done = saved = 0
+    con.close()  # the with block commits; it does not close
+    if done or saved:
+        return
+    log.warning("%s: the run stopped before its first checkpoint; starting it afresh", workdir)
+    for path in workdir.glob("run.db*"):
+        path.unlink()
 
 
 def _run_status(factory: Any, run_id: int) -> str:

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import math
+import sqlite3
 import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -91,20 +91,7 @@ def test_every_label_reaches_the_reward_model(
 def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
     config = SyntheticConfig(feedback="rating", n_classes=2, **TINY)
     stop = threading.Event()
-
-    def stop_midway() -> None:
-        from app.db import make_engine, make_session_factory
-        from research.synthetic import _run_steps
-
-        factory = None
-        while not stop.is_set():
-            time.sleep(0.1)
-            if factory is None and (tmp_path / "run.db").exists():
-                factory = make_session_factory(make_engine(f"sqlite:///{tmp_path / 'run.db'}"))
-            if factory is not None and _run_steps(factory, 1) >= 1536:
-                stop.set()
-
-    watcher = threading.Thread(target=stop_midway, daemon=True)
+    watcher = threading.Thread(target=_stop_at, args=(tmp_path, 1536, stop), daemon=True)
     watcher.start()
     first = run_synthetic(config, tmp_path, stop=stop)
     watcher.join()
@@ -119,6 +106,39 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
     # Nothing asked twice: the answers before the stop count toward the schedule after it.
     assert first.teacher.answered + second.teacher.answered == 12
     assert second.rounds[-1].labels_total == 12
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_afresh(tmp_path: Path) -> None:
+    config = SyntheticConfig(feedback="rating", n_classes=2, **TINY)
+    stop = threading.Event()
+    stopper = threading.Thread(target=_stop_at, args=(tmp_path, 1536, stop), daemon=True)
+    stopper.start()
+    first = run_synthetic(config, tmp_path, stop=stop)
+    stopper.join()
+    assert first.teacher is not None and 0 < first.teacher.answered < 12
+    # As if its process had been killed: labels stored, no checkpoint to resume the policy from.
+    with sqlite3.connect(tmp_path / "run.db") as con:
+        con.execute("DELETE FROM checkpoint_chunk")
+        con.execute("DELETE FROM checkpoint")
+    con.close()
+    second = run_synthetic(config, tmp_path)
+    # A clean run from step 0, its labels on the schedule: none left from the killed one.
+    assert [row.env_steps for row in second.rows] == list(range(512, 3072 + 1, 512))
+    assert second.teacher is not None and second.teacher.answered == 12
+    assert second.rounds[-1].labels_total == 12
+
+
+def _stop_at(folder: Path, steps: int, stop: threading.Event) -> None:
+    from app.db import make_engine, make_session_factory
+    from research.synthetic import _run_steps
+
+    factory = None
+    while not stop.is_set():
+        time.sleep(0.1)
+        if factory is None and (folder / "run.db").exists():
+            factory = make_session_factory(make_engine(f"sqlite:///{folder / 'run.db'}"))
+        if factory is not None and _run_steps(factory, 1) >= steps:
+            stop.set()
 
 
 def test_true_reward_runs_resume_from_their_folder(tmp_path: Path) -> None:
