@@ -113,14 +113,15 @@ def condition_label(condition: str) -> str:
 
 def build_configs(
     size: Size, *, terminate: bool, seed0: int = 0, reward_options: Sequence[str] = (), quick: bool = False,
-    via: str = "store",
+    via: str = "store", run_options: Sequence[str] = (),
 ) -> list[Any]:
     """Every run of the benchmark, seed-major (all conditions of seed 0 first), the ceiling first."""
     from research.synthetic import SyntheticConfig
 
     reward = dict(QUICK_REWARD) if quick else {}
     ppo = dict(QUICK_PPO) if quick else {}
-    overrides = [_parse_override(option) for option in reward_options]
+    overrides = [("reward", *_parse_override(option)) for option in reward_options]
+    overrides += [("run", *_parse_override(option, section="run")) for option in run_options]
     configs = []
     for seed in range(seed0, seed0 + size.seeds):
         for env_id in size.envs:
@@ -136,21 +137,24 @@ def build_configs(
                 configs.append(SyntheticConfig(feedback="preference", **common))
             for n in size.classes:
                 configs.append(SyntheticConfig(feedback="rating", n_classes=n, **common))
-            for key, value in overrides:
+            for section, key, value in overrides:
+                changed = {**common, section: {**common.get(section, {}), key: value}}
                 for n in size.classes:
-                    configs.append(
-                        SyntheticConfig(feedback="rating", n_classes=n, **{**common, "reward": {**reward, key: value}})
-                    )
+                    configs.append(SyntheticConfig(feedback="rating", n_classes=n, **changed))
     return configs
 
 
-def _parse_override(option: str) -> tuple[str, Any]:
-    from trainer.rl.reward_model import RewardModelConfig
+# What --run-option may change: the worker's own settings a synthetic run leaves free.
+RUN_OPTIONS = ("pool_size",)
+
+
+def _parse_override(option: str, *, section: str = "reward") -> tuple[str, Any]:
+    from trainer.rl.configs import RewardModelConfig
 
     key, sep, raw = option.partition("=")
-    names = {f.name for f in dataclasses.fields(RewardModelConfig)}
+    names = {f.name for f in dataclasses.fields(RewardModelConfig)} if section == "reward" else set(RUN_OPTIONS)
     if not sep or key not in names:
-        raise SystemExit(f"--reward-option needs FIELD=VALUE with FIELD one of {sorted(names)}, got {option!r}")
+        raise SystemExit(f"--{section}-option needs FIELD=VALUE with FIELD one of {sorted(names)}, got {option!r}")
     try:
         value = json.loads(raw)
     except json.JSONDecodeError:
@@ -159,9 +163,10 @@ def _parse_override(option: str) -> tuple[str, Any]:
 
 
 def condition_of(config: Any) -> str:
-    """The config's condition, with any reward-model option the benchmark set on it."""
+    """The config's condition, with any reward-model or run option the benchmark set on it."""
     name = config.condition
     options = {k: v for k, v in config.reward.items() if k not in QUICK_REWARD}
+    options |= {k: v for k, v in config.run.items() if k in RUN_OPTIONS}
     if config.feedback == "rating" and options:
         name += "+" + ",".join(f"{k}={v}" for k, v in options.items())
     return name
@@ -651,6 +656,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--reward-option", action="append", default=[], metavar="FIELD=VALUE",
         help="also run every RbRL condition with this RewardModelConfig field changed (repeatable)",
     )
+    p.add_argument(
+        "--run-option", action="append", default=[], metavar="FIELD=VALUE",
+        help=f"also run every RbRL condition with this worker setting changed ({', '.join(RUN_OPTIONS)}; repeatable)",
+    )
     p.add_argument("--terminate", action="store_true", help="keep Walker2d/Hopper's own early termination")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2, the cores here)")
     p.add_argument("--out", type=Path, help="where the CSVs and PNGs go (default docs/, or data/learning-quick)")
@@ -710,7 +719,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         route_mujoco_warnings()
         configs = build_configs(
             size, terminate=args.terminate, seed0=args.seed0, reward_options=args.reward_option, quick=args.quick,
-            via=args.via,
+            via=args.via, run_options=args.run_option,
         )
         if args.conditions:
             configs = [c for c in configs if condition_of(c) in args.conditions]

@@ -140,3 +140,22 @@ def test_summary_final_return_and_ceiling_fraction() -> None:
     # Start −100 (first rollouts): (200 − (−100)) / (400 − (−100)).
     assert summary["rating-2"]["normalized"] == pytest.approx(0.6)
     assert [s["condition"] for s in learning.summarize(runs, last=1)] == ["rating-2", "true-reward"]
+
+
+def test_a_run_option_adds_rating_conditions_with_that_worker_setting(tmp_path: Path) -> None:
+    args = learning.parse_args(["--envs", "HalfCheetah-v5", "--seeds", "1", "--classes", "4", "6",
+                                "--run-option", "pool_size=2000"])  # fmt: skip
+    configs = learning.build_configs(learning.size_from_args(args), terminate=False, run_options=args.run_option)
+    changed = {learning.condition_of(c): c for c in configs if c.run}
+    assert sorted(changed) == ["rating-4+pool_size=2000", "rating-6+pool_size=2000"]
+    assert all(c.run == {"pool_size": 2000} and c.feedback == "rating" for c in changed.values())
+    # Its own folder beside the plain condition's, so both resume on their own.
+    plain = next(c for c in configs if learning.condition_of(c) == "rating-6")
+    assert learning.run_dir(tmp_path, plain) != learning.run_dir(tmp_path, changed["rating-6+pool_size=2000"])
+    assert learning.condition_label("rating-6+pool_size=2000") == "RbRL n=6 (pool_size=2000)"
+
+
+def test_an_unknown_run_option_is_refused_with_the_fields_it_takes() -> None:
+    args = learning.parse_args(["--run-option", "learning_rate=1"])
+    with pytest.raises(SystemExit, match="pool_size"):
+        learning.build_configs(learning.size_from_args(args), terminate=False, run_options=args.run_option)
