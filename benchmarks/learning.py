@@ -113,10 +113,11 @@ def condition_label(condition: str) -> str:
 
 def build_configs(
     size: Size, *, terminate: bool, seed0: int = 0, reward_options: Sequence[str] = (), quick: bool = False,
-    via: str = "store", run_options: Sequence[str] = (),
+    via: str = "store", run_options: Sequence[str] = (), scale_windows: Sequence[int] = (),
 ) -> list[Any]:
     """Every run of the benchmark, seed-major (all conditions of seed 0 first), the ceiling first."""
     from research.synthetic import SyntheticConfig
+    from research.teachers import RatingNoise
 
     reward = dict(QUICK_REWARD) if quick else {}
     ppo = dict(QUICK_PPO) if quick else {}
@@ -141,6 +142,10 @@ def build_configs(
                 changed = {**common, section: {**common.get(section, {}), key: value}}
                 for n in size.classes:
                     configs.append(SyntheticConfig(feedback="rating", n_classes=n, **changed))
+            for window in scale_windows:
+                for n in size.classes:
+                    noise = RatingNoise(scale_window=window)
+                    configs.append(SyntheticConfig(feedback="rating", n_classes=n, rating_noise=noise, **common))
     return configs
 
 
@@ -167,6 +172,8 @@ def condition_of(config: Any) -> str:
     name = config.condition
     options = {k: v for k, v in config.reward.items() if k not in QUICK_REWARD}
     options |= {k: v for k, v in config.run.items() if k in RUN_OPTIONS}
+    if config.rating_noise.scale_window is not None:
+        options["scale_window"] = config.rating_noise.scale_window
     if config.feedback == "rating" and options:
         name += "+" + ",".join(f"{k}={v}" for k, v in options.items())
     return name
@@ -660,6 +667,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--run-option", action="append", default=[], metavar="FIELD=VALUE",
         help=f"also run every RbRL condition with this worker setting changed ({', '.join(RUN_OPTIONS)}; repeatable)",
     )
+    p.add_argument(
+        "--scale-window", action="append", type=int, default=[], metavar="N",
+        help="also run every RbRL condition with a rater whose scale spans the last N segments it rated "
+        "(research.teachers.RatingNoise.scale_window; repeatable)",
+    )
     p.add_argument("--terminate", action="store_true", help="keep Walker2d/Hopper's own early termination")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2, the cores here)")
     p.add_argument("--out", type=Path, help="where the CSVs and PNGs go (default docs/, or data/learning-quick)")
@@ -719,7 +731,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         route_mujoco_warnings()
         configs = build_configs(
             size, terminate=args.terminate, seed0=args.seed0, reward_options=args.reward_option, quick=args.quick,
-            via=args.via, run_options=args.run_option,
+            via=args.via, run_options=args.run_option, scale_windows=args.scale_window,
         )
         if args.conditions:
             configs = [c for c in configs if condition_of(c) in args.conditions]

@@ -13,6 +13,7 @@ research.teachers --participant-url ...` runs it) or in process (research.partic
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import math
 import sys
@@ -191,11 +192,18 @@ class RatingNoise:
     myopic_gamma: float = 1.0
     # Skip (answer −1) when the segment's mean true reward per step (unweighted) is below this.
     skip_below: float | None = None
+    # A scale that follows what the rater has seen: rate against the lowest and highest mean
+    # reward per step of the last `scale_window` segments it rated (this one included), as people
+    # spread their classes over the clips they are shown, instead of the fixed range. None: the
+    # fixed range (the paper's synthetic rater). Until two of them differ, the fixed range.
+    scale_window: int | None = None
 
     def __post_init__(self) -> None:
         _check_beta(self.beta)
         _check_probability(self.mistake, "mistake")
         _check_gamma(self.myopic_gamma)
+        if self.scale_window is not None and self.scale_window < 2:
+            raise ValueError(f"scale_window must be at least 2 segments, got {self.scale_window}")
 
 
 SKIP_RATING = -1
@@ -207,6 +215,16 @@ class RatingTeacher:
     def __init__(self, rating_range: RatingRange, noise: RatingNoise | None = None) -> None:
         self.rating_range = rating_range
         self.noise = noise or RatingNoise()
+        window = self.noise.scale_window
+        self._seen: collections.deque[float] | None = collections.deque(maxlen=window) if window else None
+
+    def _scale(self, mean_per_step: np.ndarray) -> RatingRange:
+        """The range this batch is rated against: the fixed one, or what was seen (see RatingNoise)."""
+        if self._seen is None:
+            return self.rating_range
+        self._seen.extend(float(x) for x in mean_per_step)
+        lo, hi = min(self._seen), max(self._seen)
+        return RatingRange(lo, hi) if hi > lo else self.rating_range
 
     def rate(self, segment_rewards: np.ndarray, n_classes: int, rng: np.random.Generator) -> np.ndarray:
         """Rate segments given their per-step true rewards.
@@ -263,10 +281,11 @@ class RatingTeacher:
         if n_classes < 2:
             raise ValueError(f"n_classes must be at least 2, got {n_classes}")
         noise, size = self.noise, weighted.size
+        scale = self._scale(mean_per_step)
         if noise.beta is None:
-            labels = oracle_rating(weighted, weight_sum, n_classes, self.rating_range)
+            labels = oracle_rating(weighted, weight_sum, n_classes, scale)
         else:
-            lo, hi = self.rating_range.lo, self.rating_range.hi
+            lo, hi = scale.lo, scale.hi
             position = (weighted - weight_sum * lo) / (weight_sum * (hi - lo))  # unclipped
             boundaries = torch.linspace(0.0, 1.0, n_classes + 1, dtype=torch.float64)
             q = rating_probabilities(torch.from_numpy(position), boundaries, k=noise.beta).numpy()

@@ -159,3 +159,11 @@ def test_an_unknown_run_option_is_refused_with_the_fields_it_takes() -> None:
     args = learning.parse_args(["--run-option", "learning_rate=1"])
     with pytest.raises(SystemExit, match="pool_size"):
         learning.build_configs(learning.size_from_args(args), terminate=False, run_options=args.run_option)
+
+
+def test_a_scale_window_adds_rating_conditions_whose_rater_follows_what_it_saw() -> None:
+    args = learning.parse_args(["--envs", "HalfCheetah-v5", "--seeds", "1", "--classes", "6", "--scale-window", "200"])
+    configs = learning.build_configs(learning.size_from_args(args), terminate=False, scale_windows=args.scale_window)
+    changed = [c for c in configs if c.rating_noise.scale_window is not None]
+    assert [learning.condition_of(c) for c in changed] == ["rating-6+scale_window=200"]
+    assert changed[0].rater().rating is not None and changed[0].rater().rating.noise.scale_window == 200

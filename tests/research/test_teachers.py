@@ -387,3 +387,29 @@ def test_a_teachers_consistency_is_measured_as_a_participants_is() -> None:
     )
     # Flipped with probability 0.2 each time: the same side 0.2² + 0.8² = 68 % of the time.
     assert flips.kind == "preference" and 0.6 < (flips.agreement or 0) < 0.76
+
+
+def test_a_scale_from_what_was_seen_spreads_segments_the_fixed_range_puts_in_one_class() -> None:
+    rng = np.random.default_rng(0)
+    per_step = np.linspace(1.0, 1.8, 5)  # all in class 3 of 6 on the symmetric HalfCheetah range
+    segments = np.repeat(per_step[:, None], 50, axis=1)
+    fixed = RatingTeacher(RatingRange(-5.819, 5.819))
+    assert fixed.rate(segments, 6, rng).tolist() == [3, 3, 3, 3, 3]
+    seen = RatingTeacher(RatingRange(-5.819, 5.819), RatingNoise(scale_window=10))
+    assert seen.rate(segments, 6, rng).tolist() == [0, 1, 3, 4, 5]  # over [1.0, 1.8]: 0, .25, .5, .75, 1
+
+
+def test_a_scale_from_what_was_seen_forgets_what_left_its_window() -> None:
+    rng = np.random.default_rng(0)
+    teacher = RatingTeacher(RatingRange(-5.819, 5.819), RatingNoise(scale_window=3))
+    one = lambda value: np.full(50, value)  # noqa: E731
+    assert int(teacher.rate(one(1.0), 4, rng)) == 2  # alone: the fixed range (1.0 is class 2 of 4)
+    assert int(teacher.rate(one(2.0), 4, rng)) == 3  # the top of [1, 2]
+    assert int(teacher.rate(one(3.0), 4, rng)) == 3  # the top of [1, 3]
+    # 1.0 has left the window of three: 2.0 is now the bottom of [2, 3].
+    assert int(teacher.rate(one(2.0), 4, rng)) == 0
+
+
+def test_a_scale_window_needs_two_segments() -> None:
+    with pytest.raises(ValueError, match="scale_window"):
+        RatingNoise(scale_window=1)
