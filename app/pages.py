@@ -17,9 +17,9 @@ def render(
     )
 
 
-def redirect(url: str) -> RedirectResponse:
+def redirect(url: str, headers: dict[str, str] | None = None) -> RedirectResponse:
     """303: the browser follows a POST's answer with a GET."""
-    return RedirectResponse(url, status_code=303)
+    return RedirectResponse(url, status_code=303, headers=headers)
 
 
 async def form_data(request: Request) -> FormData:

@@ -36,12 +36,13 @@ from typing import Annotated, Any
 from urllib.parse import quote
 
 from fastapi import Depends, FastAPI, Request
-from fastapi.responses import JSONResponse, RedirectResponse, Response
+from fastapi.responses import JSONResponse, Response
 from markupsafe import Markup, escape
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app import pages
 from app.accounts import accounts
 from app.accounts.login_limit import LoginLimits
 from app.accounts.passwords import b64 as _b64
@@ -378,7 +379,7 @@ def _login_required(request: Request, _exc: Exception) -> Response:
         target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
     else:  # a form sent after the session ended: come back to the overview, not to a POST-only URL
         target = "/"
-    return RedirectResponse(f"/login?next={quote(target, safe='')}", status_code=303)
+    return pages.redirect(f"/login?next={quote(target, safe='')}")
 
 
 _CSRF_MESSAGE = (
@@ -392,13 +393,10 @@ def _csrf_failed(request: Request, _exc: Exception) -> Response:
         return JSONResponse(
             error_body("missing or invalid CSRF token; nothing was changed", ErrorCode.csrf_failed), status_code=403
         )
-    templates = request.app.state.templates
-    return templates.TemplateResponse(  # type: ignore[no-any-return]
-        request,
-        "researcher/error.html",
-        {"title": "Form refused", "message": _CSRF_MESSAGE, "back": "/"},
+    return pages.render(
+        request, "researcher/error.html", {"title": "Form refused", "message": _CSRF_MESSAGE, "back": "/"},
         status_code=403,
-    )
+    )  # fmt: skip
 
 
 def researcher_password(settings: Settings) -> str | None:

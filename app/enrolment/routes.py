@@ -10,7 +10,7 @@ POST /experiments/{id}/enrolment/close       and .../reopen
 from __future__ import annotations
 
 from fastapi import APIRouter, Request
-from fastapi.responses import HTMLResponse, RedirectResponse, Response
+from fastapi.responses import HTMLResponse, Response
 
 from app import pages
 from app.accounts.auth import ResearcherCsrfDep
@@ -20,7 +20,6 @@ from app.errors import Invalid, ServiceError
 from app.experiments import researcher as researcher_service
 from app.experiments import routes as experiment_pages
 from app.models import utcnow
-from app.pages import FormDep
 from app.participants.labelling import get_participant
 
 router = APIRouter()
@@ -44,17 +43,17 @@ def join(slug: str, request: Request, db: WriterSessionDep) -> Response:
         arrival = enrolment.enrol(db, slug=slug, params=dict(request.query_params), now=utcnow())
     except ServiceError as exc:
         return _refused(request, exc)
-    return RedirectResponse(f"/p/{arrival.participant.token}", status_code=303, headers=_NO_STORE)
+    return pages.redirect(f"/p/{arrival.participant.token}", headers=_NO_STORE)
 
 
 @router.post("/p/{token}/decline", include_in_schema=False)
-def decline(token: str, db: WriterSessionDep, form: FormDep) -> Response:
+def decline(token: str, db: WriterSessionDep, form: pages.FormDep) -> Response:
     raw = str(form.get("from_stage") or "")
     if not raw.isdigit():
         raise Invalid("from_stage is the index of the consent stage")
     participant = get_participant(db, token=token)
     enrolment.decline(db, participant=participant, from_stage=int(raw), now=utcnow())
-    return RedirectResponse(f"/p/{token}", status_code=303)
+    return pages.redirect(f"/p/{token}")
 
 
 # --- the researcher's controls -----------------------------------------------------------------
@@ -62,7 +61,7 @@ def decline(token: str, db: WriterSessionDep, form: FormDep) -> Response:
 
 @router.post("/experiments/{experiment_id}/enrolment", include_in_schema=False)
 def open_link(
-    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: FormDep
+    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: pages.FormDep
 ) -> Response:
     experiment = researcher_service.get_experiment(db, experiment_id)
     fields = pages.form_texts(form)
@@ -74,7 +73,7 @@ def open_link(
             request, db, experiment, error=exc.message, status_code=exc.status_code
         )
     notice = "enrolment-saved" if link.created_at != link.updated_at else "enrolment-opened"
-    return RedirectResponse(f"/experiments/{experiment_id}?notice={notice}#enrolment", status_code=303)
+    return pages.redirect(f"/experiments/{experiment_id}?notice={notice}#enrolment")
 
 
 def _set_open(request: Request, db: SessionDep, experiment_id: int, *, is_open: bool) -> Response:
@@ -84,7 +83,7 @@ def _set_open(request: Request, db: SessionDep, experiment_id: int, *, is_open: 
     except ServiceError as exc:
         return experiment_pages.render_experiment_page(request, db, experiment, error=exc.message, status_code=exc.status_code)
     notice = "enrolment-opened" if is_open else "enrolment-closed"
-    return RedirectResponse(f"/experiments/{experiment_id}?notice={notice}#enrolment", status_code=303)
+    return pages.redirect(f"/experiments/{experiment_id}?notice={notice}#enrolment")
 
 
 @router.post("/experiments/{experiment_id}/enrolment/close", include_in_schema=False)

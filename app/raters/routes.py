@@ -14,30 +14,30 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from fastapi import APIRouter, Depends, Request
-from fastapi.responses import RedirectResponse, Response
+from fastapi.responses import Response
 from starlette.datastructures import UploadFile
 
+from app import pages
 from app.accounts.auth import ResearcherCsrfDep
 from app.deps import SessionDep
 from app.errors import Invalid, ServiceError
 from app.experiments import researcher as service
 from app.experiments.routes import render_experiment_page, upload_size_limit
 from app.models import utcnow
-from app.pages import FormDep
 from app.raters import anchors, attention
 from app.vocabulary import PREFERENCE
 
 router = APIRouter()
 
 
-def _whole_number(form: FormDep, name: str, what: str) -> int:
+def _whole_number(form: pages.FormDep, name: str, what: str) -> int:
     raw = str(form.get(name) or "").strip()
     if not raw.isdigit():
         raise Invalid(f"{what} is a whole number")
     return int(raw)
 
 
-def _class_of(form: FormDep) -> tuple[str, int]:
+def _class_of(form: pages.FormDep) -> tuple[str, int]:
     """The form's `anchor_class`, "rating-4:2": a rating condition and a class index."""
     condition, _, index = str(form.get("anchor_class") or "").partition(":")
     if not index.isdigit():
@@ -53,12 +53,12 @@ def _act(
         action(experiment)
     except ServiceError as exc:
         return render_experiment_page(request, db, experiment, error=exc.message, status_code=exc.status_code)
-    return RedirectResponse(f"/experiments/{experiment_id}?notice={notice}#{anchor}", status_code=303)
+    return pages.redirect(f"/experiments/{experiment_id}?notice={notice}#{anchor}")
 
 
 @router.post("/experiments/{experiment_id}/anchors", include_in_schema=False, dependencies=[Depends(upload_size_limit)])
 def upload_anchor(
-    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: FormDep
+    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: pages.FormDep
 ) -> Response:
     def add(experiment):  # type: ignore[no-untyped-def]
         upload = form.get("video")
@@ -74,7 +74,7 @@ def upload_anchor(
 
 @router.post("/experiments/{experiment_id}/anchors/from-clip", include_in_schema=False)
 def anchor_from_clip(
-    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: FormDep
+    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: pages.FormDep
 ) -> Response:
     def add(experiment):  # type: ignore[no-untyped-def]
         condition, index = _class_of(form)
@@ -100,7 +100,7 @@ def delete_anchor(
 
 @router.post("/experiments/{experiment_id}/checks", include_in_schema=False)
 def add_check(
-    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: FormDep
+    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: pages.FormDep
 ) -> Response:
     def add(experiment):  # type: ignore[no-untyped-def]
         if str(form.get("check_condition") or "") == PREFERENCE:

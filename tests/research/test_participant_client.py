@@ -25,10 +25,11 @@ def test_a_label_through_a_busy_database_is_stored_once(
     query = participant.next()
     assert query is not None
     real_commit = Session.commit
-    busy = [True]
+    busy = [True]  # the first commit only
 
     def commit_once_busy(self: Session) -> None:
-        if busy.pop() if busy else False:
+        if busy:
+            busy.clear()
             if lost == "after":  # the label is in; only the answer to the commit is lost
                 real_commit(self)
             else:

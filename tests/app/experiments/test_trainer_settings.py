@@ -22,7 +22,8 @@ from tests.app.conftest import page_csrf
 from tests.app.experiments.test_researcher import count, create, experiment_form, get
 from trainer.config import run_config_from_experiment
 
-EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "paper-study.yaml"
+ROOT = Path(__file__).resolve().parents[3]
+EXAMPLE = ROOT / "examples" / "paper-study.yaml"
 
 
 @pytest.mark.parametrize(
@@ -109,6 +110,6 @@ def test_checking_settings_leaves_torch_and_mujoco_out_of_the_web_process() -> N
         " env_id='HalfCheetah-v5')\n"
         "print(sorted(m for m in ('torch', 'mujoco', 'av', 'stable_baselines3', 'gymnasium') if m in sys.modules))\n"
     )
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=EXAMPLE.parents[1])
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[]"
