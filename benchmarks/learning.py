@@ -84,19 +84,20 @@ class Size:
     labels_per_round: int
     first_feedback: int
     feedback_every: int
-    final_rollouts: int
-    """Final return = episode-weighted mean over this many last rollouts in which episodes ended."""
+    final_episodes: int
+    """Final return = episode-weighted mean over the last rollouts in which episodes ended, enough
+    of them to hold this many episodes (`final_return`)."""
 
 
 # The RbRL authors' schedule (their Walker scripts: 1,000 labels, 100 every 20,000 steps) on
 # 1 M steps, the size at which published PPO figures are given (docs/benchmarks.md, "Learning").
 DEFAULT_SIZE = Size(
     envs=DEFAULT_ENVS, classes=DEFAULT_CLASSES, preference=True, ceiling=True, seeds=3, steps=1_000_000,
-    label_budget=1000, labels_per_round=100, first_feedback=4096, feedback_every=20_000, final_rollouts=10,
+    label_budget=1000, labels_per_round=100, first_feedback=4096, feedback_every=20_000, final_episodes=10,
 )
 QUICK_SIZE = Size(
     envs=("HalfCheetah-v5",), classes=(4,), preference=True, ceiling=True, seeds=1, steps=3072,
-    label_budget=12, labels_per_round=6, first_feedback=512, feedback_every=1024, final_rollouts=1,
+    label_budget=12, labels_per_round=6, first_feedback=512, feedback_every=1024, final_episodes=1,
 )
 # Small networks and one epoch: the quick size checks the wiring, not the learning.
 QUICK_PPO = {"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1}
@@ -290,10 +291,17 @@ def read_runs(path: Path) -> list[dict[str, Any]]:
 # Summaries
 
 
-def final_return(rows: Sequence[dict[str, Any]], last: int) -> float:
-    """Episode-weighted mean true return over the last `last` rollouts in which episodes ended."""
+def final_return(rows: Sequence[dict[str, Any]], episodes: int) -> float:
+    """Episode-weighted mean true return over the last rollouts in which episodes ended, as few
+    as hold at least `episodes` episodes (all of them if fewer). Counting episodes, not
+    rollouts, gives runs of 1 env (an episode ends in one rollout of two) and of 8 envs (8
+    episodes end together) the same window."""
     with_episodes = [r for r in rows if r["episodes"] > 0 and not math.isnan(r["true_return"])]
-    tail = with_episodes[-last:]
+    tail: list[dict[str, Any]] = []
+    for row in reversed(with_episodes):
+        tail.append(row)
+        if sum(r["episodes"] for r in tail) >= episodes:
+            break
     if not tail:
         return math.nan
     weights = np.array([r["episodes"] for r in tail], dtype=float)
@@ -329,7 +337,7 @@ def _condition_order(condition: str) -> tuple[int, int, str]:
     return (1 if condition == "preference" else 2, 0, condition)
 
 
-def summarize(runs: Sequence[dict[str, Any]], *, last: int) -> list[dict[str, Any]]:
+def summarize(runs: Sequence[dict[str, Any]], *, episodes: int) -> list[dict[str, Any]]:
     """One row per (env, condition): final return mean ± SE over seeds, vs the ceiling."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for run in runs:
@@ -341,7 +349,7 @@ def summarize(runs: Sequence[dict[str, Any]], *, last: int) -> list[dict[str, An
         start[env] = _mean_se(firsts)[0]
     summary = []
     for (env, condition), members in groups.items():
-        finals = [final_return(r["rows"], last) for r in members]
+        finals = [final_return(r["rows"], episodes) for r in members]
         mean, se = _mean_se(finals)
         last_rows = [r["rows"][-1] for r in members]
         summary.append(
@@ -549,9 +557,10 @@ def markdown_section(
             "episode's length, and the true return still pays the healthy bonus only while upright."
         )
     lines += [
-        "- Final return: episode-weighted mean ground-truth return over each run's last "
-        + (f"{size.final_rollouts} " if size is not None else "")
-        + "rollouts in which episodes ended, "
+        "- Final return: episode-weighted mean ground-truth return over each run's last rollouts in which "
+        "episodes ended, as few as hold "
+        + (f"{size.final_episodes} " if size is not None else "")
+        + "episodes, "
         "then mean ± standard error over seeds. *Fraction of ceiling* is final ÷ the true-reward PPO's final; "
         "*normalized* is (final − start) ÷ (ceiling − start), start being the mean return of the first episodes "
         "of all the env's runs (the untrained policy), which is fairer where returns are negative. Reward-model accuracy is on the training labels "
@@ -761,7 +770,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             loads.append(os.getloadavg()[0])
             write_rows(runs_csv, (row for r in done for row in r["rows"]), RUN_FIELDS)
             write_rows(rounds_csv, (row for r in done for row in r["rounds"]), ROUND_FIELDS)
-            final = final_return(result["rows"], size.final_rollouts)
+            final = final_return(result["rows"], size.final_episodes)
             print(
                 f"[{n_done}/{n_total}] {time.perf_counter() - started:7.0f}s {result['env']} {result['condition']} "
                 f"seed {result['seed']}: final return {final:.1f}, labels {result['rows'][-1]['labels_used']}, "
@@ -784,7 +793,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     bin_steps = max(2048, (size.steps // 12) // 2048 * 2048)
     images = plot(runs, out, bin_steps=bin_steps)
-    summary = summarize(runs, last=size.final_rollouts)
+    summary = summarize(runs, episodes=size.final_episodes)
     for s in summary:
         print(
             f"{s['env']:16s} {condition_label(s['condition']):18s} final {s['final_mean']:8.1f} ± {s['final_se']:6.1f}"

@@ -197,7 +197,7 @@ def measure_ppo(
         def _on_step(self) -> bool:
             return True
 
-    ppo_cfg = dataclasses.replace(PPOConfig(), n_steps=n_steps, n_epochs=n_epochs, batch_size=min(64, n_steps))
+    ppo_cfg = dataclasses.replace(PPOConfig(), n_envs=1, n_steps=n_steps, n_epochs=n_epochs, batch_size=min(64, n_steps))
     models = {}
     for name, fn in reward_fns.items():
         venv = make_vec_env(ENV_ID, {}, seed=SEED)

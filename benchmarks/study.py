@@ -81,12 +81,12 @@ class Size:
     break_minutes: float
     practice: int
     total_steps: int
-    final_rollouts: int
-    """Final return: the episode-weighted mean over this many last rollouts with episodes."""
+    final_episodes: int
+    """Final return: the episode-weighted mean over the last rollouts with episodes, as few as hold this many episodes."""
 
 
-DEFAULT_SIZE = Size(condition_minutes=30.0, break_minutes=10.0, practice=3, total_steps=1_000_000, final_rollouts=10)
-QUICK_SIZE = Size(condition_minutes=20 / 60, break_minutes=0.1, practice=1, total_steps=4096, final_rollouts=1)
+DEFAULT_SIZE = Size(condition_minutes=30.0, break_minutes=10.0, practice=3, total_steps=1_000_000, final_episodes=10)
+QUICK_SIZE = Size(condition_minutes=20 / 60, break_minutes=0.1, practice=1, total_steps=4096, final_episodes=1)
 
 
 def per_minute(kind: str) -> float:
@@ -474,7 +474,7 @@ class Ceiling:
     """Mean true return over seeds at each logged step (for the plot)."""
 
 
-def true_reward_ceiling(path: Path, env_id: str, total_steps: int, last: int) -> Ceiling | None:
+def true_reward_ceiling(path: Path, env_id: str, total_steps: int, episodes: int) -> Ceiling | None:
     """PPO on the true reward at `total_steps` (or at its runs' end if they are shorter), mean
     ± s.e. over seeds, from learning-runs.csv; None when it has no such rows."""
     if not path.exists():
@@ -485,7 +485,7 @@ def true_reward_ceiling(path: Path, env_id: str, total_steps: int, last: int) ->
     finals, ends, by_step = [], [], {}
     for run in runs:
         rows = [row for row in run["rows"] if row["env_steps"] <= total_steps]
-        finals.append(final_return(rows, last))
+        finals.append(final_return(rows, episodes))
         ends.append(rows[-1]["env_steps"] if rows else 0)
         for row in rows:
             if not math.isnan(row["true_return"]):
@@ -560,12 +560,12 @@ def plot(result: StudyResult, ceiling: Ceiling | None, path: Path) -> Path:
 
 
 def summary_rows(result: StudyResult, ceiling: Ceiling | None) -> list[list[str]]:
-    last = result.settings.size.final_rollouts
+    episodes = result.settings.size.final_episodes
     rows = []
     for run in result.runs:
         entry: ConditionLog = run["log"]
         minutes = entry.seconds / 60 if entry.seconds else math.nan
-        final = final_return(run["rows"], last)
+        final = final_return(run["rows"], episodes)
         end_steps = run["rows"][-1]["env_steps"] if run["rows"] else 0
         rows.append([
             run["condition"], f"{run['participant']} ({run['order']}), {run['position']}",
@@ -619,8 +619,8 @@ def markdown_section(result: StudyResult, ceiling: Ceiling | None, *, ceiling_pa
         f"- Machine: {machine['cpu']}, {machine['cores']} cores, GPU {machine['gpu']}; load average at start "
         f"{', '.join(f'{v:.2f}' for v in result.load_start)}, at end {', '.join(f'{v:.2f}' for v in result.load_end)}",
         f"- {ceiling_line}",
-        f"- Final true return: the episode-weighted mean over the last {size.final_rollouts} rollout(s) with "
-        "episodes, the learning benchmark's rule; labels given count as every page counts them "
+        f"- Final true return: the episode-weighted mean over the last rollouts with episodes, as few as "
+        f"hold {size.final_episodes} episode(s), the learning benchmark's rule; labels given count as every page counts them "
         "(docs/study-protocol.md).",
         "",
         md_table(headers, summary_rows(result, ceiling), align="llrrrrrrrrr"),
@@ -686,7 +686,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         break_minutes=base.break_minutes if args.break_minutes is None else args.break_minutes,
         practice=base.practice if args.practice is None else args.practice,
         total_steps=base.total_steps if args.total_steps is None else args.total_steps,
-        final_rollouts=base.final_rollouts,
+        final_episodes=base.final_episodes,
     )
     if size.condition_minutes <= 0 or size.break_minutes < 0 or size.practice < 0 or size.total_steps <= 0:
         raise SystemExit("--condition-minutes and --total-steps must be positive, --break-minutes and --practice not negative")
@@ -701,7 +701,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         work = args.work or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         result = run_study(settings, work, workers=args.workers)
-    ceiling = true_reward_ceiling(learning_csv, args.env, size.total_steps, size.final_rollouts)
+    ceiling = true_reward_ceiling(learning_csv, args.env, size.total_steps, size.final_episodes)
     write_csv(out / "study-runs.csv", result.runs)
     image = plot(result, ceiling, out / f"study-{args.env}.png")
     print_summary(result, ceiling)

@@ -1,24 +1,26 @@
 """Trainer throughput: a full learned-reward run vs plain stable-baselines3 PPO on the true reward.
 
-    python -m benchmarks.trainer [--steps 61440] [--repeats 3] [--pace 14]
+    python -m benchmarks.trainer [--steps 61440] [--repeats 3] [--pace 14] [--n-envs N]
 
-Both sides: HalfCheetah-v5, the same PPO settings (the worker's default for the env, its zoo
-preset in `trainer.config.PPO_PRESETS`), one env, one torch thread, on this machine,
-interleaved (plain, learned, plain, learned, ...). The learned-reward run is the real worker
-(`trainer.worker.train_run`) with everything as configured by default: reward model in the
-loop, segment recording, query selection by disagreement, retraining every 10 labels, and clips
-rendered and encoded in the run's clip process, while a scripted rater labels through the real
-web app (its own process) at `--pace` labels per minute (the paper's people gave 14 ratings a
-minute). The default size (30 rollouts, about 1.5 minutes a learned run here) is long enough
-for that rater's labels to retrain the reward model during the measured window; the count is
-printed.
+All sides: HalfCheetah-v5, the same PPO hyperparameters (the env's zoo preset in
+`trainer.config.PPO_PRESETS`, the worker's default), one torch thread, on this machine,
+interleaved (plain 1 env, plain N envs, learned N envs, plain 1 env, ...). The baselines are
+plain SB3 PPO on SB3's own env stack and its own Adam: one env (the zoo's setting, and the
+target's yardstick: the learned run at >= 1.6x it), and the learned run's number of envs
+(>= 1.0x). The learned-reward run is the real worker (`trainer.worker.train_run`) with
+everything as configured by default (N envs, `--n-envs` to change it): reward model in the
+loop, segment recording, query selection by disagreement, retraining every 10 labels, and
+clips rendered and encoded in the run's clip process, while a scripted rater labels through
+the real web app (its own process) at `--pace` labels per minute (the paper's people gave 14
+ratings a minute). The default size is long enough for that rater's labels to retrain the
+reward model during the measured window; the count is printed.
 
-Throughput on both sides is env steps between the first and the last rollout end divided by
-the time between them, so set-up (imports, spawning, the first clips) counts on neither side.
-Beside wall time, the learner thread's own CPU time per step is measured on both sides
-(`time.thread_time`): what the learner does itself, which busy neighbours on a shared machine
-inflate far less than wall time. Its ratio misses what wall time sees of other threads and
-processes (the retraining thread's share of the GIL, the clip process's share of the cores).
+Throughput on every side is env steps between the first and the last rollout end divided by
+the time between them, so set-up (imports, spawning, the first clips) counts on none.
+Beside wall time, the learner thread's own CPU time per step is measured (`time.thread_time`):
+what the learner does itself, which busy neighbours on a shared machine inflate far less than
+wall time. Its ratio misses what wall time sees of other threads and processes (the retraining
+thread's share of the GIL, the clip process's share of the cores).
 """
 
 from __future__ import annotations
@@ -55,8 +57,8 @@ def _mark(steps: int) -> Mark:
     return steps, time.perf_counter(), time.thread_time()
 
 
-def _plain_ppo(steps: int, seed: int) -> Rate:
-    """SB3 PPO on the true reward, rollout end to rollout end."""
+def _plain_ppo(steps: int, seed: int, n_envs: int) -> Rate:
+    """SB3 PPO on the true reward with `n_envs` envs, rollout end to rollout end."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -75,7 +77,8 @@ def _plain_ppo(steps: int, seed: int) -> Rate:
         def _on_rollout_end(self) -> None:
             self.marks.append(_mark(self.model.num_timesteps))
 
-    ppo = ppo_config("HalfCheetah-v5")  # the worker's default for the env: its zoo preset
+    # The worker's hyperparameters for the env (its zoo preset) with SB3's own Adam.
+    ppo = ppo_config("HalfCheetah-v5", {"n_envs": n_envs, "fused_adam": False})
     torch.set_num_threads(ppo.torch_threads)
     # SB3's own env stack (gym.make + Monitor in a DummyVecEnv, VecNormalize as the preset
     # says), nothing of the trainer's.
@@ -151,7 +154,7 @@ class _NoClipProcess:
         pass
 
 
-def _learned(steps: int, seed: int, pace: float, without: frozenset[str] = frozenset()) -> LearnedRun:
+def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset[str] = frozenset()) -> LearnedRun:
     """The real worker on a learned reward, with what it did; `without` leaves parts out."""
     from contextlib import ExitStack
     from unittest import mock
@@ -183,7 +186,8 @@ def _learned(steps: int, seed: int, pace: float, without: frozenset[str] = froze
         with factory() as session:
             condition = RatingCondition(n_classes=4)
             experiment = Experiment(name="bench", env_id="HalfCheetah-v5", flow="open",
-                                    conditions=dump_conditions([condition]), total_steps=steps)
+                                    conditions=dump_conditions([condition]), total_steps=steps,
+                                    trainer_config={"ppo": {"n_envs": n_envs}})
             session.add(experiment)
             session.flush()
             run = create_run(session, experiment=experiment, condition=condition, seed=seed)
@@ -230,11 +234,15 @@ def _learned(steps: int, seed: int, pace: float, without: frozenset[str] = froze
 
 
 def main(argv: list[str] | None = None) -> int:
+    from trainer.config import ppo_config
+
     parser = argparse.ArgumentParser(prog="python -m benchmarks.trainer", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=61_440, help="env steps per run (default 61440)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--pace", type=float, default=14.0, help="rater labels per minute; 0 = flat out")
+    parser.add_argument("--n-envs", type=int, default=ppo_config("HalfCheetah-v5").n_envs,
+                        help="envs of the learned run and of the second baseline (default: the worker's)")
     parser.add_argument("--quick", action="store_true", help="a smoke-test size: 6144 steps, 1 repeat")
     parser.add_argument("--without", choices=WITHOUT, action="append", default=[],
                         help="leave a part out of the learned run, to see what it costs (repeatable): labels (no "
@@ -248,32 +256,44 @@ def main(argv: list[str] | None = None) -> int:
     from trainer.rl.envs import route_mujoco_warnings
 
     route_mujoco_warnings()
-    plain: list[Rate] = []
+    n = args.n_envs
+    one: list[Rate] = []
+    same: list[Rate] = []
     learned: list[Rate] = []
     load_start = os.getloadavg()
     for i in range(args.repeats):
-        plain.append(_plain_ppo(args.steps, seed=i))
-        run = _learned(args.steps, seed=i, pace=args.pace, without=frozenset(args.without))
-        rate = run.rate
-        learned.append(rate)
-        print(f"repeat {i + 1}: plain PPO {plain[-1].steps_per_s:.0f} steps/s "
-              f"({plain[-1].cpu_us_per_step:.0f} µs CPU/step), learned reward {rate.steps_per_s:.0f} steps/s "
-              f"({rate.cpu_us_per_step:.0f} µs CPU/step); ratio {rate.steps_per_s / plain[-1].steps_per_s:.2f} "
-              f"({run.labels} labels, {run.clips} clips, {run.rounds} retraining rounds swapped in)", flush=True)
-    p = statistics.median(r.steps_per_s for r in plain)
-    q = statistics.median(r.steps_per_s for r in learned)
-    pc = statistics.median(r.cpu_us_per_step for r in plain)
-    qc = statistics.median(r.cpu_us_per_step for r in learned)
-    ratios = [b.steps_per_s / a.steps_per_s for a, b in zip(plain, learned)]
+        one.append(_plain_ppo(args.steps, seed=i, n_envs=1))
+        same.append(one[-1] if n == 1 else _plain_ppo(args.steps, seed=i, n_envs=n))
+        run = _learned(args.steps, seed=i, pace=args.pace, n_envs=n, without=frozenset(args.without))
+        learned.append(run.rate)
+        print(f"repeat {i + 1}: plain PPO 1 env {one[-1].steps_per_s:.0f} steps/s, {n} envs "
+              f"{same[-1].steps_per_s:.0f}; learned reward {n} envs {run.rate.steps_per_s:.0f} "
+              f"({run.rate.cpu_us_per_step:.0f} µs learner CPU/step, plain {n} envs "
+              f"{same[-1].cpu_us_per_step:.0f}); ratios {run.rate.steps_per_s / one[-1].steps_per_s:.2f} and "
+              f"{run.rate.steps_per_s / same[-1].steps_per_s:.2f} ({run.labels} labels, {run.clips} clips, "
+              f"{run.rounds} retraining rounds swapped in)", flush=True)
     load_end = os.getloadavg()
+
+    def median(rates: list[Rate]) -> float:
+        return statistics.median(r.steps_per_s for r in rates)
+
+    def ratio(base: list[Rate]) -> float:
+        return statistics.median(b.steps_per_s / a.steps_per_s for a, b in zip(base, learned))
+
     what = f"without {', '.join(sorted(args.without))}" if args.without else "full loop"
+    cpu_same = statistics.median(r.cpu_us_per_step for r in same)
+    cpu_learned = statistics.median(r.cpu_us_per_step for r in learned)
     print(f"\ntrainer throughput, HalfCheetah-v5, {args.steps} steps x {args.repeats}, rater {args.pace:g}/min")
     print(f"  load average (1, 5, 15 min): start {load_start[0]:.2f} {load_start[1]:.2f} {load_start[2]:.2f}, "
           f"end {load_end[0]:.2f} {load_end[1]:.2f} {load_end[2]:.2f}")
-    print(f"  baseline (SB3 PPO, true reward): {p:.0f} env steps/s, learner thread {pc:.0f} µs CPU per step")
-    print(f"  learned-reward run ({what}):  {q:.0f} env steps/s, learner thread {qc:.0f} µs CPU per step")
-    print(f"  ratio (wall, median of the per-repeat ratios): {statistics.median(ratios):.2f} (target >= 0.9)")
-    print(f"  ratio (learner-thread CPU per step, baseline / learned): {pc / qc:.2f}")
+    print(f"  baseline (SB3 PPO, true reward, 1 env):   {median(one):.0f} env steps/s")
+    print(f"  baseline (SB3 PPO, true reward, {n} envs): {median(same):.0f} env steps/s, "
+          f"learner thread {cpu_same:.0f} µs CPU per step")
+    print(f"  learned-reward run, {n} envs ({what}): {median(learned):.0f} env steps/s, "
+          f"learner thread {cpu_learned:.0f} µs CPU per step")
+    print(f"  ratio to 1 env (wall, median of the per-repeat ratios): {ratio(one):.2f} (target >= 1.6)")
+    print(f"  ratio to {n} envs (wall, median of the per-repeat ratios): {ratio(same):.2f} (target >= 1.0)")
+    print(f"  ratio to {n} envs (learner-thread CPU per step, baseline / learned): {cpu_same / cpu_learned:.2f}")
     return 0
 
 

@@ -41,8 +41,14 @@ class PPOConfig:
     normalize_reward: bool = False
     """Scale the reward PPO learns from by a running std of its discounted return (VecNormalize's
     rule): the env's reward for true-reward runs, r̂ for learned-reward runs."""
-    n_envs: int = 1
-    """Env copies stepped together in one process (DummyVecEnv); must divide n_steps."""
+    n_envs: int = 8
+    """Env copies stepped together in one process (DummyVecEnv); must divide n_steps. The
+    rollout stays n_steps over all envs, so updates per env step are as the preset says; what
+    more envs save is the policy's per-step inference (docs/benchmarks.md, "Trainer
+    throughput")."""
+    fused_adam: bool = True
+    """torch's fused Adam kernel with SB3's own settings (eps 1e-5): the same update to float
+    rounding, about a quarter less time per update on CPU (docs/benchmarks.md)."""
     device: str = "cpu"
     """The MLP policy is small: the CPU is faster than a GPU round trip."""
     torch_threads: int = 1

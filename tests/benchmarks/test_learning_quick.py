@@ -120,8 +120,17 @@ def test_summary_final_return_and_ceiling_fraction() -> None:
         {"env_steps": 6144, "true_return": 50.0, "episodes": 1},
         {"env_steps": 8192, "true_return": 80.0, "episodes": 3},
     ]
-    # Episode-weighted over the last two rollouts with episodes: (50·1 + 80·3) / 4.
-    assert learning.final_return(rows, 2) == pytest.approx(72.5)
+    # Episode-weighted over the last rollouts with episodes that hold 2 episodes: the last one
+    # already holds 3.
+    assert learning.final_return(rows, 2) == pytest.approx(80.0)
+    # 4 episodes: the last two rollouts with episodes, (50·1 + 80·3) / 4.
+    assert learning.final_return(rows, 4) == pytest.approx(72.5)
+    # 8 envs end 8 episodes together, 1 env one at a time: 10 episodes are the same window.
+    one_env = [{"env_steps": 1024 * i, "true_return": float(i), "episodes": 1} for i in range(1, 21)]
+    eight_envs = [{"env_steps": 8192 * i, "true_return": float(8 * i), "episodes": 8} for i in range(1, 4)]
+    assert learning.final_return(one_env, 10) == pytest.approx(np.mean(range(11, 21)))
+    assert learning.final_return(eight_envs, 10) == pytest.approx((16 * 8 + 24 * 8) / 16)
+    assert learning.final_return(rows, 100) == pytest.approx((-100 * 2 + 50 + 240) / 6)  # all there are
 
     def run(condition: str, seed: int, final: float) -> dict:
         rows = [
@@ -133,13 +142,13 @@ def test_summary_final_return_and_ceiling_fraction() -> None:
         return {"env": "E", "condition": condition, "seed": seed, "rows": rows, "wall_s": 2.0}
 
     runs = [run("true-reward", 0, 300.0), run("true-reward", 1, 500.0), run("rating-2", 0, 100.0), run("rating-2", 1, 300.0)]
-    summary = {s["condition"]: s for s in learning.summarize(runs, last=1)}
+    summary = {s["condition"]: s for s in learning.summarize(runs, episodes=1)}
     assert summary["true-reward"]["final_mean"] == pytest.approx(400.0)
     assert summary["true-reward"]["final_se"] == pytest.approx(100.0)  # std 141.4 / √2
     assert summary["rating-2"]["fraction"] == pytest.approx(0.5)
     # Start −100 (first rollouts): (200 − (−100)) / (400 − (−100)).
     assert summary["rating-2"]["normalized"] == pytest.approx(0.6)
-    assert [s["condition"] for s in learning.summarize(runs, last=1)] == ["rating-2", "true-reward"]
+    assert [s["condition"] for s in learning.summarize(runs, episodes=1)] == ["rating-2", "true-reward"]
 
 
 def test_a_run_option_adds_rating_conditions_with_that_worker_setting(tmp_path: Path) -> None:

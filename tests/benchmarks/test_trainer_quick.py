@@ -1,5 +1,5 @@
-"""`python -m benchmarks.trainer --quick` runs both sides and prints each figure beside its
-baseline and their ratio (no timing assertions: the target lives in docs/benchmarks.md)."""
+"""`python -m benchmarks.trainer --quick` runs every side and prints each figure beside its
+baselines and their ratios (no timing assertions: the targets live in docs/benchmarks.md)."""
 
 from __future__ import annotations
 
@@ -8,25 +8,39 @@ import re
 from benchmarks import trainer
 
 
-def test_quick_trainer_benchmark_prints_both_sides_and_their_ratio(capsys) -> None:  # type: ignore[no-untyped-def]
-    assert trainer.main(["--quick", "--pace", "60"]) == 0
+def test_quick_trainer_benchmark_prints_every_side_and_both_ratios(capsys) -> None:  # type: ignore[no-untyped-def]
+    assert trainer.main(["--quick", "--pace", "60", "--n-envs", "4"]) == 0
     out = capsys.readouterr().out
-    repeat = re.search(r"repeat 1: plain PPO (\d+) steps/s \((\d+) µs CPU/step\), learned reward (\d+) steps/s "
-                       r"\((\d+) µs CPU/step\); ratio ([\d.]+) \((\d+) labels, (\d+) clips, (\d+) retraining rounds", out)
+    repeat = re.search(r"repeat 1: plain PPO 1 env (\d+) steps/s, 4 envs (\d+); learned reward 4 envs (\d+) "
+                       r"\((\d+) µs learner CPU/step, plain 4 envs (\d+)\); ratios ([\d.]+) and ([\d.]+) "
+                       r"\((\d+) labels, (\d+) clips, (\d+) retraining rounds", out)
     assert repeat, out
-    plain, plain_cpu, learned, learned_cpu, ratio, labels, clips, _rounds = repeat.groups()
-    assert int(plain) > 0 and int(learned) > 0 and int(plain_cpu) > 0 and int(learned_cpu) > 0
-    assert abs(float(ratio) - int(learned) / int(plain)) < 0.02
+    one, same, learned, learned_cpu, same_cpu, to_one, to_same, labels, clips, _rounds = repeat.groups()
+    assert min(int(one), int(same), int(learned), int(learned_cpu), int(same_cpu)) > 0
+    assert abs(float(to_one) - int(learned) / int(one)) < 0.02
+    assert abs(float(to_same) - int(learned) / int(same)) < 0.02
     # The learned side really ran the loop: clips were made and the rater labelled them.
     assert int(clips) > 0 and int(labels) > 0
-    assert re.search(r"baseline \(SB3 PPO, true reward\): \d+ env steps/s, learner thread \d+ µs CPU per step", out)
-    assert re.search(r"ratio \(wall, median of the per-repeat ratios\): [\d.]+ \(target >= 0.9\)", out)
-    assert re.search(r"ratio \(learner-thread CPU per step, baseline / learned\): [\d.]+", out)
+    assert re.search(r"baseline \(SB3 PPO, true reward, 1 env\): +\d+ env steps/s", out)
+    assert re.search(r"baseline \(SB3 PPO, true reward, 4 envs\): \d+ env steps/s, learner thread \d+ µs", out)
+    assert re.search(r"ratio to 1 env \(wall, median of the per-repeat ratios\): [\d.]+ \(target >= 1.6\)", out)
+    assert re.search(r"ratio to 4 envs \(wall, median of the per-repeat ratios\): [\d.]+ \(target >= 1.0\)", out)
 
 
-def test_without_clips_the_learned_run_has_no_queries_and_no_labels(capsys) -> None:  # type: ignore[no-untyped-def]
-    assert trainer.main(["--quick", "--without", "clips"]) == 0
+def test_the_learned_run_trains_with_the_envs_it_was_given(capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from trainer import worker
+
+    seen: list[int] = []
+    original = worker.make_vec_env
+
+    def counting(*args, **kwargs):  # type: ignore[no-untyped-def]
+        seen.append(kwargs["n_envs"])
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(worker, "make_vec_env", counting)
+    assert trainer.main(["--quick", "--without", "clips", "--n-envs", "2"]) == 0
     out = capsys.readouterr().out
+    assert seen == [2]
     # The one clip is the finished policy's video, which the worker renders itself.
     assert re.search(r"\(0 labels, 1 clips, 0 retraining rounds swapped in\)", out), out
-    assert "learned-reward run (without clips)" in out
+    assert "learned-reward run, 2 envs (without clips)" in out

@@ -20,12 +20,16 @@ _ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
 def policy_kwargs(config: PPOConfig) -> dict[str, Any]:
     """SB3 MlpPolicy settings: separate policy and value networks of `config.net_arch`."""
     layers = list(config.net_arch)
-    return dict(
+    kwargs: dict[str, Any] = dict(
         net_arch=dict(pi=layers, vf=list(layers)),
         activation_fn=_ACTIVATIONS[config.activation],
         log_std_init=config.log_std_init,
         ortho_init=config.ortho_init,
     )
+    if config.fused_adam:
+        # Given any optimizer_kwargs, SB3 no longer sets its Adam eps of 1e-5 itself.
+        kwargs["optimizer_kwargs"] = dict(eps=1e-5, fused=True)
+    return kwargs
 
 
 def normalize_for_ppo(venv: VecEnv, config: PPOConfig, *, learned_reward: bool) -> VecEnv:

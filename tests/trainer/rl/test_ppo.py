@@ -61,3 +61,34 @@ def test_a_preset_builds_the_networks_it_names() -> None:
     assert [m.out_features for m in linear] == [256, 256]
     assert type(model.policy.mlp_extractor.policy_net[1]).__name__ == "ReLU"
     assert float(model.policy.log_std.detach()[0]) == -2.0
+
+
+def test_fused_adam_takes_the_same_steps_as_sb3s_own_adam() -> None:
+    """The trainer's optimiser is a faster kernel of SB3's, not another optimiser: same eps,
+    same parameters after learning, to float rounding."""
+    import torch
+
+    def learned(fused: bool):  # type: ignore[no-untyped-def]
+        env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+        config = PPOConfig(n_steps=64, batch_size=16, n_epochs=4, n_envs=1, fused_adam=fused)
+        model = make_ppo(env, config, seed=0)
+        model.learn(total_timesteps=128)
+        return model
+
+    fused, own = learned(True), learned(False)
+    fused_group, own_group = fused.policy.optimizer.param_groups[0], own.policy.optimizer.param_groups[0]
+    assert fused_group["fused"] is True and not own_group.get("fused")
+    assert fused_group["eps"] == own_group["eps"] == 1e-5
+    for a, b in zip(fused.policy.parameters(), own.policy.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_every_preset_runs_eight_envs_within_its_own_rollout() -> None:
+    from trainer.config import PPO_PRESETS, ppo_config
+
+    for preset in PPO_PRESETS:
+        config = ppo_config("HalfCheetah-v5", {"preset": preset})
+        assert config.n_envs == 8 and config.n_steps % 8 == 0
+    env = DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 8)
+    model = make_ppo(env, ppo_config("HalfCheetah-v5"), seed=0)
+    assert model.n_steps * model.n_envs == 512  # the zoo's rollout, over all envs
