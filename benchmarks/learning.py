@@ -49,6 +49,8 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.common import md_table
+
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ENVS = ("HalfCheetah-v5", "Hopper-v5")
 DEFAULT_CLASSES = (2, 3, 4, 6)
@@ -99,8 +101,10 @@ QUICK_SIZE = Size(
     envs=("HalfCheetah-v5",), classes=(4,), preference=True, ceiling=True, seeds=1, steps=3072,
     label_budget=12, labels_per_round=6, first_feedback=512, feedback_every=1024, final_episodes=1,
 )
-# Small networks and one epoch: the quick size checks the wiring, not the learning.
-QUICK_PPO = {"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1}
+# Small networks and one epoch: the quick size checks the wiring, not the learning. Two envs, so
+# that in its 3,072 steps each env ends a 1,000-step episode (8 would end none) and still more
+# than one env's segments are recorded and queried.
+QUICK_PPO = {"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1, "n_envs": 2}
 QUICK_REWARD = {"hidden_size": 32, "n_hidden_layers": 2, "epochs": 5}
 
 
@@ -196,7 +200,19 @@ def run_one(config: Any, work: Path) -> dict[str, Any]:
     from research.synthetic import run_synthetic
 
     torch.set_num_threads(1)
-    result = run_synthetic(config, run_dir(work, config))
+    return _as_dicts(config, run_synthetic(config, run_dir(work, config)))
+
+
+def read_partial(configs: Sequence[Any], work: Path) -> list[dict[str, Any]]:
+    """The runs as far as their folders under `work` hold them, without training (`--partial`):
+    runs stopped part-way, or still going; those with no rows yet are left out."""
+    from research.synthetic import read_run
+
+    results = (read_run(config, run_dir(work, config)) for config in configs)
+    return [_as_dicts(r.config, r) for r in results if r is not None and r.rows]
+
+
+def _as_dicts(config: Any, result: Any) -> dict[str, Any]:
     key = {"env": config.env_id, "condition": condition_of(config), "seed": config.seed}
     rows = [{**key, **dataclasses.asdict(row)} for row in result.rows]
     rounds = [
@@ -508,16 +524,57 @@ def _num(value: float, digits: int = 0) -> str:
     return "–" if value is None or math.isnan(value) else f"{value:,.{digits}f}"
 
 
+def compare_at_steps(
+    before: Sequence[dict[str, Any]], after: Sequence[dict[str, Any]], *, steps: int, episodes: int,
+) -> list[dict[str, Any]]:
+    """Final returns at `steps` env steps of the (env, condition)s both sets of runs hold, e.g.
+    the same conditions on old and new trainer settings: each run's rows up to `steps` (a longer
+    run's first `steps` are a run of that length: nothing in a run depends on its total), mean ±
+    s.e. over seeds, and the difference with its standard error."""
+    def finals(runs: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list[float]]:
+        out: dict[tuple[str, str], list[float]] = defaultdict(list)
+        for run in runs:
+            rows = [r for r in run["rows"] if r["env_steps"] <= steps]
+            if rows and rows[-1]["env_steps"] >= steps - 1024:  # reached `steps` (to a rollout or two)
+                out[(run["env"], run["condition"])].append(final_return(rows, episodes))
+        return out
+
+    old, new = finals(before), finals(after)
+    rows = []
+    for key in sorted(old.keys() & new.keys(), key=lambda k: (k[0], _condition_order(k[1]))):
+        (a, a_se), (b, b_se) = _mean_se(old[key]), _mean_se(new[key])
+        diff_se = math.sqrt(a_se**2 + b_se**2) if not (math.isnan(a_se) or math.isnan(b_se)) else math.nan
+        rows.append({
+            "env": key[0], "condition": key[1], "before": a, "before_se": a_se, "before_seeds": len(old[key]),
+            "after": b, "after_se": b_se, "after_seeds": len(new[key]), "difference": b - a,
+            "difference_se": diff_se,
+            # Within noise: the difference is under two of its standard errors.
+            "within_noise": bool(abs(b - a) < 2 * diff_se) if not math.isnan(diff_se) else None,
+        })
+    return rows
+
+
+def comparison_table(rows: Sequence[dict[str, Any]], *, steps: int) -> str:
+    headers = ["env", "condition", f"before, at {steps:,} steps", "seeds", "after", "seeds",
+               "after − before", "within 2 s.e."]
+    body = [
+        [r["env"], condition_label(r["condition"]), _pm(r["before"], r["before_se"]), r["before_seeds"],
+         _pm(r["after"], r["after_se"]), r["after_seeds"], _pm(r["difference"], r["difference_se"]),
+         {True: "yes", False: "no", None: "–"}[r["within_noise"]]]
+        for r in rows
+    ]
+    return md_table(headers, body, align="llrrrrrl")
+
+
 def markdown_section(
     summary: Sequence[dict[str, Any]],
     *,
     commands: Sequence[str],
     size: Size | None,
-    machine: dict[str, Any],
+    machine_line: str,
     images: Sequence[Path],
     markdown_path: Path,
     notes: str,
-    jobs: int,
     terminate: bool,
 ) -> str:
     lines = [SECTION_START, ""]
@@ -567,9 +624,7 @@ def markdown_section(
         "after the last round; *largest class* is the share of a rating run's labels in its most frequent "
         "class (class imbalance); Spearman (mean ± s.e. over seeds) is predicted vs true return of up to 500 "
         "unlabelled pool segments after the last round: held-out reward-model quality.",
-        f"- Machine: {machine['cpu']}, {machine['cores']} cores, GPU: {machine['gpu']}; Python {machine['python']}, "
-        f"torch {machine['torch']}; {jobs} job(s) in parallel, 1 torch thread each; other work shared the "
-        "machine (see the load averages above).",
+        machine_line,
         "",
     ]
     for env in sorted({s["env"] for s in summary}):
@@ -614,6 +669,26 @@ def existing_commands(path: Path | None) -> list[str]:
         return []
     body = text[start:end].split("```")
     return [line for line in body[1].splitlines() if line.strip()] if len(body) >= 3 else []
+
+
+def machine_line(machine: dict[str, Any], jobs: int) -> str:
+    """The section's line on the machine that ran the benchmark (`machine_info`)."""
+    return (
+        f"- Machine: {machine['cpu']}, {machine['cores']} cores, GPU: {machine['gpu']}; Python {machine['python']}, "
+        f"torch {machine['torch']}; {jobs} job(s) in parallel, 1 torch thread each; other work shared the "
+        "machine (see the load averages above)."
+    )
+
+
+def existing_machine_line(path: Path | None) -> str | None:
+    """The Machine line of the existing section: --replot keeps it, since the machine that
+    replots is not the one that ran (a line edited by hand, for runs from several machines,
+    stays as written)."""
+    if path is None or not path.exists():
+        return None
+    text = path.read_text()
+    start, end = text.find(SECTION_START), text.find(NOTES_START)
+    return next((line for line in text[start:end].splitlines() if line.startswith("- Machine:")), None)
 
 
 def existing_notes(path: Path) -> str:
@@ -688,6 +763,17 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--no-markdown", action="store_true")
     p.add_argument("--replot", action="store_true", help="rebuild figures and table from --out's learning-runs.csv")
     p.add_argument(
+        "--partial", action="store_true",
+        help="write what the runs' folders under --work hold so far (runs stopped part-way, or still "
+             "going) to --out's CSVs; trains nothing",
+    )
+    p.add_argument(
+        "--compare", nargs=2, metavar=("BEFORE", "AFTER"),
+        help="print the final returns at --steps of the conditions both sets of runs hold (e.g. old and new "
+             "trainer settings), with their difference; each a learning-runs.csv or several joined by commas; "
+             "runs nothing",
+    )
+    p.add_argument(
         "--merge", action="store_true",
         help="keep the runs already in --out's CSVs and run only those missing (resume, or add conditions)",
     )
@@ -727,6 +813,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.perf_counter()
     total_s: float | None = None
 
+    if args.compare:
+        before, after = ([run for path in paths.split(",") for run in read_runs(Path(path))] for paths in args.compare)
+        rows = compare_at_steps(before, after, steps=size.steps, episodes=size.final_episodes)
+        print(comparison_table(rows, steps=size.steps) if rows else "no condition is in both files at these steps")
+        return 0 if rows else 1
     previous = existing_commands(markdown)
     if args.replot:
         runs = read_runs(runs_csv)
@@ -745,6 +836,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.conditions:
             configs = [c for c in configs if condition_of(c) in args.conditions]
         work = args.work or (out / "runs" if args.quick else ROOT / "data" / "learning")
+        if args.partial:
+            partial = read_partial(configs, work)
+            write_rows(runs_csv, (row for r in partial for row in r["rows"]), RUN_FIELDS)
+            write_rows(rounds_csv, (row for r in partial for row in r["rounds"]), ROUND_FIELDS)
+            for r in partial:
+                print(f"{r['env']} {r['condition']} seed {r['seed']}: {r['rows'][-1]['env_steps']} steps, "
+                      f"{len(r['rounds'])} rounds")
+            print(f"wrote {runs_csv} and {rounds_csv}: {len(partial)} runs, as far as they went")
+            return 0
         kept: list[dict[str, Any]] = []
         if args.merge and runs_csv.exists():
             kept = read_runs(runs_csv)
@@ -801,9 +901,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"  acc {s['reward_accuracy']:.2f}  spearman {s['reward_spearman']:.2f}  {s['wall_s']:.0f}s/run"
         )
     if markdown is not None:
+        line = (existing_machine_line(markdown) if args.replot else None) or machine_line(machine_info(), args.jobs)
         section = markdown_section(
-            summary, commands=commands, size=size, machine=machine_info(), images=images, markdown_path=markdown, notes=existing_notes(markdown), jobs=args.jobs,
-            terminate=args.terminate,
+            summary, commands=commands, size=size, machine_line=line, images=images, markdown_path=markdown,
+            notes=existing_notes(markdown), terminate=args.terminate,
         )
         update_markdown(markdown, section)
         print(f"wrote the Learning section of {markdown}")

@@ -1,6 +1,7 @@
 """Trainer throughput: a full learned-reward run vs plain stable-baselines3 PPO on the true reward.
 
     python -m benchmarks.trainer [--steps 61440] [--repeats 3] [--pace 14] [--n-envs N]
+    python -m benchmarks.trainer --updates 10    # one PPO update: SB3's Adam vs fused Adam
 
 All sides: HalfCheetah-v5, the same PPO hyperparameters (the env's zoo preset in
 `trainer.config.PPO_PRESETS`, the worker's default), one torch thread, on this machine,
@@ -90,6 +91,31 @@ def _plain_ppo(steps: int, seed: int, n_envs: int) -> Rate:
     return _rate(clock.marks)
 
 
+def _update_times(updates: int, n_envs: int) -> dict[bool, list[float]]:
+    """Seconds per PPO update (SB3's `train()` on one collected rollout) with SB3's own Adam
+    (False) and torch's fused Adam (True), interleaved, the worker's preset otherwise."""
+    import torch
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from trainer.config import ppo_config
+    from trainer.rl.ppo import make_ppo, normalize_for_ppo
+
+    models = {}
+    for fused in (False, True):
+        ppo = ppo_config("HalfCheetah-v5", {"n_envs": n_envs, "fused_adam": fused})
+        torch.set_num_threads(ppo.torch_threads)
+        venv = normalize_for_ppo(make_vec_env("HalfCheetah-v5", n_envs=n_envs, seed=0), ppo, learned_reward=False)
+        models[fused] = make_ppo(venv, ppo, seed=0)
+        models[fused].learn(total_timesteps=ppo.n_steps)  # one rollout and its update (warm-up)
+    times: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(updates):
+        for fused, model in models.items():
+            started = time.perf_counter()
+            model.train()
+            times[fused].append(time.perf_counter() - started)
+    return times
+
+
 def _rate(marks: list[Mark]) -> Rate:
     (s0, t0, c0), (s1, t1, c1) = marks[0], marks[-1]
     if s1 == s0:
@@ -97,12 +123,14 @@ def _rate(marks: list[Mark]) -> Rate:
     return Rate((s1 - s0) / (t1 - t0), 1e6 * (c1 - c0) / (s1 - s0))
 
 
-def _rater(base_url: str, token: str, pace: float, stop: threading.Event) -> None:
-    """A scripted participant: random ratings at `pace` labels a minute (0: as fast as it can)."""
+def _rater(base_url: str, token: str, pace: float, stop: threading.Event, empty: list[float]) -> None:
+    """A scripted participant: random ratings at `pace` labels a minute (0: as fast as it can);
+    `empty` gets the time (s from its start) of each ask that found no clip ready."""
     from research.participant_client import ParticipantApiError, ParticipantClient, RequestStopped
 
     rng = np.random.default_rng(0)
     interval = 60.0 / pace if pace > 0 else 0.0
+    start = time.monotonic()
     with ParticipantClient(f"{base_url}/p/{token}", timeout_s=10, stop=stop) as participant:
         while not stop.is_set():
             started = time.monotonic()
@@ -115,6 +143,7 @@ def _rater(base_url: str, token: str, pace: float, stop: threading.Event) -> Non
             except ParticipantApiError:  # e.g. the run finished under it: ask again later
                 query = None
             if query is None:
+                empty.append(time.monotonic() - start)
                 stop.wait(0.5)
                 continue
             stop.wait(max(0.0, interval - (time.monotonic() - started)))
@@ -127,6 +156,8 @@ class LearnedRun:
     clips: int
     rounds: int
     """Retraining rounds swapped in between the first and the last rollout end."""
+    waits: int
+    """Times the rater asked for a clip and none was ready, after its first minute."""
 
 
 WITHOUT = ("labels", "retraining", "clips")
@@ -202,7 +233,10 @@ def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset
             cwd=ROOT, env={**os.environ, "DATABASE_URL": url, "RESEARCHER_PASSWORD": "bench-only"},
         )
         stop = threading.Event()
-        rater = threading.Thread(target=_rater, args=(f"http://127.0.0.1:{port}", token, pace, stop), daemon=True)
+        empty: list[float] = []
+        rater = threading.Thread(
+            target=_rater, args=(f"http://127.0.0.1:{port}", token, pace, stop, empty), daemon=True
+        )
         try:
             wait_for_web_app(port)
             if "labels" not in without:
@@ -230,7 +264,8 @@ def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset
                 )
             )
         engine.dispose()
-    return LearnedRun(_rate(marks), int(labels or 0), int(clips or 0), int(rounds or 0))
+    waits = sum(1 for t in empty if t > 60.0)
+    return LearnedRun(_rate(marks), int(labels or 0), int(clips or 0), int(rounds or 0), waits)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -243,6 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pace", type=float, default=14.0, help="rater labels per minute; 0 = flat out")
     parser.add_argument("--n-envs", type=int, default=ppo_config("HalfCheetah-v5").n_envs,
                         help="envs of the learned run and of the second baseline (default: the worker's)")
+    parser.add_argument("--updates", type=int, metavar="N",
+                        help="instead: time N PPO updates with SB3's Adam and with fused Adam, interleaved")
     parser.add_argument("--quick", action="store_true", help="a smoke-test size: 6144 steps, 1 repeat")
     parser.add_argument("--without", choices=WITHOUT, action="append", default=[],
                         help="leave a part out of the learned run, to see what it costs (repeatable): labels (no "
@@ -257,21 +294,30 @@ def main(argv: list[str] | None = None) -> int:
 
     route_mujoco_warnings()
     n = args.n_envs
+    if args.updates:
+        times = _update_times(args.updates, n)
+        own, fused = (statistics.median(times[f]) for f in (False, True))
+        print(f"PPO update (HalfCheetah-v5 preset, {n} envs, {args.updates} each, interleaved): SB3's Adam "
+              f"{1e3 * own:.0f} ms, fused Adam {1e3 * fused:.0f} ms (medians); ratio {fused / own:.2f}")
+        return 0
     one: list[Rate] = []
     same: list[Rate] = []
     learned: list[Rate] = []
+    waits: list[int] = []
     load_start = os.getloadavg()
     for i in range(args.repeats):
         one.append(_plain_ppo(args.steps, seed=i, n_envs=1))
         same.append(one[-1] if n == 1 else _plain_ppo(args.steps, seed=i, n_envs=n))
         run = _learned(args.steps, seed=i, pace=args.pace, n_envs=n, without=frozenset(args.without))
         learned.append(run.rate)
+        waits.append(run.waits)
         print(f"repeat {i + 1}: plain PPO 1 env {one[-1].steps_per_s:.0f} steps/s, {n} envs "
               f"{same[-1].steps_per_s:.0f}; learned reward {n} envs {run.rate.steps_per_s:.0f} "
               f"({run.rate.cpu_us_per_step:.0f} µs learner CPU/step, plain {n} envs "
               f"{same[-1].cpu_us_per_step:.0f}); ratios {run.rate.steps_per_s / one[-1].steps_per_s:.2f} and "
               f"{run.rate.steps_per_s / same[-1].steps_per_s:.2f} ({run.labels} labels, {run.clips} clips, "
-              f"{run.rounds} retraining rounds swapped in)", flush=True)
+              f"{run.rounds} retraining rounds swapped in; the rater found no clip ready {run.waits} times after "
+              "its first minute)", flush=True)
     load_end = os.getloadavg()
 
     def median(rates: list[Rate]) -> float:
@@ -294,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  ratio to 1 env (wall, median of the per-repeat ratios): {ratio(one):.2f} (target >= 1.6)")
     print(f"  ratio to {n} envs (wall, median of the per-repeat ratios): {ratio(same):.2f} (target >= 1.0)")
     print(f"  ratio to {n} envs (learner-thread CPU per step, baseline / learned): {cpu_same / cpu_learned:.2f}")
+    print(f"  asks that found no clip ready after the rater's first minute: {', '.join(map(str, waits))} "
+          "(per repeat; target 0)")
     return 0
 
 

@@ -28,7 +28,7 @@ import math
 import threading
 import time
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -196,6 +196,36 @@ def run_synthetic(config: SyntheticConfig, workdir: Path, *, stop: threading.Eve
     return _run_with_teacher(config, workdir, stop)
 
 
+def read_run(config: SyntheticConfig, workdir: Path) -> SyntheticResult | None:
+    """What `workdir` holds of a run, without training: its rows and rounds so far (of a run
+    stopped part-way, or still going in another process), or None where nothing is there. A
+    true-reward run's rows are those of its last checkpoint; a learned run's, all it logged."""
+    if config.feedback == TRUE_REWARD:
+        rows_path = workdir / "rows.json"
+        if not rows_path.exists():
+            return None
+        rows = [RolloutRow(**r) for r in json.loads(rows_path.read_text())]
+        return SyntheticResult(config=config, rows=rows, rounds=[], wall_s=rows[-1].wall_s if rows else 0.0)
+    if not (workdir / "run.db").exists():
+        return None
+    from sqlalchemy import select
+
+    from app.db import make_engine, make_session_factory
+    from app.models import Run
+
+    engine = make_engine(f"sqlite:///{workdir / 'run.db'}")
+    try:
+        factory = make_session_factory(engine)
+        with factory() as session:
+            run_id = session.scalar(select(Run.id).limit(1))
+        if run_id is None:
+            return None
+        rows, rounds = _history(factory, run_id, config)
+    finally:
+        engine.dispose()
+    return SyntheticResult(config=config, rows=rows, rounds=rounds, wall_s=rows[-1].wall_s if rows else 0.0)
+
+
 # ---------------------------------------------------------------------------------------------
 # PPO on the true reward
 
@@ -207,14 +237,16 @@ def _run_true_reward(config: SyntheticConfig, workdir: Path, stop: threading.Eve
 
     from trainer.config import RunConfig, ppo_config
     from trainer.rl.envs import make_vec_env, route_mujoco_warnings
-    from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo
+    from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, saved_n_envs
 
     route_mujoco_warnings()
     ppo = ppo_config(config.env_id, dict(config.ppo))
     checkpoint_every = int(config.run.get("checkpoint_every", RunConfig.checkpoint_every))
     torch.set_num_threads(ppo.torch_threads)
-    venv = make_vec_env(config.env_id, dict(config.env_kwargs), seed=config.seed, n_envs=ppo.n_envs)
     rows_path, model_path, stats_path = workdir / "rows.json", workdir / "ppo.zip", workdir / "vecnormalize.pkl"
+    if model_path.exists():
+        ppo = replace(ppo, n_envs=saved_n_envs(model_path))
+    venv = make_vec_env(config.env_id, dict(config.env_kwargs), seed=config.seed, n_envs=ppo.n_envs)
     rows: list[RolloutRow] = []
     if model_path.exists():
         env = normalize_for_ppo(venv, ppo, learned_reward=False)

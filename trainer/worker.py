@@ -21,7 +21,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -53,7 +53,7 @@ from trainer.rl.learned_reward import (
     RewardSnapshot,
 )
 from trainer.rl.evaluation import held_out_spearman
-from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo
+from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, saved_n_envs
 from trainer.rl.render import SegmentRenderer
 from trainer.rl.reward_model import RewardEnsemble, TrainReport
 from trainer.rl.segments import (
@@ -452,6 +452,8 @@ def train_run(
 
     torch.set_num_threads(config.ppo.torch_threads)
     ppo = config.ppo
+    if resume_from is not None:
+        ppo = replace(ppo, n_envs=saved_n_envs(resume_from / "ppo.zip"))
     venv = make_vec_env(config.env_id, config.env_kwargs, seed=config.seed, n_envs=ppo.n_envs)
     obs_dim, act_dim = obs_act_dims(venv)
     recorder = SegmentRecorder(venv, segment_steps=config.segment_steps, pool_size=config.pool_size)

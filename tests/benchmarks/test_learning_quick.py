@@ -105,12 +105,17 @@ def test_markdown_section_replaces_only_its_own_part(quick: Path) -> None:
     assert all(line.count("|") == table[0].count("|") for line in table)
     assert "nan" not in body.lower()
     assert "![HalfCheetah-v5 learning curves](learning-HalfCheetah-v5.png)" in body
-    # A second run keeps the notes written between the notes markers and stays single.
+    (machine,) = [line for line in body.splitlines() if line.startswith("- Machine: ")]
+    assert "1 job(s) in parallel" in machine
+    # A replot keeps the notes written between the notes markers and the Machine line (the
+    # machine that replots did not run them), and the section stays single.
     notes = f"{learning.NOTES_START}\nmy notes\n{learning.NOTES_END}"
-    (quick / "benchmarks.md").write_text(text.replace(f"{learning.NOTES_START}\n\n{learning.NOTES_END}", notes))
+    edited = text.replace(f"{learning.NOTES_START}\n\n{learning.NOTES_END}", notes)
+    (quick / "benchmarks.md").write_text(edited.replace(machine, "- Machine: the one that ran them"))
     assert learning.main(["--replot", "--quick", "--out", str(quick), "--markdown", str(quick / "benchmarks.md")]) == 0
     again = (quick / "benchmarks.md").read_text()
     assert "my notes" in again and again.count("## Learning") == 1 and "kept as it is" in again
+    assert "- Machine: the one that ran them\n" in again and machine not in again
 
 
 def test_summary_final_return_and_ceiling_fraction() -> None:
@@ -176,3 +181,52 @@ def test_a_scale_window_adds_rating_conditions_whose_rater_follows_what_it_saw()
     changed = [c for c in configs if c.rating_noise.scale_window is not None]
     assert [learning.condition_of(c) for c in changed] == ["rating-6+scale_window=200"]
     assert changed[0].rater().rating is not None and changed[0].rater().rating.noise.scale_window == 200
+
+
+def test_two_sets_of_runs_are_compared_at_the_same_steps(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    def run(condition: str, seed: int, returns: list[float], *, every: int = 1000) -> dict:
+        rows = [{"env_steps": every * (i + 1), "true_return": r, "episodes": 1} for i, r in enumerate(returns)]
+        return {"env": "E", "condition": condition, "seed": seed, "rows": rows, "wall_s": 1.0}
+
+    # Before: runs twice as long; only their first 3,000 steps count. After: runs of 3,000 steps.
+    before = [run("true-reward", s, [0.0, 10.0 + s, 20.0 + s, 900.0, 900.0]) for s in range(3)]
+    after = [run("true-reward", s, [0.0, 12.0 + s, 22.0 + s]) for s in range(3)]
+    after += [run("rating-2", 0, [0.0, 1.0, 2.0])]  # in one set only: left out
+    after += [run("preference", 0, [0.0, 1.0])]  # too short to have reached the steps
+    rows = learning.compare_at_steps(before, after, steps=3000, episodes=2)
+    assert [r["condition"] for r in rows] == ["true-reward"]
+    (row,) = rows
+    # Each run's final is the mean of its last two episodes: 15 + s before, 17 + s after.
+    assert row["before"] == pytest.approx(16.0) and row["after"] == pytest.approx(18.0)
+    assert row["difference"] == pytest.approx(2.0)
+    se = np.std([15.0, 16.0, 17.0], ddof=1) / math.sqrt(3)
+    assert row["difference_se"] == pytest.approx(math.sqrt(2) * se)
+    assert row["within_noise"] is False  # 2.0 against 2 × 0.82
+    assert "| E | PPO, true reward | 16 ± 1 | 3 | 18 ± 1 | 3 | 2 ± 1 | no |" in learning.comparison_table(rows, steps=3000)
+
+    # From the command line, the runs before in two files joined by a comma.
+    for name, runs in (("before-0", before[:1]), ("before-12", before[1:]), ("after", after)):
+        learning.write_rows(tmp_path / name / "learning-runs.csv",
+                            ({"env": r["env"], "condition": r["condition"], "seed": r["seed"], **row,
+                              "true_return_last100": math.nan, "labels_used": 0, "queries_asked": 0,
+                              "reward_accuracy": math.nan, "reward_spearman": math.nan, "wall_s": 1.0}
+                             for r in runs for row in r["rows"]), learning.RUN_FIELDS)
+    files = [str(tmp_path / name / "learning-runs.csv") for name in ("before-0", "before-12", "after")]
+    files = [f"{files[0]},{files[1]}", files[2]]
+    assert learning.main(["--compare", *files, "--steps", "3000"]) == 0
+    # (the default window, 10 episodes, takes all three of each run: means 10.7 and 12.0)
+    assert "| E | PPO, true reward | 11 ± 0 | 3 | 12 ± 0 | 3 | 1 ± 1 | no |" in capsys.readouterr().out
+    assert learning.main(["--compare", *files, "--steps", "9000"]) == 1
+    assert "no condition is in both files" in capsys.readouterr().out
+
+
+def test_partial_writes_what_the_run_folders_hold(quick: Path, tmp_path: Path) -> None:
+    # The quick runs finished: their folders hold the rows the benchmark wrote, nothing trains.
+    args = ["--quick", "--partial", "--work", str(quick / "runs"), "--out", str(tmp_path)]
+    assert learning.main(args) == 0
+    for name in ("learning-runs.csv", "learning-rounds.csv"):
+        written = (tmp_path / name).read_text().splitlines()
+        assert written[0] == (quick / name).read_text().splitlines()[0]
+        assert sorted(written[1:]) == sorted((quick / name).read_text().splitlines()[1:])
+    assert learning.main(["--quick", "--partial", "--work", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 0
+    assert (tmp_path / "o" / "learning-runs.csv").read_text().splitlines()[1:] == []

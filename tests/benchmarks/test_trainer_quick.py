@@ -13,9 +13,10 @@ def test_quick_trainer_benchmark_prints_every_side_and_both_ratios(capsys) -> No
     out = capsys.readouterr().out
     repeat = re.search(r"repeat 1: plain PPO 1 env (\d+) steps/s, 4 envs (\d+); learned reward 4 envs (\d+) "
                        r"\((\d+) µs learner CPU/step, plain 4 envs (\d+)\); ratios ([\d.]+) and ([\d.]+) "
-                       r"\((\d+) labels, (\d+) clips, (\d+) retraining rounds", out)
+                       r"\((\d+) labels, (\d+) clips, (\d+) retraining rounds swapped in; the rater found no clip ready "
+                       r"(\d+) times after its first minute\)", out)
     assert repeat, out
-    one, same, learned, learned_cpu, same_cpu, to_one, to_same, labels, clips, _rounds = repeat.groups()
+    one, same, learned, learned_cpu, same_cpu, to_one, to_same, labels, clips, _rounds, _waits = repeat.groups()
     assert min(int(one), int(same), int(learned), int(learned_cpu), int(same_cpu)) > 0
     assert abs(float(to_one) - int(learned) / int(one)) < 0.02
     assert abs(float(to_same) - int(learned) / int(same)) < 0.02
@@ -25,6 +26,7 @@ def test_quick_trainer_benchmark_prints_every_side_and_both_ratios(capsys) -> No
     assert re.search(r"baseline \(SB3 PPO, true reward, 4 envs\): \d+ env steps/s, learner thread \d+ µs", out)
     assert re.search(r"ratio to 1 env \(wall, median of the per-repeat ratios\): [\d.]+ \(target >= 1.6\)", out)
     assert re.search(r"ratio to 4 envs \(wall, median of the per-repeat ratios\): [\d.]+ \(target >= 1.0\)", out)
+    assert re.search(r"asks that found no clip ready after the rater's first minute: \d+ \(per repeat; target 0\)", out)
 
 
 def test_the_learned_run_trains_with_the_envs_it_was_given(capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
@@ -42,5 +44,12 @@ def test_the_learned_run_trains_with_the_envs_it_was_given(capsys, monkeypatch) 
     out = capsys.readouterr().out
     assert seen == [2]
     # The one clip is the finished policy's video, which the worker renders itself.
-    assert re.search(r"\(0 labels, 1 clips, 0 retraining rounds swapped in\)", out), out
+    assert re.search(r"\(0 labels, 1 clips, 0 retraining rounds swapped in;", out), out
     assert "learned-reward run, 2 envs (without clips)" in out
+
+
+def test_update_timing_compares_both_optimisers(capsys) -> None:  # type: ignore[no-untyped-def]
+    assert trainer.main(["--updates", "1", "--n-envs", "2"]) == 0
+    line = re.search(r"SB3's Adam (\d+) ms, fused Adam (\d+) ms \(medians\); ratio ([\d.]+)", capsys.readouterr().out)
+    assert line and int(line[1]) > 0 and int(line[2]) > 0
+    assert abs(float(line[3]) - int(line[2]) / int(line[1])) < 0.05

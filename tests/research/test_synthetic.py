@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
+import json
 import math
 import sqlite3
 import threading
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
 import torch
 
-from research.synthetic import SyntheticConfig, SyntheticResult, run_synthetic
+from research.synthetic import SyntheticConfig, SyntheticResult, read_run, run_synthetic
 from research.teachers import RatingRange
 
-# Tiny and quick; the loop is the worker's, as at the benchmark's size. 512-step rollouts;
-# HalfCheetah's 1,000-step episodes end about every other rollout.
+# Tiny and quick; the loop is the worker's, as at the benchmark's size. 512-step rollouts of one
+# env (by 512 steps it has cut the ten 50-step segments that five pairs need; 8 envs of 64 steps
+# each would have cut one each); HalfCheetah's 1,000-step episodes end about every other rollout.
 TINY = dict(
     env_id="HalfCheetah-v5",
     total_steps=3072,
@@ -23,7 +26,7 @@ TINY = dict(
     labels_per_round=5,
     first_feedback_steps=512,
     feedback_every=1024,
-    ppo={"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1},
+    ppo={"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1, "n_envs": 1},
     reward={"hidden_size": 32, "n_hidden_layers": 2, "epochs": 5},
 )
 
@@ -97,6 +100,9 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
     watcher.join()
     assert first.rows[-1].env_steps < config.total_steps
     assert first.teacher is not None
+    # What the folder holds of the stopped run reads back without training: its rows and rounds.
+    held = read_run(config, tmp_path)
+    assert held is not None and same(held.rows, first.rows) and same(held.rounds, first.rounds)
     second = run_synthetic(config, tmp_path)
     steps = [row.env_steps for row in second.rows]
     # A stop ends PPO mid-rollout (at the step it came), so later rollouts end a step or so off
@@ -128,7 +134,14 @@ def test_a_run_killed_before_its_first_checkpoint_starts_afresh(tmp_path: Path) 
     assert second.rounds[-1].labels_total == 12
 
 
+def same(a: list, b: list) -> bool:
+    """Rows or rounds equal field by field, a missing value (NaN) equal to a missing one."""
+    return json.dumps([asdict(x) for x in a]) == json.dumps([asdict(x) for x in b])
+
+
 def _stop_at(folder: Path, steps: int, stop: threading.Event) -> None:
+    from sqlalchemy.exc import OperationalError
+
     from app.db import make_engine, make_session_factory
     from research.synthetic import _run_steps
 
@@ -137,14 +150,20 @@ def _stop_at(folder: Path, steps: int, stop: threading.Event) -> None:
         time.sleep(0.1)
         if factory is None and (folder / "run.db").exists():
             factory = make_session_factory(make_engine(f"sqlite:///{folder / 'run.db'}"))
-        if factory is not None and _run_steps(factory, 1) >= steps:
-            stop.set()
+        try:
+            if factory is not None and _run_steps(factory, 1) >= steps:
+                stop.set()
+        except OperationalError:  # the file is there before its tables (a loaded machine shows it)
+            continue
 
 
 def test_true_reward_runs_resume_from_their_folder(tmp_path: Path) -> None:
     short = SyntheticConfig(feedback="true-reward", **{**TINY, "total_steps": 1024})
     first = run_synthetic(short, tmp_path)
     assert [row.env_steps for row in first.rows] == [512, 1024] and first.rounds == []
+    held = read_run(short, tmp_path)
+    assert held is not None and same(held.rows, first.rows)
+    assert read_run(short, tmp_path / "nothing-here") is None
     longer = run_synthetic(SyntheticConfig(feedback="true-reward", **TINY), tmp_path)
     assert [row.env_steps for row in longer.rows] == list(range(512, 3072 + 1, 512))
     # The first two rollouts are read back, not rerun: the same steps at the same times.

@@ -17,8 +17,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import RatingCondition
 from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Experiment, Metric, Run
 from tests.conftest import make_study
-from trainer import checkpoints, store
+from trainer import checkpoints, store, worker
 from trainer.checkpoints import CheckpointOptions
+from trainer.config import PPOConfig
+from trainer.rl.envs import make_vec_env
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData, load_pool
 from trainer.worker import train_run
@@ -58,7 +60,7 @@ def reward_weights(session_factory: sessionmaker[Session], checkpoint: Checkpoin
 
 def test_a_stopped_run_resumes_on_another_host_from_its_checkpoint(
     session_factory: sessionmaker[Session], client: TestClient, real_segment: SegmentData, real_clip: EncodedClip,
-    tmp_path: Path,
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     run_id = make_labelled_run(session_factory, client, real_segment, real_clip, total_steps=5120)
     options = CheckpointOptions(store=CheckpointStore.database, keep=KEEP)
@@ -97,9 +99,21 @@ def test_a_stopped_run_resumes_on_another_host_from_its_checkpoint(
     assert not host_b.exists()
     with session_factory() as session:
         assert store.claim_run(session, worker_id="b", lease_s=60).id == run_id
+        # The default number of envs changes meanwhile (an upgrade): the run keeps its own.
+        experiment = session.get(Experiment, session.get(Run, run_id).experiment_id)
+        experiment.trainer_config = {"ppo": {**experiment.trainer_config["ppo"], "n_envs": 4}}
+        session.commit()
+    envs_made: list[int] = []
+
+    def counting_envs(*args, **kwargs):  # type: ignore[no-untyped-def]
+        envs_made.append(kwargs["n_envs"])
+        return make_vec_env(*args, **kwargs)
+
+    monkeypatch.setattr(worker, "make_vec_env", counting_envs)
     status = train_run(session_factory=session_factory, run_id=run_id, worker_id="b", data_dir=host_b,
                        stop=threading.Event(), checkpoint_options=options)
     assert status.value == "done"
+    assert envs_made == [PPOConfig().n_envs]
     with session_factory() as session:
         steps = session.scalars(
             select(Metric.step).where(Metric.run_id == run_id, Metric.name == "env_steps").order_by(Metric.id)

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-
 from typing import Any
 
 import torch.nn as nn
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from trainer.config import PPOConfig
@@ -80,6 +80,14 @@ def load_ppo(
     """A saved PPO (policy, optimizer, step count) on `env`; `rollout_buffer_class` replaces the saved one."""
     overrides = {} if rollout_buffer_class is None else {"rollout_buffer_class": rollout_buffer_class}
     return without_log_folder(PPO.load(path, env=env, device=config.device, **overrides))
+
+
+def saved_n_envs(path: Path) -> int:
+    """How many envs the PPO saved at `path` learnt on: a run resumes on those, whatever the
+    default is now (a rollout's shape, the normalisers' running returns and the saved rollout
+    size per env all assume them)."""
+    data, _, _ = load_from_zip_file(path, load_data=True, device="cpu")
+    return int(data["n_envs"])
 
 
 def without_log_folder(model: PPO) -> PPO:
