@@ -80,13 +80,13 @@ def test_the_ppo_ceiling_is_read_from_the_learning_benchmark_at_equal_steps(tmp_
             writer.writerow({"env": "HalfCheetah-v5", "condition": "rating-2", "seed": seed, "env_steps": 3000,
                              "true_return": 5.0, "episodes": 1, "true_return_last100": 5.0, "labels_used": 1,
                              "queries_asked": 1, "reward_accuracy": "", "reward_spearman": "", "wall_s": 1})
-    at_2000 = study.true_reward_ceiling(path, "HalfCheetah-v5", 2000, last=1)
+    at_2000 = study.true_reward_ceiling(path, "HalfCheetah-v5", 2000, episodes=1)
     assert at_2000 is not None and at_2000.seeds == 2 and at_2000.at_steps == 2000
     assert at_2000.final == pytest.approx(200.0) and at_2000.se == pytest.approx(100.0)
-    longer = study.true_reward_ceiling(path, "HalfCheetah-v5", 10_000, last=1)
+    longer = study.true_reward_ceiling(path, "HalfCheetah-v5", 10_000, episodes=1)
     assert longer is not None and longer.at_steps == 3000 and longer.final == pytest.approx(1000.0)
-    assert study.true_reward_ceiling(path, "Hopper-v5", 2000, last=1) is None
-    assert study.true_reward_ceiling(tmp_path / "missing.csv", "HalfCheetah-v5", 2000, last=1) is None
+    assert study.true_reward_ceiling(path, "Hopper-v5", 2000, episodes=1) is None
+    assert study.true_reward_ceiling(tmp_path / "missing.csv", "HalfCheetah-v5", 2000, episodes=1) is None
 
 
 def test_a_marked_section_is_replaced_in_place_and_nothing_else_changes(tmp_path: Path) -> None:

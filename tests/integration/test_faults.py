@@ -261,7 +261,9 @@ def make_trainer_experiment(session_factory: sessionmaker[Session]) -> tuple[int
             name="faults", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
             flow="open", segment_seconds=1.5, total_steps=TOTAL_STEPS, queue_size=4, retrain_every=2,
             trainer_config={
-                "ppo": {"n_steps": N_STEPS, "batch_size": 128, "n_epochs": 2},
+                # One env: at the default 8 the run ends before the rater's labels have made the
+                # checkpoints this kill waits for.
+                "ppo": {"n_steps": N_STEPS, "batch_size": 128, "n_epochs": 2, "n_envs": 1},
                 "reward": {"epochs": 5},
                 "retrain_idle_s": 0.5,
                 "lease_s": LEASE_S,
