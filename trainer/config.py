@@ -48,7 +48,7 @@ class PPOConfig:
     throughput")."""
     fused_adam: bool = True
     """torch's fused Adam kernel with SB3's own settings (eps 1e-5): the same update to float
-    rounding, about a quarter less time per update on CPU (docs/benchmarks.md)."""
+    rounding, in 0.80 of the time per update on CPU (docs/benchmarks.md, "Trainer throughput")."""
     device: str = "cpu"
     """The MLP policy is small: the CPU is faster than a GPU round trip."""
     torch_threads: int = 1
