@@ -55,12 +55,15 @@ def save(
     *,
     options: CheckpointOptions,
     run_id: int,
+    worker_id: str,
     version: int,
     directory: Path,
     env_steps: int,
     label_ids: list[int],
 ) -> Checkpoint:
-    """Record the written folder `directory` as the run's checkpoint `version`, then prune."""
+    """Record the written folder `directory` as the run's checkpoint `version`, then prune.
+
+    Raises `store.LeaseLost` (recording nothing) if `worker_id` no longer holds the run."""
     if options.store is CheckpointStore.database:
         with tempfile.TemporaryFile(dir=directory.parent) as packed:
             with tarfile.open(fileobj=packed, mode="w") as archive:
@@ -68,7 +71,8 @@ def save(
                     archive.add(path, arcname=path.name, recursive=False)
             packed.seek(0)
             row = store.add_checkpoint(
-                session, run_id=run_id, version=version, env_steps=env_steps, label_ids=label_ids, packed=packed
+                session, run_id=run_id, worker_id=worker_id, version=version, env_steps=env_steps,
+                label_ids=label_ids, packed=packed,
             )
         # The cache holds the newest version only: the database has the rest.
         for other in directory.parent.glob("v*"):
@@ -76,7 +80,8 @@ def save(
                 shutil.rmtree(other, ignore_errors=True)
     else:
         row = store.add_checkpoint(
-            session, run_id=run_id, version=version, env_steps=env_steps, label_ids=label_ids, path=str(directory)
+            session, run_id=run_id, worker_id=worker_id, version=version, env_steps=env_steps,
+            label_ids=label_ids, path=str(directory),
         )
     for pruned in store.prune_checkpoints(session, run_id=run_id, keep=options.keep):
         if pruned.path:  # a folder on this host, if it was saved here

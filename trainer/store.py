@@ -292,10 +292,15 @@ CHECKPOINT_CHUNK_BYTES = 4 * 1024 * 1024
 """Bytes per checkpoint_chunk row: small enough to write and read one at a time on any backend."""
 
 
+class LeaseLost(RuntimeError):
+    """The run is no longer this worker's: another worker took it after its lease expired."""
+
+
 def add_checkpoint(
     session: Session,
     *,
     run_id: int,
+    worker_id: str,
     version: int,
     env_steps: int,
     label_ids: list[int],
@@ -303,9 +308,25 @@ def add_checkpoint(
     packed: BinaryIO | None = None,
 ) -> Checkpoint:
     """Record a checkpoint: a folder `path` (directory store) or the bytes read from `packed`
-    (database store, written in chunks with their size and SHA-256); one transaction."""
+    (database store, written in chunks with their size and SHA-256); one transaction.
+
+    Only the worker holding the run may: otherwise this raises `LeaseLost` and writes nothing.
+    A worker whose lease ran out keeps saving versions from its own count, which the run's new
+    worker (resumed from the newest version) also counts up from; without this the two collide
+    on a version, and the new worker, the run's owner, is the one whose save fails.
+    """
     if (path is None) == (packed is None):
         raise ValueError("a checkpoint is either a path or packed bytes")
+    # The transaction's first write: it takes the run's row (PostgreSQL) or the database
+    # (SQLite), so no claim by another worker can fall between this check and the commit.
+    held = session.execute(
+        update(Run)
+        .where(Run.id == run_id, Run.worker_id == worker_id, Run.status == RunStatus.running.value)
+        .values(worker_id=worker_id)
+    )
+    if held.rowcount != 1:
+        session.rollback()
+        raise LeaseLost(f"run {run_id} is no longer held by worker {worker_id}: checkpoint v{version} not saved")
     row = Checkpoint(
         run_id=run_id, version=version, env_steps=env_steps, n_labels=len(label_ids), label_ids=label_ids,
         store=(CheckpointStore.directory if packed is None else CheckpointStore.database).value, path=path,

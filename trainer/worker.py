@@ -150,8 +150,7 @@ class FeedbackLoop:
             if not store.renew_lease(
                 session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
             ):
-                log.warning("run %s: lease lost, stopping", self.run_id)
-                self.lease_lost = True
+                self._lose_lease()
                 return
             self._log_progress(session, model, steps)
             self._top_up_queries(session)
@@ -262,7 +261,16 @@ class FeedbackLoop:
         self._executor.shutdown(wait=True, cancel_futures=True)
 
     def save_checkpoint(self, session: Session, model: PPO, steps: int) -> None:
-        """Save the policy, the reward model and what resuming needs, as the run's next version."""
+        """Save the policy, the reward model and what resuming needs, as the run's next version.
+
+        A worker that finds the run taken by another (its lease ran out) saves nothing and
+        stops, as when a renewal fails: the run's newest version stays the new owner's.
+        """
+        if not store.renew_lease(
+            session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
+        ):
+            self._lose_lease()
+            return
         self.progress.version += 1
         self.progress.checkpoint_steps = steps
         directory = checkpoints.version_dir(self.config.checkpoint_dir, self.progress.version)
@@ -279,15 +287,24 @@ class FeedbackLoop:
             (directory / "reward_scale.json").write_text(json.dumps(self.reward_env.scaler.state_dict()))
         (directory / "rng.json").write_text(json.dumps(self.rng.bit_generator.state))
         torch.save(torch.get_rng_state(), directory / "torch_rng.pt")
-        checkpoints.save(
-            session,
-            options=self.checkpoint_options,
-            run_id=self.run_id,
-            version=self.progress.version,
-            directory=directory,
-            env_steps=steps,
-            label_ids=list(self.progress.trained_label_ids),
-        )
+        try:
+            checkpoints.save(
+                session,
+                options=self.checkpoint_options,
+                run_id=self.run_id,
+                worker_id=self.worker_id,
+                version=self.progress.version,
+                directory=directory,
+                env_steps=steps,
+                label_ids=list(self.progress.trained_label_ids),
+            )
+        except store.LeaseLost:
+            # Taken while the files were written: the folder stays in this worker's cache only.
+            self._lose_lease()
+
+    def _lose_lease(self) -> None:
+        log.warning("run %s: lease lost, stopping", self.run_id)
+        self.lease_lost = True
 
     # -- queries ------------------------------------------------------------------------
 
@@ -518,11 +535,15 @@ def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunS
             # Keep what was learnt so far, so the run resumes here.
             if not loop.finish_retrain(session, model, steps, wait=True):
                 loop.save_checkpoint(session, model, steps)
+            if loop.lease_lost:
+                return RunStatus.running
             store.release_run(session, run_id=loop.run_id, worker_id=loop.worker_id, env_steps=steps)
             return RunStatus.queued
         # The last labels count too: the final reward model has seen every label given.
         if not loop.retrain(session, model, steps):
             loop.save_checkpoint(session, model, steps)
+        if loop.lease_lost:
+            return RunStatus.running  # taken while saving: the new owner finishes it
         store_final_video(session, run_id=loop.run_id, model=model, config=config, steps=steps)
         store.finish_run(session, run_id=loop.run_id, worker_id=loop.worker_id, status=RunStatus.done, env_steps=steps)
     return RunStatus.done

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import threading
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Run
+from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Run, RunStatus, utcnow
 from tests.conftest import Study
 from trainer import checkpoints, store
 from trainer.checkpoints import CheckpointOptions, CheckpointUnavailable
@@ -32,12 +33,21 @@ def write_folder(checkpoint_dir: Path, version: int, *, seed: int) -> Path:
     return folder
 
 
+def hold(session_factory: sessionmaker[Session], run_id: int, worker_id: str = "a") -> None:
+    """Make `worker_id` the run's worker, as a claim does (only it may checkpoint the run)."""
+    with session_factory() as session:
+        session.execute(update(Run).where(Run.id == run_id).values(
+            status=RunStatus.running.value, worker_id=worker_id, lease_expires_at=utcnow() + timedelta(seconds=60)))
+        session.commit()
+
+
 def save(session_factory: sessionmaker[Session], run_id: int, checkpoint_dir: Path, version: int,
          options: CheckpointOptions = DATABASE) -> Checkpoint:
+    hold(session_factory, run_id)
     folder = write_folder(checkpoint_dir, version, seed=version)
     with session_factory() as session:
         return checkpoints.save(
-            session, options=options, run_id=run_id, version=version, directory=folder,
+            session, options=options, run_id=run_id, worker_id="a", version=version, directory=folder,
             env_steps=1000 * version, label_ids=list(range(version)),
         )
 
@@ -122,7 +132,7 @@ def test_corrupt_or_missing_bytes_are_refused_with_the_checkpoints_name(
 
     # Intact bytes that are no checkpoint archive (written by something else) are refused too.
     with session_factory() as session:
-        store.add_checkpoint(session, run_id=study.run_id, version=2, env_steps=2000, label_ids=[],
+        store.add_checkpoint(session, run_id=study.run_id, worker_id="a", version=2, env_steps=2000, label_ids=[],
                              packed=io.BytesIO(b"not a tar archive" * 100))
     with pytest.raises(CheckpointUnavailable, match=rf"checkpoint v2 of run {study.run_id} .*cannot be unpacked"):
         unpack(session_factory, latest(session_factory, study.run_id), host_b)
@@ -155,6 +165,7 @@ def test_a_run_whose_newest_checkpoint_is_corrupt_fails_naming_it(
         session.execute(update(CheckpointChunk).where(CheckpointChunk.checkpoint_id == row.id, CheckpointChunk.seq == 0)
                         .values(data=b"not a checkpoint"))
         session.commit()
+        store.release_run(session, run_id=study.run_id, worker_id="a", env_steps=1000)  # a stopped
     ended = work(session_factory=session_factory, data_dir=tmp_path / "b", stop=threading.Event(), worker_id="b",
                  poll_s=0.05, max_runs=1, checkpoint_options=DATABASE)
     assert ended == 1
@@ -167,3 +178,24 @@ def test_a_run_whose_newest_checkpoint_is_corrupt_fails_naming_it(
         assert session.scalars(select(Checkpoint.version).where(Checkpoint.run_id == study.run_id)).all() == [1]
     with session_factory() as session:
         assert store.claim_run(session, worker_id="c", lease_s=60) is None  # a failed run is not retried
+
+
+def test_a_worker_whose_lease_ran_out_records_no_checkpoint_once_another_took_the_run(
+    session_factory: sessionmaker[Session], study: Study, tmp_path: Path
+) -> None:
+    save(session_factory, study.run_id, tmp_path / "a", 1)
+    with session_factory() as session:
+        later = utcnow() + timedelta(seconds=61)
+        assert store.claim_run(session, worker_id="b", lease_s=60, now=later) is not None
+    # a has not noticed yet: it goes on from its own count, the very version b counts to next.
+    folder = write_folder(tmp_path / "a", 2, seed=2)
+    with session_factory() as session, pytest.raises(store.LeaseLost, match="no longer held by worker a"):
+        checkpoints.save(session, options=DATABASE, run_id=study.run_id, worker_id="a", version=2,
+                         directory=folder, env_steps=2000, label_ids=[0, 1])
+    assert latest(session_factory, study.run_id).version == 1
+    assert folder.exists()  # a's own cache; nothing of it reached the database
+    # The run's owner saves its next version as if a had never tried.
+    with session_factory() as session:
+        row = checkpoints.save(session, options=DATABASE, run_id=study.run_id, worker_id="b", version=2,
+                               directory=write_folder(tmp_path / "b", 2, seed=3), env_steps=1500, label_ids=[0])
+        assert (row.version, row.env_steps) == (2, 1500)

@@ -11,11 +11,11 @@ from pathlib import Path
 import pytest
 import torch
 from fastapi.testclient import TestClient
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition
-from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Experiment, Metric, Run
+from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Experiment, Metric, Run, Segment
 from tests.conftest import make_study
 from trainer import checkpoints, store, worker
 from trainer.checkpoints import CheckpointOptions
@@ -144,3 +144,35 @@ def test_a_stopped_run_resumes_on_another_host_from_its_checkpoint(
     assert [p.name for p in (host_b / "checkpoints" / f"run-{run_id}").iterdir() if p.is_dir()] == [
         checkpoints.version_dir(Path(), versions[-1]).name
     ]
+
+
+def test_a_worker_whose_run_was_taken_checkpoints_nothing_more_and_leaves_the_run_to_its_owner(
+    session_factory: sessionmaker[Session], client: TestClient, real_segment: SegmentData, real_clip: EncodedClip,
+    tmp_path: Path,
+) -> None:
+    run_id = make_labelled_run(session_factory, client, real_segment, real_clip, total_steps=5120)
+    with session_factory() as session:
+        experiment = session.get(Experiment, session.get(Run, run_id).experiment_id)
+        experiment.trainer_config = {**experiment.trainer_config, "checkpoint_every": 512}  # every rollout
+        session.commit()
+        assert store.claim_run(session, worker_id="a", lease_s=60).id == run_id
+    taken_at: list[int] = []
+
+    def taken_by_b(loop: worker.FeedbackLoop, steps: int) -> None:
+        # Between a's renewal and its checkpoint of this rollout: the window a stalled worker
+        # leaves when b claims the run after its lease ran out.
+        if steps >= 1024 and not taken_at:
+            with session_factory() as session:
+                session.execute(update(Run).where(Run.id == run_id).values(worker_id="b"))
+                session.commit()
+            taken_at.append(steps)
+
+    status = train_run(session_factory=session_factory, run_id=run_id, worker_id="a", data_dir=tmp_path / "a",
+                       stop=threading.Event(), rollout_gate=taken_by_b)
+    assert status.value == "running"  # a stopped and left the run as it was: b's
+    with session_factory() as session:
+        run = session.get(Run, run_id)
+        assert (run.status, run.worker_id) == ("running", "b")
+        saved = session.scalars(select(Checkpoint.env_steps).where(Checkpoint.run_id == run_id)).all()
+        assert not session.scalars(select(Segment.id).where(Segment.run_id == run_id, Segment.purpose == "final")).all()
+    assert saved and taken_at and max(saved) < taken_at[0]  # a's checkpoints from before, none after
