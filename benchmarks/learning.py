@@ -401,6 +401,96 @@ def summarize(runs: Sequence[dict[str, Any]], *, episodes: int) -> list[dict[str
     return summary
 
 
+CLAIM_NORMALIZED = 0.7
+"""The claim's bar (docs/benchmarks.md, "Learning"): RbRL at its best n reaches this share of the
+true-reward PPO's improvement over the untrained policy, and at least PbRL's final return."""
+CLAIM_SEEDS = 3
+"""Seeds each of the claim's three conditions needs before it counts as answered over seeds."""
+
+
+@dataclass(frozen=True)
+class Claim:
+    """The learning claim on one env, from `summarize`'s rows (all at equal steps and labels)."""
+
+    env: str
+    best: str
+    """The RbRL condition with the highest mean final return (chosen on these same runs)."""
+    best_seeds: int
+    normalized: float
+    normalized_se: float
+    """Over the best condition's seeds, the ceiling and the start held fixed."""
+    reaches_bar: bool
+    preference_seeds: int
+    difference: float
+    """Best RbRL's mean final return − PbRL's (nan without PbRL runs)."""
+    difference_se: float
+    at_least_preference: bool | None
+    over_seeds: bool
+    """Each of the three conditions (best RbRL, PbRL, the ceiling) has CLAIM_SEEDS seeds or more."""
+
+
+def learning_claim(summary: Sequence[dict[str, Any]], env: str) -> Claim | None:
+    """The claim on `env`, or None where it cannot be asked (no plain RbRL runs, or a ceiling
+    that did not clearly learn). RbRL runs with an option (`rating-4+...`) are diagnostics and
+    take no part."""
+    rows = [s for s in summary if s["env"] == env]
+    ratings = [s for s in rows if s["condition"].startswith("rating-") and "+" not in s["condition"]]
+    ceiling = next((s for s in rows if s["condition"] == "true-reward"), None)
+    if not ratings or ceiling is None or not ceiling["ceiling_learnt"]:
+        return None
+    best = max(ratings, key=lambda s: s["final_mean"])
+    gap = ceiling["final_mean"] - best["start"]
+    per_seed = [(f - best["start"]) / gap for f in best["finals"]]
+    normalized, normalized_se = _mean_se(per_seed)
+    preference = next((s for s in rows if s["condition"] == "preference"), None)
+    if preference is None:
+        difference = difference_se = math.nan
+        at_least: bool | None = None
+    else:
+        difference = best["final_mean"] - preference["final_mean"]
+        difference_se = math.hypot(best["final_se"], preference["final_se"])
+        at_least = bool(difference >= 0)
+    seeds = [best["seeds"], ceiling["seeds"]] + ([preference["seeds"]] if preference else [])
+    return Claim(
+        env=env, best=best["condition"], best_seeds=best["seeds"], normalized=normalized,
+        normalized_se=normalized_se, reaches_bar=bool(normalized >= CLAIM_NORMALIZED),
+        preference_seeds=preference["seeds"] if preference else 0, difference=difference,
+        difference_se=difference_se, at_least_preference=at_least,
+        over_seeds=preference is not None and min(seeds) >= CLAIM_SEEDS,
+    )
+
+
+def claim_text(claim: Claim) -> str:
+    """One paragraph: each half of the claim with its figure and whether it is met."""
+    best = condition_label(claim.best)
+    met = {True: "**met**", False: "**not met**"}
+    text = (
+        f"**The claim** (RbRL at its best n reaches ≥ {CLAIM_NORMALIZED} of PPO-on-true-reward's improvement "
+        "over the untrained policy, and at least PbRL's final return, at equal steps and labels): "
+        f"the best n on these runs is {best} ({claim.best_seeds} seed{'s' if claim.best_seeds != 1 else ''}), "
+        f"normalized {_pm(claim.normalized, claim.normalized_se, 2)}: {met[claim.reaches_bar]}; "
+    )
+    if claim.at_least_preference is None:
+        text += "no PbRL runs to compare with."
+    else:
+        if math.isnan(claim.difference_se):
+            noise = "no standard error: a side has one seed"
+        elif abs(claim.difference) > 2 * claim.difference_se:
+            noise = "beyond two standard errors"
+        else:
+            noise = "within two standard errors"
+        text += (
+            f"against PbRL ({claim.preference_seeds} seed{'s' if claim.preference_seeds != 1 else ''}), "
+            f"{best} − PbRL = {_pm(claim.difference, claim.difference_se)} ({noise}): "
+            f"{met[claim.at_least_preference]}."
+        )
+    if claim.over_seeds:
+        text += f" Every condition it names has {CLAIM_SEEDS} seeds or more: answered over seeds."
+    else:
+        text += f" Not answered over seeds yet: it needs {CLAIM_SEEDS} seeds of each condition it names."
+    return text
+
+
 def learning_curves(runs: Sequence[dict[str, Any]], bin_steps: int) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
     """Per (env, condition): bin centres, mean and SE over seeds of each run's binned return.
 
@@ -650,6 +740,9 @@ def markdown_section(
                 f"start of {_num(ceiling['start'])}: not clearly above it (two standard errors), so no fraction of "
                 "the ceiling is given.",
             ]
+        claim = learning_claim(summary, env)
+        if claim is not None:
+            lines += ["", claim_text(claim)]
         lines.append("")
         for image in (p for p in images if p.name in (f"learning-{env}.png", f"learning-{env}-options.png")):
             rel = os.path.relpath(image, markdown_path.parent)

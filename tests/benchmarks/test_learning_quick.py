@@ -156,6 +156,49 @@ def test_summary_final_return_and_ceiling_fraction() -> None:
     assert [s["condition"] for s in learning.summarize(runs, episodes=1)] == ["rating-2", "true-reward"]
 
 
+def _ended_at(condition: str, seed: int, final: float) -> dict:
+    """A run whose untrained policy returned −100 and whose last episode returned `final`."""
+    rows = [
+        {"env_steps": 2048, "true_return": -100.0, "episodes": 1, "labels_used": 0, "queries_asked": 0,
+         "reward_accuracy": math.nan, "reward_spearman": math.nan, "wall_s": 1.0},
+        {"env_steps": 4096, "true_return": final, "episodes": 1, "labels_used": 10, "queries_asked": 10,
+         "reward_accuracy": 0.9, "reward_spearman": 0.8, "wall_s": 2.0},
+    ]
+    return {"env": "E", "condition": condition, "seed": seed, "rows": rows, "wall_s": 2.0}
+
+
+def test_the_claim_is_answered_from_the_runs_with_each_half_and_its_noise() -> None:
+    finals = {
+        "true-reward": (400.0, 500.0, 600.0), "rating-2": (300.0, 350.0, 400.0), "rating-4": (100.0, 150.0, 200.0),
+        "preference": (500.0, 520.0, 540.0), "rating-6+pool_size=2000": (900.0,),  # an option: not a candidate
+    }
+    runs = [_ended_at(c, seed, f) for c, values in finals.items() for seed, f in enumerate(values)]
+    claim = learning.learning_claim(learning.summarize(runs, episodes=1), "E")
+    assert claim is not None and claim.best == "rating-2" and claim.best_seeds == 3
+    # From the start of −100 to the ceiling's 500: (400, 450, 500) / 600 per seed.
+    assert claim.normalized == pytest.approx(0.75)
+    assert claim.normalized_se == pytest.approx(np.std([400 / 600, 450 / 600, 500 / 600], ddof=1) / math.sqrt(3))
+    assert claim.reaches_bar
+    assert claim.difference == pytest.approx(350.0 - 520.0)
+    assert claim.difference_se == pytest.approx(math.hypot(50 / math.sqrt(3), 20 / math.sqrt(3)))
+    assert claim.at_least_preference is False and claim.over_seeds
+    text = learning.claim_text(claim)
+    assert "RbRL n=2 (3 seeds), normalized 0.75 ± 0.05: **met**" in text
+    assert "RbRL n=2 − PbRL = -170 ± 31 (beyond two standard errors): **not met**" in text
+    assert "answered over seeds" in text and "Not answered" not in text
+
+    # One seed of PbRL: each half still has its figure, but the claim is not answered over seeds.
+    few = [r for r in runs if r["condition"] != "preference" or r["seed"] == 0]
+    claim = learning.learning_claim(learning.summarize(few, episodes=1), "E")
+    assert claim is not None and claim.at_least_preference is False and not claim.over_seeds
+    text = learning.claim_text(claim)
+    assert "RbRL n=2 − PbRL = -150 (no standard error: a side has one seed): **not met**" in text
+    assert "Not answered over seeds yet" in text
+    # A ceiling that did not learn is no yardstick: no claim is made.
+    flat = [_ended_at("true-reward", 0, -100.0), _ended_at("true-reward", 1, -99.0), _ended_at("rating-2", 0, 50.0)]
+    assert learning.learning_claim(learning.summarize(flat, episodes=1), "E") is None
+
+
 def test_a_run_option_adds_rating_conditions_with_that_worker_setting(tmp_path: Path) -> None:
     args = learning.parse_args(["--envs", "HalfCheetah-v5", "--seeds", "1", "--classes", "4", "6",
                                 "--run-option", "pool_size=2000"])  # fmt: skip
