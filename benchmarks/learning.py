@@ -106,6 +106,10 @@ QUICK_SIZE = Size(
 # than one env's segments are recorded and queried.
 QUICK_PPO = {"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1, "n_envs": 2}
 QUICK_REWARD = {"hidden_size": 32, "n_hidden_layers": 2, "epochs": 5}
+# The oracle teachers read true returns, not pixels: the loop still renders and queues every
+# query's clip, at a size that costs 0.03 s a clip instead of the default's 0.34 (HalfCheetah,
+# 50 steps, llvmpipe on a loaded 2-core machine, 2026-12-19), time that went to the learner.
+ORACLE_RENDER = {"width": 64, "height": 64, "max_fps": 5.0}
 
 
 def condition_label(condition: str) -> str:
@@ -136,6 +140,7 @@ def build_configs(
                 env_id=env_id, env_kwargs=kwargs, total_steps=size.steps, label_budget=size.label_budget,
                 labels_per_round=size.labels_per_round, first_feedback_steps=size.first_feedback,
                 feedback_every=size.feedback_every, seed=seed, reward=reward, ppo=ppo, via=via,
+                render=ORACLE_RENDER,
             )
             if size.ceiling:
                 configs.append(SyntheticConfig(feedback="true-reward", **common))
@@ -678,7 +683,9 @@ def markdown_section(
         "steps and the same PPO settings (each env's rl-baselines3-zoo preset, `trainer.config.PPO_PRESETS`), "
         "against PPO on the env's own reward (the ceiling). At each rollout end the learner waits until the "
         "teacher has given what the schedule allows by then, and for the retraining those labels start, so the "
-        "labels come at the same env steps on any machine.",
+        "labels come at the same env steps on any machine. The clip process renders every query's clip as for "
+        "people, at 64×64 and 5 frames a second (`ORACLE_RENDER`, since 2026-12-19): the teacher reads true "
+        "returns, so the size changes no label, only the time the clips take from the learner.",
         "",
         "Commands that produced the files (with their wall time and the machine's 1-minute load average "
         "while they ran; later ones added runs with `--merge`):",

@@ -84,6 +84,9 @@ class SyntheticConfig:
     """RewardModelConfig overrides; the worker's defaults otherwise."""
     run: Mapping[str, Any] = field(default_factory=dict)
     """RunConfig overrides (e.g. queue_size, pool_size, checkpoint_every)."""
+    render: Mapping[str, Any] = field(default_factory=dict)
+    """RenderConfig overrides for the queries' clips; the worker's defaults otherwise. A teacher
+    reads true returns, not pixels, so small clips change no label, only the clip process's time."""
     rating_range: RatingRange | None = None
     """The rating teacher's per-step range; None takes research.teachers.DEFAULT_RANGES[env_id]."""
     rating_noise: RatingNoise = field(default_factory=RatingNoise)
@@ -344,6 +347,7 @@ def _set_up(session: Any, config: SyntheticConfig) -> _Study:
             trainer_config={
                 "ppo": dict(config.ppo),
                 "reward": dict(config.reward),
+                "render": dict(config.render),
                 # Retraining by env steps, not by the clock: on any machine the same.
                 "retrain_blocking": True,
                 "retrain_idle_s": 1e9,

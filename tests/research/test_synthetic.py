@@ -28,6 +28,7 @@ TINY = dict(
     feedback_every=1024,
     ppo={"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1, "n_envs": 1},
     reward={"hidden_size": 32, "n_hidden_layers": 2, "epochs": 5},
+    render={"width": 64, "height": 48, "max_fps": 5.0},
 )
 
 
@@ -169,6 +170,21 @@ def test_true_reward_runs_resume_from_their_folder(tmp_path: Path) -> None:
     # The first two rollouts are read back, not rerun: the same steps at the same times.
     assert [(r.env_steps, r.wall_s) for r in longer.rows[:2]] == [(r.env_steps, r.wall_s) for r in first.rows]
     assert all(row.labels_used == 0 for row in longer.rows)
+
+
+def test_the_queries_clips_are_rendered_with_the_runs_render_settings(tmp_path: Path) -> None:
+    config = SyntheticConfig(feedback="rating", n_classes=2, **{**TINY, "total_steps": 1024, "label_budget": 5})
+    result = run_synthetic(config, tmp_path)
+    assert result.teacher is not None and result.teacher.answered == 5
+    with sqlite3.connect(tmp_path / "run.db") as db:
+        clips = db.execute(
+            "SELECT purpose, width, height, fps, n_frames FROM clip JOIN segment ON segment.id = clip.segment_id"
+        ).fetchall()
+    # 64x48 at 5 fps: HalfCheetah's 20 steps a second, every 4th step drawn; the final video
+    # (10 s of the finished policy) the same way.
+    assert {c for c in clips if c[0] == "query"} == {("query", 64, 48, 5.0, 13)}
+    assert len([c for c in clips if c[0] == "query"]) >= 5
+    assert {c for c in clips if c[0] == "final"} == {("final", 64, 48, 5.0, 50)}
 
 
 def test_config_is_checked() -> None:
