@@ -41,7 +41,9 @@ def make_experiment(session_factory: sessionmaker[Session], kind: str) -> tuple[
             # Each selection rule in the real loop: disagreement for ratings, entropy for preferences.
             query_selection="disagreement" if kind == "rating" else "entropy",
             trainer_config={
-                "ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 2},
+                # One env: the run's 16,384 steps must outlast the rater's 11 answers, whose clips
+                # the (niced) clip process renders; at 8 envs a busy machine ended it before them.
+                "ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 2, "n_envs": 1},
                 "reward": {"epochs": 10},
                 "retrain_idle_s": 0.5,
             },
