@@ -684,8 +684,9 @@ def markdown_section(
         "against PPO on the env's own reward (the ceiling). At each rollout end the learner waits until the "
         "teacher has given what the schedule allows by then, and for the retraining those labels start, so the "
         "labels come at the same env steps on any machine. The clip process renders every query's clip as for "
-        "people, at 64×64 and 5 frames a second (`ORACLE_RENDER`, since 2026-12-19): the teacher reads true "
-        "returns, so the size changes no label, only the time the clips take from the learner.",
+        "people, at 64×64 and 5 frames a second (`ORACLE_RENDER`; runs started before 2026-12-19 20:00 UTC "
+        "rendered the default 256×256 at 20): the teacher reads true returns, so the size changes no label, "
+        "only the time the clips take from the learner.",
         "",
         "Commands that produced the files (with their wall time and the machine's 1-minute load average "
         "while they ran; later ones added runs with `--merge`):",
