@@ -118,6 +118,17 @@ def test_markdown_section_replaces_only_its_own_part(quick: Path) -> None:
     assert "- Machine: the one that ran them\n" in again and machine not in again
 
 
+def _ended_at(condition: str, seed: int, final: float) -> dict:
+    """A run whose untrained policy returned −100 and whose last episode returned `final`."""
+    rows = [
+        {"env_steps": 2048, "true_return": -100.0, "episodes": 1, "labels_used": 0, "queries_asked": 0,
+         "reward_accuracy": math.nan, "reward_spearman": math.nan, "wall_s": 1.0},
+        {"env_steps": 4096, "true_return": final, "episodes": 1, "labels_used": 10, "queries_asked": 10,
+         "reward_accuracy": 0.9, "reward_spearman": 0.8, "wall_s": 2.0},
+    ]
+    return {"env": "E", "condition": condition, "seed": seed, "rows": rows, "wall_s": 2.0}
+
+
 def test_summary_final_return_and_ceiling_fraction() -> None:
     rows = [
         {"env_steps": 2048, "true_return": -100.0, "episodes": 2},
@@ -137,16 +148,8 @@ def test_summary_final_return_and_ceiling_fraction() -> None:
     assert learning.final_return(eight_envs, 10) == pytest.approx((16 * 8 + 24 * 8) / 16)
     assert learning.final_return(rows, 100) == pytest.approx((-100 * 2 + 50 + 240) / 6)  # all there are
 
-    def run(condition: str, seed: int, final: float) -> dict:
-        rows = [
-            {"env_steps": 2048, "true_return": -100.0, "episodes": 1, "labels_used": 0, "queries_asked": 0,
-             "reward_accuracy": math.nan, "reward_spearman": math.nan, "wall_s": 1.0},
-            {"env_steps": 4096, "true_return": final, "episodes": 1, "labels_used": 10, "queries_asked": 10,
-             "reward_accuracy": 0.9, "reward_spearman": 0.8, "wall_s": 2.0},
-        ]
-        return {"env": "E", "condition": condition, "seed": seed, "rows": rows, "wall_s": 2.0}
-
-    runs = [run("true-reward", 0, 300.0), run("true-reward", 1, 500.0), run("rating-2", 0, 100.0), run("rating-2", 1, 300.0)]
+    runs = [_ended_at("true-reward", 0, 300.0), _ended_at("true-reward", 1, 500.0), _ended_at("rating-2", 0, 100.0),
+            _ended_at("rating-2", 1, 300.0)]
     summary = {s["condition"]: s for s in learning.summarize(runs, episodes=1)}
     assert summary["true-reward"]["final_mean"] == pytest.approx(400.0)
     assert summary["true-reward"]["final_se"] == pytest.approx(100.0)  # std 141.4 / √2
@@ -154,17 +157,6 @@ def test_summary_final_return_and_ceiling_fraction() -> None:
     # Start −100 (first rollouts): (200 − (−100)) / (400 − (−100)).
     assert summary["rating-2"]["normalized"] == pytest.approx(0.6)
     assert [s["condition"] for s in learning.summarize(runs, episodes=1)] == ["rating-2", "true-reward"]
-
-
-def _ended_at(condition: str, seed: int, final: float) -> dict:
-    """A run whose untrained policy returned −100 and whose last episode returned `final`."""
-    rows = [
-        {"env_steps": 2048, "true_return": -100.0, "episodes": 1, "labels_used": 0, "queries_asked": 0,
-         "reward_accuracy": math.nan, "reward_spearman": math.nan, "wall_s": 1.0},
-        {"env_steps": 4096, "true_return": final, "episodes": 1, "labels_used": 10, "queries_asked": 10,
-         "reward_accuracy": 0.9, "reward_spearman": 0.8, "wall_s": 2.0},
-    ]
-    return {"env": "E", "condition": condition, "seed": seed, "rows": rows, "wall_s": 2.0}
 
 
 def test_the_claim_is_answered_from_the_runs_with_each_half_and_its_noise() -> None:
