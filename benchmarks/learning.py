@@ -21,7 +21,10 @@ under data/learning-quick/ unless `--out` says otherwise, and no markdown unless
 `--replot` rebuilds the figures and table from an existing learning-runs.csv; `--merge` keeps
 the runs already there and runs only the missing ones (to resume, or to add conditions such as
 `--reward-option class_balance=inverse_frequency`, which reruns each RbRL n with that
-RewardModelConfig field changed).
+RewardModelConfig field changed). `--take DIR` puts the runs of another `--out` folder (runs
+made in parts, or on another machine) into `--out`'s CSVs, replacing runs of the same env,
+condition and seed only with `--retire PREFIX`, which keeps the replaced rows in
+`PREFIX-runs.csv` and `PREFIX-rounds.csv`; then it rebuilds as `--replot` does.
 """
 
 from __future__ import annotations
@@ -284,10 +287,66 @@ def _key(row: dict[str, Any]) -> tuple[str, str, int]:
     return (row["env"], row["condition"], int(row["seed"]))
 
 
-def read_rounds(path: Path) -> list[dict[str, Any]]:
-    """learning-rounds.csv rows as strings (written back unchanged by --merge)."""
+def read_csv_rows(path: Path) -> list[dict[str, str]]:
+    """A CSV's rows as strings (written back unchanged by --merge and --take)."""
     with path.open(newline="") as f:
         return [dict(row) for row in csv.DictReader(f)]
+
+
+@dataclass(frozen=True)
+class Taken:
+    """The rows of --out's CSVs after `take_runs`, and those of the runs they replace."""
+
+    runs: list[dict[str, str]]
+    rounds: list[dict[str, str]]
+    retired_runs: list[dict[str, str]]
+    retired_rounds: list[dict[str, str]]
+    replaced: list[tuple[str, str, int]]
+    added: list[tuple[str, str, int]]
+
+
+def take_runs(
+    runs: Sequence[dict[str, str]], rounds: Sequence[dict[str, str]],
+    new_runs: Sequence[dict[str, str]], new_rounds: Sequence[dict[str, str]],
+) -> Taken:
+    """Every run of the new rows goes in; a run already there with its env, condition and seed
+    is replaced, and its rows are returned apart so they can be kept (rows are CSV strings,
+    written back unchanged)."""
+    new_keys = {_key(row) for row in new_runs}
+    old_keys = {_key(row) for row in runs}
+    return Taken(
+        runs=[row for row in runs if _key(row) not in new_keys] + list(new_runs),
+        rounds=[row for row in rounds if _key(row) not in new_keys] + list(new_rounds),
+        retired_runs=[row for row in runs if _key(row) in new_keys],
+        retired_rounds=[row for row in rounds if _key(row) in new_keys],
+        replaced=sorted(new_keys & old_keys),
+        added=sorted(new_keys - old_keys),
+    )
+
+
+def take_from(source: Path, out: Path, retire: Path | None) -> Taken:
+    """`--take`: the runs of another --out folder's CSVs into --out's, replacing those with the
+    same env, condition and seed; the replaced runs' rows are appended to `<retire>-runs.csv` and
+    `<retire>-rounds.csv`. Replacing without `retire` is refused and writes nothing."""
+    def rows(path: Path) -> list[dict[str, str]]:
+        return read_csv_rows(path) if path.exists() else []
+
+    taken = take_runs(rows(out / "learning-runs.csv"), rows(out / "learning-rounds.csv"),
+                      rows(source / "learning-runs.csv"), rows(source / "learning-rounds.csv"))
+    if not taken.replaced and not taken.added:
+        raise SystemExit(f"--take: {source / 'learning-runs.csv'} holds no runs")
+    if taken.replaced and retire is None:
+        names = ", ".join(f"{condition_label(c)} seed {s} ({e})" for e, c, s in taken.replaced)
+        raise SystemExit(f"--take would replace runs already in {out}: {names}; give --retire PREFIX "
+                         "to keep their rows in PREFIX-runs.csv and PREFIX-rounds.csv")
+    if retire is not None and taken.replaced:
+        for suffix, fields, retired in (("runs", RUN_FIELDS, taken.retired_runs),
+                                        ("rounds", ROUND_FIELDS, taken.retired_rounds)):
+            path = retire.with_name(f"{retire.name}-{suffix}.csv")
+            write_rows(path, [*rows(path), *retired], fields)
+    write_rows(out / "learning-runs.csv", taken.runs, RUN_FIELDS)
+    write_rows(out / "learning-rounds.csv", taken.rounds, ROUND_FIELDS)
+    return taken
 
 
 def read_runs(path: Path) -> list[dict[str, Any]]:
@@ -878,6 +937,16 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--merge", action="store_true",
         help="keep the runs already in --out's CSVs and run only those missing (resume, or add conditions)",
     )
+    p.add_argument(
+        "--take", type=Path, metavar="DIR",
+        help="put the runs of DIR's CSVs (another --out, e.g. of runs made elsewhere) into --out's, replacing "
+             "any with the same env, condition and seed, then rebuild as --replot does; trains nothing",
+    )
+    p.add_argument(
+        "--retire", type=Path, metavar="PREFIX",
+        help="with --take: append the replaced runs' rows to PREFIX-runs.csv and PREFIX-rounds.csv "
+             "(e.g. docs/diagnostics/learning-old-defaults); required when --take replaces a run",
+    )
     return p.parse_args(argv)
 
 
@@ -920,9 +989,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(comparison_table(rows, steps=size.steps) if rows else "no condition is in both files at these steps")
         return 0 if rows else 1
     previous = existing_commands(markdown)
-    if args.replot:
+    if args.take is not None:
+        taken = take_from(args.take, out, args.retire)
+        for verb, keys in (("replaced", taken.replaced), ("added", taken.added)):
+            for env, condition, seed in keys:
+                print(f"{verb}: {env} {condition_label(condition)} seed {seed}")
+        if taken.replaced:
+            print(f"the replaced runs' rows appended to {args.retire}-runs.csv and -rounds.csv")
+    if args.replot or args.take is not None:
         runs = read_runs(runs_csv)
-        rounds = read_rounds(rounds_csv) if rounds_csv.exists() else []
+        rounds = read_csv_rows(rounds_csv) if rounds_csv.exists() else []
         for run in runs:
             run["rounds"] = [r for r in rounds if _key(r) == _key(run)]
         commands = previous or [command]
@@ -949,7 +1025,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         kept: list[dict[str, Any]] = []
         if args.merge and runs_csv.exists():
             kept = read_runs(runs_csv)
-            kept_rounds = read_rounds(rounds_csv) if rounds_csv.exists() else []
+            kept_rounds = read_csv_rows(rounds_csv) if rounds_csv.exists() else []
             for run in kept:
                 run["rounds"] = [r for r in kept_rounds if _key(r) == _key(run)]
             # A run that stopped short resumes from its folder; a finished one is kept.

@@ -265,3 +265,64 @@ def test_partial_writes_what_the_run_folders_hold(quick: Path, tmp_path: Path) -
         assert sorted(written[1:]) == sorted((quick / name).read_text().splitlines()[1:])
     assert learning.main(["--quick", "--partial", "--work", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 0
     assert (tmp_path / "o" / "learning-runs.csv").read_text().splitlines()[1:] == []
+
+
+def _csv_run(condition: str, seed: int, returns: list[float]) -> list[dict]:
+    return [{"env": "E", "condition": condition, "seed": seed, "env_steps": 1000 * (i + 1), "true_return": r,
+             "episodes": 1, "true_return_last100": math.nan, "labels_used": 0, "queries_asked": 0,
+             "reward_accuracy": math.nan, "reward_spearman": math.nan, "wall_s": 1.0}
+            for i, r in enumerate(returns)]
+
+
+def _csv_rounds(condition: str, seed: int, counts: str) -> list[dict]:
+    return [{"env": "E", "condition": condition, "seed": seed, "env_steps": 1000, "labels_total": 10,
+             "reward_loss": 0.5, "reward_accuracy": 0.9, "reward_spearman": 0.8, "class_counts": counts,
+             "train_s": 0.1}]
+
+
+def _write_set(folder: Path, runs: list[list[dict]], rounds: list[list[dict]]) -> None:
+    learning.write_rows(folder / "learning-runs.csv", (row for run in runs for row in run), learning.RUN_FIELDS)
+    learning.write_rows(folder / "learning-rounds.csv", (row for r in rounds for row in r), learning.ROUND_FIELDS)
+
+
+def test_take_replaces_a_rerun_and_keeps_the_old_rows_apart(tmp_path: Path) -> None:
+    out, new, retire = tmp_path / "docs", tmp_path / "rerun", tmp_path / "docs" / "diagnostics" / "old"
+    _write_set(out, [_csv_run("true-reward", 0, [0.0, 5.0]), _csv_run("rating-2", 0, [0.0, 1.0]),
+                     _csv_run("rating-2", 1, [0.0, 2.0])],
+               [_csv_rounds("rating-2", 0, "7 3"), _csv_rounds("rating-2", 1, "6 4")])
+    _write_set(new, [_csv_run("rating-2", 0, [0.0, 3.0]), _csv_run("rating-6", 0, [0.0, 4.0])],
+               [_csv_rounds("rating-2", 0, "5 5"), _csv_rounds("rating-6", 0, "1 1 1 1 1 5")])
+    before = (out / "learning-runs.csv").read_text()
+
+    # Replacing a run without saying where its old rows go is refused and changes nothing.
+    with pytest.raises(SystemExit, match="would replace runs already in .*RbRL n=2 seed 0"):
+        learning.main(["--take", str(new), "--out", str(out), "--no-markdown"])
+    assert (out / "learning-runs.csv").read_text() == before and not retire.parent.exists()
+
+    assert learning.main(["--take", str(new), "--retire", str(retire), "--out", str(out), "--no-markdown"]) == 0
+    runs = {(r["condition"], r["seed"]): r["rows"] for r in learning.read_runs(out / "learning-runs.csv")}
+    assert sorted(runs) == [("rating-2", 0), ("rating-2", 1), ("rating-6", 0), ("true-reward", 0)]
+    assert [row["true_return"] for row in runs[("rating-2", 0)]] == [0.0, 3.0]  # the rerun, not both
+    assert [row["true_return"] for row in runs[("rating-2", 1)]] == [0.0, 2.0]  # untouched
+    rounds = learning.read_csv_rows(out / "learning-rounds.csv")
+    assert sorted((r["condition"], r["seed"], r["class_counts"]) for r in rounds) == [
+        ("rating-2", "0", "5 5"), ("rating-2", "1", "6 4"), ("rating-6", "0", "1 1 1 1 1 5")]
+    # The replaced run's rows, exactly as they were, in the retired files.
+    old_runs = learning.read_runs(tmp_path / "docs" / "diagnostics" / "old-runs.csv")
+    assert [(r["condition"], r["seed"], [row["true_return"] for row in r["rows"]]) for r in old_runs] == [
+        ("rating-2", 0, [0.0, 1.0])]
+    old_rounds = learning.read_csv_rows(tmp_path / "docs" / "diagnostics" / "old-rounds.csv")
+    assert [r["class_counts"] for r in old_rounds] == ["7 3"]
+    assert (out / "learning-E.png").exists()  # rebuilt as --replot does
+
+    # Taking the same runs again retires the ones just taken, appended after the first.
+    assert learning.main(["--take", str(new), "--retire", str(retire), "--out", str(out), "--no-markdown"]) == 0
+    old_runs = learning.read_runs(tmp_path / "docs" / "diagnostics" / "old-runs.csv")
+    assert [(r["condition"], r["seed"]) for r in old_runs] == [("rating-2", 0), ("rating-6", 0)]
+    assert len(learning.read_runs(out / "learning-runs.csv")) == 4
+
+
+def test_take_of_an_empty_folder_is_refused(tmp_path: Path) -> None:
+    _write_set(tmp_path / "empty", [], [])
+    with pytest.raises(SystemExit, match="holds no runs"):
+        learning.main(["--take", str(tmp_path / "empty"), "--out", str(tmp_path / "out"), "--no-markdown"])
