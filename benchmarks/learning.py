@@ -785,8 +785,12 @@ def markdown_section(
         "",
     ]
     for env in sorted({s["env"] for s in summary}):
+        steps = sorted({s["steps"] for s in summary if s["env"] == env})
         lines += [
             f"### {env}",
+            "",
+            # Envs may run to different sizes (the Size line gives the command's default).
+            f"Env steps per run: {' or '.join(f'{n:,}' for n in steps)}.",
             "",
             "| condition | seeds | final return | fraction of ceiling | normalized | labels used | "
             "largest class | reward acc. | Spearman | wall time / run |",

@@ -105,6 +105,7 @@ def test_markdown_section_replaces_only_its_own_part(quick: Path) -> None:
     assert all(line.count("|") == table[0].count("|") for line in table)
     assert "nan" not in body.lower()
     assert "![HalfCheetah-v5 learning curves](learning-HalfCheetah-v5.png)" in body
+    assert "### HalfCheetah-v5\n\nEnv steps per run: 3,072.\n" in body  # the quick size's steps
     (machine,) = [line for line in body.splitlines() if line.startswith("- Machine: ")]
     assert "1 job(s) in parallel" in machine
     # A replot keeps the notes written between the notes markers and the Machine line (the
