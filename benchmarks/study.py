@@ -167,19 +167,21 @@ def questionnaire_answers(name: str, kinds: Sequence[str]) -> dict[str, int | st
     return answers
 
 
-class _UntilTimeUp:
-    """The participant, with the server's "time is up" on asking for a query (409 time_up) taken
-    as the condition's end (`over`), not as an error: the server's clock decides, not ours."""
+class _UntilOver:
+    """The participant, with the server's end of the stage on asking for a query (409 `time_up`
+    for a condition, `practice_finished` for practice) taken as the stage's end (`over`), not as
+    an error, as the labelling page takes it: the server decides, not our clock or count."""
 
-    def __init__(self, participant: ParticipantClient) -> None:
+    def __init__(self, participant: ParticipantClient, code: str) -> None:
         self.participant = participant
+        self.code = code
         self.over = False
 
     def next(self) -> ServedQuery | None:
         try:
             return self.participant.next()
         except ParticipantApiError as exc:
-            if exc.code != "time_up":
+            if exc.code != self.code:
                 raise
             self.over = True
             return None
@@ -217,15 +219,17 @@ def walk_study(
             stage = participant.advance(stage.index)
         elif stage.kind == "practice":
             entry = _condition(log, stage)
-            stats = label_queries(participant, session_factory, rater, rng=rng, max_labels=stage.practice_left,
-                                  done=stop.is_set, watch_s=Pace(participant, session_factory, per_minute(entry.kind)))
+            practice = _UntilOver(participant, "practice_finished")
+            stats = label_queries(practice, session_factory, rater, rng=rng,  # type: ignore[arg-type]
+                                  max_labels=stage.practice_left, done=lambda: stop.is_set() or practice.over,
+                                  watch_s=Pace(participant, session_factory, per_minute(entry.kind)))
             entry.practice_labels += stats.answered
             stage = participant.advance(stage.index)
         elif stage.kind == "condition":
             entry = _condition(log, stage)
             entry.started_s = time.monotonic() - t0
             seconds = stage.seconds_left or 0.0
-            timed = _UntilTimeUp(participant)
+            timed = _UntilOver(participant, "time_up")
             stats = label_queries(
                 timed, session_factory, rater, rng=rng, deadline_s=seconds,  # type: ignore[arg-type]
                 done=lambda: stop.is_set() or timed.over,

@@ -13,6 +13,7 @@ from sqlalchemy import delete, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from app.models import (
+    Assignment,
     Checkpoint,
     CheckpointChunk,
     CheckpointStore,
@@ -76,6 +77,26 @@ def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime
         if result.rowcount == 1:
             return session.get(Run, run_id, populate_existing=True)
     return None
+
+
+def in_timed_condition(session: Session, *, run_id: int, now: datetime | None = None) -> bool:
+    """True while a participant is in a timed condition of this run with time left (its clock
+    running or paused): they need its clips until their time is up."""
+    from app.participants.flow import current_state  # the flow's own clock, as every page reads it
+
+    now = now or utcnow()
+    assignments = session.scalars(
+        select(Assignment).where(
+            Assignment.run_id == run_id, Assignment.started_at.is_not(None), Assignment.finished_at.is_(None),
+            Assignment.ends_at.is_not(None),
+        )
+    )
+    for assignment in assignments:
+        state = current_state(session, participant=assignment.participant, now=now)
+        if (state.stage.kind == "condition" and state.assignment is assignment
+                and state.ends_at is not None and now < state.ends_at):
+            return True
+    return False
 
 
 def should_yield(session: Session, *, run_id: int, now: datetime | None = None) -> bool:

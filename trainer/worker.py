@@ -167,6 +167,21 @@ class FeedbackLoop:
             if self.yield_run:
                 log.info("run %s: nobody labels it now and another run has people waiting: yielding", self.run_id)
 
+    def between_serving_rollouts(self, model: PPO) -> None:
+        """Between the rollouts a run past its steps makes for people (`serve_past_budget`): the
+        lease, the queue and retraining go on; nothing is logged as a rollout of PPO."""
+        steps = int(model.num_timesteps)
+        with session_scope(self.session_factory) as session:
+            if not store.renew_lease(
+                session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
+            ):
+                self._lose_lease()
+                return
+            self._top_up_queries(session)
+            self.finish_retrain(session, model, steps, wait=False)
+            if self._retraining is None and self._should_retrain(session):
+                self._start_retrain(session)
+
     # -- reward model -------------------------------------------------------------------
 
     def _should_retrain(self, session: Session) -> bool:
@@ -522,12 +537,41 @@ def train_run(
             policy_env.close()  # and the envs under it
 
 
+def serve_past_budget(loop: FeedbackLoop, model: PPO) -> None:
+    """PPO's steps are spent while a participant is still in a timed condition of this run: keep
+    their clips coming from the final policy, its envs stepped without learning, and the reward
+    model retraining on what they give, until their time is up. Without this the run's queue
+    runs dry, and their condition's clock, which stands still while no clip is on offer
+    (app.participants.admission), would never run out.
+
+    The envs are stepped below the learned reward and the normalisation (the recorder keeps
+    the segments), so PPO's buffer, its step count and its observation statistics stay as
+    learnt."""
+    recorder = loop.recorder
+    normalization = model.get_vec_normalize_env()
+    obs = None
+    while not (loop.stop.is_set() or loop.lease_lost):
+        with session_scope(loop.session_factory) as session:
+            if not store.in_timed_condition(session, run_id=loop.run_id):
+                break
+        if obs is None:
+            obs = recorder.reset()
+            log.info("run %s: its steps are spent and a participant's condition goes on: serving clips", loop.run_id)
+        for _ in range(model.n_steps):
+            seen = normalization.normalize_obs(obs) if normalization is not None else obs
+            actions, _ = model.predict(seen, deterministic=False)
+            obs, _, _, _ = recorder.step(actions)
+        loop.between_serving_rollouts(model)
+
+
 def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunStatus:
     """Learn to the run's total steps, or until stopped; then checkpoint and hand the run on."""
     remaining = config.total_steps - int(model.num_timesteps)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=_FeedbackCallback(loop), reset_num_timesteps=False)
     steps = int(model.num_timesteps)
+    if steps >= config.total_steps and not loop.yield_run:
+        serve_past_budget(loop, model)
     with session_scope(loop.session_factory) as session:
         if loop.lease_lost:
             return RunStatus.running  # someone else owns it now
@@ -545,6 +589,9 @@ def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunS
         if loop.lease_lost:
             return RunStatus.running  # taken while saving: the new owner finishes it
         store_final_video(session, run_id=loop.run_id, model=model, config=config, steps=steps)
+        # Its last clips are queued before the run is done: a page that finds the run ended and
+        # no clip on offer may end a participant's condition (app.participants.admission.end_dry).
+        loop.clips.close()
         store.finish_run(session, run_id=loop.run_id, worker_id=loop.worker_id, status=RunStatus.done, env_steps=steps)
     return RunStatus.done
 

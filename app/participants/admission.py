@@ -23,7 +23,7 @@ from datetime import datetime, timedelta
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.models import Assignment, EnrolmentLink, Label, Participant
+from app.models import Assignment, EnrolmentLink, Label, Participant, Run, RunStatus
 from app.participants import capacity
 from app.vocabulary import current_end
 
@@ -58,6 +58,22 @@ def set_offer(assignment: Assignment, *, offered: bool, now: datetime) -> None:
         resume(assignment, now)
     else:
         pause(assignment, now)
+
+
+def run_ended(run: Run) -> bool:
+    """Done or failed: no worker will make another clip of it. (While a participant's timed
+    condition goes on, a worker keeps serving clips of a run whose steps are spent:
+    trainer.worker.serve_past_budget; this is for what is left, a failed run or a worker gone.)"""
+    return run.status in (RunStatus.done.value, RunStatus.failed.value)
+
+
+def end_dry(assignment: Assignment, now: datetime) -> None:
+    """Nothing on offer and the run has ended: the timed condition ends now instead of standing
+    still for good. A pause going on is counted, so its active time stops where that began."""
+    if assignment.started_at is None or assignment.finished_at is not None or assignment.ends_at is None:
+        return
+    end_pause(assignment, now)
+    assignment.ends_at = now
 
 
 def update_clock(session: Session, *, participant: Participant, assignment: Assignment, now: datetime) -> None:

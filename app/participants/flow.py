@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 from app.errors import Conflict, ErrorCode, NotFound
 from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus, utcnow
 from app.participants import admission
+from app.participants.capacity import has_clip
 from app.vocabulary import current_end, practice_answers
 
 StageKind = Literal["consent", "samples", "practice", "condition", "questionnaire", "break", "thanks"]
@@ -114,7 +115,16 @@ def current_state(session: Session, *, participant: Participant, now: datetime |
     elif stage.kind == "practice" and assignment is not None:
         given = practice_labels_given(session, participant=participant, run_id=assignment.run_id)
         practice_left = max(0, experiment.practice_queries - given)
+        if practice_left and _run_ended_dry(session, participant, assignment):
+            practice_left = 0  # nothing more to practise on
     return StageState(stage, participant.stage_started_at, ends_at, assignment, practice_left, len(stages))
+
+
+def _run_ended_dry(session: Session, participant: Participant, assignment: Assignment) -> bool:
+    """The assignment's run has ended and has no clip left to offer them (admission.run_ended)."""
+    if not admission.run_ended(assignment.run):
+        return False  # the common case: no query
+    return not has_clip(session, participant_id=participant.id, run_id=assignment.run_id)
 
 
 def _may_leave(state: StageState, now: datetime) -> None:

@@ -198,6 +198,8 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
     if not target.practice:
         # The clock counts only time with a clip on offer (app.participants.admission).
         admission.set_offer(target.assignment, offered=bool(served), now=now)
+        if not served and admission.run_ended(target.run):
+            admission.end_dry(target.assignment, now)  # none will come: their next request finds time up
     labels_given = count_labels(session, participant=participant, run_id=target.run.id, practice=target.practice)
     wait = None
     if not served:

@@ -187,3 +187,26 @@ def test_a_later_condition_yields_to_a_current_one_and_current_ones_never_to_eac
         session.execute(update(Run).where(Run.id == second[0]).values(status=RunStatus.running.value, worker_id="x"))
         session.commit()
         assert not store.should_yield(session, run_id=first[1])  # nobody needs a worker sooner
+
+
+def test_a_run_is_in_a_timed_condition_only_while_someone_has_time_left_in_it(
+    session_factory: sessionmaker[Session], study: Study
+) -> None:
+    from app.models import Assignment, Experiment
+
+    with session_factory() as session:
+        # The demo's open flow: untimed, so a run past its steps is never held for it.
+        assert not store.in_timed_condition(session, run_id=study.run_id)
+        experiment = session.get(Experiment, study.experiment_id)
+        experiment.flow, experiment.practice_queries = "study", 0
+        assignments = session.query(Assignment).filter(Assignment.run_id == study.run_id).all()
+        for a in assignments:
+            a.participant.stage_index = 2  # consent, samples, then the condition
+            a.ends_at = utcnow() + timedelta(minutes=5)
+        session.commit()
+        assert store.in_timed_condition(session, run_id=study.run_id)
+        # One's time is up, the other moved on: nobody needs the run's clips any more.
+        assignments[0].ends_at = utcnow() - timedelta(seconds=1)
+        assignments[1].finished_at = utcnow()
+        session.commit()
+        assert not store.in_timed_condition(session, run_id=study.run_id)

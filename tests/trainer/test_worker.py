@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 import time
 import uuid
+from datetime import timedelta
 from pathlib import Path
 
 import pytest
@@ -176,3 +177,74 @@ def test_a_worker_whose_run_was_taken_checkpoints_nothing_more_and_leaves_the_ru
         saved = session.scalars(select(Checkpoint.env_steps).where(Checkpoint.run_id == run_id)).all()
         assert not session.scalars(select(Segment.id).where(Segment.run_id == run_id, Segment.purpose == "final")).all()
     assert saved and taken_at and max(saved) < taken_at[0]  # a's checkpoints from before, none after
+
+
+def test_a_run_past_its_steps_serves_clips_until_its_participants_time_is_up(
+    session_factory: sessionmaker[Session], tmp_path: Path
+) -> None:
+    """PPO's steps run out mid-condition (a fast host, a long condition): the participant still
+    gets clips, from the final policy, and what they give after trains the final reward model;
+    the run ends when their time is up, its step count PPO's. Before, the queue ran dry, the
+    condition's clock stood still with no clip on offer, and the participant waited for good."""
+    from app.conditions import dump_conditions
+    from app.experiments.experiments import assign, create_participant, create_run
+    from app.models import Assignment, Clip, Label, Query, utcnow
+    from app.participants import flow, labelling
+    from app.schemas import LabelIn
+
+    condition = RatingCondition(n_classes=2)
+    with session_factory() as session:
+        experiment = Experiment(
+            name="fast host", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
+            flow="study", practice_queries=0, condition_minutes=30, break_minutes=0,
+            questionnaire_after_condition=None, questionnaire_final=None, segment_seconds=1.5,
+            total_steps=1024, queue_size=2, retrain_every=1,
+            trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}, "retrain_idle_s": 0.1},
+        )  # fmt: skip
+        session.add(experiment)
+        session.flush()
+        run = create_run(session, experiment=experiment, condition=condition)
+        participant = create_participant(session, experiment=experiment)
+        assign(session, participant=participant, run=run, position=0)
+        session.commit()
+        run_id, token = run.id, participant.token
+        flow.start(session, participant=participant, now=utcnow())
+        index = next(s.index for s in flow.stages_of(session, participant) if s.kind == "condition")
+        flow.enter_stage(session, participant=participant, index=index, now=utcnow())
+        assert store.claim_run(session, worker_id="w", lease_s=60).id == run_id
+
+    result: list[object] = []
+    thread = threading.Thread(target=lambda: result.append(train_run(
+        session_factory=session_factory, run_id=run_id, worker_id="w", data_dir=tmp_path, stop=threading.Event())))
+    thread.start()
+    served_past: list[int] = []  # labelled query ids whose segment came after PPO's last step
+    deadline = time.monotonic() + 300
+    while len(served_past) < 2 and thread.is_alive() and time.monotonic() < deadline:
+        with session_factory() as session:
+            participant = labelling.get_participant(session, token=token)
+            queries = labelling.next_queries(session, participant=participant, now=utcnow()).queries
+            if not queries:
+                time.sleep(0.2)
+                continue
+            query = queries[0]
+            labelling.submit_label(session, participant=participant, now=utcnow(),
+                                   data=LabelIn(id=uuid.uuid4().hex, query_id=query.id, rating=len(served_past) % 2))
+            step = session.scalar(select(Segment.env_step).join(Clip, Clip.segment_id == Segment.id)
+                                  .join(Query, Query.clip_a_id == Clip.id).where(Query.id == query.id))
+            if step > 1024:
+                served_past.append(query.id)
+    assert len(served_past) == 2, "no clip came from past the run's steps while the condition went on"
+    with session_factory() as session:
+        assert session.get(Run, run_id).status == "running"  # still serving: the condition goes on
+        # Their time is up: the worker finishes the run.
+        assignment = session.scalars(select(Assignment).where(Assignment.run_id == run_id)).one()
+        assignment.ends_at, assignment.paused_since = utcnow() - timedelta(seconds=1), None
+        session.commit()
+    thread.join(120)
+    assert not thread.is_alive() and [getattr(r, "value", r) for r in result] == ["done"]
+    with session_factory() as session:
+        run = session.get(Run, run_id)
+        assert (run.status, run.env_steps) == ("done", 1024)  # PPO's steps, not those served
+        final = store.latest_checkpoint(session, run_id=run_id)
+        given = set(session.scalars(select(Label.id).where(Label.run_id == run_id)).all())
+        assert set(final.label_ids) == given and len(given) >= 2  # the labels given past the steps trained it

@@ -7,14 +7,17 @@ import csv
 import io
 from datetime import timedelta
 
+import pytest
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
 from app.enrolment import enrolment
+from app.errors import Conflict
 from app.experiments.experiments import assign, create_participant, create_run
 from app.export import export
 from app.models import Assignment, EnrolmentLink, Experiment, Label, Participant, utcnow
 from app.participants import admission, flow, labelling
+from app.vocabulary import active_time
 from tests.conftest import add_rating_queries
 from trainer import heartbeat, store
 
@@ -160,3 +163,70 @@ def test_who_has_labelled_anything_is_never_turned_away(
         session.refresh(participant)
         assert participant.turned_away_at is None
         assert flow.current_state(session, participant=participant).stage.kind == "condition"
+
+
+def test_a_condition_whose_run_has_ended_is_over_once_its_last_clip_is_answered(
+    session_factory: sessionmaker[Session], real_segment, real_clip
+) -> None:
+    """A run that is done (or failed) makes no more clips: its participant is not left waiting
+    for one with the clock standing still for good, but moves on from when the last was answered."""
+    t0 = utcnow()
+    with session_factory() as session:
+        _, (participant,) = _arrive(session, n=1)
+        assignment = _enter_condition(session, participant, t0)
+        first, second = add_rating_queries(session, run_id=assignment.run_id, segment=real_segment, clip=real_clip, n=2)
+        assert labelling.next_queries(session, participant=participant, now=t0).queries
+        assignment.run.status = "done"
+        session.commit()
+        # Clips are left for them: the condition goes on as timed.
+        t1 = t0 + timedelta(minutes=1)
+        _label(session, participant, first, t1)
+        assert flow.current_state(session, participant=participant, now=t1).ends_at == t0 + timedelta(minutes=MINUTES)
+        t2 = t0 + timedelta(minutes=2)
+        _label(session, participant, second, t2)
+        # None left, none coming: the condition ends when they ask for the next, and they may move on.
+        assert labelling.next_queries(session, participant=participant, now=t2).queries == []
+        t3 = t2 + timedelta(minutes=20)
+        state = flow.current_state(session, participant=participant, now=t3)
+        assert state.ends_at == t2
+        with pytest.raises(Conflict, match="time is up"):
+            labelling.next_queries(session, participant=participant, now=t3)
+        after = flow.advance(session, participant=participant, from_index=state.stage.index, now=t3)
+        assert after.stage.index == state.stage.index + 1
+        assert assignment.finished_at == t3
+        # Its active time is the two minutes with clips, as every page and the export count it.
+        active = active_time(started_at=assignment.started_at, ends_at=assignment.ends_at,
+                             finished_at=assignment.finished_at, now=t3, paused_s=assignment.paused_s)
+        assert active.minutes == pytest.approx(2.0)
+
+        # A run that failed while they waited, the queue already dry: the wait is a pause, and
+        # the condition ends at their next request.
+        _, (other,) = _arrive(session, n=1)
+        waiting = _enter_condition(session, other, t0)
+        assert labelling.next_queries(session, participant=other, now=t1).queries == []  # paused since t0
+        waiting.run.status = "failed"
+        session.commit()
+        assert labelling.next_queries(session, participant=other, now=t2).queries == []
+        assert (waiting.ends_at, waiting.paused_since, waiting.paused_s) == (t2, None, 120.0)
+        with pytest.raises(Conflict, match="time is up"):
+            labelling.next_queries(session, participant=other, now=t3)
+
+
+def test_practice_on_a_run_that_has_ended_with_no_clip_left_is_finished(
+    session_factory: sessionmaker[Session], real_segment, real_clip
+) -> None:
+    now = utcnow()
+    with session_factory() as session:
+        experiment, (participant,) = _arrive(session, n=1)
+        experiment.practice_queries = 2
+        session.commit()
+        flow.start(session, participant=participant, now=now)
+        index = next(s.index for s in flow.stages_of(session, participant) if s.kind == "practice")
+        flow.enter_stage(session, participant=participant, index=index, now=now)
+        run = participant.assignments[0].run
+        run.status = "failed"
+        session.commit()
+        assert flow.current_state(session, participant=participant, now=now).practice_left == 0
+        # With a clip still on offer, practice goes on.
+        add_rating_queries(session, run_id=run.id, segment=real_segment, clip=real_clip, n=1)
+        assert flow.current_state(session, participant=participant, now=now).practice_left == 2
