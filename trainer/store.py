@@ -27,7 +27,7 @@ from app.models import (
     Segment,
     utcnow,
 )
-from app.participants.capacity import NEED_NOW, NO_NEED, RunNeed, run_needs
+from app.participants.capacity import NEED_LATER, NEED_NEXT, NEED_NOW, NO_NEED, RunNeed, run_needs
 from app.raters.repeats import trains_on_repeats
 from app.vocabulary import RATING, trainable
 from trainer.rl.render import EncodedClip
@@ -77,6 +77,13 @@ def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime
         if result.rowcount == 1:
             return session.get(Run, run_id, populate_existing=True)
     return None
+
+
+def ahead_of_people(session: Session, *, run_id: int, now: datetime | None = None) -> bool:
+    """True while somebody who has started the study will label this run later and nobody labels
+    it now (app.participants.capacity's need "next" or "later")."""
+    need = run_needs(session, now=now or utcnow()).get(run_id)
+    return need is not None and need.need in (NEED_NEXT, NEED_LATER)
 
 
 def in_timed_condition(session: Session, *, run_id: int, now: datetime | None = None) -> bool:

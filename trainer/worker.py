@@ -95,6 +95,9 @@ class _Progress:
     """Env steps at the newest checkpoint."""
 
 
+HOLD_POLL_S = 2.0
+"""How often a run held for its people (FeedbackLoop._hold_for_people) looks again."""
+
 RolloutGate = Callable[["FeedbackLoop", int], None]
 """Called at each rollout end (with the env steps) once the queue is topped up, before the
 reward model retrains: a synthetic teacher answers there, so that its labels come at the same
@@ -166,6 +169,42 @@ class FeedbackLoop:
             self.yield_run = store.should_yield(session, run_id=self.run_id)
             if self.yield_run:
                 log.info("run %s: nobody labels it now and another run has people waiting: yielding", self.run_id)
+        if not (self.yield_run or self.lease_lost):
+            self._hold_for_people(steps)
+
+    def _hold_for_people(self, steps: int) -> None:
+        """Wait, instead of training, while the run's people have started the study but not
+        reached it, it has no label yet and its queue is full: PPO would otherwise optimise a
+        reward model no label has shaped for as long as they take to arrive (a second
+        condition's run, 40 minutes of it in docs/benchmarks.md, "Study replay"), and they would
+        find a policy that learnt whatever that model happened to reward. It goes on at its
+        first label, when they reach its practice or condition, or when another run needs the
+        worker more (it then yields)."""
+        held = False
+        while not (self.stop.is_set() or self.lease_lost):
+            with session_scope(self.session_factory) as session:
+                if not store.renew_lease(
+                    session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s,
+                    env_steps=steps,
+                ):
+                    self._lose_lease()
+                    return
+                self._top_up_queries(session)
+                if (self.progress.trained_label_ids or self._retraining is not None
+                        or store.trainable_label_stats(session, run_id=self.run_id)[0] > 0
+                        or store.pending_query_count(session, run_id=self.run_id) + self.clips.in_flight
+                        < self.config.queue_size
+                        or not store.ahead_of_people(session, run_id=self.run_id)):
+                    if held:
+                        log.info("run %s: its people are here: training on", self.run_id)
+                    return
+                if store.should_yield(session, run_id=self.run_id):
+                    self.yield_run = True
+                    return
+            if not held:
+                log.info("run %s: queue full, no label yet, its people not here: holding", self.run_id)
+                held = True
+            self.stop.wait(HOLD_POLL_S)
 
     def between_serving_rollouts(self, model: PPO) -> None:
         """Between the rollouts a run past its steps makes for people (`serve_past_budget`): the

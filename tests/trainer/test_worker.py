@@ -248,3 +248,68 @@ def test_a_run_past_its_steps_serves_clips_until_its_participants_time_is_up(
         final = store.latest_checkpoint(session, run_id=run_id)
         given = set(session.scalars(select(Label.id).where(Label.run_id == run_id)).all())
         assert set(final.label_ids) == given and len(given) >= 2  # the labels given past the steps trained it
+
+
+def test_a_run_holds_once_its_queue_is_full_until_its_participant_reaches_it(
+    session_factory: sessionmaker[Session], tmp_path: Path
+) -> None:
+    """A participant's second condition: its run fills its queue, then waits instead of training
+    PPO on a reward model no label has shaped; it trains on once they reach its condition."""
+    from app.conditions import dump_conditions
+    from app.experiments.experiments import assign, create_participant, create_run
+    from app.models import Assignment, Query, utcnow
+    from app.participants import flow
+
+    first, second = RatingCondition(n_classes=2), RatingCondition(n_classes=3)
+    with session_factory() as session:
+        experiment = Experiment(
+            name="two conditions", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([first, second]),
+            flow="study", practice_queries=0, condition_minutes=30, break_minutes=0,
+            questionnaire_after_condition=None, questionnaire_final=None, segment_seconds=1.5,
+            total_steps=20_480, queue_size=2,
+            trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}},
+        )  # fmt: skip
+        session.add(experiment)
+        session.flush()
+        runs = [create_run(session, experiment=experiment, condition=c) for c in (first, second)]
+        participant = create_participant(session, experiment=experiment)
+        for position, run in enumerate(runs):
+            assign(session, participant=participant, run=run, position=position)
+        session.commit()
+        later = runs[1].id
+        flow.start(session, participant=participant, now=utcnow())
+        conditions = [s.index for s in flow.stages_of(session, participant) if s.kind == "condition"]
+        flow.enter_stage(session, participant=participant, index=conditions[0], now=utcnow())
+        # Another worker has the run they label now; this one takes the later run.
+        assert store.claim_run(session, worker_id="other", lease_s=600).id == runs[0].id
+        assert store.claim_run(session, worker_id="w", lease_s=600).id == later
+
+    def steps_and_queue() -> tuple[int, int]:
+        with session_factory() as session:
+            pending = session.scalars(select(Query.id).where(Query.run_id == later, Query.status == "pending")).all()
+            return session.get(Run, later).env_steps, len(pending)
+
+    stop = threading.Event()
+    thread = threading.Thread(target=train_run, kwargs=dict(
+        session_factory=session_factory, run_id=later, worker_id="w", data_dir=tmp_path, stop=stop))
+    thread.start()
+    try:
+        deadline = time.monotonic() + 60
+        while steps_and_queue()[1] < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        held_at, queued = steps_and_queue()
+        assert queued == 2 and held_at > 0
+        time.sleep(3 * worker.HOLD_POLL_S + 2)
+        assert steps_and_queue()[0] == held_at  # held: not a step while they are elsewhere
+        assert held_at <= 1024  # what filling the queue took, not more
+
+        with session_factory() as session:  # their first condition is over: they reach this one
+            participant = session.scalars(select(Assignment).where(Assignment.run_id == later)).one().participant
+            flow.enter_stage(session, participant=participant, index=conditions[1], now=utcnow())
+        while steps_and_queue()[0] == held_at and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert steps_and_queue()[0] > held_at  # training on
+    finally:
+        stop.set()
+        thread.join(120)
+    assert not thread.is_alive()
