@@ -758,7 +758,7 @@ def markdown_section(
     if size is not None:
         lines += [
             f"- Size: {', '.join(size.envs)}; {size.seeds} seeds; {size.steps:,} PPO env steps per run "
-            "(each env's zoo preset); "
+            "(each env's zoo preset; an env's table gives its runs' own steps); "
             f"label budget {size.label_budget} ({size.labels_per_round} per round, first round at "
             f"{size.first_feedback:,} steps, then every {size.feedback_every:,}); the worker's default "
             "reward ensemble (`RewardModelConfig`), retrained once per round. "
@@ -1082,7 +1082,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"  acc {s['reward_accuracy']:.2f}  spearman {s['reward_spearman']:.2f}  {s['wall_s']:.0f}s/run"
         )
     if markdown is not None:
-        line = (existing_machine_line(markdown) if args.replot else None) or machine_line(machine_info(), args.jobs)
+        # A rebuild keeps the Machine line: this machine did not run the runs.
+        rebuilt = args.replot or args.take is not None
+        line = (existing_machine_line(markdown) if rebuilt else None) or machine_line(machine_info(), args.jobs)
         section = markdown_section(
             summary, commands=commands, size=size, machine_line=line, images=images, markdown_path=markdown,
             notes=existing_notes(markdown), terminate=args.terminate,
