@@ -150,10 +150,7 @@ class FeedbackLoop:
     def between_rollouts(self, model: PPO) -> None:
         steps = int(model.num_timesteps)
         with session_scope(self.session_factory) as session:
-            if not store.renew_lease(
-                session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
-            ):
-                self._lose_lease()
+            if not self._keep_lease(session, steps):
                 return
             self._log_progress(session, model, steps)
             self._top_up_queries(session)
@@ -183,11 +180,7 @@ class FeedbackLoop:
         held = False
         while not (self.stop.is_set() or self.lease_lost):
             with session_scope(self.session_factory) as session:
-                if not store.renew_lease(
-                    session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s,
-                    env_steps=steps,
-                ):
-                    self._lose_lease()
+                if not self._keep_lease(session, steps):
                     return
                 self._top_up_queries(session)
                 if (self.progress.trained_label_ids or self._retraining is not None
@@ -211,10 +204,7 @@ class FeedbackLoop:
         lease, the queue and retraining go on; nothing is logged as a rollout of PPO."""
         steps = int(model.num_timesteps)
         with session_scope(self.session_factory) as session:
-            if not store.renew_lease(
-                session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
-            ):
-                self._lose_lease()
+            if not self._keep_lease(session, steps):
                 return
             self._top_up_queries(session)
             self.finish_retrain(session, model, steps, wait=False)
@@ -320,10 +310,7 @@ class FeedbackLoop:
         A worker that finds the run taken by another (its lease ran out) saves nothing and
         stops, as when a renewal fails: the run's newest version stays the new owner's.
         """
-        if not store.renew_lease(
-            session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
-        ):
-            self._lose_lease()
+        if not self._keep_lease(session, steps):
             return
         self.progress.version += 1
         self.progress.checkpoint_steps = steps
@@ -355,6 +342,16 @@ class FeedbackLoop:
         except store.LeaseLost:
             # Taken while the files were written: the folder stays in this worker's cache only.
             self._lose_lease()
+
+    def _keep_lease(self, session: Session, steps: int) -> bool:
+        """Renew the lease, recording the step count; False, and the loop stops, if the run is no
+        longer this worker's."""
+        if store.renew_lease(
+            session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
+        ):
+            return True
+        self._lose_lease()
+        return False
 
     def _lose_lease(self) -> None:
         log.warning("run %s: lease lost, stopping", self.run_id)
