@@ -28,6 +28,7 @@ from app.models import (
     utcnow,
 )
 from app.participants.capacity import NEED_LATER, NEED_NEXT, NEED_NOW, NO_NEED, RunNeed, run_needs
+from app.participants.flow import current_state
 from app.raters.repeats import trains_on_repeats
 from app.vocabulary import RATING, trainable
 from trainer.rl.render import EncodedClip
@@ -89,8 +90,6 @@ def ahead_of_people(session: Session, *, run_id: int, now: datetime | None = Non
 def in_timed_condition(session: Session, *, run_id: int, now: datetime | None = None) -> bool:
     """True while a participant is in a timed condition of this run with time left (its clock
     running or paused): they need its clips until their time is up."""
-    from app.participants.flow import current_state  # the flow's own clock, as every page reads it
-
     now = now or utcnow()
     assignments = session.scalars(
         select(Assignment).where(

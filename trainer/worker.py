@@ -179,25 +179,29 @@ class FeedbackLoop:
         worker more (it then yields)."""
         held = False
         while not (self.stop.is_set() or self.lease_lost):
+            if self.progress.trained_label_ids or self._retraining is not None:
+                break  # labels have come: the common case, decided without a query
             with session_scope(self.session_factory) as session:
-                if not self._keep_lease(session, steps):
-                    return
-                self._top_up_queries(session)
-                if (self.progress.trained_label_ids or self._retraining is not None
-                        or store.trainable_label_stats(session, run_id=self.run_id)[0] > 0
+                # On the first look between_rollouts has just renewed the lease, topped the
+                # queue up and asked whether to yield.
+                if held:
+                    if not self._keep_lease(session, steps):
+                        return
+                    self._top_up_queries(session)
+                    if store.should_yield(session, run_id=self.run_id):
+                        self.yield_run = True
+                        return
+                if (store.trainable_label_stats(session, run_id=self.run_id)[0] > 0
                         or store.pending_query_count(session, run_id=self.run_id) + self.clips.in_flight
                         < self.config.queue_size
                         or not store.ahead_of_people(session, run_id=self.run_id)):
-                    if held:
-                        log.info("run %s: its people are here: training on", self.run_id)
-                    return
-                if store.should_yield(session, run_id=self.run_id):
-                    self.yield_run = True
-                    return
+                    break
             if not held:
                 log.info("run %s: queue full, no label yet, its people not here: holding", self.run_id)
                 held = True
             self.stop.wait(HOLD_POLL_S)
+        if held and not (self.stop.is_set() or self.lease_lost):
+            log.info("run %s: its people are here: training on", self.run_id)
 
     def between_serving_rollouts(self, model: PPO) -> None:
         """Between the rollouts a run past its steps makes for people (`serve_past_budget`): the
