@@ -339,7 +339,8 @@ def take_from(source: Path, out: Path, retire: Path | None) -> Taken:
         names = ", ".join(f"{condition_label(c)} seed {s} ({e})" for e, c, s in taken.replaced)
         raise SystemExit(f"--take would replace runs already in {out}: {names}; give --retire PREFIX "
                          "to keep their rows in PREFIX-runs.csv and PREFIX-rounds.csv")
-    if retire is not None and taken.replaced:
+    if taken.replaced:
+        assert retire is not None
         for suffix, fields, retired in (("runs", RUN_FIELDS, taken.retired_runs),
                                         ("rounds", ROUND_FIELDS, taken.retired_rounds)):
             path = retire.with_name(f"{retire.name}-{suffix}.csv")
@@ -993,6 +994,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(comparison_table(rows, steps=size.steps) if rows else "no condition is in both files at these steps")
         return 0 if rows else 1
     previous = existing_commands(markdown)
+    rebuilt = args.replot or args.take is not None  # from the CSVs: nothing trains
     if args.take is not None:
         taken = take_from(args.take, out, args.retire)
         for verb, keys in (("replaced", taken.replaced), ("added", taken.added)):
@@ -1000,7 +1002,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"{verb}: {env} {condition_label(condition)} seed {seed}")
         if taken.replaced:
             print(f"the replaced runs' rows appended to {args.retire}-runs.csv and -rounds.csv")
-    if args.replot or args.take is not None:
+    if rebuilt:
         runs = read_runs(runs_csv)
         rounds = read_csv_rows(rounds_csv) if rounds_csv.exists() else []
         for run in runs:
@@ -1083,7 +1085,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     if markdown is not None:
         # A rebuild keeps the Machine line: this machine did not run the runs.
-        rebuilt = args.replot or args.take is not None
         line = (existing_machine_line(markdown) if rebuilt else None) or machine_line(machine_info(), args.jobs)
         section = markdown_section(
             summary, commands=commands, size=size, machine_line=line, images=images, markdown_path=markdown,
