@@ -611,9 +611,10 @@ def markdown_section(result: StudyResult, ceiling: Ceiling | None, *, ceiling_pa
         f"{size.condition_minutes:g}-minute conditions, questionnaires and a {size.break_minutes:g}-minute break "
         f"over the HTTP API, labelling at the paper's pace ({RATINGS_PER_MINUTE} ratings, {PREFERENCES_PER_MINUTE} "
         f"preferences a minute; each clip watched for its length) with BPref noise (mistake {s.mistake:g}). "
-        f"Then every run trains on to {size.total_steps:,} env steps. A run may train from the moment its participant "
-        "starts the study (with a free worker), so a second condition's run can train on an untrained reward model before its "
-        "labels come: the steps each run had reached during its condition are in the table.",
+        f"Then every run trains on to {size.total_steps:,} env steps. A run whose participant has started but is not yet in "
+        "its practice or condition holds once its clip queue is full (docs/crowd-studies.md), so a second condition's run "
+        "does not train far on an untrained reward model before its labels come: the steps each run had reached during "
+        "its condition are in the table.",
         "",
         "```",
         command,
