@@ -1,7 +1,7 @@
 """Trainer throughput: a full learned-reward run vs plain stable-baselines3 PPO on the true reward.
 
     python -m benchmarks.trainer [--steps 61440] [--repeats 3] [--pace 14] [--n-envs N]
-    python -m benchmarks.trainer --updates 10    # one PPO update: SB3's Adam vs fused Adam
+    python -m benchmarks.trainer --updates 10    # one PPO update: SB3 as it is vs the worker's
 
 All sides: HalfCheetah-v5, the same PPO hyperparameters (the env's zoo preset in
 `trainer.config.PPO_PRESETS`, the worker's default), one torch thread, on this machine,
@@ -60,12 +60,11 @@ def _mark(steps: int) -> Mark:
 
 def _plain_ppo(steps: int, seed: int, n_envs: int) -> Rate:
     """SB3 PPO on the true reward with `n_envs` envs, rollout end to rollout end."""
-    import torch
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
 
     from trainer.config import ppo_config
-    from trainer.rl.ppo import make_ppo, normalize_for_ppo
+    from trainer.rl.ppo import make_ppo, normalize_for_ppo, use_torch_settings
 
     class Clock(BaseCallback):
         def __init__(self) -> None:
@@ -78,9 +77,10 @@ def _plain_ppo(steps: int, seed: int, n_envs: int) -> Rate:
         def _on_rollout_end(self) -> None:
             self.marks.append(_mark(self.model.num_timesteps))
 
-    # The worker's hyperparameters for the env (its zoo preset) with SB3's own Adam.
-    ppo = ppo_config("HalfCheetah-v5", {"n_envs": n_envs, "fused_adam": False})
-    torch.set_num_threads(ppo.torch_threads)
+    # The worker's hyperparameters for the env (its zoo preset) with SB3's own Adam and torch's
+    # own distribution checks (a learned run earlier in this process turned them off).
+    ppo = ppo_config("HalfCheetah-v5", {"n_envs": n_envs, **PLAIN_SB3})
+    use_torch_settings(ppo)
     # SB3's own env stack (gym.make + Monitor in a DummyVecEnv, VecNormalize as the preset
     # says), nothing of the trainer's.
     venv = normalize_for_ppo(make_vec_env("HalfCheetah-v5", n_envs=ppo.n_envs, seed=seed), ppo, learned_reward=False)
@@ -91,28 +91,40 @@ def _plain_ppo(steps: int, seed: int, n_envs: int) -> Rate:
     return _rate(clock.marks)
 
 
-def _update_times(updates: int, n_envs: int) -> dict[bool, list[float]]:
-    """Seconds per PPO update (SB3's `train()` on one collected rollout) with SB3's own Adam
-    (False) and torch's fused Adam (True), interleaved, the worker's preset otherwise."""
-    import torch
+PLAIN_SB3 = {"fused_adam": False, "distribution_checks": True}
+"""The PPOConfig fields on which plain SB3 PPO differs from the worker's: its own Adam and
+torch's default distribution checks."""
+
+UPDATE_SIDES = {
+    "SB3 as it is": PLAIN_SB3,
+    "fused Adam": {"fused_adam": True, "distribution_checks": True},
+    "the worker's (fused Adam, no distribution checks)": {"fused_adam": True, "distribution_checks": False},
+}
+
+
+def _update_times(updates: int, n_envs: int) -> dict[str, list[float]]:
+    """Seconds per PPO update (SB3's `train()` on one collected rollout) on each side of
+    `UPDATE_SIDES`, interleaved, the worker's preset otherwise."""
     from stable_baselines3.common.env_util import make_vec_env
 
     from trainer.config import ppo_config
-    from trainer.rl.ppo import make_ppo, normalize_for_ppo
+    from trainer.rl.ppo import make_ppo, normalize_for_ppo, use_torch_settings
 
-    models = {}
-    for fused in (False, True):
-        ppo = ppo_config("HalfCheetah-v5", {"n_envs": n_envs, "fused_adam": fused})
-        torch.set_num_threads(ppo.torch_threads)
+    sides = {}
+    for name, fields in UPDATE_SIDES.items():
+        ppo = ppo_config("HalfCheetah-v5", {"n_envs": n_envs, **fields})
+        use_torch_settings(ppo)
         venv = normalize_for_ppo(make_vec_env("HalfCheetah-v5", n_envs=n_envs, seed=0), ppo, learned_reward=False)
-        models[fused] = make_ppo(venv, ppo, seed=0)
-        models[fused].learn(total_timesteps=ppo.n_steps)  # one rollout and its update (warm-up)
-    times: dict[bool, list[float]] = {False: [], True: []}
+        model = make_ppo(venv, ppo, seed=0)
+        model.learn(total_timesteps=ppo.n_steps)  # one rollout and its update (warm-up)
+        sides[name] = (ppo, model)
+    times: dict[str, list[float]] = {name: [] for name in sides}
     for _ in range(updates):
-        for fused, model in models.items():
+        for name, (ppo, model) in sides.items():
+            use_torch_settings(ppo)
             started = time.perf_counter()
             model.train()
-            times[fused].append(time.perf_counter() - started)
+            times[name].append(time.perf_counter() - started)
     return times
 
 
@@ -279,7 +291,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-envs", type=int, default=ppo_config("HalfCheetah-v5").n_envs,
                         help="envs of the learned run and of the second baseline (default: the worker's)")
     parser.add_argument("--updates", type=int, metavar="N",
-                        help="instead: time N PPO updates with SB3's Adam and with fused Adam, interleaved")
+                        help="instead: time N PPO updates of SB3 as it is, with fused Adam, and as the worker runs "
+                             "them (fused Adam, no distribution checks), interleaved")
     parser.add_argument("--quick", action="store_true", help="a smoke-test size: 6144 steps, 1 repeat")
     parser.add_argument("--without", choices=WITHOUT, action="append", default=[],
                         help="leave a part out of the learned run, to see what it costs (repeatable): labels (no "
@@ -296,9 +309,10 @@ def main(argv: list[str] | None = None) -> int:
     n = args.n_envs
     if args.updates:
         times = _update_times(args.updates, n)
-        own, fused = (statistics.median(times[f]) for f in (False, True))
-        print(f"PPO update (HalfCheetah-v5 preset, {n} envs, {args.updates} each, interleaved): SB3's Adam "
-              f"{1e3 * own:.0f} ms, fused Adam {1e3 * fused:.0f} ms (medians); ratio {fused / own:.2f}")
+        medians = {name: statistics.median(t) for name, t in times.items()}
+        base = medians["SB3 as it is"]
+        print(f"PPO update (HalfCheetah-v5 preset, {n} envs, {args.updates} each, interleaved; medians, "
+              "ratio to SB3 as it is): " + "; ".join(f"{name} {1e3 * m:.0f} ms ({m / base:.2f})" for name, m in medians.items()))
         return 0
     one: list[Rate] = []
     same: list[Rate] = []

@@ -234,18 +234,17 @@ def read_run(config: SyntheticConfig, workdir: Path) -> SyntheticResult | None:
 
 
 def _run_true_reward(config: SyntheticConfig, workdir: Path, stop: threading.Event) -> SyntheticResult:
-    import torch
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
     from trainer.config import RunConfig, ppo_config
     from trainer.rl.envs import make_vec_env, route_mujoco_warnings
-    from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, saved_n_envs
+    from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, require_finite, saved_n_envs, use_torch_settings
 
     route_mujoco_warnings()
     ppo = ppo_config(config.env_id, dict(config.ppo))
     checkpoint_every = int(config.run.get("checkpoint_every", RunConfig.checkpoint_every))
-    torch.set_num_threads(ppo.torch_threads)
+    use_torch_settings(ppo)
     rows_path, model_path, stats_path = workdir / "rows.json", workdir / "ppo.zip", workdir / "vecnormalize.pkl"
     if model_path.exists():
         ppo = replace(ppo, n_envs=saved_n_envs(model_path))
@@ -275,6 +274,7 @@ def _run_true_reward(config: SyntheticConfig, workdir: Path, stop: threading.Eve
             return not stop.is_set()
 
         def _on_rollout_end(self) -> None:
+            require_finite(self.model)
             buffer = list(self.model.ep_info_buffer or [])
             rows.append(
                 RolloutRow(

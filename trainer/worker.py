@@ -53,7 +53,7 @@ from trainer.rl.learned_reward import (
     RewardSnapshot,
 )
 from trainer.rl.evaluation import held_out_spearman
-from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, saved_n_envs
+from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, require_finite, saved_n_envs, use_torch_settings
 from trainer.rl.render import SegmentRenderer
 from trainer.rl.reward_model import RewardEnsemble, TrainReport
 from trainer.rl.segments import (
@@ -148,6 +148,7 @@ class FeedbackLoop:
         self.rollout_returns: list[float] = []
 
     def between_rollouts(self, model: PPO) -> None:
+        require_finite(model)
         steps = int(model.num_timesteps)
         with session_scope(self.session_factory) as session:
             if not self._keep_lease(session, steps):
@@ -522,7 +523,7 @@ def train_run(
                 checkpoint_steps=checkpoint.env_steps,
             )
 
-    torch.set_num_threads(config.ppo.torch_threads)
+    use_torch_settings(config.ppo)
     ppo = config.ppo
     if resume_from is not None:
         ppo = replace(ppo, n_envs=saved_n_envs(resume_from / "ppo.zip"))

@@ -48,8 +48,28 @@ def test_the_learned_run_trains_with_the_envs_it_was_given(capsys, monkeypatch) 
     assert "learned-reward run, 2 envs (without clips)" in out
 
 
-def test_update_timing_compares_both_optimisers(capsys) -> None:  # type: ignore[no-untyped-def]
+def test_update_timing_compares_sb3_as_it_is_with_the_workers_settings(capsys) -> None:  # type: ignore[no-untyped-def]
     assert trainer.main(["--updates", "1", "--n-envs", "2"]) == 0
-    line = re.search(r"SB3's Adam (\d+) ms, fused Adam (\d+) ms \(medians\); ratio ([\d.]+)", capsys.readouterr().out)
-    assert line and int(line[1]) > 0 and int(line[2]) > 0
-    assert abs(float(line[3]) - int(line[2]) / int(line[1])) < 0.05
+    out = capsys.readouterr().out
+    sides = re.findall(r"(SB3 as it is|fused Adam|the worker's \(fused Adam, no distribution checks\)) (\d+) ms \(([\d.]+)\)", out)
+    assert [name for name, _, _ in sides] == list(trainer.UPDATE_SIDES), out
+    base = int(sides[0][1])
+    assert base > 0 and float(sides[0][2]) == 1.0
+    for _, ms, ratio in sides[1:]:
+        assert int(ms) > 0 and abs(float(ratio) - int(ms) / base) < 0.05
+
+
+def test_the_plain_baseline_is_sb3_as_it_is_after_a_learned_run_in_the_same_process() -> None:
+    """The worker turns torch's distribution checks off process-wide; the next plain SB3 run of
+    the benchmark (same process) must not inherit that, or its baseline would be faster than SB3."""
+    import torch
+
+    from trainer.config import PPOConfig
+    from trainer.rl.ppo import use_torch_settings
+
+    use_torch_settings(PPOConfig())  # as train_run leaves the process
+    try:
+        trainer._plain_ppo(steps=1024, seed=0, n_envs=1)
+        assert torch.distributions.Distribution._validate_args is True
+    finally:
+        torch.distributions.Distribution.set_default_validate_args(True)

@@ -179,6 +179,33 @@ def test_a_worker_whose_run_was_taken_checkpoints_nothing_more_and_leaves_the_ru
     assert saved and taken_at and max(saved) < taken_at[0]  # a's checkpoints from before, none after
 
 
+def test_a_run_whose_policy_diverges_fails_with_an_error_that_says_so(
+    session_factory: sessionmaker[Session], client: TestClient, real_segment: SegmentData, real_clip: EncodedClip,
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """With torch's distribution checks off (the default), the rollout end is what stops a
+    policy gone NaN: the run fails at once and its error names the cause, instead of training on
+    noise to its last step."""
+    run_id = make_labelled_run(session_factory, client, real_segment, real_clip, total_steps=5120)
+    original = worker.FeedbackLoop.between_rollouts
+
+    def diverging(loop: worker.FeedbackLoop, model) -> None:  # type: ignore[no-untyped-def]
+        if model.num_timesteps >= 1024:  # as if the last update had blown the weights up
+            with torch.no_grad():
+                model.policy.action_net.weight.fill_(float("inf"))
+        original(loop, model)
+
+    monkeypatch.setattr(worker.FeedbackLoop, "between_rollouts", diverging)
+    ended = worker.work(session_factory=session_factory, data_dir=tmp_path, stop=threading.Event(), worker_id="a",
+                        poll_s=0.1, max_runs=1)
+    assert ended == 1
+    with session_factory() as session:
+        run = session.get(Run, run_id)
+        assert run.status == "failed"
+        assert "PPO diverged: policy parameter action_net.weight is not finite at 1,024 env steps" in (run.error or "")
+        assert run.env_steps < 5120
+
+
 def test_a_run_past_its_steps_serves_clips_until_its_participants_time_is_up(
     session_factory: sessionmaker[Session], tmp_path: Path
 ) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import torch
 import torch.nn as nn
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
@@ -30,6 +31,23 @@ def policy_kwargs(config: PPOConfig) -> dict[str, Any]:
         # Given any optimizer_kwargs, SB3 no longer sets its Adam eps of 1e-5 itself.
         kwargs["optimizer_kwargs"] = dict(eps=1e-5, fused=True)
     return kwargs
+
+
+def use_torch_settings(config: PPOConfig) -> None:
+    """Set the process-wide torch settings `config` names, before PPO runs: its threads and
+    whether torch.distributions checks its arguments (torch's own default: on)."""
+    torch.set_num_threads(config.torch_threads)
+    torch.distributions.Distribution.set_default_validate_args(config.distribution_checks)
+
+
+def require_finite(model: PPO) -> None:
+    """Fail loudly once PPO has diverged: with the distribution checks off nothing else stops a
+    policy whose weights went NaN or infinite, and its rollouts would be noise from then on."""
+    for name, parameter in model.policy.named_parameters():
+        if not bool(torch.isfinite(parameter).all()):
+            raise FloatingPointError(
+                f"PPO diverged: policy parameter {name} is not finite at {model.num_timesteps:,} env steps"
+            )
 
 
 def normalize_for_ppo(venv: VecEnv, config: PPOConfig, *, learned_reward: bool) -> VecEnv:

@@ -92,3 +92,49 @@ def test_every_preset_runs_eight_envs_within_its_own_rollout() -> None:
     env = DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 8)
     model = make_ppo(env, ppo_config("HalfCheetah-v5"), seed=0)
     assert model.n_steps * model.n_envs == 512  # the zoo's rollout, over all envs
+
+
+@pytest.fixture
+def torch_defaults():  # type: ignore[no-untyped-def]
+    """Put torch's process-wide settings back after a test that changes them."""
+    import torch
+
+    threads, checks = torch.get_num_threads(), torch.distributions.Distribution._validate_args
+    yield
+    torch.set_num_threads(threads)
+    torch.distributions.Distribution.set_default_validate_args(checks)
+
+
+def test_the_distribution_checks_change_no_number(torch_defaults) -> None:  # type: ignore[no-untyped-def]
+    """Turning torch.distributions' argument checks off (the worker's default) is the same
+    learning, bit for bit: they only check."""
+    import torch
+
+    from trainer.rl.ppo import use_torch_settings
+
+    def learned(checks: bool):  # type: ignore[no-untyped-def]
+        config = PPOConfig(n_steps=64, batch_size=16, n_epochs=4, n_envs=1, distribution_checks=checks)
+        use_torch_settings(config)
+        assert torch.distributions.Distribution._validate_args is checks
+        model = make_ppo(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), config, seed=0)
+        model.learn(total_timesteps=128)
+        return model
+
+    assert PPOConfig().distribution_checks is False
+    checked, unchecked = learned(True), learned(False)
+    for a, b in zip(checked.policy.parameters(), unchecked.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_a_diverged_policy_is_an_error_that_names_the_parameter_and_the_step() -> None:
+    import torch
+
+    from trainer.rl.ppo import require_finite
+
+    model = make_ppo(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), PPOConfig(n_steps=64, n_envs=1), seed=0)
+    require_finite(model)  # a fresh policy is finite
+    model.num_timesteps = 12_288
+    with torch.no_grad():
+        model.policy.log_std.fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match=r"policy parameter log_std is not finite at 12,288 env steps"):
+        require_finite(model)
