@@ -51,9 +51,9 @@ class PPOConfig:
     rounding, in 0.80 of the time per update on CPU (docs/benchmarks.md, "Trainer throughput")."""
     distribution_checks: bool = False
     """torch.distributions' argument checks (`validate_args`) each time the policy builds its
-    action distribution: they check and change no number, and cost about a seventh of a PPO
-    update on CPU (docs/benchmarks.md, "Trainer throughput"). Off, a diverged policy is caught
-    at the rollout end instead (trainer.rl.ppo.require_finite)."""
+    action distribution: they check and change no number, and cost 6–14 % of a PPO update on
+    CPU (docs/benchmarks.md, "Trainer throughput"). Off, a diverged policy is caught at the
+    rollout end instead (trainer.rl.ppo.require_finite)."""
     device: str = "cpu"
     """The MLP policy is small: the CPU is faster than a GPU round trip."""
     torch_threads: int = 1
