@@ -172,7 +172,9 @@ class Segment(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("run.id"), index=True)
-    env_step: Mapped[int] = mapped_column(Integer)  # run's step count when the segment ended
+    # The env steps the run's envs had made when the segment ended: PPO's count, and past the
+    # run's total steps for clips served after PPO's last step (trainer.worker.serve_past_budget).
+    env_step: Mapped[int] = mapped_column(Integer)
     n_steps: Mapped[int] = mapped_column(Integer)
     # "query": cut from training to ask people about; "final": the finished policy, for researchers.
     purpose: Mapped[str] = mapped_column(String(20), default="query")

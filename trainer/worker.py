@@ -529,7 +529,8 @@ def train_run(
         ppo = replace(ppo, n_envs=saved_n_envs(resume_from / "ppo.zip"))
     venv = make_vec_env(config.env_id, config.env_kwargs, seed=config.seed, n_envs=ppo.n_envs)
     obs_dim, act_dim = obs_act_dims(venv)
-    recorder = SegmentRecorder(venv, segment_steps=config.segment_steps, pool_size=config.pool_size)
+    recorder = SegmentRecorder(venv, segment_steps=config.segment_steps, pool_size=config.pool_size,
+                               steps_seen=progress.checkpoint_steps)
     if resume_from is not None:
         ensemble = RewardEnsemble.from_checkpoint_state(torch.load(resume_from / "reward_model.pt", weights_only=False))
     else:

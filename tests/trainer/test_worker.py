@@ -141,6 +141,9 @@ def test_a_stopped_run_resumes_on_another_host_from_its_checkpoint(
     # Only the newest versions keep their bytes; the others keep their steps and labels.
     assert with_bytes == {r.id for r in rows[-KEEP:]}
     assert all(r.pruned_at is not None and r.env_steps > 0 for r in rows[:-KEEP])
+    # b's segments count the run's steps on from the checkpoint, not b's own from 0.
+    pool = load_pool(checkpoints.version_dir(tmp_path / "inspect-b", final.version) / "pool.npz")
+    assert max(segment.env_step for segment in pool) > 5120 - 512
     # b's DATA_DIR is a cache of the newest version only.
     assert [p.name for p in (host_b / "checkpoints" / f"run-{run_id}").iterdir() if p.is_dir()] == [
         checkpoints.version_dir(Path(), versions[-1]).name

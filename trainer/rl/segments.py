@@ -49,9 +49,11 @@ class SegmentRecorder(VecEnvWrapper):
     the MuJoCo state each action is taken in (what re-rendering needs) from the envs
     themselves, so they must live in this process: a DummyVecEnv underneath. Segments never
     cross an episode boundary. The newest `pool_size` segments are kept as candidates.
+    `steps_seen` is the env steps the run made before this recorder (a resumed run's), so each
+    segment's `env_step` counts the run's steps, not this process's.
     """
 
-    def __init__(self, venv: VecEnv, *, segment_steps: int, pool_size: int) -> None:
+    def __init__(self, venv: VecEnv, *, segment_steps: int, pool_size: int, steps_seen: int = 0) -> None:
         super().__init__(venv)
         base = venv.unwrapped
         if not isinstance(base, DummyVecEnv):
@@ -61,7 +63,7 @@ class SegmentRecorder(VecEnvWrapper):
             )
         self.segment_steps = segment_steps
         self.pool: deque[SegmentData] = deque(maxlen=pool_size)
-        self.steps_seen = 0
+        self.steps_seen = steps_seen
         # Fixed for an env's life: gymnasium's MujocoEnv resets its MjData in place.
         self._physics = [env.unwrapped.data for env in base.envs]  # type: ignore[attr-defined]
         n, k = venv.num_envs, segment_steps
