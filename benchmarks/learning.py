@@ -303,6 +303,8 @@ class Taken:
     retired_rounds: list[dict[str, str]]
     replaced: list[tuple[str, str, int]]
     added: list[tuple[str, str, int]]
+    unchanged: list[tuple[str, str, int]]
+    """Runs whose rows are already there as they are (a folder taken again as it grows)."""
 
 
 def take_runs(
@@ -311,16 +313,25 @@ def take_runs(
 ) -> Taken:
     """Every run of the new rows goes in; a run already there with its env, condition and seed
     is replaced, and its rows are returned apart so they can be kept (rows are CSV strings,
-    written back unchanged)."""
-    new_keys = {_key(row) for row in new_runs}
-    old_keys = {_key(row) for row in runs}
+    written back unchanged). A run whose rows are already there, the same rows, stays as it is."""
+    def by_run(rows: Sequence[dict[str, str]]) -> dict[tuple[str, str, int], list[dict[str, str]]]:
+        grouped: dict[tuple[str, str, int], list[dict[str, str]]] = defaultdict(list)
+        for row in rows:
+            grouped[_key(row)].append(row)
+        return grouped
+
+    old_runs, fresh = by_run(runs), by_run(new_runs)
+    unchanged = {key for key, rows in fresh.items() if old_runs.get(key) == rows}
+    new_keys = set(fresh) - unchanged
+    old_keys = set(old_runs)
     return Taken(
-        runs=[row for row in runs if _key(row) not in new_keys] + list(new_runs),
-        rounds=[row for row in rounds if _key(row) not in new_keys] + list(new_rounds),
+        runs=[row for row in runs if _key(row) not in new_keys] + [r for r in new_runs if _key(r) in new_keys],
+        rounds=[row for row in rounds if _key(row) not in new_keys] + [r for r in new_rounds if _key(r) in new_keys],
         retired_runs=[row for row in runs if _key(row) in new_keys],
         retired_rounds=[row for row in rounds if _key(row) in new_keys],
         replaced=sorted(new_keys & old_keys),
         added=sorted(new_keys - old_keys),
+        unchanged=sorted(unchanged),
     )
 
 
@@ -333,7 +344,7 @@ def take_from(source: Path, out: Path, retire: Path | None) -> Taken:
 
     taken = take_runs(rows(out / "learning-runs.csv"), rows(out / "learning-rounds.csv"),
                       rows(source / "learning-runs.csv"), rows(source / "learning-rounds.csv"))
-    if not taken.replaced and not taken.added:
+    if not taken.replaced and not taken.added and not taken.unchanged:
         raise SystemExit(f"--take: {source / 'learning-runs.csv'} holds no runs")
     if taken.replaced and retire is None:
         names = ", ".join(f"{condition_label(c)} seed {s} ({e})" for e, c, s in taken.replaced)
@@ -997,7 +1008,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rebuilt = args.replot or args.take is not None  # from the CSVs: nothing trains
     if args.take is not None:
         taken = take_from(args.take, out, args.retire)
-        for verb, keys in (("replaced", taken.replaced), ("added", taken.added)):
+        for verb, keys in (("replaced", taken.replaced), ("added", taken.added),
+                           ("already there, as it is", taken.unchanged)):
             for env, condition, seed in keys:
                 print(f"{verb}: {env} {condition_label(condition)} seed {seed}")
         if taken.replaced:

@@ -286,7 +286,7 @@ def _write_set(folder: Path, runs: list[list[dict]], rounds: list[list[dict]]) -
     learning.write_rows(folder / "learning-rounds.csv", (row for r in rounds for row in r), learning.ROUND_FIELDS)
 
 
-def test_take_replaces_a_rerun_and_keeps_the_old_rows_apart(tmp_path: Path) -> None:
+def test_take_replaces_a_rerun_and_keeps_the_old_rows_apart(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out, new, retire = tmp_path / "docs", tmp_path / "rerun", tmp_path / "docs" / "diagnostics" / "old"
     _write_set(out, [_csv_run("true-reward", 0, [0.0, 5.0]), _csv_run("rating-2", 0, [0.0, 1.0]),
                      _csv_run("rating-2", 1, [0.0, 2.0])],
@@ -316,11 +316,18 @@ def test_take_replaces_a_rerun_and_keeps_the_old_rows_apart(tmp_path: Path) -> N
     assert [r["class_counts"] for r in old_rounds] == ["7 3"]
     assert (out / "learning-E.png").exists()  # rebuilt as --replot does
 
-    # Taking the same runs again retires the ones just taken, appended after the first.
-    assert learning.main(["--take", str(new), "--retire", str(retire), "--out", str(out), "--no-markdown"]) == 0
-    old_runs = learning.read_runs(tmp_path / "docs" / "diagnostics" / "old-runs.csv")
-    assert [(r["condition"], r["seed"]) for r in old_runs] == [("rating-2", 0), ("rating-6", 0)]
-    assert len(learning.read_runs(out / "learning-runs.csv")) == 4
+    # Taking the folder again once it has grown: the runs already taken stay as they are (no
+    # --retire needed, nothing retired), the new one goes in.
+    taken_csv = (out / "learning-runs.csv").read_text()
+    _write_set(new, [_csv_run("rating-2", 0, [0.0, 3.0]), _csv_run("rating-6", 0, [0.0, 4.0]),
+                     _csv_run("rating-6", 1, [0.0, 6.0])],
+               [_csv_rounds("rating-2", 0, "5 5"), _csv_rounds("rating-6", 0, "1 1 1 1 1 5")])
+    assert learning.main(["--take", str(new), "--out", str(out), "--no-markdown"]) == 0
+    assert "already there, as it is: E RbRL n=2 seed 0" in capsys.readouterr().out
+    runs = {(r["condition"], r["seed"]): r["rows"] for r in learning.read_runs(out / "learning-runs.csv")}
+    assert sorted(runs) == [("rating-2", 0), ("rating-2", 1), ("rating-6", 0), ("rating-6", 1), ("true-reward", 0)]
+    assert (out / "learning-runs.csv").read_text().startswith(taken_csv)  # the old rows untouched, in order
+    assert len(learning.read_runs(tmp_path / "docs" / "diagnostics" / "old-runs.csv")) == 1
 
 
 def test_take_of_an_empty_folder_is_refused(tmp_path: Path) -> None:
