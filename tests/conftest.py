@@ -89,6 +89,18 @@ def client(settings: Settings) -> Iterator[TestClient]:
     app.state.engine.dispose()
 
 
+@pytest.fixture
+def torch_defaults() -> Iterator[None]:
+    """Put torch's process-wide settings (threads, distribution checks) back after a test that
+    changes them, as `trainer.rl.ppo.use_torch_settings` does."""
+    import torch
+
+    threads, checks = torch.get_num_threads(), torch.distributions.Distribution._validate_args
+    yield
+    torch.set_num_threads(threads)
+    torch.distributions.Distribution.set_default_validate_args(checks)
+
+
 @pytest.fixture(scope="session")
 def real_segment() -> SegmentData:
     return record_segment()

@@ -59,7 +59,7 @@ def test_update_timing_compares_sb3_as_it_is_with_the_workers_settings(capsys) -
         assert int(ms) > 0 and abs(float(ratio) - int(ms) / base) < 0.05
 
 
-def test_the_plain_baseline_is_sb3_as_it_is_after_a_learned_run_in_the_same_process() -> None:
+def test_the_plain_baseline_is_sb3_as_it_is_after_a_learned_run_in_the_same_process(torch_defaults) -> None:  # type: ignore[no-untyped-def]
     """The worker turns torch's distribution checks off process-wide; the next plain SB3 run of
     the benchmark (same process) must not inherit that, or its baseline would be faster than SB3."""
     import torch
@@ -68,8 +68,5 @@ def test_the_plain_baseline_is_sb3_as_it_is_after_a_learned_run_in_the_same_proc
     from trainer.rl.ppo import use_torch_settings
 
     use_torch_settings(PPOConfig())  # as train_run leaves the process
-    try:
-        trainer._plain_ppo(steps=1024, seed=0, n_envs=1)
-        assert torch.distributions.Distribution._validate_args is True
-    finally:
-        torch.distributions.Distribution.set_default_validate_args(True)
+    trainer._plain_ppo(steps=1024, seed=0, n_envs=1)
+    assert torch.distributions.Distribution._validate_args is True

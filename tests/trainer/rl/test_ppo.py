@@ -94,17 +94,6 @@ def test_every_preset_runs_eight_envs_within_its_own_rollout() -> None:
     assert model.n_steps * model.n_envs == 512  # the zoo's rollout, over all envs
 
 
-@pytest.fixture
-def torch_defaults():  # type: ignore[no-untyped-def]
-    """Put torch's process-wide settings back after a test that changes them."""
-    import torch
-
-    threads, checks = torch.get_num_threads(), torch.distributions.Distribution._validate_args
-    yield
-    torch.set_num_threads(threads)
-    torch.distributions.Distribution.set_default_validate_args(checks)
-
-
 def test_the_distribution_checks_change_no_number(torch_defaults) -> None:  # type: ignore[no-untyped-def]
     """Turning torch.distributions' argument checks off (the worker's default) is the same
     learning, bit for bit: they only check."""
