@@ -13,6 +13,7 @@ import threading
 from datetime import datetime
 
 from sqlalchemy import update
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import session_scope
@@ -68,7 +69,11 @@ class Heartbeat:
         try:
             with session_scope(self.session_factory) as session:
                 beat(session, worker_id=self.worker_id, run_id=self.run_id, beat_s=self.beat_s)
-        except Exception:  # the database is away: readers will see missed beats
+        except OperationalError as error:  # busy or away: readers will see missed beats
+            # Expected now and then (a writer held SQLite's lock past the busy timeout on a loaded
+            # host): one line, not a traceback, which would bury the log.
+            log.warning("worker %s: heartbeat missed: %s", self.worker_id, error.orig)
+        except Exception:
             log.warning("worker %s: heartbeat failed", self.worker_id, exc_info=True)
 
     def _loop(self) -> None:

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import logging
+import sqlite3
 import threading
 import time
 from datetime import timedelta
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.db import make_engine, make_session_factory
+from app.migrate import upgrade
 from app.models import WorkerHeartbeat, utcnow
 from app.participants import capacity
 from trainer.heartbeat import Heartbeat
@@ -64,3 +68,24 @@ def test_work_beats_while_it_polls_and_says_so_when_it_stops(session_factory: se
         thread.join(timeout=30)
     row = _row(session_factory, "poller")
     assert row is not None and row.stopped_at is not None
+
+
+def test_a_beat_missed_on_a_locked_database_is_one_log_line_and_the_next_beat_lands(tmp_path, caplog) -> None:
+    url = f"sqlite:///{tmp_path}/locked.db"
+    upgrade(url)
+    engine = make_engine(url, sqlite_busy_timeout_ms=50)
+    factory = make_session_factory(engine)
+    beat = Heartbeat(factory, worker_id="w", beat_s=5)
+    holder = sqlite3.connect(tmp_path / "locked.db", isolation_level=None)
+    holder.execute("BEGIN IMMEDIATE")  # another writer holds the lock past the busy timeout
+    with caplog.at_level(logging.WARNING, logger="trainer.heartbeat"):
+        beat.beat_now()
+    (record,) = caplog.records
+    assert "heartbeat missed" in record.getMessage() and "locked" in record.getMessage()
+    assert record.exc_info is None  # no traceback for an expected, transient miss
+    assert _row(factory, "w") is None
+    holder.execute("COMMIT")
+    holder.close()
+    beat.beat_now()
+    assert _row(factory, "w") is not None
+    engine.dispose()
