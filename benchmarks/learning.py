@@ -287,6 +287,14 @@ def _key(row: dict[str, Any]) -> tuple[str, str, int]:
     return (row["env"], row["condition"], int(row["seed"]))
 
 
+def _by_run(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str, int], list[dict[str, Any]]]:
+    """Rows grouped by run (env, condition, seed), in their order."""
+    grouped: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        grouped[_key(row)].append(row)
+    return grouped
+
+
 def read_csv_rows(path: Path) -> list[dict[str, str]]:
     """A CSV's rows as strings (written back unchanged by --merge and --take)."""
     with path.open(newline="") as f:
@@ -314,13 +322,7 @@ def take_runs(
     """Every run of the new rows goes in; a run already there with its env, condition and seed
     is replaced, and its rows are returned apart so they can be kept (rows are CSV strings,
     written back unchanged). A run whose rows are already there, the same rows, stays as it is."""
-    def by_run(rows: Sequence[dict[str, str]]) -> dict[tuple[str, str, int], list[dict[str, str]]]:
-        grouped: dict[tuple[str, str, int], list[dict[str, str]]] = defaultdict(list)
-        for row in rows:
-            grouped[_key(row)].append(row)
-        return grouped
-
-    old_runs, fresh = by_run(runs), by_run(new_runs)
+    old_runs, fresh = _by_run(runs), _by_run(new_runs)
     unchanged = {key for key, rows in fresh.items() if old_runs.get(key) == rows}
     new_keys = set(fresh) - unchanged
     old_keys = set(old_runs)
@@ -363,19 +365,18 @@ def take_from(source: Path, out: Path, retire: Path | None) -> Taken:
 
 def read_runs(path: Path) -> list[dict[str, Any]]:
     """learning-runs.csv back into runs: {env, condition, seed, rows, wall_s}."""
-    runs: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
-    with path.open(newline="") as f:
-        for raw in csv.DictReader(f):
-            row: dict[str, Any] = dict(raw)
-            row["seed"] = int(row["seed"])
-            for k in ("env_steps", "episodes", "labels_used", "queries_asked"):
-                row[k] = int(row[k])
-            for k in ("true_return", "true_return_last100", "reward_accuracy", "reward_spearman", "wall_s"):
-                row[k] = float(row[k]) if row[k] != "" else math.nan
-            runs[(row["env"], row["condition"], row["seed"])].append(row)
+    parsed: list[dict[str, Any]] = []
+    for raw in read_csv_rows(path):
+        row: dict[str, Any] = dict(raw)
+        row["seed"] = int(row["seed"])
+        for k in ("env_steps", "episodes", "labels_used", "queries_asked"):
+            row[k] = int(row[k])
+        for k in ("true_return", "true_return_last100", "reward_accuracy", "reward_spearman", "wall_s"):
+            row[k] = float(row[k]) if row[k] != "" else math.nan
+        parsed.append(row)
     return [
         {"env": e, "condition": c, "seed": s, "rows": rows, "wall_s": rows[-1]["wall_s"], "rounds": []}
-        for (e, c, s), rows in runs.items()
+        for (e, c, s), rows in _by_run(parsed).items()
     ]
 
 
