@@ -5,7 +5,8 @@
 
 All sides: HalfCheetah-v5, the same PPO hyperparameters (the env's zoo preset in
 `trainer.config.PPO_PRESETS`, the worker's default), one torch thread, on this machine,
-interleaved (plain 1 env, plain N envs, learned N envs, plain 1 env, ...). The baselines are
+interleaved (plain 1 env, plain N envs, learned N envs; the next repeat in reverse, as the
+machine's speed drifts). The baselines are
 plain SB3 PPO on SB3's own env stack and its own Adam: one env (the zoo's setting, and the
 target's yardstick: the learned run at >= 1.6x it), and the learned run's number of envs
 (>= 1.0x). The learned-reward run is the real worker (`trainer.worker.train_run`) with
@@ -172,6 +173,9 @@ class LearnedRun:
     """Times the rater asked for a clip and none was ready, after its first minute."""
 
 
+SIDES = ("plain 1 env", "plain N envs", "learned")
+"""The sides of a repeat, in the order of the even repeats (the odd ones run them in reverse)."""
+
 WITHOUT = ("labels", "retraining", "clips")
 """Parts `--without` can leave out of the learned run, to see what each costs."""
 
@@ -320,10 +324,18 @@ def main(argv: list[str] | None = None) -> int:
     waits: list[int] = []
     load_start = os.getloadavg()
     for i in range(args.repeats):
-        one.append(_plain_ppo(args.steps, seed=i, n_envs=1))
-        same.append(one[-1] if n == 1 else _plain_ppo(args.steps, seed=i, n_envs=n))
-        run = _learned(args.steps, seed=i, pace=args.pace, n_envs=n, without=frozenset(args.without))
-        learned.append(run.rate)
+        # Every other repeat runs the sides in reverse (ABC, CBA, ABC, ...): this machine's speed
+        # drifts within minutes, and a fixed order would hand the drift to one side.
+        rates: dict[str, Rate] = {}
+        for side in SIDES if i % 2 == 0 else SIDES[::-1]:
+            if side == "learned":
+                run = _learned(args.steps, seed=i, pace=args.pace, n_envs=n, without=frozenset(args.without))
+                rates[side] = run.rate
+            elif side == "plain 1 env" or n > 1:
+                rates[side] = _plain_ppo(args.steps, seed=i, n_envs=1 if side == "plain 1 env" else n)
+        one.append(rates["plain 1 env"])
+        same.append(rates.get("plain N envs", one[-1]))
+        learned.append(rates["learned"])
         waits.append(run.waits)
         print(f"repeat {i + 1}: plain PPO 1 env {one[-1].steps_per_s:.0f} steps/s, {n} envs "
               f"{same[-1].steps_per_s:.0f}; learned reward {n} envs {run.rate.steps_per_s:.0f} "

@@ -70,3 +70,24 @@ def test_the_plain_baseline_is_sb3_as_it_is_after_a_learned_run_in_the_same_proc
     use_torch_settings(PPOConfig())  # as train_run leaves the process
     trainer._plain_ppo(steps=1024, seed=0, n_envs=1)
     assert torch.distributions.Distribution._validate_args is True
+
+
+def test_every_other_repeat_runs_the_sides_in_reverse_so_drift_favours_none(capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # The runs themselves stand in (the quick test above runs them for real): what is under test
+    # is the order of the sides and that each repeat's ratio pairs that repeat's runs.
+    calls: list[str] = []
+
+    def plain(steps: int, seed: int, n_envs: int) -> trainer.Rate:
+        calls.append(f"plain {n_envs}")
+        return trainer.Rate(100.0 * (seed + 1) * (1 if n_envs == 1 else 2), 1000.0)
+
+    def learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset[str]) -> trainer.LearnedRun:
+        calls.append("learned")
+        return trainer.LearnedRun(trainer.Rate(300.0 * (seed + 1), 900.0), labels=1, clips=1, rounds=0, waits=0)
+
+    monkeypatch.setattr(trainer, "_plain_ppo", plain)
+    monkeypatch.setattr(trainer, "_learned", learned)
+    assert trainer.main(["--repeats", "3", "--n-envs", "4"]) == 0
+    assert calls == ["plain 1", "plain 4", "learned", "learned", "plain 4", "plain 1", "plain 1", "plain 4", "learned"]
+    out = capsys.readouterr().out
+    assert out.count("ratios 3.00 and 1.50") == 3  # each repeat's learned run against its own baselines
