@@ -367,7 +367,7 @@ def read_runs(path: Path) -> list[dict[str, Any]]:
     """learning-runs.csv back into runs: {env, condition, seed, rows, wall_s}."""
     parsed: list[dict[str, Any]] = []
     for raw in read_csv_rows(path):
-        row: dict[str, Any] = dict(raw)
+        row: dict[str, Any] = raw  # a fresh dict per row: parsed in place
         row["seed"] = int(row["seed"])
         for k in ("env_steps", "episodes", "labels_used", "queries_asked"):
             row[k] = int(row[k])

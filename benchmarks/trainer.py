@@ -327,15 +327,18 @@ def main(argv: list[str] | None = None) -> int:
         # Every other repeat runs the sides in reverse (ABC, CBA, ABC, ...): this machine's speed
         # drifts within minutes, and a fixed order would hand the drift to one side.
         rates: dict[str, Rate] = {}
+        run: LearnedRun | None = None
         for side in SIDES if i % 2 == 0 else SIDES[::-1]:
             if side == "learned":
                 run = _learned(args.steps, seed=i, pace=args.pace, n_envs=n, without=frozenset(args.without))
-                rates[side] = run.rate
-            elif side == "plain 1 env" or n > 1:
-                rates[side] = _plain_ppo(args.steps, seed=i, n_envs=1 if side == "plain 1 env" else n)
+            elif side == "plain 1 env":
+                rates[side] = _plain_ppo(args.steps, seed=i, n_envs=1)
+            elif n > 1:  # with one env, the plain 1-env run is this side too
+                rates[side] = _plain_ppo(args.steps, seed=i, n_envs=n)
+        assert run is not None
         one.append(rates["plain 1 env"])
         same.append(rates.get("plain N envs", one[-1]))
-        learned.append(rates["learned"])
+        learned.append(run.rate)
         waits.append(run.waits)
         print(f"repeat {i + 1}: plain PPO 1 env {one[-1].steps_per_s:.0f} steps/s, {n} envs "
               f"{same[-1].steps_per_s:.0f}; learned reward {n} envs {run.rate.steps_per_s:.0f} "
