@@ -1,13 +1,13 @@
 """Trainer throughput: a full learned-reward run vs plain stable-baselines3 PPO on the true reward.
 
     python -m benchmarks.trainer [--steps 61440] [--repeats 3] [--pace 14] [--n-envs N]
-    python -m benchmarks.trainer --updates 10    # one PPO update: SB3 as it is vs the worker's
+    python -m benchmarks.trainer --updates 10    # one PPO update: SB3 as it is, each lever, the worker's
 
 All sides: HalfCheetah-v5, the same PPO hyperparameters (the env's zoo preset in
 `trainer.config.PPO_PRESETS`, the worker's default), one torch thread, on this machine,
 interleaved (plain 1 env, plain N envs, learned N envs; the next repeat in reverse, as the
 machine's speed drifts). The baselines are
-plain SB3 PPO on SB3's own env stack and its own Adam: one env (the zoo's setting, and the
+plain SB3 PPO on SB3's own env stack, its own Adam and its own update: one env (the zoo's setting, and the
 target's yardstick: the learned run at >= 1.6x it), and the learned run's number of envs
 (>= 1.0x). The learned-reward run is the real worker (`trainer.worker.train_run`) with
 everything as configured by default (N envs, `--n-envs` to change it): reward model in the
@@ -92,14 +92,16 @@ def _plain_ppo(steps: int, seed: int, n_envs: int) -> Rate:
     return _rate(clock.marks)
 
 
-PLAIN_SB3 = {"fused_adam": False, "distribution_checks": True}
-"""The PPOConfig fields on which plain SB3 PPO differs from the worker's: its own Adam and
-torch's default distribution checks."""
+PLAIN_SB3 = {"fused_adam": False, "distribution_checks": True, "compile_loss": False}
+"""The PPOConfig fields on which plain SB3 PPO differs from the worker's: its own Adam, torch's
+default distribution checks and its own PPO.train."""
 
 UPDATE_SIDES = {
     "SB3 as it is": PLAIN_SB3,
-    "fused Adam": {"fused_adam": True, "distribution_checks": True},
-    "the worker's (fused Adam, no distribution checks)": {"fused_adam": True, "distribution_checks": False},
+    "fused Adam": {"fused_adam": True, "distribution_checks": True, "compile_loss": False},
+    "fused Adam, no distribution checks": {"fused_adam": True, "distribution_checks": False, "compile_loss": False},
+    "the worker's (those and the compiled loss)": {"fused_adam": True, "distribution_checks": False,
+                                                    "compile_loss": True},
 }
 
 
@@ -295,8 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-envs", type=int, default=ppo_config("HalfCheetah-v5").n_envs,
                         help="envs of the learned run and of the second baseline (default: the worker's)")
     parser.add_argument("--updates", type=int, metavar="N",
-                        help="instead: time N PPO updates of SB3 as it is, with fused Adam, and as the worker runs "
-                             "them (fused Adam, no distribution checks), interleaved")
+                        help="instead: time N PPO updates of SB3 as it is, with fused Adam, also without "
+                             "distribution checks, and as the worker runs them (those and the compiled loss), "
+                             "interleaved")
     parser.add_argument("--quick", action="store_true", help="a smoke-test size: 6144 steps, 1 repeat")
     parser.add_argument("--without", choices=WITHOUT, action="append", default=[],
                         help="leave a part out of the learned run, to see what it costs (repeatable): labels (no "

@@ -91,14 +91,17 @@ def client(settings: Settings) -> Iterator[TestClient]:
 
 @pytest.fixture
 def torch_defaults() -> Iterator[None]:
-    """Put torch's process-wide settings (threads, distribution checks) back after a test that
-    changes them, as `trainer.rl.ppo.use_torch_settings` does."""
+    """Put torch's process-wide settings (threads, distribution checks, compile threads) back
+    after a test that changes them, as `trainer.rl.ppo.use_torch_settings` does."""
     import torch
+    import torch._inductor.config as inductor_config
 
     threads, checks = torch.get_num_threads(), torch.distributions.Distribution._validate_args
+    compile_threads = inductor_config.compile_threads
     yield
     torch.set_num_threads(threads)
     torch.distributions.Distribution.set_default_validate_args(checks)
+    inductor_config.compile_threads = compile_threads
 
 
 @pytest.fixture(scope="session")

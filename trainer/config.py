@@ -54,6 +54,11 @@ class PPOConfig:
     action distribution: they check and change no number, and cost 6–14 % of a PPO update on
     CPU (docs/benchmarks.md, "Trainer throughput"). Off, a diverged policy is caught at the
     rollout end instead (trainer.rl.ppo.require_finite)."""
+    compile_loss: bool = True
+    """Run PPO's minibatch loss and its backward pass as one torch.compile'd graph
+    (trainer.rl.ppo_update): the same update to float rounding, in about three quarters of the
+    time on CPU, after a compile of seconds at the run's first update (docs/benchmarks.md,
+    "Trainer throughput"). Off: SB3's own PPO.train."""
     device: str = "cpu"
     """The MLP policy is small: the CPU is faster than a GPU round trip."""
     torch_threads: int = 1

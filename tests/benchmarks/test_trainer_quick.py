@@ -51,7 +51,8 @@ def test_the_learned_run_trains_with_the_envs_it_was_given(capsys, monkeypatch) 
 def test_update_timing_compares_sb3_as_it_is_with_the_workers_settings(capsys) -> None:  # type: ignore[no-untyped-def]
     assert trainer.main(["--updates", "1", "--n-envs", "2"]) == 0
     out = capsys.readouterr().out
-    sides = re.findall(r"(SB3 as it is|fused Adam|the worker's \(fused Adam, no distribution checks\)) (\d+) ms \(([\d.]+)\)", out)
+    line = out.split("ratio to SB3 as it is): ", 1)[1].strip()
+    sides = [re.fullmatch(r"(.+) (\d+) ms \(([\d.]+)\)", part).groups() for part in line.split("; ")]  # type: ignore[union-attr]
     assert [name for name, _, _ in sides] == list(trainer.UPDATE_SIDES), out
     base = int(sides[0][1])
     assert base > 0 and float(sides[0][2]) == 1.0
@@ -67,9 +68,16 @@ def test_the_plain_baseline_is_sb3_as_it_is_after_a_learned_run_in_the_same_proc
     from trainer.config import PPOConfig
     from trainer.rl.ppo import use_torch_settings
 
+    from stable_baselines3 import PPO
+
+    from trainer.config import ppo_config
+    from trainer.rl.ppo import ppo_class
+
     use_torch_settings(PPOConfig())  # as train_run leaves the process
     trainer._plain_ppo(steps=1024, seed=0, n_envs=1)
     assert torch.distributions.Distribution._validate_args is True
+    # and its update is SB3's own PPO.train, not the worker's compiled one
+    assert ppo_class(ppo_config("HalfCheetah-v5", trainer.PLAIN_SB3)) is PPO
 
 
 def test_every_other_repeat_runs_the_sides_in_reverse_so_drift_favours_none(capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]

@@ -14,6 +14,7 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from trainer.config import PPOConfig
+from trainer.rl.ppo_update import CompiledLossPPO
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
@@ -38,6 +39,17 @@ def use_torch_settings(config: PPOConfig) -> None:
     whether torch.distributions checks its arguments (torch's own default: on)."""
     torch.set_num_threads(config.torch_threads)
     torch.distributions.Distribution.set_default_validate_args(config.distribution_checks)
+    if config.compile_loss:
+        # Compile in this process: a pool of compile workers would outlive the one compile a
+        # run needs and hold memory beside the clip process.
+        import torch._inductor.config as inductor_config
+
+        inductor_config.compile_threads = 1
+
+
+def ppo_class(config: PPOConfig) -> type[PPO]:
+    """SB3's PPO, or with `compile_loss` its subclass whose update runs compiled."""
+    return CompiledLossPPO if config.compile_loss else PPO
 
 
 def require_finite(model: PPO) -> None:
@@ -70,7 +82,8 @@ def make_ppo(
     `rollout_buffer_class`: SB3's RolloutBuffer unless given (the trainer gives
     trainer.rl.learned_reward.RelabellingRolloutBuffer).
     """
-    model = PPO(
+    extra: dict[str, Any] = {"compile_loss": True} if config.compile_loss else {}
+    model = ppo_class(config)(
         "MlpPolicy",
         env,
         n_steps=max(1, config.n_steps // env.num_envs),
@@ -88,6 +101,7 @@ def make_ppo(
         device=config.device,
         rollout_buffer_class=rollout_buffer_class,
         verbose=0,
+        **extra,
     )
     return without_log_folder(model)
 
@@ -96,8 +110,10 @@ def load_ppo(
     path: Path, env: VecEnv, config: PPOConfig, *, rollout_buffer_class: type[RolloutBuffer] | None = None
 ) -> PPO:
     """A saved PPO (policy, optimizer, step count) on `env`; `rollout_buffer_class` replaces the saved one."""
-    overrides = {} if rollout_buffer_class is None else {"rollout_buffer_class": rollout_buffer_class}
-    return without_log_folder(PPO.load(path, env=env, device=config.device, **overrides))
+    overrides: dict[str, Any] = {} if rollout_buffer_class is None else {"rollout_buffer_class": rollout_buffer_class}
+    if config.compile_loss:  # the config decides, whatever the run was saved with
+        overrides["compile_loss"] = True
+    return without_log_folder(ppo_class(config).load(path, env=env, device=config.device, **overrides))
 
 
 def saved_n_envs(path: Path) -> int:
