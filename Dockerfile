@@ -1,6 +1,7 @@
 # One image for the web app, the trainer and migrations.
 FROM python:3.11-slim-bookworm
-RUN apt-get update && apt-get install -y --no-install-recommends libegl1 libgl1-mesa-dri libgles2 \
+# g++: torch.compile's CPU backend builds PPO's compiled loss with it (trainer/rl/ppo_update.py).
+RUN apt-get update && apt-get install -y --no-install-recommends libegl1 libgl1-mesa-dri libgles2 g++ \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /srv
 COPY pyproject.toml README.md alembic.ini ./

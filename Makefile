@@ -17,9 +17,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[test]"
 	touch $(STAMP)
 
-# Off-screen MuJoCo rendering needs Mesa's EGL (llvmpipe without a GPU, NVIDIA's driver with one).
+# Off-screen MuJoCo rendering needs Mesa's EGL (llvmpipe without a GPU, NVIDIA's driver with one);
+# torch.compile's CPU backend builds PPO's compiled loss with a C++ compiler (trainer/rl/ppo_update.py).
+SYSTEM_APT := libegl1 libgl1-mesa-dri g++
 system-deps:
-	@dpkg -s libegl1 libgl1-mesa-dri >/dev/null 2>&1 || { apt-get update -q && $(APT) libegl1 libgl1-mesa-dri; }
+	@dpkg -s $(SYSTEM_APT) >/dev/null 2>&1 || { apt-get update -q && $(APT) $(SYSTEM_APT); }
 
 # The page tests drive Debian's Chromium headless; the suite runs on PostgreSQL as well as
 # SQLite; docker-compose (the client only) validates docker-compose.yml.

@@ -178,8 +178,8 @@ class LearnedRun:
 SIDES = ("plain 1 env", "plain N envs", "learned")
 """The sides of a repeat, in the order of the even repeats (the odd ones run them in reverse)."""
 
-WITHOUT = ("labels", "retraining", "clips")
-"""Parts `--without` can leave out of the learned run, to see what each costs."""
+WITHOUT = ("labels", "retraining", "clips", "compiled-loss")
+"""Parts `--without` can leave out of the learned run, to see what each costs or gives."""
 
 
 class _NoClipProcess:
@@ -236,7 +236,8 @@ def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset
             condition = RatingCondition(n_classes=4)
             experiment = Experiment(name="bench", env_id="HalfCheetah-v5", flow="open",
                                     conditions=dump_conditions([condition]), total_steps=steps,
-                                    trainer_config={"ppo": {"n_envs": n_envs}})
+                                    trainer_config={"ppo": {"n_envs": n_envs,
+                                                            "compile_loss": "compiled-loss" not in without}})
             session.add(experiment)
             session.flush()
             run = create_run(session, experiment=experiment, condition=condition, seed=seed)
@@ -304,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--without", choices=WITHOUT, action="append", default=[],
                         help="leave a part out of the learned run, to see what it costs (repeatable): labels (no "
                              "rater), retraining (labels never retrain the model), clips (no clip process, so "
-                             "no queries and no labels)")
+                             "no queries and no labels), compiled-loss (SB3's own PPO.train)")
     args = parser.parse_args(argv)
     if args.quick:
         args.steps, args.repeats = 6144, 1

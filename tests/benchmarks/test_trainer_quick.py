@@ -29,23 +29,30 @@ def test_quick_trainer_benchmark_prints_every_side_and_both_ratios(capsys) -> No
     assert re.search(r"asks that found no clip ready after the rater's first minute: \d+ \(per repeat; target 0\)", out)
 
 
-def test_the_learned_run_trains_with_the_envs_it_was_given(capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+def test_the_learned_run_trains_with_the_envs_and_the_update_it_was_given(capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     from trainer import worker
 
     seen: list[int] = []
-    original = worker.make_vec_env
+    compiled: list[bool] = []
+    original, original_ppo = worker.make_vec_env, worker.make_ppo
 
     def counting(*args, **kwargs):  # type: ignore[no-untyped-def]
         seen.append(kwargs["n_envs"])
         return original(*args, **kwargs)
 
+    def recording(env, config, **kwargs):  # type: ignore[no-untyped-def]
+        compiled.append(config.compile_loss)
+        return original_ppo(env, config, **kwargs)
+
     monkeypatch.setattr(worker, "make_vec_env", counting)
-    assert trainer.main(["--quick", "--without", "clips", "--n-envs", "2"]) == 0
+    monkeypatch.setattr(worker, "make_ppo", recording)
+    assert trainer.main(["--quick", "--without", "clips", "--without", "compiled-loss", "--n-envs", "2"]) == 0
     out = capsys.readouterr().out
     assert seen == [2]
+    assert compiled == [False]  # --without compiled-loss: SB3's own update in the learned run
     # The one clip is the finished policy's video, which the worker renders itself.
     assert re.search(r"\(0 labels, 1 clips, 0 retraining rounds swapped in;", out), out
-    assert "learned-reward run, 2 envs (without clips)" in out
+    assert "learned-reward run, 2 envs (without clips, compiled-loss)" in out
 
 
 def test_update_timing_compares_sb3_as_it_is_with_the_workers_settings(capsys) -> None:  # type: ignore[no-untyped-def]
