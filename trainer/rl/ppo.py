@@ -82,7 +82,6 @@ def make_ppo(
     `rollout_buffer_class`: SB3's RolloutBuffer unless given (the trainer gives
     trainer.rl.learned_reward.RelabellingRolloutBuffer).
     """
-    extra: dict[str, Any] = {"compile_loss": True} if config.compile_loss else {}
     model = ppo_class(config)(
         "MlpPolicy",
         env,
@@ -101,7 +100,6 @@ def make_ppo(
         device=config.device,
         rollout_buffer_class=rollout_buffer_class,
         verbose=0,
-        **extra,
     )
     return without_log_folder(model)
 
@@ -111,7 +109,7 @@ def load_ppo(
 ) -> PPO:
     """A saved PPO (policy, optimizer, step count) on `env`; `rollout_buffer_class` replaces the saved one."""
     overrides: dict[str, Any] = {} if rollout_buffer_class is None else {"rollout_buffer_class": rollout_buffer_class}
-    if config.compile_loss:  # the config decides, whatever the run was saved with
+    if config.compile_loss:  # the config decides, not a fallback the saved run had made
         overrides["compile_loss"] = True
     return without_log_folder(ppo_class(config).load(path, env=env, device=config.device, **overrides))
 

@@ -83,6 +83,7 @@ def ppo_loss(
 
 STATS = ("policy_gradient_loss", "value_loss", "entropy_loss", "clip_fraction", "approx_kl")
 """What `ppo_loss`'s second tensor holds, in order (SB3's train/* log keys)."""
+_KL = STATS.index("approx_kl")
 
 
 class CompiledLossPPO(PPO):
@@ -148,10 +149,10 @@ class CompiledLossPPO(PPO):
                 loss, stats = self._minibatch_loss(batch, coefficients)
                 epoch_stats.append(stats)
                 # SB3's early stop: its KL check comes before the step, on this minibatch.
-                if self.target_kl is not None and float(stats[4]) > 1.5 * self.target_kl:
+                if self.target_kl is not None and float(stats[_KL]) > 1.5 * self.target_kl:
                     continue_training = False
                     if self.verbose >= 1:
-                        print(f"Early stopping at step {epoch} due to reaching max kl: {float(stats[4]):.2f}")
+                        print(f"Early stopping at step {epoch} due to reaching max kl: {float(stats[_KL]):.2f}")
                     break
                 self.policy.optimizer.zero_grad()
                 loss.backward()
@@ -168,9 +169,10 @@ class CompiledLossPPO(PPO):
         """SB3's train/* log entries: means over the update, approx_kl over its last epoch."""
         # float64 means, as SB3 takes them of the per-minibatch floats.
         means = torch.stack(all_stats).double().mean(dim=0).tolist() if all_stats else [float("nan")] * len(STATS)
-        for name, value in zip(STATS[:4], means[:4]):
-            self.logger.record(f"train/{name}", value)
-        kl = torch.stack(last_epoch)[:, 4].double().mean().item() if last_epoch else float("nan")
+        for name, value in zip(STATS, means):
+            if name != "approx_kl":
+                self.logger.record(f"train/{name}", value)
+        kl = torch.stack(last_epoch)[:, _KL].double().mean().item() if last_epoch else float("nan")
         self.logger.record("train/approx_kl", kl)
         self.logger.record("train/loss", loss.item())
         self.logger.record("train/explained_variance", explained_variance(
