@@ -71,14 +71,10 @@ def test_the_plain_baseline_is_sb3_as_it_is_after_a_learned_run_in_the_same_proc
     """The worker turns torch's distribution checks off process-wide; the next plain SB3 run of
     the benchmark (same process) must not inherit that, or its baseline would be faster than SB3."""
     import torch
-
-    from trainer.config import PPOConfig
-    from trainer.rl.ppo import use_torch_settings
-
     from stable_baselines3 import PPO
 
-    from trainer.config import ppo_config
-    from trainer.rl.ppo import ppo_class
+    from trainer.config import PPOConfig, ppo_config
+    from trainer.rl.ppo import ppo_class, use_torch_settings
 
     use_torch_settings(PPOConfig())  # as train_run leaves the process
     trainer._plain_ppo(steps=1024, seed=0, n_envs=1)

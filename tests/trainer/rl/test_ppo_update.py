@@ -17,7 +17,8 @@ from trainer.rl import ppo_update
 from trainer.rl.ppo import load_ppo, make_ppo, policy_kwargs, ppo_class, without_log_folder
 from trainer.rl.ppo_update import CompiledLossPPO
 
-SETTINGS = dict(n_steps=64, batch_size=16, n_epochs=3, learning_rate=1e-3, seed=0, device="cpu", verbose=0)
+SETTINGS: dict[str, Any] = {"n_steps": 64, "batch_size": 16, "n_epochs": 3, "learning_rate": 1e-3, "seed": 0,
+                             "device": "cpu", "verbose": 0}
 
 
 def learned(algorithm: type[PPO], steps: int = 128, **kwargs: Any) -> PPO:
