@@ -98,10 +98,9 @@ default distribution checks and its own PPO.train."""
 
 UPDATE_SIDES = {
     "SB3 as it is": PLAIN_SB3,
-    "fused Adam": {"fused_adam": True, "distribution_checks": True, "compile_loss": False},
-    "fused Adam, no distribution checks": {"fused_adam": True, "distribution_checks": False, "compile_loss": False},
-    "the worker's (those and the compiled loss)": {"fused_adam": True, "distribution_checks": False,
-                                                    "compile_loss": True},
+    "fused Adam": {**PLAIN_SB3, "fused_adam": True},
+    "fused Adam, no distribution checks": {**PLAIN_SB3, "fused_adam": True, "distribution_checks": False},
+    "the worker's (those and the compiled loss)": {},  # PPOConfig's own defaults
 }
 
 

@@ -78,7 +78,7 @@ def ppo_loss(
         clip_fraction = torch.mean((torch.abs(ratio - 1) > clip_range).float())
         log_ratio = log_prob - old_log_prob
         approx_kl = torch.mean((torch.exp(log_ratio) - 1) - log_ratio)
-        stats = torch.stack([policy_loss, value_loss, entropy_loss, clip_fraction, approx_kl]).detach()
+        stats = torch.stack([policy_loss, value_loss, entropy_loss, clip_fraction, approx_kl])
     return loss, stats
 
 
@@ -105,17 +105,19 @@ class CompiledLossPPO(PPO):
         return [*super()._excluded_save_params(), "_loss"]
 
     def _loss_function(self) -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
-        if getattr(self, "_loss", None) is None:
+        if self._loss is None:  # __init__ (which load() calls too) sets it
             self._loss = torch.compile(ppo_loss) if self.compile_loss else ppo_loss
-        assert self._loss is not None
         return self._loss
 
-    def _minibatch_loss(self, batch: RolloutBufferSamples, c: LossCoefficients) -> tuple[torch.Tensor, torch.Tensor]:
+    def _minibatch_loss(
+        self, batch: RolloutBufferSamples, scalars: tuple[Any, ...]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`ppo_loss` of `batch`; `scalars` are the update's LossCoefficients as a tuple."""
         actions = batch.actions
         if isinstance(self.action_space, spaces.Discrete):
             actions = actions.long().flatten()
         args = (self.policy, batch.observations, actions, batch.old_values, batch.old_log_prob,
-                batch.advantages, batch.returns, *dataclasses.astuple(c))
+                batch.advantages, batch.returns, *scalars)
         loss_function = self._loss_function()
         if loss_function is ppo_loss:
             return ppo_loss(*args)
@@ -139,6 +141,7 @@ class CompiledLossPPO(PPO):
             vf_coef=float(self.vf_coef),
             normalize_advantage=self.normalize_advantage,
         )
+        scalars = dataclasses.astuple(coefficients)  # once per update, not per minibatch
         parameters = list(self.policy.parameters())
         epoch_stats: list[torch.Tensor] = []
         all_stats: list[torch.Tensor] = []
@@ -147,7 +150,7 @@ class CompiledLossPPO(PPO):
         for epoch in range(self.n_epochs):
             epoch_stats = []
             for batch in self.rollout_buffer.get(self.batch_size):
-                loss, stats = self._minibatch_loss(batch, coefficients)
+                loss, stats = self._minibatch_loss(batch, scalars)
                 epoch_stats.append(stats)
                 # SB3's early stop: its KL check comes before the step, on this minibatch.
                 if self.target_kl is not None and float(stats[_KL]) > 1.5 * self.target_kl:
