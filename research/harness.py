@@ -18,18 +18,18 @@ def free_port() -> int:
 
 def record_segment(env_id: str = "HalfCheetah-v5", steps: int = 30, seed: int = 0) -> SegmentData:
     """A real segment of random behaviour, with the states to re-render it."""
-    import gymnasium as gym
     import numpy as np
 
+    from trainer.rl.envs import make_env, mujoco_model_data
     from trainer.rl.segments import SegmentData
 
-    env = gym.make(env_id)
+    env = make_env(env_id)
     obs, _ = env.reset(seed=seed)
     env.action_space.seed(seed)
     rows = []
     total = 0.0
     for _ in range(steps):
-        data = env.unwrapped.data  # type: ignore[attr-defined]
+        data = mujoco_model_data(env)[1]
         qpos, qvel = data.qpos.copy(), data.qvel.copy()
         action = env.action_space.sample()
         next_obs, reward, *_ = env.step(action)

@@ -31,7 +31,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from trainer.rl.envs import route_mujoco_warnings
+from trainer.rl.envs import make_env, route_mujoco_warnings
 
 DEFAULT_ENVS = ("HalfCheetah-v5", "Walker2d-v5", "Hopper-v5", "Swimmer-v5", "Ant-v5")
 
@@ -116,7 +116,7 @@ def train_ppo(env_id: str, env_kwargs: dict[str, Any], *, steps: int, seed: int)
 
     from trainer.rl.ppo import without_log_folder
 
-    env = Monitor(gym.make(env_id, **env_kwargs))
+    env = Monitor(make_env(env_id, env_kwargs))
     env.reset(seed=seed)
     model = without_log_folder(PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0))
     model.learn(total_timesteps=steps)
@@ -133,7 +133,7 @@ def load_expert(run_dir: Path, env_id: str, env_kwargs: dict[str, Any]) -> Polic
     stats = run_dir / "vecnormalize.pkl"
     normalize: VecNormalize | None = None
     if stats.exists():
-        normalize = VecNormalize.load(str(stats), DummyVecEnv([lambda: gym.make(env_id, **env_kwargs)]))
+        normalize = VecNormalize.load(str(stats), DummyVecEnv([lambda: make_env(env_id, env_kwargs)]))
         normalize.training = False
 
     def policy(obs: np.ndarray) -> np.ndarray:
@@ -161,7 +161,7 @@ def measure(
     env_kwargs = dict(env_kwargs or {})
     quantile_levels = [5, 25, 50, 75, 95]
 
-    env = gym.make(env_id, **env_kwargs)
+    env = make_env(env_id, env_kwargs)
     env.action_space.seed(seed)
     random_episodes = collect_episodes(env, lambda _obs: env.action_space.sample(), n_steps=eval_steps, seed=seed)
     random_means = segment_means(random_episodes, segment_steps, min_steps)

@@ -79,6 +79,10 @@ DEFAULT_RANGES: dict[str, RatingRange] = {
     "Hopper-v5": RatingRange(lo=-0.784, hi=2.410),
     "Swimmer-v5": RatingRange(lo=-0.204, hi=0.105),
     "Ant-v5": RatingRange(lo=-0.794, hi=0.225),
+    # The paper's own rule for DeepMind Control, which pays [0, 1] a step: "the maximum possible
+    # reward range for a segment", evenly divided (a k-step segment rates on [0, k]).
+    "dm_control/walker-walk-v0": RatingRange(lo=0.0, hi=1.0),
+    "dm_control/quadruped-walk-v0": RatingRange(lo=0.0, hi=1.0),
 }
 
 

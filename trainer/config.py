@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from app.environments import is_dm_control
 from trainer.rl.configs import RenderConfig, RewardModelConfig
 
 T = TypeVar("T")
@@ -95,6 +96,14 @@ PPO_PRESETS: dict[str, dict[str, Any]] = {
         clip_range=0.1, ent_coef=0.000585045, vf_coef=0.871923, max_grad_norm=1.0,
         normalize_observations=True, normalize_reward=True,
     ),
+    # The RbRL paper's DeepMind Control runs take BPref's PrefPPO settings (its walker_walk
+    # scripts: 32 envs of 500 steps, minibatch 64, lr 5e-5, GAE λ 0.92, clip 0.4, no entropy
+    # bonus, three layers of 256, normalised observations). BPref anneals the clip range from
+    # 0.4; PPOConfig's is constant.
+    "bpref-dmc": dict(
+        n_steps=16_000, n_envs=32, batch_size=64, n_epochs=10, learning_rate=5e-5, gamma=0.99, gae_lambda=0.92,
+        clip_range=0.4, ent_coef=0.0, net_arch=(256, 256, 256), normalize_observations=True, normalize_reward=True,
+    ),
     # The zoo's untuned MuJoCo entry (Ant): SB3's defaults with normalisation; Swimmer adds γ.
     "zoo-mujoco": dict(normalize_observations=True, normalize_reward=True),
     "zoo-swimmer": dict(gamma=0.9999, normalize_observations=True, normalize_reward=True),
@@ -103,7 +112,10 @@ _PRESET_BY_ENV = {"HalfCheetah": "zoo-halfcheetah", "Hopper": "zoo-hopper", "Wal
 
 
 def default_ppo_preset(env_id: str) -> str:
-    """The zoo preset for an env id ("HalfCheetah-v5" -> "zoo-halfcheetah"); "zoo-mujoco" otherwise."""
+    """The zoo preset for an env id ("HalfCheetah-v5" -> "zoo-halfcheetah"), BPref's for DeepMind
+    Control ("dm_control/walker-walk-v0" -> "bpref-dmc"); "zoo-mujoco" otherwise."""
+    if is_dm_control(env_id):
+        return "bpref-dmc"
     return _PRESET_BY_ENV.get(env_id.split("-")[0], "zoo-mujoco")
 
 

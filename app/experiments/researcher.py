@@ -71,12 +71,14 @@ def check_env_id(env_id: str) -> Any:
     """The gymnasium spec of a registered MuJoCo env id, else ValueError with gymnasium's reason."""
     import gymnasium  # deferred: registering envs costs a little, and only this form needs it
 
+    from app.environments import is_mujoco_env, register_envs
+
+    register_envs()
     try:
         spec = gymnasium.spec(env_id)
     except gymnasium.error.Error as exc:
         raise ValueError(f"unknown gymnasium environment: {exc}") from None
-    entry = spec.entry_point if isinstance(spec.entry_point, str) else getattr(spec.entry_point, "__module__", "")
-    if "mujoco" not in str(entry):
+    if not is_mujoco_env(env_id, spec.entry_point):
         raise ValueError(f"{env_id} is not a MuJoCo environment; clips are rendered from MuJoCo states")
     return spec
 

@@ -1,4 +1,4 @@
-"""Gymnasium MuJoCo environments as the trainer uses them."""
+"""Gymnasium MuJoCo environments as the trainer uses them: gymnasium's own and DeepMind Control's."""
 
 from __future__ import annotations
 
@@ -8,8 +8,11 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
+from gymnasium.wrappers import FlattenObservation
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
+
+from app.environments import register_envs
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +30,26 @@ def route_mujoco_warnings() -> None:
     mujoco.set_mju_user_warning(_mujoco_warning)
 
 
+def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
+    """The env as every part of the trainer sees it: DeepMind Control's named observations
+    (a Dict) flattened into one vector, as PPO and the reward model take them."""
+    register_envs()
+    env = gym.make(env_id, **(env_kwargs or {}))
+    if isinstance(env.observation_space, gym.spaces.Dict):
+        env = FlattenObservation(env)
+    return env
+
+
+def mujoco_model_data(env: gym.Env) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """The env's raw MuJoCo model and state. gymnasium's tasks hold them as `model` / `data`;
+    dm_control's behind its physics (`physics.model.ptr`). Both keep one MjData for the env's life."""
+    unwrapped = env.unwrapped
+    physics = getattr(unwrapped, "physics", None)
+    if physics is not None:
+        return physics.model.ptr, physics.data.ptr
+    return unwrapped.model, unwrapped.data  # type: ignore[attr-defined]
+
+
 class PhysicsStateInfo(gym.Wrapper):
     """Puts the MuJoCo state the action was taken in (`qpos`, `qvel`) into `info`.
 
@@ -35,7 +58,7 @@ class PhysicsStateInfo(gym.Wrapper):
     """
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        data = self.env.unwrapped.data  # type: ignore[attr-defined]
+        data = mujoco_model_data(self.env)[1]
         qpos, qvel = data.qpos.copy(), data.qvel.copy()
         obs, reward, terminated, truncated, info = self.env.step(action)
         info["qpos"], info["qvel"] = qpos, qvel
@@ -44,7 +67,7 @@ class PhysicsStateInfo(gym.Wrapper):
 
 def env_dt(env_id: str, env_kwargs: dict[str, Any] | None = None) -> float:
     """Seconds of simulated time per env step (frame_skip × timestep)."""
-    env = gym.make(env_id, **(env_kwargs or {}))
+    env = make_env(env_id, env_kwargs)
     try:
         return float(env.unwrapped.dt)  # type: ignore[attr-defined]
     finally:
@@ -64,7 +87,7 @@ def make_vec_env(env_id: str, env_kwargs: dict[str, Any], *, seed: int, n_envs: 
 
     def make(rank: int):  # type: ignore[no-untyped-def]
         def _init() -> gym.Env:
-            env = Monitor(gym.make(env_id, **env_kwargs))
+            env = Monitor(make_env(env_id, env_kwargs))
             env.reset(seed=seed + rank)
             env.action_space.seed(seed + rank)
             return env

@@ -23,11 +23,11 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import av  # noqa: E402
-import gymnasium  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from trainer.rl.configs import RenderConfig  # noqa: E402
+from trainer.rl.envs import make_env, mujoco_model_data  # noqa: E402
 
 __all__ = [
     "EncodedClip",
@@ -147,11 +147,10 @@ class SegmentRenderer:
     ) -> None:
         self._config = config
         self._renderer: mujoco.Renderer | None = None
-        self._env = gymnasium.make(env_id, **(env_kwargs or {}))
+        self._env = make_env(env_id, env_kwargs)
         try:
             unwrapped = self._env.unwrapped
-            self._model: mujoco.MjModel = unwrapped.model  # type: ignore[attr-defined]
-            self._data: mujoco.MjData = unwrapped.data  # type: ignore[attr-defined]
+            self._model, self._data = mujoco_model_data(self._env)
             self._dt = float(unwrapped.dt)  # type: ignore[attr-defined]
             self._stride = frame_stride(self._dt, config.max_fps)
             self._fps = _stride_fps(self._dt, self._stride)

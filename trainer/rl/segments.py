@@ -11,6 +11,8 @@ import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
+from trainer.rl.envs import mujoco_model_data
+
 
 @dataclass(frozen=True)
 class SegmentData:
@@ -64,8 +66,8 @@ class SegmentRecorder(VecEnvWrapper):
         self.segment_steps = segment_steps
         self.pool: deque[SegmentData] = deque(maxlen=pool_size)
         self.steps_seen = steps_seen
-        # Fixed for an env's life: gymnasium's MujocoEnv resets its MjData in place.
-        self._physics = [env.unwrapped.data for env in base.envs]  # type: ignore[attr-defined]
+        # Fixed for an env's life: gymnasium's MujocoEnv and dm_control reset their MjData in place.
+        self._physics = [mujoco_model_data(env)[1] for env in base.envs]
         n, k = venv.num_envs, segment_steps
         obs_dim = int(np.prod(venv.observation_space.shape or ()))
         act_dim = int(np.prod(venv.action_space.shape or ()))
