@@ -403,9 +403,12 @@ def _run_with_teacher(config: SyntheticConfig, workdir: Path, stop: threading.Ev
         finished = threading.Event()
         answered_before = _answers_given(factory, study.run_id)
         teacher_rng = np.random.default_rng([config.seed, answered_before])
+        # Answers the teacher may have given by now: moved only by the gate, at a rollout end
+        # once every query asked is queued, so it answers the same queries on any machine.
+        opened = answered_before
 
         def allowance() -> int:
-            return config.labels_allowed(_run_steps(factory, study.run_id)) - answered_before
+            return opened - answered_before
 
         outcome: dict[str, TeacherStats] = {}
 
@@ -417,12 +420,23 @@ def _run_with_teacher(config: SyntheticConfig, workdir: Path, stop: threading.Ev
 
         def gate(loop: Any, steps: int) -> None:
             """Hold the learner at a rollout end until the teacher has given what is due by now,
-            or has nothing left to answer: labels come at the same env steps on any machine."""
+            or has nothing left to answer: labels come at the same env steps on any machine.
+            The teacher starts only once the clip process has queued every query asked: which
+            clips were ready when it looked would otherwise decide what it answered."""
+            nonlocal opened
             due = config.labels_allowed(steps)
-            while not stop.is_set() and teacher.is_alive() and _answers_given(factory, study.run_id) < due:
+            if _answers_given(factory, study.run_id) >= due:
+                return
+            while not stop.is_set() and loop.clips.in_flight > 0:
                 if not loop.clips.alive:
                     raise RuntimeError("the clip process has stopped: no queries can come")
-                if loop.clips.in_flight == 0 and _open_queries(factory, study.run_id) == 0:
+                time.sleep(0.02)
+            opened = due
+            while not stop.is_set() and teacher.is_alive() and (given := _answers_given(factory, study.run_id)) < due:
+                if not loop.clips.alive:
+                    raise RuntimeError("the clip process has stopped: no queries can come")
+                # A round larger than the queue asks the rest at once; an empty pool ends it.
+                if loop.clips.in_flight == 0 and _open_queries(factory, study.run_id) == 0 and loop.ask(due - given) == 0:
                     return
                 time.sleep(0.02)
 

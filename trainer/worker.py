@@ -24,7 +24,6 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 from sqlalchemy.orm import Session, sessionmaker
@@ -42,6 +41,7 @@ from trainer.heartbeat import Heartbeat
 from trainer.rl.envs import (
     PhysicsStateInfo,
     env_dt,
+    make_env,
     make_vec_env,
     obs_act_dims,
     segment_steps_for,
@@ -367,20 +367,28 @@ class FeedbackLoop:
     def _top_up_queries(self, session: Session) -> None:
         pending = store.pending_query_count(session, run_id=self.run_id)
         needed = self.config.queue_size - pending - self.clips.in_flight
-        if needed <= 0:
-            return
+        if needed > 0:
+            self._queue(session, needed)
+
+    def ask(self, n: int) -> int:
+        """Queue `n` more queries at once, past the queue's size, while the pool lasts; the number
+        queued. For a synthetic teacher whose round is larger than the queue (research/synthetic.py):
+        its labels then come at the env step the round opens, whatever the rollout's length."""
+        with session_scope(self.session_factory) as session:
+            return self._queue(session, n)
+
+    def _queue(self, session: Session, needed: int) -> int:
         if self.config.feedback_kind == "rating":
-            self._queue_ratings(session, needed)
-        else:
-            self._queue_preferences(session, needed)
+            return self._queue_ratings(session, needed)
+        return self._queue_preferences(session, needed)
 
     def _member_returns(self, segments: list[SegmentData]) -> np.ndarray:
         return self.ensemble.member_segment_returns(*stack_segments(segments))  # (M, N)
 
-    def _queue_ratings(self, session: Session, needed: int) -> None:
+    def _queue_ratings(self, session: Session, needed: int) -> int:
         needed = min(needed, len(self.recorder.pool))
         if needed == 0:
-            return
+            return 0
         offset, candidates = self.recorder.newest(needed * self.config.candidates_multiple)
         selection = self.config.query_selection
         if selection == "uniform":
@@ -398,11 +406,12 @@ class FeedbackLoop:
         segments = self.recorder.take([offset + int(i) for i in chosen])
         for segment, score in zip(segments, scores[chosen]):
             self.clips.submit(ClipJob("rating", (segment,), float(score)))
+        return len(segments)
 
-    def _queue_preferences(self, session: Session, needed: int) -> None:
+    def _queue_preferences(self, session: Session, needed: int) -> int:
         needed = min(needed, len(self.recorder.pool) // 2)
         if needed == 0:
-            return
+            return 0
         offset, candidates = self.recorder.newest(2 * needed * self.config.candidates_multiple)
         # Random disjoint pairs of candidates; disagreement ranks them.
         order = self.rng.permutation(len(candidates))
@@ -419,6 +428,7 @@ class FeedbackLoop:
         segments = self.recorder.take(flat)
         for k, score in enumerate(scores[chosen]):
             self.clips.submit(ClipJob("preference", (segments[2 * k], segments[2 * k + 1]), float(score)))
+        return len(chosen)
 
     # -- metrics ------------------------------------------------------------------------
 
@@ -454,7 +464,7 @@ class _FeedbackCallback(BaseCallback):
 
 def record_policy(model: PPO, config: RunConfig, *, seconds: float) -> SegmentData:
     """A deterministic rollout of the policy from a fresh episode, with the states to render it."""
-    env = PhysicsStateInfo(gym.make(config.env_id, **config.env_kwargs))
+    env = PhysicsStateInfo(make_env(config.env_id, config.env_kwargs))
     obs, _ = env.reset(seed=config.seed + 10_000)
     steps = segment_steps_for(seconds, float(env.unwrapped.dt))  # type: ignore[attr-defined]
     # The policy learnt on normalised observations: show it the same, with the stats frozen.

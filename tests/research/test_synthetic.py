@@ -66,6 +66,22 @@ def test_in_process_and_http_teachers_give_the_same_labels_to_the_same_loop(
     assert [r.reward_loss for r in store.rounds] == pytest.approx([r.reward_loss for r in http.rounds])
 
 
+def test_the_same_run_repeats_row_for_row(rating_runs: dict[str, SyntheticResult], tmp_path: Path) -> None:
+    # The same config run again: every figure but the clock's is the same, though the teacher's
+    # thread, the clip process and the learner race each other differently each time.
+    again = run_synthetic(SyntheticConfig(feedback="rating", n_classes=3, **TINY), tmp_path)
+
+    def figures(result: SyntheticResult) -> str:
+        rows = [{k: v for k, v in asdict(r).items() if k != "wall_s"} for r in result.rows]
+        rounds = [{k: v for k, v in asdict(r).items() if k != "train_s"} for r in result.rounds]
+        # NaN never equals itself: compare as JSON, where NaN is a word.
+        return json.dumps({"rows": rows, "rounds": rounds})
+
+    first = rating_runs["store"]
+    assert len(first.rows) == 6 and len(first.rounds) >= 2
+    assert figures(again) == figures(first)
+
+
 @pytest.mark.parametrize("which", ["rating", "preference"])
 def test_answers_follow_the_schedule_in_env_steps(
     which: str, rating_runs: dict[str, SyntheticResult], preference_run: SyntheticResult
