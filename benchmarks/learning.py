@@ -599,6 +599,11 @@ def learning_curves(runs: Sequence[dict[str, Any]], bin_steps: int) -> dict[tupl
     return curves
 
 
+def env_slug(env_id: str) -> str:
+    """An env id as a file name: "dm_control/walker-walk-v0" -> "dm_control-walker-walk-v0"."""
+    return env_id.replace("/", "-")
+
+
 def plot(runs: Sequence[dict[str, Any]], out_dir: Path, *, bin_steps: int) -> list[Path]:
     """learning-<env>.png per env: mean ± SE over seeds of the ground-truth return.
 
@@ -645,7 +650,7 @@ def plot(runs: Sequence[dict[str, Any]], out_dir: Path, *, bin_steps: int) -> li
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7 if suffix else 8, ncol=2 if not suffix else 1, loc="best")
             fig.tight_layout()
-            path = out_dir / f"learning-{env}{suffix}.png"
+            path = out_dir / f"learning-{env_slug(env)}{suffix}.png"
             path.parent.mkdir(parents=True, exist_ok=True)
             fig.savefig(path)
             plt.close(fig)
@@ -828,7 +833,7 @@ def markdown_section(
         if claim is not None:
             lines += ["", claim_text(claim)]
         lines.append("")
-        for image in (p for p in images if p.name in (f"learning-{env}.png", f"learning-{env}-options.png")):
+        for image in (p for p in images if p.name in (f"learning-{env_slug(env)}.png", f"learning-{env_slug(env)}-options.png")):
             rel = os.path.relpath(image, markdown_path.parent)
             what = "with reward-model options" if image.stem.endswith("-options") else "learning curves"
             lines += [f"![{env} {what}]({rel})", ""]
@@ -934,6 +939,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "(research.teachers.RatingNoise.scale_window; repeatable)",
     )
     p.add_argument("--terminate", action="store_true", help="keep Walker2d/Hopper's own early termination")
+    p.add_argument("--progress-every", type=float, default=60.0, metavar="S",
+                   help="print each run in progress (steps, labels, return, time left) every S seconds; 0: never")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2, the cores here)")
     p.add_argument("--out", type=Path, help="where the CSVs and PNGs go (default docs/, or data/learning-quick)")
     p.add_argument("--markdown", type=Path, help="file whose Learning section to write (default docs/benchmarks.md)")
@@ -1060,6 +1067,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 loads.append(os.getloadavg()[0])
 
         threading.Thread(target=sample_load, daemon=True).start()
+        if args.progress_every > 0:
+            from benchmarks.progress import watch
+
+            threading.Thread(
+                target=watch, daemon=True, name="progress",
+                args=(configs, lambda c: run_dir(work, c), lambda c: f"{c.env_id} {condition_of(c)} seed {c.seed}"),
+                kwargs=dict(every_s=args.progress_every, stop=sampling, write=lambda line: print(line, flush=True)),
+            ).start()
 
         def on_done(result: dict[str, Any], n_done: int, n_total: int) -> None:
             done.append(result)
