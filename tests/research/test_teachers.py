@@ -212,8 +212,19 @@ def test_invalid_settings_are_refused() -> None:
         oracle_rating(np.array([0.0]), 1, 1, RatingRange(0.0, 1.0))
 
 
-def test_default_ranges_cover_the_five_envs() -> None:
-    assert set(DEFAULT_RANGES) == {"HalfCheetah-v5", "Walker2d-v5", "Hopper-v5", "Swimmer-v5", "Ant-v5"}
+def test_default_ranges_cover_the_five_envs_and_the_papers_tasks() -> None:
+    assert set(DEFAULT_RANGES) == {
+        "HalfCheetah-v5", "Walker2d-v5", "Hopper-v5", "Swimmer-v5", "Ant-v5",
+        "dm_control/walker-walk-v0", "dm_control/quadruped-walk-v0",
+    }
+
+
+def test_deepmind_control_segments_rate_on_their_whole_possible_return() -> None:
+    # The paper's rule: a 50-step segment can earn 0 to 50; n classes divide that evenly.
+    walker = DEFAULT_RANGES["dm_control/walker-walk-v0"]
+    returns = np.array([0.0, 9.99, 10.0, 24.9, 49.9, 50.0])
+    assert oracle_rating(returns, 50, 5, walker).tolist() == [0, 0, 1, 2, 4, 4]
+    assert oracle_rating(returns, 50, 2, walker).tolist() == [0, 0, 0, 0, 1, 1]
 
 
 def test_range_measurement_cuts_segments_like_the_trainer() -> None:
