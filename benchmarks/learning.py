@@ -410,6 +410,29 @@ def _largest_class_share(run: dict[str, Any]) -> float:
     return max(counts) / sum(counts) if sum(counts) else math.nan
 
 
+ONE_CLASS_SHARE = 0.9
+"""A round "says one thing" when this share or more of its new labels fall in one class."""
+CLASS_SPREAD_GOAL = 0.25
+"""The class-spread goal (docs/benchmarks.md, "Learning"): at most this share of an env's rating
+rounds say one thing."""
+
+
+def one_class_rounds(run: dict[str, Any]) -> tuple[int, int]:
+    """(rounds whose new labels fall ONE_CLASS_SHARE or more in one class, rounds with new labels)
+    of a rating run; a round's new labels are the difference of consecutive `class_counts`."""
+    previous: np.ndarray | None = None
+    one_class = total = 0
+    for round_ in run.get("rounds") or []:
+        counts = np.array([int(c) for c in str(round_["class_counts"]).split()])
+        new = counts - previous if previous is not None else counts
+        previous = counts
+        if new.sum() <= 0:
+            continue
+        total += 1
+        one_class += int(new.max() >= ONE_CLASS_SHARE * new.sum())
+    return one_class, total
+
+
 def _first_return(rows: Sequence[dict[str, Any]]) -> float:
     first = next((r for r in rows if r["episodes"] > 0 and not math.isnan(r["true_return"])), None)
     return first["true_return"] if first else math.nan
@@ -461,6 +484,9 @@ def summarize(runs: Sequence[dict[str, Any]], *, episodes: int) -> list[dict[str
                 "largest_class": _mean_se([_largest_class_share(r) for r in members])[0]
                 if condition.startswith("rating-")
                 else math.nan,
+                "one_class_rounds": tuple(map(sum, zip(*(one_class_rounds(r) for r in members))))
+                if condition.startswith("rating-")
+                else (0, 0),
                 "wall_s": float(np.mean([r["wall_s"] for r in members])),
                 "steps": int(max(r["rows"][-1]["env_steps"] for r in members)),
                 "start": start[env],
@@ -566,6 +592,20 @@ def claim_text(claim: Claim) -> str:
     else:
         text += f" Not answered over seeds yet: it needs {CLAIM_SEEDS} seeds of each condition it names."
     return text
+
+
+def class_spread_text(summary: Sequence[dict[str, Any]], env: str) -> str | None:
+    """The class-spread goal on `env` over its plain rating runs, or None without any."""
+    counts = [s["one_class_rounds"] for s in summary if s["env"] == env
+              and s["condition"].startswith("rating-") and "+" not in s["condition"]]
+    one, total = (sum(c[0] for c in counts), sum(c[1] for c in counts))
+    if not total:
+        return None
+    met = "**met**" if one <= CLASS_SPREAD_GOAL * total else "**not met**"
+    return (
+        f"**Class spread** (at most {CLASS_SPREAD_GOAL:.0%} of the rating rounds put {ONE_CLASS_SHARE:.0%} or more "
+        f"of their new labels in one class): {one} of {total} rounds ({one / total:.0%}): {met}."
+    )
 
 
 def learning_curves(runs: Sequence[dict[str, Any]], bin_steps: int) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
@@ -797,7 +837,8 @@ def markdown_section(
         "*normalized* is (final − start) ÷ (ceiling − start), start being the mean return of the first episodes "
         "of all the env's runs (the untrained policy), which is fairer where returns are negative. Reward-model accuracy is on the training labels "
         "after the last round; *largest class* is the share of a rating run's labels in its most frequent "
-        "class (class imbalance); Spearman (mean ± s.e. over seeds) is predicted vs true return of up to 500 "
+        "class (class imbalance); *one-class rounds* counts the rounds, over all seeds, whose new labels fall "
+        f"{ONE_CLASS_SHARE:.0%} or more in one class; Spearman (mean ± s.e. over seeds) is predicted vs true return of up to 500 "
         "unlabelled pool segments after the last round: held-out reward-model quality.",
         machine_line,
         "",
@@ -810,15 +851,18 @@ def markdown_section(
             # Envs may run to different sizes (the Size line gives the command's default).
             f"Env steps per run: {' or '.join(f'{n:,}' for n in steps)}.",
             "",
-            "| condition | seeds | final return | fraction of ceiling | normalized | labels used | "
-            "largest class | reward acc. | Spearman | wall time / run |",
-            "| :--- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+            "| condition | seeds | final return | per seed | fraction of ceiling | normalized | labels used | "
+            "largest class | one-class rounds | reward acc. | Spearman | wall time / run |",
+            "| :--- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for s in (s for s in summary if s["env"] == env):
+            one, rounds = s["one_class_rounds"]
             lines.append(
                 f"| {condition_label(s['condition'])} | {s['seeds']} | {_pm(s['final_mean'], s['final_se'])} "
+                f"| {' · '.join(_num(f) for f in s['finals'])} "
                 f"| {_num(s['fraction'], 2)} | {_num(s['normalized'], 2)} | {_num(s['labels_used'])} "
-                f"| {_pct(s['largest_class'])} | {_num(s['reward_accuracy'], 2)} "
+                f"| {_pct(s['largest_class'])} | {f'{one} of {rounds}' if rounds else '–'} "
+                f"| {_num(s['reward_accuracy'], 2)} "
                 f"| {_pm(s['reward_spearman'], s['reward_spearman_se'], 2)} | {_num(s['wall_s'])} s |"
             )
         ceiling = next((s for s in summary if s["env"] == env and s["condition"] == "true-reward"), None)
@@ -832,6 +876,9 @@ def markdown_section(
         claim = learning_claim(summary, env)
         if claim is not None:
             lines += ["", claim_text(claim)]
+        spread = class_spread_text(summary, env)
+        if spread:
+            lines += ["", spread]
         lines.append("")
         for image in (p for p in images if p.name in (f"learning-{env_slug(env)}.png", f"learning-{env_slug(env)}-options.png")):
             rel = os.path.relpath(image, markdown_path.parent)

@@ -32,7 +32,7 @@ class RunProgress:
     def line(self) -> str:
         shown = "–" if not math.isfinite(self.true_return) else f"{self.true_return:.0f}"
         return tqdm.format_meter(
-            self.env_steps, self.total_steps, self.wall_s, ncols=110, prefix=self.name, unit=" steps",
+            self.env_steps, self.total_steps, self.wall_s, ncols=150, prefix=self.name, unit=" steps",
             unit_scale=True, postfix=f"labels {self.labels}/{self.label_budget}, return {shown}",
         )
 

@@ -192,6 +192,22 @@ def test_the_claim_is_answered_from_the_runs_with_each_half_and_its_noise() -> N
     assert learning.learning_claim(learning.summarize(flat, episodes=1), "E") is None
 
 
+def test_one_class_rounds_count_each_rounds_new_labels_and_the_goal_is_stated() -> None:
+    # class_counts are cumulative: the new labels of a round are the difference from the last.
+    rounds = ["0 10", "1 19", "6 24", "6 24", "16 24"]  # new: 0/10, 1/9, 5/5, none, 10/0
+    run = {**_ended_at("rating-2", 0, 1.0), "rounds": [{"class_counts": c} for c in rounds]}
+    # 10 of 10 and 9 of 10 are ≥ 90 % one class, 5/5 is not, the round without new labels is no round.
+    assert learning.one_class_rounds(run) == (3, 4)
+    other = {**run, "seed": 1, "rounds": [{"class_counts": "5 5"}]}
+    summary = learning.summarize([run, other, _ended_at("true-reward", 0, 2.0)], episodes=1)
+    assert next(s for s in summary if s["condition"] == "rating-2")["one_class_rounds"] == (3, 5)
+    assert learning.class_spread_text(summary, "E") == (
+        "**Class spread** (at most 25% of the rating rounds put 90% or more of their new labels in one class): "
+        "3 of 5 rounds (60%): **not met**."
+    )
+    assert learning.class_spread_text([s for s in summary if s["condition"] == "true-reward"], "E") is None
+
+
 def test_a_run_option_adds_rating_conditions_with_that_worker_setting(tmp_path: Path) -> None:
     args = learning.parse_args(["--envs", "HalfCheetah-v5", "--seeds", "1", "--classes", "4", "6",
                                 "--run-option", "pool_size=2000"])  # fmt: skip
