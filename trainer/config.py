@@ -11,7 +11,7 @@ from app.environments import is_dm_control
 from trainer.rl.configs import RenderConfig, RewardModelConfig
 
 T = TypeVar("T")
-QUERY_SELECTIONS = ("disagreement", "entropy", "uniform")
+QUERY_SELECTIONS = ("disagreement", "entropy", "uniform", "balanced")
 
 
 @dataclass(frozen=True)

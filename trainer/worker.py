@@ -64,10 +64,12 @@ from trainer.rl.segments import (
     stack_segments,
 )
 from trainer.rl.selection import (
+    class_probabilities,
     preference_disagreement,
     preference_entropy,
     rating_disagreement,
     rating_entropy,
+    select_class_balanced,
     select_top,
     select_uniform,
 )
@@ -396,13 +398,18 @@ class FeedbackLoop:
             scores = np.zeros(len(candidates))
         else:
             returns = self._member_returns(candidates)
-            if selection == "entropy" and isinstance(self.labelled, store.RatingLabels):
+            scores = rating_disagreement(returns)
+            if selection in ("entropy", "balanced") and isinstance(self.labelled, store.RatingLabels):
                 labelled = self.ensemble.member_segment_returns(self.labelled.observations, self.labelled.actions)
                 assert self.config.n_classes is not None
-                scores = rating_entropy(returns, labelled, self.labelled.ratings, self.config.n_classes, self.ensemble.config.k)
-            else:  # disagreement, and entropy before the first labels have placed any boundaries
-                scores = rating_disagreement(returns)
-            chosen = select_top(scores, needed)
+                args = (returns, labelled, self.labelled.ratings, self.config.n_classes, self.ensemble.config.k)
+                if selection == "entropy":
+                    scores = rating_entropy(*args)
+                    chosen = select_top(scores, needed)
+                else:
+                    chosen = select_class_balanced(scores, class_probabilities(*args).argmax(axis=1), needed)
+            else:  # disagreement, and entropy or balanced before the first labels have placed boundaries
+                chosen = select_top(scores, needed)
         segments = self.recorder.take([offset + int(i) for i in chosen])
         for segment, score in zip(segments, scores[chosen]):
             self.clips.submit(ClipJob("rating", (segment,), float(score)))

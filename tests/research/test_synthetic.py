@@ -203,6 +203,12 @@ def test_the_queries_clips_are_rendered_with_the_runs_render_settings(tmp_path: 
     assert {c for c in clips if c[0] == "final"} == {("final", 64, 48, 5.0, 50)}
 
 
+def test_class_balanced_selection_runs_in_the_loop_on_every_label(tmp_path: Path) -> None:
+    result = run_synthetic(SyntheticConfig(feedback="rating", n_classes=3, query_selection="balanced", **TINY), tmp_path)
+    assert result.queries_asked == 12 and result.rounds[-1].labels_total == 12
+    assert sum(result.rounds[-1].class_counts) == 12
+
+
 def test_config_is_checked() -> None:
     with pytest.raises(ValueError, match="n_classes"):
         SyntheticConfig("HalfCheetah-v5", feedback="rating")

@@ -1,7 +1,8 @@
 """Query selection: which candidate segments (or pairs) to ask a person about.
 
 Uniform sampling, or ensemble disagreement over a larger candidate pool followed by
-picking its top (docs/method.md, "Query selection").
+picking its top, optionally in turn from each class the candidates are predicted in
+(docs/method.md, "Query selection").
 """
 
 from __future__ import annotations
@@ -94,7 +95,51 @@ def rating_entropy(
     n_classes: int,
     k: float = 30.0,
 ) -> np.ndarray:
-    """Entropy of the ensemble-mean class distribution Q over candidates.
+    """Entropy of the ensemble-mean class distribution Q over candidates (`class_probabilities`).
+
+    Returns:
+        (N,) entropy in nats, in [0, log n].
+    """
+    return _entropy(class_probabilities(member_returns, labelled_member_returns, ratings, n_classes, k))
+
+
+def select_class_balanced(scores: np.ndarray, classes: np.ndarray, n: int) -> np.ndarray:
+    """n candidates taken in turn from each predicted class, each class's highest score first.
+
+    Against rounds that ask about one class only (ERL-VLM's stratified selection): every class
+    the candidates are predicted in gives one before any gives two. In each turn the classes go
+    in the order of the best score they have left.
+
+    Args:
+        scores: (N,) e.g. disagreement per candidate.
+        classes: (N,) each candidate's predicted class.
+        n: how many to pick; at most N are returned.
+    Returns:
+        (min(n, N),) int64 distinct indices into ``scores``.
+    """
+    if n < 0:
+        raise ValueError(f"n must be non-negative, got {n}")
+    scores = np.asarray(scores, dtype=np.float64)
+    classes = np.asarray(classes)
+    if scores.shape != classes.shape or scores.ndim != 1:
+        raise ValueError(f"scores and classes must both be (N,), got {scores.shape} and {classes.shape}")
+    per_class = [list(select_top(np.where(classes == c, scores, -np.inf), int((classes == c).sum())))
+                 for c in np.unique(classes)]
+    chosen: list[int] = []
+    while len(chosen) < min(n, scores.size):
+        turn = sorted((queue for queue in per_class if queue), key=lambda q: (-scores[q[0]], q[0]))
+        chosen += [queue.pop(0) for queue in turn][: min(n, scores.size) - len(chosen)]
+    return np.asarray(chosen, dtype=np.int64)
+
+
+def class_probabilities(
+    member_returns: np.ndarray,
+    labelled_member_returns: np.ndarray,
+    ratings: np.ndarray,
+    n_classes: int,
+    k: float = 30.0,
+) -> np.ndarray:
+    """The ensemble-mean class distribution Q of each candidate.
 
     Each member normalises the candidates' returns together with the labelled segments' and
     places the class boundaries from the labels, as the rating loss does.
@@ -106,7 +151,7 @@ def rating_entropy(
         n_classes: number of rating classes n.
         k: sharpness of Q.
     Returns:
-        (N,) entropy in nats, in [0, log n].
+        (N, n) probabilities; rows sum to 1.
     """
     import torch
 
@@ -121,7 +166,7 @@ def rating_entropy(
         normalized = normalize_returns(torch.cat([labelled[m], candidates[m]]))
         boundaries = rating_boundaries(normalized[: labelled.shape[1]], ratings_t, n_classes)
         q += rating_probabilities(normalized[labelled.shape[1] :], boundaries, k)
-    return _entropy((q / candidates.shape[0]).numpy())
+    return (q / candidates.shape[0]).numpy()
 
 
 def _entropy(p: np.ndarray) -> np.ndarray:

@@ -97,3 +97,28 @@ def test_rating_entropy_is_highest_between_class_boundaries() -> None:
     h = rating_entropy(candidates, labelled, ratings, n_classes=2, k=30.0)
     assert h[1] > h[0] and h[1] > h[2]
     assert h[1] == pytest.approx(np.log(2), abs=1e-6)
+
+
+def test_class_balanced_selection_asks_about_every_predicted_class_before_any_twice() -> None:
+    from trainer.rl.selection import select_class_balanced
+
+    scores = np.array([9.0, 8.0, 7.0, 1.0, 2.0, 0.5])
+    classes = np.array([1, 1, 1, 0, 2, 2])
+    # Plain top-3 would be all class 1; balanced takes each class's best, best class first.
+    assert select_top(scores, 3).tolist() == [0, 1, 2]
+    assert select_class_balanced(scores, classes, 3).tolist() == [0, 4, 3]
+    # Then the second turn, again best first; classes that run out drop out.
+    assert select_class_balanced(scores, classes, 6).tolist() == [0, 4, 3, 1, 5, 2]
+    assert select_class_balanced(scores, classes, 10).tolist() == [0, 4, 3, 1, 5, 2]
+    assert select_class_balanced(scores, np.zeros(6, dtype=int), 2).tolist() == [0, 1]  # one class: top-n
+    with pytest.raises(ValueError):
+        select_class_balanced(scores, classes[:3], 2)
+
+
+def test_class_probabilities_place_candidates_in_the_labels_classes() -> None:
+    from trainer.rl.selection import class_probabilities
+
+    labelled = np.array([[0.0, 1.0, 9.0, 10.0]])
+    q = class_probabilities(np.array([[0.5, 9.5]]), labelled, np.array([0, 0, 1, 1]), n_classes=2)
+    assert q.shape == (2, 2) and np.allclose(q.sum(axis=1), 1.0)
+    assert q.argmax(axis=1).tolist() == [0, 1]
