@@ -126,6 +126,7 @@ def condition_label(condition: str) -> str:
 def build_configs(
     size: Size, *, terminate: bool, seed0: int = 0, reward_options: Sequence[str] = (), quick: bool = False,
     via: str = "store", run_options: Sequence[str] = (), scale_windows: Sequence[int] = (),
+    query_selections: Sequence[str] = (),
 ) -> list[Any]:
     """Every run of the benchmark, seed-major (all conditions of seed 0 first), the ceiling first."""
     from research.synthetic import SyntheticConfig
@@ -155,6 +156,9 @@ def build_configs(
                 changed = {**common, section: {**common.get(section, {}), key: value}}
                 for n in size.classes:
                     configs.append(SyntheticConfig(feedback="rating", n_classes=n, **changed))
+            for selection in query_selections:
+                for n in size.classes:
+                    configs.append(SyntheticConfig(feedback="rating", n_classes=n, query_selection=selection, **common))
             for window in scale_windows:
                 for n in size.classes:
                     noise = RatingNoise(scale_window=window)
@@ -187,6 +191,8 @@ def condition_of(config: Any) -> str:
     options |= {k: v for k, v in config.run.items() if k in RUN_OPTIONS}
     if config.rating_noise.scale_window is not None:
         options["scale_window"] = config.rating_noise.scale_window
+    if config.query_selection != "disagreement":
+        options["query_selection"] = config.query_selection
     if config.feedback == "rating" and options:
         name += "+" + ",".join(f"{k}={v}" for k, v in options.items())
     return name
@@ -985,6 +991,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="also run every RbRL condition with a rater whose scale spans the last N segments it rated "
         "(research.teachers.RatingNoise.scale_window; repeatable)",
     )
+    p.add_argument(
+        "--query-selection", action="append", default=[], metavar="RULE",
+        help="also run every RbRL condition with this query selection (e.g. balanced; repeatable)",
+    )
     p.add_argument("--terminate", action="store_true", help="keep Walker2d/Hopper's own early termination")
     p.add_argument("--progress-every", type=float, default=60.0, metavar="S",
                    help="print each run in progress (steps, labels, return, time left) every S seconds; 0: never")
@@ -1082,6 +1092,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         configs = build_configs(
             size, terminate=args.terminate, seed0=args.seed0, reward_options=args.reward_option, quick=args.quick,
             via=args.via, run_options=args.run_option, scale_windows=args.scale_window,
+            query_selections=args.query_selection,
         )
         if args.conditions:
             configs = [c for c in configs if condition_of(c) in args.conditions]

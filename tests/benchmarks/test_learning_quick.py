@@ -235,6 +235,14 @@ def test_a_scale_window_adds_rating_conditions_whose_rater_follows_what_it_saw()
     assert changed[0].rater().rating is not None and changed[0].rater().rating.noise.scale_window == 200
 
 
+def test_a_query_selection_adds_rating_conditions_that_select_so() -> None:
+    args = learning.parse_args(["--envs", "Hopper-v5", "--seeds", "1", "--classes", "3", "--query-selection", "balanced"])
+    configs = learning.build_configs(learning.size_from_args(args), terminate=False, query_selections=args.query_selection)
+    changed = [c for c in configs if c.query_selection == "balanced"]
+    assert [learning.condition_of(c) for c in changed] == ["rating-3+query_selection=balanced"]
+    assert {learning.condition_of(c) for c in configs} >= {"rating-3", "preference", "true-reward"}
+
+
 def test_two_sets_of_runs_are_compared_at_the_same_steps(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     def run(condition: str, seed: int, returns: list[float], *, every: int = 1000) -> dict:
         rows = [{"env_steps": every * (i + 1), "true_return": r, "episodes": 1} for i, r in enumerate(returns)]
