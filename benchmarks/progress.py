@@ -60,8 +60,11 @@ def watch(
     configs: Sequence[Any], run_dir: Callable[[Any], Path], name: Callable[[Any], str], *,
     every_s: float, stop: threading.Event, write: Callable[[str], None] = print,
 ) -> None:
-    """Every `every_s` seconds until `stop`, a line per run in progress (started, not finished)."""
+    """Every `every_s` seconds until `stop`, a line per run in progress (started, not finished)
+    that has stepped on since its last line."""
+    shown: dict[str, int] = {}
     while not stop.wait(every_s):
         for progress in progress_of(configs, run_dir, name):
-            if not progress.finished:
+            if not progress.finished and shown.get(progress.name) != progress.env_steps:
+                shown[progress.name] = progress.env_steps
                 write(progress.line())
