@@ -56,7 +56,7 @@ from benchmarks.common import md_table
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ENVS = ("HalfCheetah-v5", "Hopper-v5")
-DEFAULT_CLASSES = (2, 3, 4, 6)
+DEFAULT_CLASSES = (2, 3, 4, 5, 6)
 # The paper's Walker (DeepMind Control) never ends an episode early. Walker2d-v5 by default ends
 # one when the walker falls; with a learned reward that leaks the task through the episode length
 # and, since segments never cross an episode's end, the reward model would never see a fall.
@@ -803,7 +803,8 @@ def markdown_section(
         "app's own labelling service (`research.synthetic.run_synthetic`; ratings bin the true segment return "
         "over `research.teachers.DEFAULT_RANGES`; preferences pick the larger true return). Every condition has "
         "the same label budget and schedule (a preference label is one pair of 50-step segments), the same PPO "
-        "steps and the same PPO settings (each env's rl-baselines3-zoo preset, `trainer.config.PPO_PRESETS`), "
+        "steps and the same PPO settings (each env's preset: rl-baselines3-zoo's for gymnasium's tasks, BPref's, "
+        "the paper's, for DeepMind Control's; `trainer.config.PPO_PRESETS`), "
         "against PPO on the env's own reward (the ceiling). At each rollout end the learner waits until the "
         "teacher has given what the schedule allows by then, and for the retraining those labels start, so the "
         "labels come at the same env steps on any machine. The clip process renders every query's clip as for "
@@ -811,8 +812,8 @@ def markdown_section(
         "rendered the default 256×256 at 20): the teacher reads true returns, so the size changes no label, "
         "only the time the clips take from the learner.",
         "",
-        "Commands that produced the files (with their wall time and the machine's 1-minute load average "
-        "while they ran; later ones added runs with `--merge`):",
+        "Commands that produced the files (a new run's line gives its wall time and the machine's 1-minute load "
+        "average; later ones added runs with `--merge`, and this file's git history keeps the lines of earlier parts):",
         "",
         "```",
         *commands,
@@ -821,14 +822,15 @@ def markdown_section(
     ]
     if size is not None:
         lines += [
-            f"- Size: {', '.join(size.envs)}; {size.seeds} seeds; {size.steps:,} PPO env steps per run "
-            "(each env's zoo preset; an env's table gives its runs' own steps); "
+            f"- Size: {', '.join(sorted({s['env'] for s in summary}))}; {size.seeds} seeds; {size.steps:,} PPO env "
+            "steps per run (each env's PPO preset, `trainer.config.default_ppo_preset`; an env's table gives its "
+            "runs' own steps); "
             f"label budget {size.label_budget} ({size.labels_per_round} per round, first round at "
             f"{size.first_feedback:,} steps, then every {size.feedback_every:,}); the worker's default "
             "reward ensemble (`RewardModelConfig`), retrained once per round. "
             "The paper trains 4 M steps with 1,000–2,000 labels.",
         ]
-    if not terminate and (size is None or any(env in NO_TERMINATION for env in size.envs)):
+    if not terminate and any(s["env"] in NO_TERMINATION for s in summary):
         lines.append(
             "- Walker2d-v5 and Hopper-v5 run with `terminate_when_unhealthy=False` in every condition (fixed "
             "1,000-step episodes, like the paper's DeepMind Control tasks): a learned reward cannot lean on the "
