@@ -145,6 +145,8 @@ def test_session_cookie_is_signed_httponly_samesite(researcher_client: TestClien
     # A tampered cookie (another user id, same signature) is no session at all.
     value = client.cookies[auth.SESSION_COOKIE]
     body, mac = value.split(".")
+    # The jar holds the server's cookie under its domain: replace it, not add a second one beside it.
+    client.cookies.clear()
     client.cookies.set(auth.SESSION_COOKIE, body[:-2] + ("AA" if body[-2:] != "AA" else "BB") + "." + mac)
     assert _is_login_redirect(client.get("/", follow_redirects=False), "/")
 
@@ -207,7 +209,7 @@ def test_an_old_cookie_after_logout_opens_nothing(
             replay.cookies.set(auth.SESSION_COOKIE, old_cookie)
             assert replay.get("/api/researcher/experiments").status_code == 401
             assert _is_login_redirect(replay.get("/", follow_redirects=False), "/")
-            assert _is_login_redirect(replay.get(export, follow_redirects=False), export)
+            assert replay.get(export, follow_redirects=False).status_code == 401  # a download: no login page
             assert replay.get(export, headers={"accept": "application/json"}).status_code == 401
     finally:
         other.state.engine.dispose()

@@ -83,12 +83,14 @@ def test_fused_adam_takes_the_same_steps_as_sb3s_own_adam() -> None:
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_every_preset_runs_eight_envs_within_its_own_rollout() -> None:
+def test_every_preset_runs_its_envs_within_its_own_rollout() -> None:
     from trainer.config import PPO_PRESETS, ppo_config
 
     for preset in PPO_PRESETS:
         config = ppo_config("HalfCheetah-v5", {"preset": preset})
-        assert config.n_envs == 8 and config.n_steps % 8 == 0
+        # Eight envs, the worker's default; BPref's DeepMind Control setting steps its own 32.
+        assert config.n_envs == (32 if preset == "bpref-dmc" else 8)
+        assert config.n_steps % config.n_envs == 0
     env = DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 8)
     model = make_ppo(env, ppo_config("HalfCheetah-v5"), seed=0)
     assert model.n_steps * model.n_envs == 512  # the zoo's rollout, over all envs
