@@ -16,6 +16,7 @@ DEFAULT_CLASS_LABELS: dict[int, list[str]] = {
     6: ["very bad", "bad", "slightly bad", "slightly good", "good", "very good"],
 }
 MAX_CLASSES = 10
+MAX_CLASS_LABEL = 200  # characters: a label is a word or two on a button
 
 
 class RatingCondition(BaseModel):
@@ -36,6 +37,8 @@ class RatingCondition(BaseModel):
             raise ValueError(f"{self.n_classes} classes need {self.n_classes} labels, got {len(self.class_labels)}")
         if any(not label.strip() for label in self.class_labels):
             raise ValueError("class labels must not be empty")
+        if any(len(label) > MAX_CLASS_LABEL for label in self.class_labels):
+            raise ValueError(f"class labels must be at most {MAX_CLASS_LABEL} characters each")
         return self
 
     @property

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import ErrorCode, error_body
@@ -24,6 +25,11 @@ SECURITY_HEADERS = [
 
 # For a response that holds a secret (a participant's token, an export): no browser or proxy keeps it.
 NO_STORE = {"Cache-Control": "no-store"}
+
+
+def no_store(response: Response) -> None:
+    """A route dependency: the route's JSON answer is kept by no browser or proxy."""
+    response.headers.update(NO_STORE)
 
 
 class SecurityHeaders:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 from typing import Any, Literal
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_validator
@@ -29,6 +29,8 @@ def holds_nul(value: Any) -> bool:
     return False
 
 
+# How far ahead of the server's clock a client's timestamp may be (its clock may run a little fast).
+MAX_CLOCK_SKEW = timedelta(minutes=5)
 # 0 = the first (left) clip is better, 1 = the second (right), 0.5 = equally good.
 PREFERENCE_VALUES = (0.0, 0.5, 1.0)
 
@@ -78,9 +80,13 @@ class LabelIn(BaseModel):
         if value is None:
             return None
         try:
-            return value.astimezone(timezone.utc)
+            value = value.astimezone(timezone.utc)
         except OverflowError:
             raise ValueError("client_shown_at is out of range") from None
+        if value > datetime.now(timezone.utc) + MAX_CLOCK_SKEW:
+            minutes = MAX_CLOCK_SKEW.seconds // 60
+            raise ValueError(f"client_shown_at is more than {minutes} minutes ahead of the server's clock")
+        return value
 
     @field_validator("preference")
     @classmethod

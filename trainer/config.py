@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from app.environments import is_dm_control
-from trainer.rl.configs import RenderConfig, RewardModelConfig
+from trainer.rl.configs import Bounds, RenderConfig, RewardModelConfig, check_bounds
 
 T = TypeVar("T")
 QUERY_SELECTIONS = ("disagreement", "entropy", "uniform", "balanced")
@@ -67,9 +67,23 @@ class PPOConfig:
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
-        if self.n_envs < 1 or self.n_steps % self.n_envs:
+        check_bounds(self, PPO_BOUNDS, above_zero=("learning_rate", "clip_range", "max_grad_norm"))
+        if self.n_steps % self.n_envs:
             raise ValueError(f"n_envs must be positive and divide n_steps ({self.n_steps}), got {self.n_envs}")
         object.__setattr__(self, "net_arch", tuple(int(n) for n in self.net_arch))
+        if len(self.net_arch) > MAX_LAYERS or not all(1 <= n <= MAX_LAYER_WIDTH for n in self.net_arch):
+            most = f"at most {MAX_LAYERS} layers of 1 to {MAX_LAYER_WIDTH} units"
+            raise ValueError(f"net_arch must be {most}, got {list(self.net_arch)}")
+
+
+PPO_BOUNDS: Bounds = {
+    "n_steps": (1, 1_000_000), "batch_size": (1, 1_000_000), "n_epochs": (1, 10_000), "learning_rate": (0.0, 1.0),
+    "gamma": (0.0, 1.0), "gae_lambda": (0.0, 1.0), "clip_range": (0.0, 10.0), "ent_coef": (0.0, 100.0),
+    "vf_coef": (0.0, 100.0), "max_grad_norm": (0.0, 1e6), "log_std_init": (-20.0, 20.0), "n_envs": (1, 256),
+    "torch_threads": (1, 256),
+}  # fmt: skip
+MAX_LAYERS = 16
+MAX_LAYER_WIDTH = 4096
 
 
 ACTIVATIONS = ("tanh", "relu")
@@ -175,6 +189,17 @@ class RunConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     reward: RewardModelConfig = field(default_factory=RewardModelConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
+
+    def __post_init__(self) -> None:
+        check_bounds(self, RUN_BOUNDS, above_zero=("final_video_seconds", "lease_s"))
+
+
+# RunConfig's own numbers a trainer_config may set; the experiment's fields have the form's bounds.
+RUN_BOUNDS: Bounds = {
+    "retrain_idle_s": (0.0, 1e9), "pool_size": (1, 100_000), "candidates_multiple": (1, 1_000),
+    "seed": (0, 2**32 - 1), "checkpoint_every": (1, 10**12), "final_video_seconds": (0.0, 600.0),
+    "lease_s": (0.0, 86_400.0),
+}  # fmt: skip
 
 
 def _build(cls: type[T], overrides: dict[str, Any]) -> T:

@@ -4,7 +4,8 @@ Routes use two dependencies:
 
 - ``ResearcherDep``: the logged-in ``ResearcherAccount``. Without a valid session, an HTML
   request is redirected to ``/login?next=...`` and an API request (path under ``/api/``, or
-  one that asks for JSON) gets ``401 {"detail": ...}``.
+  one that asks for JSON) gets ``401 {"detail": ...}``. ``ResearcherDownloadDep`` (the CSV
+  exports) always answers 401.
 - ``ResearcherCsrfDep``: the same, and the request must carry the session's CSRF token (form
   field ``csrf_token`` or header ``X-CSRF-Token``); otherwise 403 and the route never runs.
 
@@ -274,7 +275,11 @@ def clear_session_cookie(request: Request, response: Response) -> None:
 
 
 class LoginRequired(Exception):
-    """No valid researcher session: redirect (HTML) or 401 (API)."""
+    """No valid researcher session: redirect (HTML) or 401 (API, or a download when `api`)."""
+
+    def __init__(self, *, api: bool = False) -> None:
+        super().__init__("researcher login required")
+        self.api = api
 
 
 class CsrfFailed(Exception):
@@ -317,6 +322,18 @@ def require_researcher(request: Request, db: SessionDep) -> ResearcherAccount:
 
 
 ResearcherDep = Annotated[ResearcherAccount, Depends(require_researcher)]
+
+
+def require_researcher_download(request: Request, db: SessionDep) -> ResearcherAccount:
+    """Dependency for a download (a CSV export): as ``require_researcher``, but 401 without a
+    session, never a redirect, so a script fetching it sees the refusal, not a login page."""
+    try:
+        return require_researcher(request, db)
+    except LoginRequired:
+        raise LoginRequired(api=True) from None
+
+
+ResearcherDownloadDep = Annotated[ResearcherAccount, Depends(require_researcher_download)]
 
 
 def csrf_token(request: Request) -> str:
@@ -368,8 +385,8 @@ ResearcherCsrfDep = Annotated[ResearcherAccount, Depends(require_researcher_csrf
 # --- wiring ---------------------------------------------------------------------------------
 
 
-def _login_required(request: Request, _exc: Exception) -> Response:
-    if wants_json(request):
+def _login_required(request: Request, exc: Exception) -> Response:
+    if wants_json(request) or getattr(exc, "api", False):
         return JSONResponse(
             error_body("researcher login required", ErrorCode.login_required),
             status_code=401,
@@ -437,6 +454,7 @@ __all__ = [
     "CsrfDep",
     "ResearcherCsrfDep",
     "ResearcherDep",
+    "ResearcherDownloadDep",
     "csrf_field",
     "csrf_token",
     "hash_password",

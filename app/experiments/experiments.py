@@ -126,6 +126,8 @@ MAX_ENV_ITEMS = 16
 # the renderer sets each on its camera, so another key would fail every clip.
 CAMERA_KEYS = ("type", "fixedcamid", "trackbodyid", "lookat", "distance", "azimuth", "elevation", "orthographic")
 _FILE_SUFFIXES = (".xml", ".mjb", ".urdf", ".stl", ".obj", ".png")
+# Physics steps per env step: 0 or less breaks the env, and a thousand is already minutes a clip.
+MAX_FRAME_SKIP = 1000
 
 
 @dataclass(frozen=True)
@@ -279,6 +281,19 @@ def env_kwargs_problem(env_id: str, spec: Any, env_kwargs: Mapping[str, Any]) ->
         problem = _value_problem(option, value, option.hint) if option.hint is not None else (
             "cannot be set here: RbRL studio does not know how to check its type"
         )
+        if problem is None:
+            problem = _range_problem(key, value)
         if problem:
             return f"{env_id} option {key} {problem}"
+    return None
+
+
+def _range_problem(name: str, value: Any) -> str | None:
+    """The bounds a number's type leaves open: frame_skip, and noise and scales that are never negative."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    if name == "frame_skip" and not 1 <= value <= MAX_FRAME_SKIP:
+        return f"must be from 1 to {MAX_FRAME_SKIP}, not {_short(value)}"
+    if ("noise" in name or name.endswith("scale")) and value < 0:
+        return f"must be 0 or more, not {_short(value)}"
     return None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import itertools
 import json
 import random
@@ -25,7 +26,7 @@ from app.conditions import (
 )
 from app.errors import Conflict, Invalid, NotFound, nothing_on_refusal
 from app.experiments.experiments import assign, create_participant, create_run, env_kwargs_problem
-from app.experiments.trainer_settings import TrainerConfigError, check_trainer_config
+from app.experiments.trainer_settings import TrainerConfigError, check_nesting, check_trainer_config
 from app.models import Assignment, Clip, Experiment, Label, Participant, ResearcherAccount, Run, RunStatus, SampleVideo
 from app.raters import attention
 from app.raters.attention import MAX_ATTENTION_SHARE
@@ -155,6 +156,12 @@ class ExperimentIn(BaseModel):
                 value = json.loads(value.strip() or "{}")
             except json.JSONDecodeError as exc:
                 raise ValueError(f"not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+            except RecursionError:
+                raise ValueError("nested far too deep; a setting is a number, true/false, text or a list") from None
+        try:
+            check_nesting(value)  # before anything walks it by recursion
+        except TrainerConfigError as exc:
+            raise ValueError(str(exc)) from None
         return value
 
     @field_validator("trainer_config")
@@ -488,6 +495,31 @@ def is_mp4(data: bytes) -> bool:
     return size == 1 or 16 <= size <= min(len(data), 4096)
 
 
+def decodes_a_frame(data: bytes) -> bool:
+    """Whether FFmpeg reads ``data`` as an MP4 and decodes a video frame from it: a header alone
+    may front anything (an HTML page after an ``ftyp`` box)."""
+    import av  # deferred: only uploads need FFmpeg
+
+    try:
+        with av.open(io.BytesIO(data), format="mp4") as container:
+            if not container.streams.video:
+                return False
+            return next(container.decode(video=0), None) is not None
+    except (av.FFmpegError, ValueError, EOFError):
+        return False
+
+
+def video_problem(video: bytes) -> str | None:
+    """Why an upload is no sample video or anchor, or None: empty, too large, or no playable MP4."""
+    if not video:
+        return "choose a video file to upload"
+    if len(video) > MAX_SAMPLE_BYTES:
+        return f"the video is {len(video) / 1e6:.1f} MB; at most {MAX_SAMPLE_BYTES // (1024 * 1024)} MB"
+    if not is_mp4(video) or not decodes_a_frame(video):
+        return "the file is not an MP4 video (H.264 in an .mp4 file plays in every browser)"
+    return None
+
+
 @nothing_on_refusal
 def add_sample(
     session: Session, *, experiment: Experiment, video: bytes, desired: bool, caption: str
@@ -496,12 +528,9 @@ def add_sample(
     refusal = edit_refusal(session, experiment)
     if refusal:
         raise Conflict(refusal)
-    if not video:
-        raise Invalid("choose a video file to upload")
-    if len(video) > MAX_SAMPLE_BYTES:
-        raise Invalid(f"the video is {len(video) / 1e6:.1f} MB; at most {MAX_SAMPLE_BYTES // (1024 * 1024)} MB")
-    if not is_mp4(video):
-        raise Invalid("the file is not an MP4 video (H.264 in an .mp4 file plays in every browser)")
+    problem = video_problem(video)
+    if problem:
+        raise Invalid(problem)
     if holds_nul(caption):
         raise Invalid("the caption must not hold a NUL character (\\0), which cannot be stored")
     sample = SampleVideo(

@@ -26,6 +26,10 @@ SET_ELSEWHERE = (
 )  # fmt: skip
 
 
+# Levels of JSON objects and lists: trainer_config, a section, a list setting (net_arch), one spare.
+MAX_NESTING = 4
+
+
 class TrainerConfigError(ValueError):
     """A setting the trainer would refuse; `key` names it, e.g. `ppo.learning_rate`."""
 
@@ -40,9 +44,33 @@ def _fields(cls: type) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
 
+def _too_deep(value: Any, levels: int) -> list[str] | None:
+    """The keys down to where `value` holds objects or lists more than `levels` deep, or None."""
+    if not isinstance(value, (dict, list)):
+        return None
+    if levels == 0:
+        return []
+    items = value.items() if isinstance(value, dict) else ((None, inner) for inner in value)
+    for name, inner in items:
+        found = _too_deep(inner, levels - 1)
+        if found is not None:
+            return found if name is None else [str(name), *found]
+    return None
+
+
+def check_nesting(trainer_config: Any) -> None:
+    """TrainerConfigError naming the setting whose value nests deeper than any setting does."""
+    keys = _too_deep(trainer_config, MAX_NESTING)
+    if keys is not None:
+        key = ".".join(keys[:2])  # the section and setting, not keys within its value
+        raise TrainerConfigError(key, "nested too deep; a setting is a number, true/false, text or a list of numbers")
+
+
 def _check_value(key: str, hint: Any, value: Any) -> None:
     if hint is Path or hint == Path | None:
         hint = str | None if hint != Path else str  # a path is written as text in JSON
+    if typing.get_origin(hint) is tuple and typing.get_args(hint)[1:] == (Ellipsis,):
+        hint = list[typing.get_args(hint)[0]]  # a tuple is written as a list in JSON
     try:
         # Strict: true is not 1 and "3" is not 3; a float field takes a whole number.
         TypeAdapter(float | int if hint is float else hint).validate_python(value, strict=True)
@@ -58,6 +86,7 @@ def check_trainer_config(trainer_config: Any, *, env_id: str) -> dict[str, Any]:
         raise TrainerConfigError("", 'must be a JSON object, e.g. {"ppo": {"learning_rate": 0.0001}}')
     if not trainer_config:
         return {}
+    check_nesting(trainer_config)
     from trainer import config as trainer  # deferred: the web app needs it only for this check
 
     top = _fields(trainer.RunConfig)

@@ -3,7 +3,7 @@ conditions, questionnaires, break, thanks. One URL, /p/{token}, shows whichever 
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import HTMLResponse
 
 from app import pages
@@ -12,14 +12,14 @@ from app.deps import SessionDep, WriterSessionDep
 from app.enrolment import enrolment
 from app.errors import Gone, NotFound
 from app.markdown import render_markdown
-from app.middleware import NO_STORE
+from app.middleware import NO_STORE, no_store
 from app.models import utcnow
 from app.participants import flow, study
 from app.participants.labelling import get_participant
 from app.raters import anchors
 from app.schemas import AdvanceIn, ConsentIn, QuestionnaireIn, StageOut
 
-router = APIRouter()
+router = APIRouter(dependencies=[Depends(no_store)])  # every answer is one participant's, under their token
 
 _TEMPLATES = {
     "consent": "study/consent.html",

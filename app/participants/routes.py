@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 
 from app.clips.clips import participant_clip_url
 from app.clips.routes import ClipKeyDep
 from app.deps import SessionDep, WriterSessionDep
+from app.middleware import NO_STORE, no_store
 from app.models import Label, Query, utcnow
 from app.participants import flow, labelling
 from app.schemas import ClipRef, LabelIn, LabelOut, NextQueryOut, ParticipantOut, UpcomingQueryOut
 
-router = APIRouter()
+router = APIRouter(dependencies=[Depends(no_store)])  # every answer is one participant's, under their token
 
 # Seconds a client waits before asking again when no clip is ready.
 RETRY_AFTER_S = 2
@@ -78,7 +79,7 @@ def next_query(token: str, db: WriterSessionDep, key: ClipKeyDep) -> NextQueryOu
     result = labelling.next_queries(db, participant=participant, now=utcnow(), ahead=1)
     target, queries = result.target, result.queries
     if not queries:
-        headers = {"Retry-After": str(RETRY_AFTER_S)}
+        headers = {"Retry-After": str(RETRY_AFTER_S), **NO_STORE}
         if result.wait is not None:  # why nothing is ready, for the waiting page
             headers["Wait-Workers"] = str(result.wait.workers_alive)
             if result.wait.place is not None:
@@ -115,7 +116,7 @@ def post_label(token: str, body: LabelIn, db: WriterSessionDep) -> JSONResponse:
     participant = labelling.get_participant(db, token=token)
     result = labelling.submit_label(db, participant=participant, data=body, now=utcnow())
     out = _label_out(result.label, result.labels_given)
-    return JSONResponse(out.model_dump(mode="json"), status_code=201 if result.created else 200)
+    return JSONResponse(out.model_dump(mode="json"), status_code=201 if result.created else 200, headers=NO_STORE)
 
 
 @router.delete("/api/participant/{token}/labels/last", response_model=LabelOut)

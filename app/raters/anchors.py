@@ -84,14 +84,9 @@ def add_anchor(
     """An uploaded MP4 as an anchor of one class (commits); Invalid unless it is an MP4 within the
     sample videos' size limit."""
     _check(session, experiment, condition, class_index, caption)
-    if not video:
-        raise Invalid("choose a video file to upload")
-    if len(video) > researcher.MAX_SAMPLE_BYTES:
-        raise Invalid(
-            f"the video is {len(video) / 1e6:.1f} MB; at most {researcher.MAX_SAMPLE_BYTES // (1024 * 1024)} MB"
-        )
-    if not researcher.is_mp4(video):
-        raise Invalid("the file is not an MP4 video (H.264 in an .mp4 file plays in every browser)")
+    problem = researcher.video_problem(video)
+    if problem:
+        raise Invalid(problem)
     anchor = ClassAnchor(
         experiment_id=experiment.id, condition=condition, class_index=class_index, caption=caption.strip()[:500],
         video=video, mime_type="video/mp4", created_at=now,

@@ -6,7 +6,31 @@ checks an experiment's trainer_config (app.experiments.trainer_settings) without
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
+
+# field -> (least, most): the range a config's number must lie in.
+Bounds = dict[str, tuple[float, float]]
+
+
+def _show(number: float) -> str:
+    return f"{int(number):,}" if float(number).is_integer() else f"{number:g}"
+
+
+def check_bounds(config: Any, bounds: Bounds, *, above_zero: tuple[str, ...] = ()) -> None:
+    """ValueError naming the first field of `config` outside its bounds: NaN and infinity are
+    outside every one, and `above_zero` fields must be more than their least of 0. None passes."""
+    for name, (least, most) in bounds.items():
+        value = getattr(config, name)
+        if value is None:
+            continue
+        finite = isinstance(value, int) or math.isfinite(value)  # a huge int overflows isfinite
+        low_ok = value > least if name in above_zero else value >= least
+        if not (finite and low_ok and value <= most):
+            span = f"above {_show(least)} and at most" if name in above_zero else f"from {_show(least)} to"
+            what = "a whole number" if isinstance(most, int) else "a finite number"
+            raise ValueError(f"{name} must be {what} {span} {_show(most)}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -26,7 +50,7 @@ class RewardModelConfig:
     epochs: int = 50
     """Most epochs over all labels in one retraining round."""
     target_accuracy: float = 0.97
-    """Stop a round early once training-label accuracy reaches this (as BPref does)."""
+    """Stop a round early once training-label accuracy reaches this (as BPref does); above 1: never."""
     gamma: float = 1.0
     """Discount of rewards within a segment return; 1 sums them (the authors' code)."""
     k: float = 30.0
@@ -40,6 +64,16 @@ class RewardModelConfig:
     round, topped up with a fresh random sample of the older ones each epoch. Keeps a round's
     cost from growing with the study (all 2,000 labels every epoch took 10 s of CPU a round).
     None: every epoch goes over all labels, as in the authors' code."""
+
+    def __post_init__(self) -> None:
+        check_bounds(self, REWARD_BOUNDS, above_zero=("lr", "k"))
+
+
+REWARD_BOUNDS: Bounds = {
+    "n_members": (1, 100), "hidden_size": (1, 4096), "n_hidden_layers": (0, 16), "lr": (0.0, 1.0),
+    "batch_size": (1, 100_000), "epochs": (1, 10_000), "target_accuracy": (0.0, 2.0), "gamma": (0.0, 1.0),
+    "k": (0.0, 10_000.0), "replay_size": (1, 10_000_000),
+}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -80,3 +114,9 @@ class RenderConfig:
             raise ValueError(f"msaa_samples must be >= 0, got {self.msaa_samples}")
         if not self.max_fps > 0:
             raise ValueError(f"max_fps must be > 0, got {self.max_fps}")
+        check_bounds(self, RENDER_BOUNDS, above_zero=("max_fps",))
+
+
+RENDER_BOUNDS: Bounds = {
+    "width": (16, 2048), "height": (16, 2048), "shadow_size": (0, 8192), "msaa_samples": (0, 16), "max_fps": (0.0, 240.0),
+}  # fmt: skip

@@ -87,6 +87,39 @@ def test_the_form_refuses_a_bad_env_option_with_a_422_naming_it(
     assert _count(session_factory) == 0
 
 
+# Of the right type but out of range: the env would fail or run absurdly (issue #28).
+OUT_OF_RANGE = [
+    ({"frame_skip": 0}, "HalfCheetah-v5 option frame_skip must be from 1 to 1000, not 0"),
+    ({"frame_skip": -1}, "HalfCheetah-v5 option frame_skip must be from 1 to 1000, not -1"),
+    ({"frame_skip": 10**6}, "HalfCheetah-v5 option frame_skip must be from 1 to 1000, not 1000000"),
+    ({"reset_noise_scale": -0.1}, "HalfCheetah-v5 option reset_noise_scale must be 0 or more, not -0.1"),
+]
+
+
+@pytest.mark.parametrize(("options", "message"), OUT_OF_RANGE)
+def test_the_form_refuses_an_env_option_out_of_range_on_create_and_edit(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], options: dict[str, Any], message: str
+) -> None:
+    experiment_id = create(researcher_client, env_id="HalfCheetah-v5", env_kwargs="{}")
+    created = _post_form(researcher_client, env_id="HalfCheetah-v5", env_kwargs=json.dumps(options))
+    token = page_csrf(researcher_client, f"/experiments/{experiment_id}")
+    form = experiment_form(env_id="HalfCheetah-v5", env_kwargs=json.dumps(options))
+    edited = researcher_client.post(f"/experiments/{experiment_id}/edit", data={"csrf_token": token, **form})
+    for response in (created, edited):
+        assert response.status_code == 422, response.text[:500]
+        assert 'id="env_kwargs-error"' in response.text
+        assert message in html.unescape(response.text)
+    assert _count(session_factory) == 1
+    with session_factory() as session:
+        assert session.get(Experiment, experiment_id).env_kwargs == {}
+
+
+def test_env_options_within_range_are_taken() -> None:
+    spec = gymnasium.spec("HalfCheetah-v5")
+    assert env_kwargs_problem("HalfCheetah-v5", spec, {"frame_skip": 1000, "reset_noise_scale": 0}) is None
+    assert env_kwargs_problem("HalfCheetah-v5", spec, {"frame_skip": 1, "reset_noise_scale": 0.5}) is None
+
+
 @pytest.mark.parametrize("depth", [900, 5000])
 def test_deeply_nested_env_options_are_a_422_not_a_500(
     researcher_client: TestClient, session_factory: sessionmaker[Session], depth: int

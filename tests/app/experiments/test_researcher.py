@@ -8,6 +8,7 @@ from datetime import timedelta
 from typing import Any
 
 import pytest
+from pydantic import ValidationError
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
@@ -140,6 +141,7 @@ def test_default_class_labels_when_left_empty(
         ({"condition_0_n_classes": "two"}, "condition_0", "whole number"),
         ({"condition_0_n_classes": "3"}, "condition_0", "3 classes need 3 labels, got 2"),
         ({"condition_0_class_labels": "bad, "}, "condition_0", "must not be empty"),
+        ({"condition_0_class_labels": "bad, " + "g" * 10_000}, "condition_0", "at most 200 characters each"),
         ({"condition_0_kind": "", "condition_1_kind": ""}, "conditions", "at least one condition"),
         ({"condition_0_kind": "preference"}, "conditions", "each condition must differ"),
         ({"name": "  "}, "name", "at least 1 character"),
@@ -166,6 +168,12 @@ def test_bad_input_shows_errors_and_stores_nothing(
     assert count(session_factory, Experiment) == before
     # What was typed comes back, so nothing has to be typed again.
     assert 'value="Hopper backflip"' in response.text or field == "name"
+
+
+def test_a_class_label_over_its_length_is_refused_where_conditions_are_parsed() -> None:
+    with pytest.raises(ValidationError, match="at most 200 characters each"):
+        parse_conditions([{"kind": "rating", "n_classes": 2, "class_labels": ["bad", "g" * 10_000]}])
+    assert parse_conditions([{"kind": "rating", "n_classes": 2, "class_labels": ["bad", "g" * 200]}])
 
 
 def test_parse_form_reports_every_problem_at_once() -> None:
@@ -410,6 +418,33 @@ def test_upload_of_a_non_mp4_is_refused(
     assert count(session_factory, SampleVideo) == 0
 
 
+def mp4_header_then_html(video: bytes) -> bytes:
+    """A real MP4's first box (ftyp), then a web page: passes a header check, holds no video."""
+    size = int.from_bytes(video[:4], "big")
+    return video[:size] + b"<html><body><script>alert(document.cookie)</script></body></html>" * 20
+
+
+def test_upload_of_an_mp4_header_before_html_is_refused(
+    researcher_client: TestClient, session_factory: sessionmaker[Session], real_clip: EncodedClip  # noqa: F811
+) -> None:
+    fake = mp4_header_then_html(real_clip.video)
+    assert service.is_mp4(fake)  # the header alone would let it through
+    experiment_id = create(researcher_client)
+    before = count(session_factory, SampleVideo)
+    response = upload(researcher_client, experiment_id, fake, name="clip.mp4")
+    assert response.status_code == 422
+    assert "not an MP4 video" in response.text
+    assert count(session_factory, SampleVideo) == before
+
+
+def test_video_problem_decodes_a_frame(real_clip: EncodedClip) -> None:
+    assert service.video_problem(real_clip.video) is None
+    assert service.decodes_a_frame(real_clip.video)
+    assert not service.decodes_a_frame(mp4_header_then_html(real_clip.video))
+    assert "not an MP4 video" in (service.video_problem(mp4_header_then_html(real_clip.video)) or "")
+    assert service.video_problem(b"") == "choose a video file to upload"
+
+
 def test_upload_over_the_size_limit_is_refused(
     researcher_client: TestClient, session_factory: sessionmaker[Session],  # noqa: F811
     real_clip: EncodedClip, monkeypatch: pytest.MonkeyPatch,
@@ -631,3 +666,10 @@ def test_a_rendered_clip_becomes_a_sample_video(
                                    data={"csrf_token": token, "clip_id": bad, "desired": "desired"})
         assert r.status_code in (404, 422)
     assert count(session_factory, SampleVideo) == 1
+
+
+def test_the_papers_deepmind_control_walker_can_be_studied(
+    researcher_client: TestClient, session_factory: sessionmaker[Session]  # noqa: F811
+) -> None:
+    experiment_id = create(researcher_client, env_id="dm_control/walker-walk-v0", env_kwargs="{}")
+    assert get(session_factory, experiment_id).env_id == "dm_control/walker-walk-v0"

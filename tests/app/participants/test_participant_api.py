@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import uuid
 from collections.abc import Awaitable, Callable
+from datetime import datetime, timedelta, timezone
 
 import httpx
 import pytest
@@ -392,3 +393,50 @@ def test_many_participants_at_once_each_get_their_own_queries(
     with session_factory() as session:
         owners = session.execute(select(Query.id, Query.participant_id).where(Query.participant_id.is_not(None))).all()
     assert len(owners) == len({query_id for query_id, _ in owners})
+
+
+def test_answers_under_a_participant_s_token_are_not_stored_by_caches(client: TestClient, study: Study) -> None:
+    """Each holds one participant's state; /next holds their token in its clip URLs."""
+    answers = {
+        "start": client.post(f"/api/participant/{study.token}/start"),
+        "stage": client.get(f"/api/participant/{study.token}/stage"),
+        "next": client.get(f"/api/participant/{study.token}/next"),
+        "status": client.get(f"/api/participant/{study.token}"),
+    }
+    for name, response in answers.items():
+        assert response.status_code == 200, (name, response.text)
+        assert response.headers["cache-control"] == "no-store", name
+    query_id = answers["next"].json()["query_id"]
+    label = client.post(f"/api/participant/{study.token}/labels", json={"id": new_id(), "query_id": query_id, "rating": 1})
+    assert label.status_code == 201 and label.headers["cache-control"] == "no-store"
+
+
+@pytest.mark.parametrize("ahead", [timedelta(days=1), timedelta(minutes=6)])
+def test_a_client_shown_at_ahead_of_the_server_s_clock_is_refused(
+    client: TestClient, study: Study, session_factory: sessionmaker[Session], ahead: timedelta
+) -> None:
+    query = serve(client, study.token)
+    before = label_count(session_factory)
+    shown = (datetime.now(timezone.utc) + ahead).isoformat()
+    r = client.post(
+        f"/api/participant/{study.token}/labels",
+        json={"id": new_id(), "query_id": query["query_id"], "rating": 1, "client_shown_at": shown},
+    )
+    assert r.status_code == 422, r.text
+    assert "client_shown_at" in r.text and "ahead of the server's clock" in r.text
+    assert label_count(session_factory) == before
+    with session_factory() as session:
+        assert session.get(Query, query["query_id"]).status != "answered"
+
+
+def test_a_client_shown_at_a_little_ahead_is_taken(
+    client: TestClient, study: Study, session_factory: sessionmaker[Session]
+) -> None:
+    query = serve(client, study.token)
+    shown = (datetime.now(timezone.utc) + timedelta(minutes=1)).isoformat()  # a client clock running fast
+    r = client.post(
+        f"/api/participant/{study.token}/labels",
+        json={"id": new_id(), "query_id": query["query_id"], "rating": 1, "client_shown_at": shown},
+    )
+    assert r.status_code == 201, r.text
+    assert label_count(session_factory) == 1

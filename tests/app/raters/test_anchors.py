@@ -17,6 +17,7 @@ from app.experiments import researcher as researcher_service
 from app.models import AttentionCheck, ClassAnchor, Clip, Experiment, Participant, Query, utcnow
 from app.raters import anchors, attention
 from tests.app.conftest import page_csrf
+from tests.app.experiments.test_researcher import mp4_header_then_html
 from tests.conftest import CLASSES, Study, make_study
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData
@@ -116,6 +117,11 @@ def test_wrong_anchors_are_refused_and_nothing_is_stored(
                 session, experiment=experiment, condition="rating-4", class_index=0, video=b"GIF89a" * 10, caption="",
                 now=now,
             )
+        with pytest.raises(Invalid, match="not an MP4"):  # a real MP4 header, then a web page
+            anchors.add_anchor(
+                session, experiment=experiment, condition="rating-4", class_index=0,
+                video=mp4_header_then_html(clip.video), caption="", now=now,
+            )  # fmt: skip
         with pytest.raises(Invalid, match="rating condition"):
             anchors.add_anchor(
                 session, experiment=experiment_of(session, pref), condition="preference", class_index=0,

@@ -269,6 +269,10 @@ def test_render_config_rejects_odd_sizes() -> None:
         RenderConfig(width=255)
     with pytest.raises(ValueError):
         RenderConfig(shadow_size=-1)
+    with pytest.raises(ValueError, match="width must be a whole number from 16 to 2,048"):
+        RenderConfig(width=10**9)
+    with pytest.raises(ValueError, match="max_fps must be a finite number above 0"):
+        RenderConfig(max_fps=float("inf"))
 
 
 def test_hopper_floor_is_drawn_coarser_with_the_same_picture(monkeypatch: pytest.MonkeyPatch) -> None:
