@@ -51,7 +51,9 @@ from typing import Any
 
 import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
 from benchmarks.common import command_line, update_marked_section, wait_for_web_app
-from benchmarks.learning import _mean_se, _num, _pm, final_return, machine_info, read_runs
+from benchmarks.learning.analysis import final_return, mean_se
+from benchmarks.learning.report import format_number, format_pm, machine_info
+from benchmarks.learning.results import read_runs
 from benchmarks.load import _stop
 from research.harness import free_port
 from research.participant_client import ParticipantApiError, ParticipantClient, ServedQuery, Stage
@@ -494,7 +496,7 @@ def true_reward_ceiling(path: Path, env_id: str, total_steps: int, episodes: int
         for row in rows:
             if not math.isnan(row["true_return"]):
                 by_step.setdefault(row["env_steps"], []).append(row["true_return"])
-    mean, se = _mean_se(finals)
+    mean, se = mean_se(finals)
     curve = sorted((step, sum(v) / len(v)) for step, v in by_step.items())
     return Ceiling(final=mean, se=se, seeds=len(runs), at_steps=min(ends), curve=curve)
 
@@ -573,13 +575,13 @@ def summary_rows(result: StudyResult, ceiling: Ceiling | None) -> list[list[str]
         end_steps = run["rows"][-1]["env_steps"] if run["rows"] else 0
         rows.append([
             run["condition"], f"{run['participant']} ({run['order']}), {run['position']}",
-            f"{run['labels_given']}", f"{_num(run['labels_given'] / minutes, 1)} ({per_minute(entry.kind):g})",
+            f"{run['labels_given']}", f"{format_number(run['labels_given'] / minutes, 1)} ({per_minute(entry.kind):g})",
             f"{entry.skips} / {entry.refused}",
             f"{steps_at(run['rows'], entry.started_s):,} – {steps_at(run['rows'], entry.started_s + entry.seconds):,}",
-            _num(return_at(run["rows"], entry.started_s + entry.seconds)),
-            _num(final), f"{end_steps:,}",
-            _pm(ceiling.final, ceiling.se) if ceiling else "–",
-            _num(100 * final / ceiling.final) + "%" if ceiling and ceiling.final > 0 and not math.isnan(final) else "–",
+            format_number(return_at(run["rows"], entry.started_s + entry.seconds)),
+            format_number(final), f"{end_steps:,}",
+            format_pm(ceiling.final, ceiling.se) if ceiling else "–",
+            format_number(100 * final / ceiling.final) + "%" if ceiling and ceiling.final > 0 and not math.isnan(final) else "–",
         ])
     return rows
 

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import learning, progress
+from benchmarks import progress
+from benchmarks.learning import cli, grid
 from benchmarks.progress import RunProgress
 
 
@@ -20,13 +21,13 @@ def test_a_line_gives_steps_labels_return_and_the_time_left() -> None:
 
 
 def test_the_quick_grids_runs_read_back_finished_with_their_labels(tmp_path: Path) -> None:
-    configs = learning.build_configs(learning.QUICK_SIZE, terminate=False, quick=True)
+    configs = grid.build_configs(grid.QUICK_SIZE, terminate=False, quick=True)
     work = tmp_path / "runs"
-    assert learning.main(["--quick", "--jobs", "1", "--out", str(tmp_path), "--work", str(work), "--no-markdown",
+    assert cli.main(["--quick", "--jobs", "1", "--out", str(tmp_path), "--work", str(work), "--no-markdown",
                           "--conditions", "rating-4"]) == 0
-    found = progress.progress_of(configs, lambda c: learning.run_dir(work, c), learning.condition_of)
+    found = progress.progress_of(configs, lambda c: grid.run_dir(work, c), grid.condition_of)
     assert [p.name for p in found] == ["rating-4"]  # the others never started
-    assert found[0].finished and found[0].labels == found[0].label_budget == learning.QUICK_SIZE.label_budget
+    assert found[0].finished and found[0].labels == found[0].label_budget == grid.QUICK_SIZE.label_budget
 
 
 def test_watch_writes_a_line_per_run_that_stepped_on(monkeypatch: pytest.MonkeyPatch) -> None:

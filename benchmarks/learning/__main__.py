@@ -1,0 +1,5 @@
+import sys
+
+from benchmarks.learning.cli import main
+
+sys.exit(main())
