@@ -7,7 +7,9 @@ same service functions as the researcher's web pages.
     python -m app participants list 1 [--json]
     python -m app status [1] [--json]
     python -m app export 1 --out study-1/
+    python -m app export dataset 1 [--conditions rating-4,preference] --out study-1-dataset/
     python -m app runs list
+    python -m app runs pause 3   (resume, stop)
     python -m app researchers add NAME [--password-stdin]   (list, disable, enable, reset-password)
     python -m app enrolment open 1 --cap 50 --completion-code C1A2B3   (show, close, reopen)
 
@@ -43,6 +45,7 @@ from app.errors import ServiceError
 from app.experiments import overview, researcher
 from app.models import Experiment, Run, utcnow
 from app.participants import capacity
+from app.runs import service as run_control
 from app.settings import Settings, get_settings
 
 # The first words `python -m app` hands on to this module.
@@ -231,9 +234,13 @@ def status(settings: Settings, session: Session, args: argparse.Namespace) -> in
             session.scalars(select(Experiment).where(Experiment.archived.is_(False)).order_by(Experiment.id))
         )
     now = utcnow()
+    run_control.release_orphans(session, now=now)  # a dead worker's run does not read "running"
     statuses = [overview.study_status(session, experiment=e, now=now) for e in experiments]
+    held = run_control.held_runs(session, now=now)
     if args.json:
-        _print_json([_status_json(s) for s in statuses])
+        held_json = [{"worker": h.worker_id, "run": h.run_id, "status": h.status, "experiment": h.experiment_id,
+                      "experiment_name": h.experiment_name, "archived": h.archived} for h in held]  # fmt: skip
+        _print_json([{**_status_json(s), "held_runs": held_json} for s in statuses])
         return 0
     for i, s in enumerate(statuses):
         e = s.experiment
@@ -249,13 +256,35 @@ def status(settings: Settings, session: Session, args: argparse.Namespace) -> in
         print(f"  labelling     {len(c.labelling)}, waiting for clips {len(c.waiting)}")
         if c.warning:
             print(f"  WARNING       {c.warning}")
+    # Every run a worker holds, of any experiment: an archived one's too.
+    if held:
+        if statuses:
+            print()
+        print(f"workers hold {len(held)} run{'s' if len(held) != 1 else ''}:")
+        for h in held:
+            print(f"  {h.describe()}")
     return 0
 
 
+def _experiment_id(text: str | None) -> int:
+    if text is None:
+        raise InputError("`export dataset` needs the experiment's id: export dataset EXPERIMENT --out DIR")
+    try:
+        return int(text)
+    except ValueError:
+        raise InputError(f"not an experiment id: {text!r}") from None
+
+
 def export(settings: Settings, session: Session, args: argparse.Namespace) -> int:
-    """Every table as a CSV file in a folder, streamed as the web export is, all as of one moment."""
+    """Every table as a CSV file in a folder, streamed as the web export is, all as of one moment;
+    or, as `export dataset EXPERIMENT`, the study as datasets (export_dataset)."""
     from app.export import export as export_service
 
+    if args.experiment == "dataset":
+        return export_dataset(session, args)
+    if args.dataset_experiment is not None or args.conditions is not None:
+        raise InputError("a second id and --conditions go with `export dataset EXPERIMENT` only")
+    args.experiment = _experiment_id(args.experiment)
     export_service.check_export(session, experiment_id=args.experiment)
     out = Path(args.out)
     try:
@@ -276,6 +305,27 @@ def export(settings: Settings, session: Session, args: argparse.Namespace) -> in
     return 0
 
 
+def export_dataset(session: Session, args: argparse.Namespace) -> int:
+    """The labels as a Hugging Face dataset and the segments as a Minari dataset (docs/datasets.md)."""
+    from app.export import feedback_dataset
+
+    experiment_id = _experiment_id(args.dataset_experiment)
+    feedback_dataset.require_libraries()  # before the folder is made
+    conditions = [c.strip() for c in args.conditions.split(",") if c.strip()] if args.conditions else None
+    now = utcnow()
+    written = feedback_dataset.write_dataset(
+        session, experiment_id=experiment_id, out=Path(args.out), conditions=conditions, now=now
+    )
+    print(f"{written.labels} labels, {written.episodes} segments")
+    print(written.out / "README.md")
+    print(written.out / feedback_dataset.PARQUET)
+    print(written.out / feedback_dataset.MINARI_DIR / written.minari_id)
+    accounts.record_export(
+        session, experiment_id=experiment_id, researcher_id=None, what=f"dataset, shell ({_login_name()})", now=now
+    )
+    return 0
+
+
 def _login_name() -> str:
     try:
         return getpass.getuser()
@@ -284,11 +334,22 @@ def _login_name() -> str:
 
 
 def runs_list(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    run_control.release_orphans(session)
     _print_rows([
-        {"id": r.id, "experiment": r.experiment_id, "condition": r.feedback_kind, "status": r.status,
-         "env_steps": r.env_steps, "total_steps": r.total_steps, "worker": r.worker_id}
+        {"id": r.id, "experiment": r.experiment_id, "archived": r.experiment.archived, "condition": r.feedback_kind,
+         "status": r.status, "requested": r.requested, "env_steps": r.env_steps, "total_steps": r.total_steps,
+         "worker": r.worker_id}
         for r in session.scalars(select(Run).order_by(Run.id))
     ])  # fmt: skip
+    return 0
+
+
+def runs_control(settings: Settings, session: Session, args: argparse.Namespace) -> int:
+    """`runs pause|resume|stop RUN`: as the experiment page's buttons (app.runs.service)."""
+    run = run_control.get_run(session, args.run)
+    action = {"pause": run_control.pause, "resume": run_control.resume, "stop": run_control.stop}[args.command]
+    action(session, run=run)
+    print(f"run {run.id}: {run_control.state(run)}")
     return 0
 
 
@@ -447,13 +508,28 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     _json_flag(stat)
     stat.set_defaults(handler=status)
 
-    exporter = groups.add_parser("export", help="write every table of an experiment as CSV files")
-    exporter.add_argument("experiment", type=int)
-    exporter.add_argument("--out", required=True, help="folder to write labels.csv, sessions.csv, ...")
+    exporter = groups.add_parser(
+        "export", help="write every table of an experiment as CSV files, or (`export dataset ID`) as datasets",
+        usage="%(prog)s [-h] EXPERIMENT --out DIR | dataset EXPERIMENT [--conditions C,...] --out DIR",
+    )  # fmt: skip
+    exporter.add_argument("experiment", help="the experiment's id, or `dataset` and then the id")
+    exporter.add_argument("dataset_experiment", nargs="?", metavar="EXPERIMENT", help="after `dataset`: the id")
+    exporter.add_argument("--conditions", help="dataset only: condition names, comma-separated (default: all)")
+    exporter.add_argument("--out", required=True, help="folder to write labels.csv, sessions.csv, ... or the dataset")
     exporter.set_defaults(handler=export)
 
-    runs = groups.add_parser("runs", help="list trainer runs").add_subparsers(dest="command", required=True)
+    runs = groups.add_parser("runs", help="list, pause, resume and stop trainer runs").add_subparsers(
+        dest="command", required=True
+    )
     runs.add_parser("list").set_defaults(handler=runs_list)
+    for name, text in (
+        ("pause", "pause a run: its worker checkpoints and lets it go at the next rollout end"),
+        ("resume", "resume a paused run from its newest checkpoint"),
+        ("stop", "stop a run for good (a running one after a last checkpoint)"),
+    ):
+        control = runs.add_parser(name, help=text)
+        control.add_argument("run", type=int)
+        control.set_defaults(handler=runs_control)
 
     people = groups.add_parser("researchers", help="named researcher accounts").add_subparsers(
         dest="command", required=True

@@ -1,4 +1,5 @@
-"""Which gymnasium environments a study can use, and how the ones from other packages are made known.
+"""Which gymnasium environments a study can use, how the ones from other packages are made known,
+and how one is made and its MuJoCo state read, the same for the trainer, the clips and the exports.
 
 gymnasium's own MuJoCo tasks need nothing. DeepMind Control's (the paper's Walker and Quadruped,
 `dm_control/walker-walk-v0`) come through shimmy, whose import registers them; both the experiment
@@ -8,6 +9,11 @@ form and the trainer call `register_envs` before they look an id up.
 from __future__ import annotations
 
 import os
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # loaded only where an env is made
+    import gymnasium
+    import mujoco
 
 DM_CONTROL_PREFIX = "dm_control/"
 
@@ -34,3 +40,26 @@ def is_mujoco_env(env_id: str, entry_point: object) -> bool:
         return True
     entry = entry_point if isinstance(entry_point, str) else getattr(entry_point, "__module__", "")
     return "mujoco" in str(entry)
+
+
+def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None) -> gymnasium.Env:
+    """The env as every part of the product sees it: DeepMind Control's named observations
+    (a Dict) flattened into one vector, as PPO and the reward model take them."""
+    import gymnasium
+    from gymnasium.wrappers import FlattenObservation
+
+    register_envs()
+    env = gymnasium.make(env_id, **(env_kwargs or {}))
+    if isinstance(env.observation_space, gymnasium.spaces.Dict):
+        env = FlattenObservation(env)
+    return env
+
+
+def mujoco_model_data(env: gymnasium.Env) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """The env's raw MuJoCo model and state. gymnasium's tasks hold them as `model` / `data`;
+    dm_control's behind its physics (`physics.model.ptr`). Both keep one MjData for the env's life."""
+    unwrapped = env.unwrapped
+    physics = getattr(unwrapped, "physics", None)
+    if physics is not None:
+        return physics.model.ptr, physics.data.ptr
+    return unwrapped.model, unwrapped.data  # type: ignore[attr-defined]

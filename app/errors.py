@@ -29,6 +29,7 @@ class ErrorCode(StrEnum):
     body_too_large = "body_too_large"
     database_unavailable = "database_unavailable"  # 503: retry after Retry-After
     internal_error = "internal_error"
+    extra_not_installed = "extra_not_installed"  # 501: pip install an optional extra, e.g. rbrl-studio[datasets]
     http_error = "http_error"  # any other framework status
     # The researcher's login.
     login_required = "login_required"
@@ -45,6 +46,7 @@ class ErrorCode(StrEnum):
     untimed_condition = "untimed_condition"  # an open-flow condition has no next stage
     last_stage = "last_stage"
     study_complete = "study_complete"
+    left_study = "left_study"  # declined consent or turned away: the page shows the last page, with its code
     # Labelling.
     query_not_found = "query_not_found"
     label_not_found = "label_not_found"  # no label with this client id (e.g. it was never stored)

@@ -30,6 +30,7 @@ from app.middleware import BodySizeLimit, JsonBodyCheck, SecurityHeaders
 from app.participants import pages as participant_pages
 from app.participants import routes as participant_routes
 from app.raters import routes as raters_routes
+from app.runs import routes as runs_routes
 from app.settings import Settings, get_settings
 
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
@@ -113,7 +114,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in (
         participant_routes.router, clips_routes.router, participant_pages.router, enrolment_routes.router,
         accounts_routes.router, experiments_routes.router, raters_routes.router, dashboard_routes.router,
-        export_routes.router,
+        export_routes.router, runs_routes.router,
     ):
         app.include_router(router)
     if settings.api_docs:

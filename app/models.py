@@ -63,6 +63,15 @@ class RunStatus(str, enum.Enum):
     running = "running"
     done = "done"
     failed = "failed"
+    paused = "paused"  # a researcher (or archiving) paused it: not claimed until resumed
+    stopped = "stopped"  # a researcher stopped it: final, like done
+
+
+class RunRequest(str, enum.Enum):
+    """What a researcher asked of a running run; its worker honours it at the next rollout end."""
+
+    pause = "pause"
+    stop = "stop"
 
 
 class QueryStatus(str, enum.Enum):
@@ -161,6 +170,10 @@ class Run(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    # A RunRequest for the worker holding it (None: none); cleared when the worker lets it go.
+    requested: Mapped[str | None] = mapped_column(String(20), nullable=True)
+    # Who paused it (app.runs.service): "researcher" or "archive" (unarchiving resumes these).
+    paused_by: Mapped[str | None] = mapped_column(String(20), nullable=True)
 
     experiment: Mapped[Experiment] = relationship(back_populates="runs")
 

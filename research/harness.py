@@ -20,7 +20,7 @@ def record_segment(env_id: str = "HalfCheetah-v5", steps: int = 30, seed: int = 
     """A real segment of random behaviour, with the states to re-render it."""
     import numpy as np
 
-    from trainer.rl.envs import make_env, mujoco_model_data
+    from app.environments import make_env, mujoco_model_data
     from trainer.rl.segments import SegmentData
 
     env = make_env(env_id)

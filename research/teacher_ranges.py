@@ -31,7 +31,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from trainer.rl.envs import make_env, route_mujoco_warnings
+from app.environments import make_env
+from trainer.rl.envs import route_mujoco_warnings
 
 DEFAULT_ENVS = ("HalfCheetah-v5", "Walker2d-v5", "Hopper-v5", "Swimmer-v5", "Ant-v5")
 

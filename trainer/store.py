@@ -9,9 +9,10 @@ from datetime import datetime, timedelta
 from typing import BinaryIO
 
 import numpy as np
-from sqlalchemy import delete, func, or_, select, update
+from sqlalchemy import case, delete, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
+from app.arrays import array_from_bytes, array_to_bytes
 from app.models import (
     Assignment,
     Checkpoint,
@@ -23,6 +24,7 @@ from app.models import (
     Query,
     QueryStatus,
     Run,
+    RunRequest,
     RunStatus,
     Segment,
     utcnow,
@@ -30,40 +32,50 @@ from app.models import (
 from app.participants.capacity import NEED_LATER, NEED_NEXT, NEED_NOW, NO_NEED, RunNeed, run_needs
 from app.participants.flow import current_state
 from app.raters.repeats import trains_on_repeats
+from app.runs import service as runs
 from app.vocabulary import RATING, trainable
 from trainer.rl.render import EncodedClip
-from trainer.rl.segments import SegmentData, array_from_bytes, array_to_bytes
+from trainer.rl.segments import SegmentData
 
 
-def _claimable(now: datetime):  # type: ignore[no-untyped-def]
-    """SQL: a queued run, or a running one whose worker's lease has expired."""
-    return or_(
-        Run.status == RunStatus.queued.value,
-        (Run.status == RunStatus.running.value) & (Run.lease_expires_at < now),
-    )
+def _claimable(now: datetime, dead: list[str]):  # type: ignore[no-untyped-def]
+    """SQL: a run somebody wants (app.runs.service.wanted), queued, or running on a worker that is
+    dead or whose lease expired, with no pause or stop asked of it."""
+    orphan = runs.orphaned(now, dead) & Run.requested.is_(None)
+    return runs.wanted() & or_(Run.status == RunStatus.queued.value, orphan)
 
 
-def _by_need(run_ids: list[int], needs: dict[int, RunNeed]) -> list[int]:
+def _by_need(run_ids: list[int], needs: dict[int, RunNeed], begun: set[int]) -> list[int]:
     """Runs in claim order (app.participants.capacity): people labelling it now, then a participant's
-    next condition, then later ones, each by arrival; runs nobody needs last, by id."""
-    return sorted(run_ids, key=lambda r: needs[r].key if r in needs else (NO_NEED, 0, r))
+    next condition, then later ones, each by arrival, a participant's begun runs (a dead worker's,
+    one given back) before the rest; runs nobody needs last, by id."""
+
+    def key(run_id: int) -> tuple[int, int, bool, int]:
+        need, participant, _ = needs[run_id].key if run_id in needs else (NO_NEED, 0, run_id)
+        return (need, participant, run_id not in begun, run_id)
+
+    return sorted(run_ids, key=key)
 
 
 def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime | None = None) -> Run | None:
-    """Atomically take a queued run, or a running one whose worker's lease has expired.
+    """Atomically take a queued run, or a running one whose worker is dead or lease expired.
 
-    The run people need soonest comes first (app.participants.capacity.run_needs): a participant's
-    second condition must not take the worker while another participant waits for clips of
-    their current one. The conditional UPDATE is the lock: of two workers racing for one run,
-    one updates a row and the other updates none and tries the next candidate.
+    A dead worker's runs are first queued again (app.runs.service.release_orphans): within
+    capacity.MISSED_BEATS heartbeats of its last, not at its lease's end. The run people need
+    soonest comes first (app.participants.capacity.run_needs): a participant's second
+    condition must not take the worker while another participant waits for clips of their
+    current one. The conditional UPDATE is the lock: of two workers racing for one run, one
+    updates a row and the other updates none and tries the next candidate.
     """
     now = now or utcnow()
-    claimable = _claimable(now)
-    candidates = list(session.scalars(select(Run.id).where(claimable)))
+    runs.release_orphans(session, now=now)
+    claimable = _claimable(now, runs.dead_workers(session, now=now))
+    candidates = session.execute(select(Run.id, Run.started_at).where(claimable)).all()
     if not candidates:
         session.commit()
         return None
-    for run_id in _by_need(candidates, run_needs(session, now=now)):
+    begun = {run_id for run_id, started in candidates if started is not None}
+    for run_id in _by_need([c[0] for c in candidates], run_needs(session, now=now), begun):
         result = session.execute(
             update(Run)
             .where(Run.id == run_id, claimable)
@@ -73,6 +85,7 @@ def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime
                 lease_expires_at=now + timedelta(seconds=lease_s),
                 started_at=func.coalesce(Run.started_at, now),
             )
+            .execution_options(synchronize_session=False)
         )
         session.commit()
         if result.rowcount == 1:
@@ -117,7 +130,9 @@ def should_yield(session: Session, *, run_id: int, now: datetime | None = None) 
     mine = needs[run_id].need if run_id in needs else NO_NEED
     if mine == NEED_NOW:
         return False
-    waiting = session.scalars(select(Run.id).where(_claimable(now), Run.id != run_id))
+    waiting = session.scalars(
+        select(Run.id).where(_claimable(now, runs.dead_workers(session, now=now)), Run.id != run_id)
+    )
     return any(other in needs and needs[other].need < mine for other in waiting)
 
 
@@ -141,21 +156,42 @@ def finish_run(
     env_steps: int | None = None,
     error: str | None = None,
 ) -> None:
-    values = dict(status=status.value, finished_at=utcnow(), lease_expires_at=None, error=error)
+    values = dict(status=status.value, finished_at=utcnow(), lease_expires_at=None, error=error, requested=None)
     if env_steps is not None:
         values["env_steps"] = env_steps
     session.execute(update(Run).where(Run.id == run_id, Run.worker_id == worker_id).values(**values))
     session.commit()
 
 
-def release_run(session: Session, *, run_id: int, worker_id: str, env_steps: int) -> None:
-    """Give a run back to the queue (the worker is stopping); another worker may resume it."""
-    session.execute(
+def release_run(session: Session, *, run_id: int, worker_id: str, env_steps: int) -> RunStatus | None:
+    """Give a run back (the worker stops, yields, or lets it go as asked): queued for another
+    worker, or paused or stopped if a researcher asked (app.runs.service). Returns the status
+    it now has; None if the run was no longer this worker's."""
+    requested_stop = Run.requested == RunRequest.stop.value
+    # One UPDATE reads the request it honours: one made meanwhile cannot be lost.
+    result = session.execute(
         update(Run)
         .where(Run.id == run_id, Run.worker_id == worker_id, Run.status == RunStatus.running.value)
-        .values(status=RunStatus.queued.value, worker_id=None, lease_expires_at=None, env_steps=env_steps)
+        .values(
+            status=case(
+                (Run.requested == RunRequest.pause.value, RunStatus.paused.value),
+                (requested_stop, RunStatus.stopped.value),
+                else_=RunStatus.queued.value,
+            ),
+            finished_at=case((requested_stop, utcnow()), else_=Run.finished_at),
+            requested=None, worker_id=None, lease_expires_at=None, env_steps=env_steps,
+        )
+        .execution_options(synchronize_session=False)
     )
     session.commit()
+    if result.rowcount != 1:
+        return None
+    return RunStatus(session.scalar(select(Run.status).where(Run.id == run_id)))
+
+
+def let_go_reason(session: Session, *, run_id: int) -> str | None:
+    """Why this run's worker should checkpoint and let it go now (app.runs.service), or None."""
+    return runs.let_go_reason(session, run_id=run_id)
 
 
 def pending_query_count(session: Session, *, run_id: int) -> int:

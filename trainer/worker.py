@@ -32,6 +32,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
 from app.db import session_scope
+from app.environments import make_env
 from app.models import Experiment, Run, RunStatus, utcnow
 from app.vocabulary import DEFAULT_SEGMENT_SECONDS, MetricName
 from trainer import checkpoints, store
@@ -41,7 +42,6 @@ from trainer.heartbeat import Heartbeat
 from trainer.rl.envs import (
     PhysicsStateInfo,
     env_dt,
-    make_env,
     make_vec_env,
     obs_act_dims,
     segment_steps_for,
@@ -166,9 +166,11 @@ class FeedbackLoop:
                     self.finish_retrain(session, model, steps, wait=True)
             if steps - self.progress.checkpoint_steps >= self.config.checkpoint_every:
                 self.save_checkpoint(session, model, steps)
-            self.yield_run = store.should_yield(session, run_id=self.run_id)
-            if self.yield_run:
-                log.info("run %s: nobody labels it now and another run has people waiting: yielding", self.run_id)
+            self.yield_run = self._let_go(session)
+            if not self.yield_run:
+                self.yield_run = store.should_yield(session, run_id=self.run_id)
+                if self.yield_run:
+                    log.info("run %s: nobody labels it now and another run has people waiting: yielding", self.run_id)
         if not (self.yield_run or self.lease_lost):
             self._hold_for_people(steps)
 
@@ -191,7 +193,7 @@ class FeedbackLoop:
                     if not self._keep_lease(session, steps):
                         return
                     self._top_up_queries(session)
-                    if store.should_yield(session, run_id=self.run_id):
+                    if self._let_go(session) or store.should_yield(session, run_id=self.run_id):
                         self.yield_run = True
                         return
                 if (store.trainable_label_stats(session, run_id=self.run_id)[0] > 0
@@ -212,6 +214,9 @@ class FeedbackLoop:
         steps = int(model.num_timesteps)
         with session_scope(self.session_factory) as session:
             if not self._keep_lease(session, steps):
+                return
+            if self._let_go(session):
+                self.yield_run = True
                 return
             self._top_up_queries(session)
             self.finish_retrain(session, model, steps, wait=False)
@@ -359,6 +364,13 @@ class FeedbackLoop:
             return True
         self._lose_lease()
         return False
+
+    def _let_go(self, session: Session) -> bool:
+        """True if the run is to be let go now: a pause or stop was asked, or nobody wants it."""
+        reason = store.let_go_reason(session, run_id=self.run_id)
+        if reason is not None:
+            log.info("run %s: %s: letting it go after a checkpoint", self.run_id, reason)
+        return reason is not None
 
     def _lose_lease(self) -> None:
         log.warning("run %s: lease lost, stopping", self.run_id)
@@ -609,7 +621,7 @@ def serve_past_budget(loop: FeedbackLoop, model: PPO) -> None:
     recorder = loop.recorder
     normalization = model.get_vec_normalize_env()
     obs = None
-    while not (loop.stop.is_set() or loop.lease_lost):
+    while not (loop.stop.is_set() or loop.lease_lost or loop.yield_run):
         with session_scope(loop.session_factory) as session:
             if not store.in_timed_condition(session, run_id=loop.run_id):
                 break
@@ -624,7 +636,8 @@ def serve_past_budget(loop: FeedbackLoop, model: PPO) -> None:
 
 
 def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunStatus:
-    """Learn to the run's total steps, or until stopped; then checkpoint and hand the run on."""
+    """Learn to the run's total steps, or until stopped, yielded or let go (a pause or stop asked,
+    nobody wants it); then checkpoint and hand the run on."""
     remaining = config.total_steps - int(model.num_timesteps)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=_FeedbackCallback(loop), reset_num_timesteps=False)
@@ -640,8 +653,8 @@ def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunS
                 loop.save_checkpoint(session, model, steps)
             if loop.lease_lost:
                 return RunStatus.running
-            store.release_run(session, run_id=loop.run_id, worker_id=loop.worker_id, env_steps=steps)
-            return RunStatus.queued
+            released = store.release_run(session, run_id=loop.run_id, worker_id=loop.worker_id, env_steps=steps)
+            return released or RunStatus.running  # None: taken meanwhile, someone else owns it
         # The last labels count too: the final reward model has seen every label given.
         if not loop.retrain(session, model, steps):
             loop.save_checkpoint(session, model, steps)

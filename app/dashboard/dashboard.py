@@ -37,6 +37,7 @@ from app.raters.agreement import Agreement
 from app.raters.attention import AttentionResult
 from app.raters.attention import results as attention_results
 from app.raters.repeats import Consistency, consistency_rows
+from app.runs.service import HeldRun, held_runs, release_orphans
 from app.vocabulary import (
     PREFERENCE,
     RATING,
@@ -131,6 +132,8 @@ class Dashboard:
     attention: tuple[AttentionResult, ...] = ()
     # Workers alive, the runs they train, who labels and who waits for clips (app.participants.capacity).
     capacity: Capacity | None = None
+    # Every run a live worker holds, of any experiment, archived ones included (app.runs.service).
+    held: tuple[HeldRun, ...] = ()
 
     @property
     def live(self) -> bool:
@@ -408,6 +411,7 @@ def metric_series(
 def build(session: Session, *, experiment_id: int, now: datetime, run_id: int | None = None) -> Dashboard:
     """Everything the dashboard shows, for an experiment or for one of its runs."""
     experiment = get_experiment(session, experiment_id=experiment_id)
+    release_orphans(session, now=now)  # a dead worker's run does not read "running"
     runs = list(session.scalars(select(Run).where(*_run_filter(experiment_id, run_id)).order_by(Run.id)))
     run_ids = [r.id for r in runs]
     rates = labelling_rates(session, experiment_id=experiment_id, now=now, run_id=run_id)
@@ -462,6 +466,7 @@ def build(session: Session, *, experiment_id: int, now: datetime, run_id: int | 
         if experiment.attention_share and run_id is None
         else (),
         capacity=capacity(session, now=now, experiment_id=experiment_id),
+        held=tuple(held_runs(session, now=now)),
     )
 
 
@@ -501,6 +506,7 @@ def fields(dashboard: Dashboard) -> dict[str, str]:
         out["labelling"] = _fmt_int(len(c.labelling))
         out["waiting"] = _fmt_int(len(c.waiting))
         out["capacity-warning"] = c.warning or ""
+        out["held-runs"] = " · ".join(h.describe() for h in dashboard.held) or "none"
     for r in dashboard.runs:
         p = f"run-{r.run.id}"
         out[f"{p}-status"] = r.run.status
@@ -625,6 +631,11 @@ def summary(dashboard: Dashboard) -> dict[str, Any]:
             "labelling": [p.participant_code for p in dashboard.capacity.labelling],
             "waiting": [p.participant_code for p in dashboard.capacity.waiting],
             "warning": dashboard.capacity.warning,
+            "held_runs": [
+                {"worker": h.worker_id, "run": h.run_id, "status": h.status, "experiment": h.experiment_id,
+                 "experiment_name": h.experiment_name, "archived": h.archived}
+                for h in dashboard.held
+            ],  # fmt: skip
         },
         "runs": [
             {

@@ -31,6 +31,7 @@ from app.models import Assignment, Clip, Experiment, Label, Participant, Researc
 from app.raters import attention
 from app.raters.attention import MAX_ATTENTION_SHARE
 from app.raters.repeats import MAX_REPEAT_SHARE
+from app.runs import service as runs
 from app.schemas import holds_nul
 from app.vocabulary import (
     DEFAULT_SEGMENT_SECONDS,
@@ -474,7 +475,12 @@ def clone_experiment(
 
 
 def set_archived(session: Session, *, experiment: Experiment, archived: bool) -> Experiment:
-    """Hide an experiment from the overview (or show it again); its data stays (commits)."""
+    """Hide an experiment from the overview (or show it again); its data stays (commits).
+    Archiving pauses its runs, unarchiving resumes those it paused (app.runs.service)."""
+    if archived and not experiment.archived:
+        runs.pause_for_archive(session, experiment=experiment)
+    elif not archived and experiment.archived:
+        runs.resume_after_archive(session, experiment=experiment)
     experiment.archived = archived
     session.commit()
     return experiment

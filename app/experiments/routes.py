@@ -26,6 +26,7 @@ from app.markdown import render_markdown
 from app.middleware import NO_STORE
 from app.models import Experiment, utcnow
 from app.raters import anchors, attention
+from app.runs import service as runs
 
 router = APIRouter()
 
@@ -34,8 +35,11 @@ NOTICES = {
     "created": "Experiment created.",
     "saved": "Changes saved.",
     "cloned": "This is a new copy: edit it, then add participants.",
-    "archived": "Experiment archived: it is hidden from the overview; its data is kept.",
-    "unarchived": "Experiment restored to the overview.",
+    "archived": "Experiment archived: it is hidden from the overview; its data is kept; its runs are paused.",
+    "unarchived": "Experiment restored to the overview; the runs archiving paused are resumed.",
+    "run-pause": "Run paused: a worker training it saves a checkpoint and lets it go at its next rollout end.",
+    "run-resume": "Run resumed: a worker will take it up from its newest checkpoint.",
+    "run-stop": "Run stopped for good: a worker training it saves a last checkpoint at its next rollout end.",
     "sample-added": "Sample video added.",
     "sample-deleted": "Sample video removed.",
     "participants-added": "Participants added: send each their link.",
@@ -135,6 +139,7 @@ def render_experiment_page(
             "enrolment": enrolment_service.link_panel(db, experiment=experiment, base_url=settings.base_url),
             "anchor_groups": anchors.groups(db, experiment=experiment),
             "checks": attention.check_rows(db, experiment=experiment),
+            "run_rows": runs.run_rows(db, experiment=experiment, now=now),
         },
         status_code=status_code,
         headers=NO_STORE,  # it lists every participant's link

@@ -274,7 +274,7 @@ def test_status_counts_participants_by_stage_runs_by_status_and_labels(
     by_id = {s["experiment"]: s for s in statuses}
     example, labelled = by_id[experiment_id], by_id[study.experiment_id]
     assert (example["participants"], example["stages"]) == (3, {"not started": 2, "consent": 1})
-    assert example["runs"] == {"waiting": 4, "queued": 2, "running": 0, "done": 0, "failed": 0}
+    assert example["runs"] == {"waiting": 4, "queued": 2, "running": 0, "done": 0, "failed": 0, "paused": 0, "stopped": 0}
     assert (example["labels"], example["labels_by_condition"]) == (0, {"rating-2": 0, "preference": 0})
     assert (labelled["participants"], labelled["stages"]) == (2, {"condition 1 (rating-4)": 2})
     assert (labelled["labels"], labelled["labels_by_condition"]) == (2, {"rating-4": 2})

@@ -8,11 +8,10 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
-from gymnasium.wrappers import FlattenObservation
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from app.environments import register_envs
+from app.environments import make_env, mujoco_model_data
 
 log = logging.getLogger(__name__)
 
@@ -28,26 +27,6 @@ def _mujoco_warning(message: str) -> None:
 def route_mujoco_warnings() -> None:
     """Send MuJoCo's warnings to logging, not to stderr and ./MUJOCO_LOG.TXT in the user's cwd."""
     mujoco.set_mju_user_warning(_mujoco_warning)
-
-
-def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
-    """The env as every part of the trainer sees it: DeepMind Control's named observations
-    (a Dict) flattened into one vector, as PPO and the reward model take them."""
-    register_envs()
-    env = gym.make(env_id, **(env_kwargs or {}))
-    if isinstance(env.observation_space, gym.spaces.Dict):
-        env = FlattenObservation(env)
-    return env
-
-
-def mujoco_model_data(env: gym.Env) -> tuple[mujoco.MjModel, mujoco.MjData]:
-    """The env's raw MuJoCo model and state. gymnasium's tasks hold them as `model` / `data`;
-    dm_control's behind its physics (`physics.model.ptr`). Both keep one MjData for the env's life."""
-    unwrapped = env.unwrapped
-    physics = getattr(unwrapped, "physics", None)
-    if physics is not None:
-        return physics.model.ptr, physics.data.ptr
-    return unwrapped.model, unwrapped.data  # type: ignore[attr-defined]
 
 
 class PhysicsStateInfo(gym.Wrapper):

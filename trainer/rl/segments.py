@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from io import BytesIO
 from pathlib import Path
 
 import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from trainer.rl.envs import mujoco_model_data
+from app.environments import mujoco_model_data
 
 
 @dataclass(frozen=True)
@@ -32,16 +31,6 @@ class SegmentData:
     @property
     def n_steps(self) -> int:
         return int(self.actions.shape[0])
-
-
-def array_to_bytes(array: np.ndarray) -> bytes:
-    buffer = BytesIO()
-    np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
-    return buffer.getvalue()
-
-
-def array_from_bytes(data: bytes) -> np.ndarray:
-    return np.load(BytesIO(data), allow_pickle=False)
 
 
 class SegmentRecorder(VecEnvWrapper):

@@ -529,9 +529,10 @@ def test_every_dashboard_and_export_route_requires_login(client: TestClient, boa
             )
             path = path.replace("{table}", "labels").replace("{name}", "feedback")
             response = client.get(path, follow_redirects=False, headers={"accept": "text/html"})
-            if path.startswith("/api/"):
+            # Downloads (the API's JSON, the CSV and zip exports) answer 401; pages go to the login.
+            if path.startswith("/api/") or router is export_routes.router:
                 assert response.status_code == 401, path
             else:
                 assert response.status_code == 303 and response.headers["location"].startswith("/login"), path
             checked += 1
-    assert checked == 8
+    assert checked == 9  # 6 dashboard routes; labels.csv, export.zip and dataset.zip

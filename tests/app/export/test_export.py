@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import pytest
 from fastapi.responses import StreamingResponse
 from fastapi.testclient import TestClient
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
@@ -23,6 +23,7 @@ from app.models import (
     Assignment,
     Clip,
     Experiment,
+    ExportRecord,
     Label,
     Metric,
     Participant,
@@ -400,13 +401,23 @@ def test_unknown_table_or_experiment_is_404(researcher_client: TestClient, ids: 
     assert researcher_client.get("/experiments/999/export.zip").status_code == 404
 
 
-@pytest.mark.parametrize("path", ["/experiments/{e}/export/labels.csv", "/experiments/{e}/export.zip"])
-def test_export_refuses_anonymous_requests(client: TestClient, ids: Ids, path: str) -> None:
+@pytest.mark.parametrize(
+    "path", ["/experiments/{e}/export/labels.csv", "/experiments/{e}/export/sessions.csv", "/experiments/{e}/export.zip"]
+)
+def test_export_refuses_anonymous_requests_with_401(
+    client: TestClient, session_factory: sessionmaker[Session], ids: Ids, path: str
+) -> None:
+    """As README says: without a session the CSV exports answer 401, not the login page."""
     url = path.format(e=ids.experiment)
-    page = client.get(url, follow_redirects=False)
+    for accept in ("text/csv", "application/json", "text/html,*/*"):
+        response = client.get(url, headers={"Accept": accept}, follow_redirects=False)
+        assert response.status_code == 401, accept
+        assert response.json()["detail"] == "researcher login required"
+    with session_factory() as session:
+        assert session.scalar(select(func.count(ExportRecord.id))) == 0  # no export was logged
+    # The experiment's HTML pages still send a browser to the login.
+    page = client.get(f"/experiments/{ids.experiment}", follow_redirects=False)
     assert page.status_code == 303 and page.headers["location"].startswith("/login")
-    api = client.get(url, headers={"Accept": "application/json"}, follow_redirects=False)
-    assert api.status_code == 401
 
 
 @pytest.mark.parametrize(

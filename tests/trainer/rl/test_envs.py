@@ -9,7 +9,8 @@ import pytest
 from research.harness import record_segment
 from trainer.config import default_ppo_preset, ppo_config
 from trainer.rl.configs import RenderConfig
-from trainer.rl.envs import env_dt, make_env, make_vec_env, mujoco_model_data, segment_steps_for
+from app.environments import make_env, mujoco_model_data
+from trainer.rl.envs import env_dt, make_vec_env, segment_steps_for
 from trainer.rl.render import SegmentRenderer
 from trainer.rl.segments import SegmentRecorder
 

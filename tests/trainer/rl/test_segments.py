@@ -6,7 +6,8 @@ import gymnasium as gym
 import numpy as np
 
 from trainer.rl.envs import env_dt, make_vec_env, segment_steps_for
-from trainer.rl.segments import SegmentRecorder, array_from_bytes, array_to_bytes
+from app.arrays import array_from_bytes, array_to_bytes
+from trainer.rl.segments import SegmentRecorder
 
 
 def test_segment_length_in_seconds_follows_the_env_dt() -> None:

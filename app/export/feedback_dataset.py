@@ -1,0 +1,469 @@
+"""A study as datasets: its labels in Hugging Face `datasets` form, its segments as a Minari dataset.
+
+`write_dataset(session, experiment_id=..., out=DIR)` writes
+
+    DIR/README.md          the dataset card: the experiment's settings, classes, env, versions
+    DIR/feedback.parquet   one row per label (every label, as labels.csv has them) with its
+                           segments' arrays; `datasets.load_dataset(DIR)` reads it
+    DIR/minari/<id>/       each labelled segment an episode; with MINARI_DATASETS_PATH=DIR/minari,
+                           `minari.load_dataset(<id>)` reads it
+
+The label columns are labels.csv's (app.export.export `_label_rows`) and the platform ids are
+sessions.csv's (app.enrolment.enrolment `export_values`): one definition of each. Rows are read
+in batches and written as they are read, so no whole study is held in memory. Both libraries
+are the optional extra `rbrl-studio[datasets]`; without them `MissingExtra` (HTTP 501) says so.
+
+A segment stores the k observations its actions were taken in, not the one after the last
+action, nor per-step rewards; Minari needs both, so they are replayed in the env from the
+stored MuJoCo states (`rewards` then sum to the segment's true return).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import json
+import os
+import tempfile
+import threading
+import uuid
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session, aliased
+
+from app.arrays import array_from_bytes
+from app.enrolment import enrolment
+from app.errors import ErrorCode, Invalid, ServiceError
+from app.export import export
+from app.models import Clip, Experiment, Label, Participant, Query, Segment, utcnow
+from app.vocabulary import condition_name
+
+EXTRA = "datasets"
+PARQUET = "feedback.parquet"
+MINARI_DIR = "minari"
+ARRAYS = ("observations", "actions", "qpos", "qvel")
+
+
+class MissingExtra(ServiceError):
+    """The optional libraries of the dataset export are not installed."""
+
+    status_code = 501
+    code = ErrorCode.extra_not_installed
+
+
+def require_libraries() -> tuple[ModuleType, ModuleType]:
+    """`datasets` and `minari`, or MissingExtra naming what to install (h5py: Minari's storage)."""
+    modules, missing = [], []
+    for name in ("datasets", "minari", "h5py"):
+        try:
+            modules.append(importlib.import_module(name))
+        except ImportError:
+            missing.append(name)
+    if missing:
+        raise MissingExtra(
+            f"the dataset export needs {' and '.join(missing)}: pip install 'rbrl-studio[{EXTRA}]'"
+        )
+    return modules[0], modules[1]
+
+
+def software_version() -> str:
+    try:
+        return importlib.metadata.version("rbrl-studio")
+    except importlib.metadata.PackageNotFoundError:  # run from a checkout that was never installed
+        return "unknown"
+
+
+def minari_id(experiment_id: int) -> str:
+    return f"rbrl-experiment-{experiment_id}-v0"
+
+
+@dataclass(frozen=True)
+class Written:
+    """What `write_dataset` wrote."""
+
+    out: Path
+    labels: int
+    episodes: int
+    minari_id: str
+
+
+# --- rows -----------------------------------------------------------------------------------
+
+# Arrow types of labels.csv's columns; a column added there must be typed here (a KeyError says so).
+_INT = ("label_id", "n_classes", "run_id", "query_id", "rating", "repeat_of_query_id", "repeats_label_id")
+_FLOAT = ("query_score", "preference", "response_ms", "true_return_a", "true_return_b")
+_BOOL = ("cant_tell", "skipped", "practice", "attention_check", "attention_passed")
+_TIME = ("undone_at", "shown_at", "client_shown_at", "answered_at", "declined_at")
+_TEXT = (
+    "client_id", "participant_code", "condition", "feedback_kind", "query_kind", "rating_label", "external_id",
+)  # fmt: skip
+# labels.csv's `a;b` id columns become one column per side.
+_SPLIT = {"clip_ids": ("clip_id_a", "clip_id_b"), "segment_ids": ("segment_id_a", "segment_id_b")}
+
+
+def _columns(enrolled: list[str]) -> list[str]:
+    columns: list[str] = []
+    for c in export.LABEL_COLUMNS:
+        columns += _SPLIT.get(c, (c,))
+    columns += enrolled
+    columns += ["episode_a", "episode_b"]
+    for side in ("a", "b"):
+        columns += [f"{name}_{side}" for name in ARRAYS]
+    return columns
+
+
+def _features(datasets: ModuleType, columns: list[str]) -> Any:
+    Value, Sequence_ = datasets.Value, datasets.Sequence
+
+    def feature(column: str) -> Any:
+        name = column.removesuffix("_a").removesuffix("_b")
+        if name in ARRAYS:  # (steps, dim): float32 as the trainer stores them, float64 MuJoCo states
+            return Sequence_(Sequence_(Value("float32" if name in ("observations", "actions") else "float64")))
+        if column in _INT or name in ("clip_id", "segment_id", "episode"):
+            return Value("int64")
+        if column in _FLOAT:
+            return Value("float64")
+        if column in _BOOL:
+            return Value("bool")
+        if column in _TIME:
+            return Value("timestamp[us, tz=UTC]")
+        if column in _TEXT or column.startswith("url_"):
+            return Value("string")
+        raise KeyError(f"no dataset type for the column {column!r}")
+
+    return datasets.Features({c: feature(c) for c in columns})
+
+
+def _segment_ids(joined: str) -> tuple[int | None, int | None]:
+    ids = [int(i) for i in joined.split(";")] if joined else []
+    return (ids + [None, None])[0], (ids + [None, None])[1]
+
+
+def _arrays(session: Session, ids: set[int]) -> dict[int, dict[str, np.ndarray]]:
+    if not ids:
+        return {}
+    rows = session.execute(
+        select(Segment.id, Segment.observations, Segment.actions, Segment.qpos, Segment.qvel).where(Segment.id.in_(ids))
+    )
+    return {i: {name: array_from_bytes(data) for name, data in zip(ARRAYS, blobs)} for i, *blobs in rows}
+
+
+def _people(session: Session, experiment_id: int, enrolled: list[str]) -> dict[str, list[Any]]:
+    """Each participant's platform ids, by code, as sessions.csv has them."""
+    rows = session.execute(
+        select(Participant.code, Participant.external_id, Participant.url_params, Participant.declined_at).where(
+            Participant.experiment_id == experiment_id
+        )
+    )
+    return {
+        code: enrolment.export_values(enrolled, external_id=external_id, url_params=url_params, declined_at=declined_at)
+        for code, external_id, url_params, declined_at in rows
+    }
+
+
+def _records(
+    session: Session, ctx: export._Context, runs: set[int], enrolled: list[str], episodes: dict[int, int]
+) -> Iterator[dict[str, Any]]:
+    """One dict per label, in label order, batch by batch."""
+    people = _people(session, ctx.experiment.id, enrolled)
+    for batch in export._label_rows(session, ctx):
+        rows = [dict(zip(export.LABEL_COLUMNS, row)) for row in batch]
+        rows = [r for r in rows if r["run_id"] in runs]
+        arrays = _arrays(session, {i for r in rows for i in _segment_ids(r["segment_ids"]) if i is not None})
+        for row in rows:
+            record: dict[str, Any] = {}
+            for column, value in row.items():
+                if column in _SPLIT:
+                    record.update(zip(_SPLIT[column], _segment_ids(value)))
+                else:
+                    record[column] = value
+            record.update(zip(enrolled, people[row["participant_code"]]))
+            for side in ("a", "b"):
+                segment_id = record[f"segment_id_{side}"]
+                record[f"episode_{side}"] = episodes.get(segment_id) if segment_id is not None else None
+                for name in ARRAYS:
+                    record[f"{name}_{side}"] = arrays[segment_id][name] if segment_id is not None else None
+            yield record
+
+
+def _labelled_segments(session: Session, runs: set[int]) -> list[int]:
+    """The segments of the exported labels, in id order: Minari's episodes 0, 1, ..."""
+    clip_a, clip_b = aliased(Clip), aliased(Clip)
+    rows = session.execute(
+        select(clip_a.segment_id, clip_b.segment_id)
+        .select_from(Label)
+        .join(Query, Query.id == Label.query_id)
+        .join(clip_a, clip_a.id == Query.clip_a_id)
+        .outerjoin(clip_b, clip_b.id == Query.clip_b_id)
+        .where(Label.run_id.in_(runs))
+        .distinct()
+    )
+    return sorted({i for pair in rows for i in pair if i is not None})
+
+
+# --- Minari ---------------------------------------------------------------------------------
+
+# Minari finds its root folder through an environment variable: one export sets it at a time.
+_MINARI_ROOT_LOCK = threading.Lock()
+
+
+def _replay(env: Any, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Step the env from each stored state with the stored action: the observation after the
+    last action, each step's reward and ends, and the state after the last action."""
+    import mujoco
+
+    from app.environments import mujoco_model_data
+
+    model, data = mujoco_model_data(env)
+    env.reset(seed=0)
+    rewards, terminations = [], []
+    obs: Any = None
+    for qpos, qvel, action in zip(arrays["qpos"], arrays["qvel"], arrays["actions"]):
+        data.qpos[:], data.qvel[:] = qpos, qvel
+        mujoco.mj_forward(model, data)
+        obs, reward, terminated, _, _ = env.step(action)
+        rewards.append(float(reward))
+        terminations.append(bool(terminated))
+    return {"obs": obs, "rewards": rewards, "terminations": terminations, "qpos": data.qpos.copy(), "qvel": data.qvel.copy()}
+
+
+def _episode(minari: ModuleType, env: Any, arrays: dict[str, np.ndarray]) -> Any:
+    after = _replay(env, arrays)
+    k = len(after["rewards"])
+    # The segment was cut from a longer episode: it ends truncated unless the env ended it.
+    truncations = [False] * (k - 1) + [not after["terminations"][-1]]
+    return minari.data_collector.EpisodeBuffer(
+        observations=np.concatenate([arrays["observations"], np.asarray(after["obs"], np.float32)[None]]),
+        actions=arrays["actions"],
+        rewards=after["rewards"],
+        terminations=after["terminations"],
+        truncations=truncations,
+        infos={
+            "qpos": np.concatenate([arrays["qpos"], after["qpos"][None]]),
+            "qvel": np.concatenate([arrays["qvel"], after["qvel"][None]]),
+        },
+    )
+
+
+def _write_minari(
+    session: Session, minari: ModuleType, experiment: Experiment, segment_ids: list[int], root: Path, description: str
+) -> None:
+    import gymnasium
+    import mujoco
+
+    from app.environments import make_env
+
+    env = make_env(experiment.env_id, experiment.env_kwargs)
+    meaningful = experiment.ground_truth_meaningful
+    dataset: Any = None
+    try:
+        for start in range(0, max(len(segment_ids), 1), export.CHUNK_ROWS):
+            chunk = segment_ids[start : start + export.CHUNK_ROWS]
+            arrays = _arrays(session, set(chunk))
+            buffers = [_episode(minari, env, arrays[i]) for i in chunk]
+            if dataset is None:
+                dataset = _create_minari(minari, env, buffers, root, experiment, description, gymnasium, mujoco)
+            else:
+                dataset.update_dataset_from_buffer(buffers)
+            metadata = {
+                s.id: {"segment_id": s.id, "run_id": s.run_id, "env_step": s.env_step,
+                       **({"true_return": s.true_return} if meaningful and s.true_return is not None else {})}
+                for s in session.execute(
+                    select(Segment.id, Segment.run_id, Segment.env_step, Segment.true_return).where(Segment.id.in_(chunk))
+                )
+            }  # fmt: skip
+            dataset.storage.update_episode_metadata([metadata[i] for i in chunk], range(start, start + len(chunk)))
+    finally:
+        env.close()
+
+
+def _create_minari(
+    minari: ModuleType, env: Any, buffers: list[Any], root: Path, experiment: Experiment, description: str,
+    gymnasium: ModuleType, mujoco: ModuleType,
+) -> Any:  # fmt: skip
+    with _MINARI_ROOT_LOCK, warnings.catch_warnings():
+        # Minari warns of each piece of metadata left out (author, code link, eval env): none applies.
+        warnings.simplefilter("ignore", UserWarning)
+        before = os.environ.get("MINARI_DATASETS_PATH")
+        os.environ["MINARI_DATASETS_PATH"] = str(root.resolve())  # Minari joins a relative one twice
+        try:
+            return minari.create_dataset_from_buffers(
+                dataset_id=minari_id(experiment.id), buffer=buffers, env=env,
+                algorithm_name="PPO on a reward model learnt from people's feedback (RbRL studio)",
+                description=description,
+                requirements=[f"gymnasium=={gymnasium.__version__}", f"mujoco=={mujoco.__version__}"],
+                data_format="hdf5",  # Minari's default; its arrow format refuses float32 rows of a float64 space
+            )  # fmt: skip
+        finally:
+            if before is None:
+                os.environ.pop("MINARI_DATASETS_PATH", None)
+            else:
+                os.environ["MINARI_DATASETS_PATH"] = before
+
+
+# --- the dataset card ---------------------------------------------------------------------
+
+_SETTINGS = (
+    "env_kwargs", "segment_seconds", "segment_steps", "total_steps", "queue_size", "retrain_every", "query_selection",
+    "flow", "condition_minutes", "break_minutes", "practice_queries", "questionnaire_after_condition",
+    "questionnaire_final", "ground_truth_meaningful", "repeat_share", "repeats_train", "attention_share",
+    "attention_min_pass_rate", "trainer_config",
+)  # fmt: skip
+
+
+def _card(experiment: Experiment, conditions: list[str], written: Written, now: datetime) -> str:
+    import gymnasium
+
+    settings = {name: getattr(experiment, name) for name in _SETTINGS}
+    classes = [
+        f"- `{condition_name(c['kind'], c.get('n_classes'))}`"
+        + (": " + ", ".join(f"{i} = {label}" for i, label in enumerate(c["class_labels"])) if c["kind"] == "rating" else
+           ": `preference` 0.0 = the first clip (a), 1.0 = the second (b), 0.5 = equal")
+        for c in experiment.conditions
+        if condition_name(c["kind"], c.get("n_classes")) in conditions
+    ]  # fmt: skip
+    return f"""---
+configs:
+- config_name: default
+  data_files: {PARQUET}
+tags:
+- reinforcement-learning
+- human-feedback
+---
+
+# {experiment.name}: people's feedback on agent behaviour
+
+Experiment {experiment.id} of an RbRL studio study, exported {export.format_value(now)}:
+{written.labels} labels of the conditions {", ".join(f"`{c}`" for c in conditions)}, on {written.episodes} segments.
+
+- Environment: `{experiment.env_id}`, gymnasium {gymnasium.__version__}
+- Software: rbrl-studio {software_version()}
+- Minari dataset: `{written.minari_id}` in `{MINARI_DIR}/`
+
+## Classes
+
+{chr(10).join(classes)}
+
+`rating` is the class index (0 the worst) and `rating_label` its name. A skip has `skipped` true and no
+answer; "can't tell" has `cant_tell` true and no answer. Every label is here, as in labels.csv: those taken
+back (`undone_at` set), practice ones (`practice`), answers to attention checks (`attention_check`, passed
+or not in `attention_passed`) and repeats (`repeat_of_query_id`, `repeats_label_id`) included. The labels
+given for real are those with `undone_at` null and `practice`, `skipped` and `attention_check` false.
+`true_return_a`/`_b` are blank where the experiment says the env's reward is not its task.
+
+## Columns
+
+Each row has the columns of labels.csv (ids split per side: `clip_id_a`, `segment_id_a`, ...), the
+participant's platform ids as sessions.csv has them (`external_id`, `declined_at`, `url_<name>`), and per
+side (`_a`, the one clip of a rating; `_b`, the second clip of a preference): `observations`, `actions`
+(steps × dim, float32), `qpos`, `qvel` (the MuJoCo state each action was taken in, float64) and `episode`,
+the index of that segment in the Minari dataset.
+
+## Loading
+
+From this folder (`datasets.load_dataset(".")` reads the same rows, by the front matter above):
+
+```python
+import datasets
+feedback = datasets.load_dataset("parquet", data_files="{PARQUET}", split="train").with_format("numpy")
+
+import os
+os.environ["MINARI_DATASETS_PATH"] = os.path.abspath("{MINARI_DIR}")  # this folder's, not ~/.minari/datasets
+import minari
+segments = minari.load_dataset("{written.minari_id}")
+env = segments.recover_environment()
+```
+
+In the Minari dataset each episode is one segment: its stored observations and actions, the observation
+after the last action and each step's reward replayed in the env from the stored MuJoCo states, and
+those states in `infos["qpos"]`, `infos["qvel"]`. Episode metadata names its `segment_id`, `run_id` and
+`env_step`.
+
+## Experiment settings
+
+```json
+{json.dumps(settings, indent=2, ensure_ascii=False, default=str)}
+```
+
+## Conditions
+
+```json
+{json.dumps(experiment.conditions, indent=2, ensure_ascii=False)}
+```
+
+## Instructions shown to participants
+
+{experiment.instructions or "(none)"}
+"""
+
+
+# --- the export ---------------------------------------------------------------------------
+
+
+# `datasets` hashes the generator and its arguments (with dill) to name its cache: a session
+# cannot be hashed, so the generator gets a fresh key to the rows it is to yield.
+_PENDING: dict[str, Callable[[], Iterator[dict[str, Any]]]] = {}
+
+
+def _pending_records(key: str) -> Iterator[dict[str, Any]]:
+    yield from _PENDING[key]()
+
+
+def _chosen_runs(ctx: export._Context, conditions: Sequence[str] | None) -> tuple[list[str], set[int]]:
+    names = {run_id: condition_name(r.feedback_kind, r.n_classes) for run_id, r in ctx.runs.items()}
+    known = [condition_name(c["kind"], c.get("n_classes")) for c in ctx.experiment.conditions]
+    chosen = list(conditions) if conditions else known
+    unknown = [c for c in chosen if c not in known]
+    if unknown:
+        raise Invalid(f"experiment {ctx.experiment.id} has no condition {', '.join(unknown)}; it has {', '.join(known)}")
+    return chosen, {run_id for run_id, name in names.items() if name in chosen}
+
+
+def write_dataset(
+    session: Session, *, experiment_id: int, out: Path, conditions: Sequence[str] | None = None,
+    now: datetime | None = None,
+) -> Written:  # fmt: skip
+    """Write the experiment's labels (of `conditions`, default all) and segments under `out`."""
+    datasets, minari = require_libraries()
+    now = now or utcnow()
+    ctx = export._context(session, experiment_id, now)
+    chosen, runs = _chosen_runs(ctx, conditions)
+    out.mkdir(parents=True, exist_ok=True)
+    segment_ids = _labelled_segments(session, runs)
+    any_labels = bool(segment_ids)  # every label has a segment
+    episodes = {segment_id: i for i, segment_id in enumerate(segment_ids)}
+    enrolled = enrolment.export_columns(session, experiment_id=experiment_id)
+    columns = _columns(enrolled)
+    key = uuid.uuid4().hex
+    _PENDING[key] = lambda: _records(session, ctx, runs, enrolled, episodes)
+    bars = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()  # a server's log and the command's output are no terminal
+    try:
+        with tempfile.TemporaryDirectory(prefix="rbrl-dataset-") as cache:
+            features = _features(datasets, columns)
+            if any_labels:
+                feedback = datasets.Dataset.from_generator(
+                    _pending_records, features=features, cache_dir=cache, gen_kwargs={"key": key}
+                )
+            else:  # from_generator refuses to make an empty dataset
+                feedback = datasets.Dataset.from_dict({c: [] for c in columns}, features=features)
+            feedback.to_parquet(str(out / PARQUET))
+            labels = len(feedback)
+            del feedback  # its memory-mapped Arrow file is in `cache`
+    finally:
+        del _PENDING[key]
+        if bars:
+            datasets.enable_progress_bars()
+    written = Written(out=out, labels=labels, episodes=len(segment_ids), minari_id=minari_id(experiment_id))
+    description = f"Segments of experiment {experiment_id} ({ctx.experiment.name}) that people labelled; see README.md."
+    _write_minari(session, minari, ctx.experiment, segment_ids, out / MINARI_DIR, description)
+    (out / "README.md").write_text(_card(ctx.experiment, chosen, written, now), encoding="utf-8")
+    return written

@@ -1,0 +1,1 @@
+"""Run control: researchers pause, resume and stop trainer runs; which runs workers may claim."""
