@@ -23,7 +23,7 @@ from app.db import make_engine, make_session_factory
 from app.enrolment import routes as enrolment_routes
 from app.errors import ErrorCode, ServiceError, error_body
 from app.experiments import routes as experiments_routes
-from app.experiments.researcher import MAX_SAMPLE_BYTES
+from app.experiments.uploads import MAX_SAMPLE_BYTES
 from app.export import export as export_service
 from app.export import routes as export_routes
 from app.middleware import BodySizeLimit, JsonBodyCheck, SecurityHeaders

@@ -297,3 +297,14 @@ def _range_problem(name: str, value: Any) -> str | None:
     if ("noise" in name or name.endswith("scale")) and value < 0:
         return f"must be 0 or more, not {_short(value)}"
     return None
+
+
+def edit_refusal(session: Session, experiment: Experiment) -> str | None:
+    """Why this experiment can no longer be edited at all, or None."""
+    if experiment.started_at is not None:
+        return (
+            f"This experiment started on {experiment.started_at:%Y-%m-%d %H:%M} UTC, when its first participant "
+            "began, and can no longer be edited: every participant must see the same study. Clone it to make a "
+            "changed copy."
+        )
+    return None

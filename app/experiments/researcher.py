@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import itertools
 import json
 import random
@@ -25,8 +24,9 @@ from app.conditions import (
     parse_conditions,
 )
 from app.errors import Conflict, Invalid, NotFound, nothing_on_refusal
-from app.experiments.experiments import assign, create_participant, create_run, env_kwargs_problem
+from app.experiments.experiments import assign, create_participant, create_run, edit_refusal, env_kwargs_problem
 from app.experiments.trainer_settings import TrainerConfigError, check_nesting, check_trainer_config
+from app.experiments.uploads import video_problem
 from app.models import Assignment, Clip, Experiment, Label, Participant, ResearcherAccount, Run, RunStatus, SampleVideo
 from app.raters import attention
 from app.raters.attention import MAX_ATTENTION_SHARE
@@ -50,7 +50,6 @@ AnyCondition = RatingCondition | PreferenceCondition
 
 MAX_CONDITIONS = 4  # condition slots on the form; 4! = 24 orders to balance
 MAX_PARTICIPANTS_AT_ONCE = 500
-MAX_SAMPLE_BYTES = 20 * 1024 * 1024
 # Fields whose change alters what the trainer does with a run once it has begun.
 TRAINING_FIELDS = (
     "env_id", "env_kwargs", "segment_seconds", "segment_steps", "total_steps", "queue_size", "retrain_every",
@@ -382,17 +381,6 @@ def _count(session: Session, model: type, *where: Any) -> int:
     return session.scalar(select(func.count()).select_from(model).where(*where)) or 0
 
 
-def edit_refusal(session: Session, experiment: Experiment) -> str | None:
-    """Why this experiment can no longer be edited at all, or None."""
-    if experiment.started_at is not None:
-        return (
-            f"This experiment started on {experiment.started_at:%Y-%m-%d %H:%M} UTC, when its first participant "
-            "began, and can no longer be edited: every participant must see the same study. Clone it to make a "
-            "changed copy."
-        )
-    return None
-
-
 def all_experiments(session: Session) -> list[Experiment]:
     """Every experiment, archived ones included, oldest first."""
     return list(session.scalars(select(Experiment).order_by(Experiment.id)))
@@ -491,39 +479,6 @@ def list_archived(session: Session) -> list[Experiment]:
 
 
 # --- sample videos --------------------------------------------------------------------------
-
-
-def is_mp4(data: bytes) -> bool:
-    """Whether ``data`` starts like an ISO base media (MP4) file: a first box of type ``ftyp``."""
-    if len(data) < 16 or data[4:8] != b"ftyp":
-        return False
-    size = int.from_bytes(data[0:4], "big")
-    return size == 1 or 16 <= size <= min(len(data), 4096)
-
-
-def decodes_a_frame(data: bytes) -> bool:
-    """Whether FFmpeg reads ``data`` as an MP4 and decodes a video frame from it: a header alone
-    may front anything (an HTML page after an ``ftyp`` box)."""
-    import av  # deferred: only uploads need FFmpeg
-
-    try:
-        with av.open(io.BytesIO(data), format="mp4") as container:
-            if not container.streams.video:
-                return False
-            return next(container.decode(video=0), None) is not None
-    except (av.FFmpegError, ValueError, EOFError):
-        return False
-
-
-def video_problem(video: bytes) -> str | None:
-    """Why an upload is no sample video or anchor, or None: empty, too large, or no playable MP4."""
-    if not video:
-        return "choose a video file to upload"
-    if len(video) > MAX_SAMPLE_BYTES:
-        return f"the video is {len(video) / 1e6:.1f} MB; at most {MAX_SAMPLE_BYTES // (1024 * 1024)} MB"
-    if not is_mp4(video) or not decodes_a_frame(video):
-        return "the file is not an MP4 video (H.264 in an .mp4 file plays in every browser)"
-    return None
 
 
 @nothing_on_refusal

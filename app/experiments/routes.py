@@ -20,7 +20,7 @@ from app.conditions import MAX_CLASSES, parse_conditions
 from app.deps import SessionDep
 from app.enrolment import enrolment as enrolment_service
 from app.errors import Conflict, ErrorCode, Invalid, ServiceError
-from app.experiments import overview
+from app.experiments import overview, uploads
 from app.experiments import researcher as service
 from app.markdown import render_markdown
 from app.middleware import NO_STORE
@@ -134,7 +134,7 @@ def render_experiment_page(
             "notice": NOTICES.get(notice or ""),
             "error": error,
             "format_seconds": service.format_seconds,
-            "max_sample_mb": service.MAX_SAMPLE_BYTES // (1024 * 1024),
+            "max_sample_mb": uploads.MAX_SAMPLE_BYTES // (1024 * 1024),
             "max_participants": service.MAX_PARTICIPANTS_AT_ONCE,
             "enrolment": enrolment_service.link_panel(db, experiment=experiment, base_url=settings.base_url),
             "anchor_groups": anchors.groups(db, experiment=experiment),
@@ -215,8 +215,8 @@ class UploadTooLarge(ServiceError):
 def upload_size_limit(request: Request) -> None:
     """Refuse an oversized upload from its Content-Length, before reading the body."""
     length = request.headers.get("content-length")
-    if length and length.isdigit() and int(length) > service.MAX_SAMPLE_BYTES + 64 * 1024:
-        raise UploadTooLarge(f"the upload is larger than {service.MAX_SAMPLE_BYTES // (1024 * 1024)} MB")
+    if length and length.isdigit() and int(length) > uploads.MAX_SAMPLE_BYTES + 64 * 1024:
+        raise UploadTooLarge(f"the upload is larger than {uploads.MAX_SAMPLE_BYTES // (1024 * 1024)} MB")
 
 
 @router.post(
@@ -229,7 +229,7 @@ def upload_sample(
     upload = form.get("video")
     data = b""
     if isinstance(upload, UploadFile):
-        data = upload.file.read(service.MAX_SAMPLE_BYTES + 1)
+        data = upload.file.read(uploads.MAX_SAMPLE_BYTES + 1)
     try:
         service.add_sample(
             db, experiment=experiment, video=data, desired=form.get("desired") == "desired",

@@ -7,7 +7,7 @@ participant sees them in the sample-videos stage, and again on the rating page w
 running (the clock is the server's).
 
 Anchors are part of the study's set-up: changed only until the experiment starts, like sample
-videos (app.experiments.researcher.edit_refusal), and copied by a clone. The clips may come from any
+videos (app.experiments.experiments.edit_refusal), and copied by a clone. The clips may come from any
 experiment on the same environment (e.g. a pilot's runs).
 """
 
@@ -21,7 +21,8 @@ from sqlalchemy.orm import Session, defer
 
 from app.conditions import RatingCondition, parse_conditions
 from app.errors import Conflict, Invalid, NotFound, nothing_on_refusal
-from app.experiments import researcher
+from app.experiments.experiments import edit_refusal
+from app.experiments.uploads import video_problem
 from app.models import ClassAnchor, Experiment
 from app.raters.attention import clip_of_task
 from app.schemas import holds_nul
@@ -58,7 +59,7 @@ def _rating_condition(experiment: Experiment, name: str) -> RatingCondition:
 
 
 def _check(session: Session, experiment: Experiment, condition: str, class_index: int, caption: str) -> None:
-    refusal = researcher.edit_refusal(session, experiment)
+    refusal = edit_refusal(session, experiment)
     if refusal:
         raise Conflict(refusal)
     rating = _rating_condition(experiment, condition)
@@ -84,7 +85,7 @@ def add_anchor(
     """An uploaded MP4 as an anchor of one class (commits); Invalid unless it is an MP4 within the
     sample videos' size limit."""
     _check(session, experiment, condition, class_index, caption)
-    problem = researcher.video_problem(video)
+    problem = video_problem(video)
     if problem:
         raise Invalid(problem)
     anchor = ClassAnchor(
@@ -126,7 +127,7 @@ def list_anchors(session: Session, *, experiment_id: int) -> list[ClassAnchor]:
 
 @nothing_on_refusal
 def delete_anchor(session: Session, *, experiment: Experiment, anchor_id: int) -> None:
-    refusal = researcher.edit_refusal(session, experiment)
+    refusal = edit_refusal(session, experiment)
     if refusal:
         raise Conflict(refusal)
     anchor = session.get(ClassAnchor, anchor_id)

@@ -21,7 +21,7 @@ from app import pages
 from app.accounts.auth import ResearcherCsrfDep
 from app.deps import SessionDep
 from app.errors import Invalid, ServiceError
-from app.experiments import researcher as service
+from app.experiments import researcher as service, uploads
 from app.experiments.routes import render_experiment_page, upload_size_limit
 from app.models import utcnow
 from app.raters import anchors, attention
@@ -62,7 +62,7 @@ def upload_anchor(
 ) -> Response:
     def add(experiment):  # type: ignore[no-untyped-def]
         upload = form.get("video")
-        data = upload.file.read(service.MAX_SAMPLE_BYTES + 1) if isinstance(upload, UploadFile) else b""
+        data = upload.file.read(uploads.MAX_SAMPLE_BYTES + 1) if isinstance(upload, UploadFile) else b""
         condition, index = _class_of(form)
         anchors.add_anchor(
             db, experiment=experiment, condition=condition, class_index=index, video=data,

@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions, parse_conditions
 from app.errors import Conflict, Invalid
-from app.experiments import researcher as service
+from app.experiments import researcher as service, uploads
 from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus, SampleVideo, utcnow
 from tests.app.conftest import page_csrf
 from tests.conftest import CLASSES, add_rating_queries
@@ -428,7 +428,7 @@ def test_upload_of_an_mp4_header_before_html_is_refused(
     researcher_client: TestClient, session_factory: sessionmaker[Session], real_clip: EncodedClip  # noqa: F811
 ) -> None:
     fake = mp4_header_then_html(real_clip.video)
-    assert service.is_mp4(fake)  # the header alone would let it through
+    assert uploads.is_mp4(fake)  # the header alone would let it through
     experiment_id = create(researcher_client)
     before = count(session_factory, SampleVideo)
     response = upload(researcher_client, experiment_id, fake, name="clip.mp4")
@@ -438,18 +438,18 @@ def test_upload_of_an_mp4_header_before_html_is_refused(
 
 
 def test_video_problem_decodes_a_frame(real_clip: EncodedClip) -> None:
-    assert service.video_problem(real_clip.video) is None
-    assert service.decodes_a_frame(real_clip.video)
-    assert not service.decodes_a_frame(mp4_header_then_html(real_clip.video))
-    assert "not an MP4 video" in (service.video_problem(mp4_header_then_html(real_clip.video)) or "")
-    assert service.video_problem(b"") == "choose a video file to upload"
+    assert uploads.video_problem(real_clip.video) is None
+    assert uploads.decodes_a_frame(real_clip.video)
+    assert not uploads.decodes_a_frame(mp4_header_then_html(real_clip.video))
+    assert "not an MP4 video" in (uploads.video_problem(mp4_header_then_html(real_clip.video)) or "")
+    assert uploads.video_problem(b"") == "choose a video file to upload"
 
 
 def test_upload_over_the_size_limit_is_refused(
     researcher_client: TestClient, session_factory: sessionmaker[Session],  # noqa: F811
     real_clip: EncodedClip, monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.setattr(service, "MAX_SAMPLE_BYTES", len(real_clip.video) - 1)
+    monkeypatch.setattr(uploads, "MAX_SAMPLE_BYTES", len(real_clip.video) - 1)
     experiment_id = create(researcher_client)
     response = upload(researcher_client, experiment_id, real_clip.video)
     assert response.status_code in (413, 422)
@@ -458,9 +458,9 @@ def test_upload_over_the_size_limit_is_refused(
 
 
 def test_is_mp4(real_clip: EncodedClip) -> None:
-    assert service.is_mp4(real_clip.video)
-    assert not service.is_mp4(b"\x1aE\xdf\xa3" + b"\0" * 60)  # WebM
-    assert not service.is_mp4(real_clip.video[4:])
+    assert uploads.is_mp4(real_clip.video)
+    assert not uploads.is_mp4(b"\x1aE\xdf\xa3" + b"\0" * 60)  # WebM
+    assert not uploads.is_mp4(real_clip.video[4:])
 
 
 def test_samples_fixed_after_start(
