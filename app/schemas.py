@@ -136,6 +136,7 @@ class StageOut(BaseModel):
     practice_left: int | None
     condition: ConditionOut | None
     labels_given: int
+    left: bool = False  # declined consent or turned away: the page shows the last page, with its code
 
 
 class AdvanceIn(BaseModel):

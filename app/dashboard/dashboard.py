@@ -543,7 +543,8 @@ def fields(dashboard: Dashboard) -> dict[str, str]:
         out[f"{p}-median"] = _fmt_ms(a.median_response_ms)
     for c in dashboard.consistency:
         p = f"a-{c.assignment_id}"
-        out[f"{p}-repeats"] = _fmt_int(c.agreement.pairs)
+        out[f"{p}-repeats-shown"] = _fmt_int(c.repeats_shown)  # the same numbers as consistency.csv
+        out[f"{p}-repeats"] = _fmt_int(c.repeats_answered)
         out[f"{p}-consistency"] = format_agreement(c.agreement)
     for r in dashboard.attention:
         p = f"att-{r.participant_id}"
@@ -696,6 +697,7 @@ def summary(dashboard: Dashboard) -> dict[str, Any]:
                 "run_id": c.run_id,
                 "condition": c.condition,
                 "repeats_shown": c.repeats_shown,
+                "repeats_answered": c.repeats_answered,
                 **{k: v for k, v in vars(c.agreement).items() if k != "kind"},
             }
             for c in dashboard.consistency

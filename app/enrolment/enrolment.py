@@ -27,7 +27,7 @@ import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal
 from urllib.parse import quote, urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -125,7 +125,9 @@ class LinkIn(BaseModel):
 
     @model_validator(mode="after")
     def _code_for_url(self) -> LinkIn:
-        if self.completion_url and CODE_PLACEHOLDER in self.completion_url and not self.completion_code:
+        # The full code alone serves the open flow (check_flow decides by the experiment's flow).
+        code = self.completion_code or self.full_code
+        if self.completion_url and CODE_PLACEHOLDER in self.completion_url and not code:
             raise ValueError("the completion URL has {code} in it: give the completion code to put there")
         return self
 
@@ -174,6 +176,7 @@ def open_link(session: Session, *, experiment: Experiment, data: LinkIn, now: da
     someone has enrolled: the export's columns follow them."""
     if experiment.archived:
         raise Conflict("this experiment is archived; unarchive it to open its enrolment link")
+    check_flow(experiment, data)
     link = get_link(session, experiment_id=experiment.id)
     if link is None:
         link = EnrolmentLink(experiment_id=experiment.id, slug=new_slug(), enrolled=0, is_open=True, created_at=now)
@@ -194,6 +197,30 @@ def open_link(session: Session, *, experiment: Experiment, data: LinkIn, now: da
     link.updated_at = now
     session.commit()
     return link
+
+
+def check_flow(experiment: Experiment, data: LinkIn) -> None:
+    """Invalid for settings the experiment's flow never uses. The open flow has no consent and no
+    end: its participants see a code and the completion URL only when turned away (the full code)."""
+    needs_code = bool(data.completion_url and CODE_PLACEHOLDER in data.completion_url)
+    if experiment.flow != "open":
+        if needs_code and not data.completion_code:
+            raise Invalid("Completion URL: it has {code} in it: give the completion code to put there")
+        return
+    never_shown = ("completion_code", "declined_code", "failed_check_code")
+    unused = [FIELD_LABELS[name] for name in never_shown if getattr(data, name)]
+    if unused:
+        raise Invalid(
+            "this experiment uses the open flow (one untimed condition, no consent, no last page), "
+            f"so its participants never see these: {', '.join(unused)}. Leave them empty, or switch "
+            "the experiment to the study flow for a crowd study with completion codes"
+        )
+    if needs_code and not data.full_code:
+        raise Invalid(
+            "this experiment uses the open flow: only who is turned away (the study is full) reaches "
+            "the completion URL, and it has {code} in it: give the code for who arrives while the "
+            "study is full, or a URL without {code}"
+        )
 
 
 @nothing_on_refusal
@@ -365,7 +392,8 @@ def _leave(session: Session, *, participant: Participant, now: datetime) -> None
     run_ids = [a.run_id for a in participant.assignments]
     session.execute(
         update(Run)
-        .where(Run.id.in_(run_ids), Run.status == RunStatus.queued.value, Run.env_steps == 0)
+        # Trained a little or not, a queued run waits for nobody; a running one's worker lets it go.
+        .where(Run.id.in_(run_ids), Run.status == RunStatus.queued.value)
         .values(status=RunStatus.waiting.value)
         .execution_options(synchronize_session=False)
     )
@@ -403,6 +431,21 @@ def completion_url(template: str | None, code: str) -> str | None:
     return template
 
 
+EndingKind = Literal["completion", "declined", "failed_checks", "full"]
+
+
+def ending(link: EnrolmentLink, *, declined: bool, full: bool, failed_checks: bool) -> tuple[EndingKind, str]:
+    """Which ending a participant's last page shows, and its code (empty: none set). The one rule
+    for the page and the export's `code_kind` and `code_shown`."""
+    if full:
+        return "full", link.full_code or link.declined_code  # none set: as if they had not taken part
+    if declined:
+        return "declined", link.declined_code
+    if failed_checks:
+        return "failed_checks", link.failed_check_code or link.completion_code  # none set: checks are only reported
+    return "completion", link.completion_code
+
+
 def completion(session: Session, *, participant: Participant) -> Completion | None:
     """The ending of a participant who came through the link; None for one added by hand."""
     if participant.external_id is None:
@@ -413,14 +456,7 @@ def completion(session: Session, *, participant: Participant) -> Completion | No
     declined = participant.declined_at is not None
     full = participant.turned_away_at is not None
     failed = not declined and not full and attention.result_for(session, participant=participant).failed
-    if full:
-        code = link.full_code or link.declined_code  # none set: as if they had not taken part
-    elif declined:
-        code = link.declined_code
-    elif failed:
-        code = link.failed_check_code or link.completion_code  # none set: checks are only reported
-    else:
-        code = link.completion_code
+    _, code = ending(link, declined=declined, full=full, failed_checks=failed)
     return Completion(
         code=code, declined=declined, redirect_url=completion_url(link.completion_url, code), failed_checks=failed,
         full=full,
@@ -428,6 +464,28 @@ def completion(session: Session, *, participant: Participant) -> Completion | No
 
 
 # --- the export: every table with a row per participant gets these columns ------------------------
+
+# sessions.csv's columns of how each participant's study ended (`ending_values`), before `export_columns`.
+ENDING_COLUMNS = ["arrived_at", "turned_away_at", "finished_at", "code_shown", "code_kind"]
+
+
+def ending_values(
+    link: EnrolmentLink | None, *, external_id: str | None, created_at: datetime, declined_at: datetime | None,
+    turned_away_at: datetime | None, finished_at: datetime | None, failed_checks: bool,
+) -> list[Any]:
+    """One participant's values for ENDING_COLUMNS: when they arrived through the link, were turned
+    away or reached the last page, and the code that page showed them (blank until they reach it,
+    and for who was added by hand). `finished_at`: reached the last page without leaving early."""
+    if external_id is None or link is None:
+        return [None, turned_away_at, finished_at, None, None]
+    if declined_at is None and turned_away_at is None and finished_at is None:
+        return [created_at, None, None, None, None]  # still in the study: no code shown yet
+    kind, code = ending(
+        link, declined=declined_at is not None, full=turned_away_at is not None,
+        failed_checks=failed_checks and declined_at is None and turned_away_at is None,
+    )  # fmt: skip
+    return [created_at, turned_away_at, finished_at, code, kind]
+
 
 
 def export_columns(session: Session, *, experiment_id: int) -> list[str]:

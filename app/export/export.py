@@ -9,7 +9,9 @@ names the query it re-shows and the label it repeats, and an attention check's a
 (`attention_check`, `attention_passed`); `sessions` has each participant's checks answered and
 passed, pass rate and whether they failed (app.raters.attention). Every table with a row per participant
 (`sessions`, `consistency`) ends with what self-enrolment stored: `external_id`, `declined_at`
-and a `url_<name>` column per URL parameter of the enrolment link (app.enrolment.enrolment).
+and a `url_<name>` column per URL parameter of the enrolment link (app.enrolment.enrolment);
+before them `sessions` says how each study ended (enrolment.ENDING_COLUMNS: arrival, turned
+away, finished, and the code the last page showed, with its kind). `labels` names `external_id`.
 
 In `sessions`, a condition's *labels* are the labels given for real (app.vocabulary.given:
 neither practice, undone nor skipped) — the number the participant's own "Labels given"
@@ -55,6 +57,7 @@ from app.models import (
     Run,
     Segment,
 )
+from app.participants import flow
 from app.raters import attention, repeats
 from app.vocabulary import MetricName, active_time, answered, condition_name, count_given, count_skips, given
 
@@ -124,7 +127,7 @@ def _stream(session: Session, statement: Any) -> Iterator[Sequence[Any]]:
 
 
 LABEL_COLUMNS = [
-    "label_id", "client_id", "participant_code", "condition", "feedback_kind", "n_classes", "run_id",
+    "label_id", "client_id", "participant_code", "external_id", "condition", "feedback_kind", "n_classes", "run_id",
     "query_id", "query_kind", "query_score", "clip_ids", "segment_ids", "rating", "rating_label",
     "preference", "cant_tell", "skipped", "practice", "undone_at", "shown_at", "client_shown_at",
     "answered_at", "response_ms", "true_return_a", "true_return_b", "repeat_of_query_id", "repeats_label_id",
@@ -149,7 +152,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
     )
     statement = (
         select(
-            Label.id, Label.client_id, Participant.code, Label.run_id, Label.query_id, Query.kind, Query.score,
+            Label.id, Label.client_id, Participant.code, Participant.external_id, Label.run_id, Label.query_id, Query.kind, Query.score,
             Query.clip_a_id, Query.clip_b_id, clip_a.segment_id, clip_b.segment_id, Label.rating,
             Label.preference, Label.cant_tell, Label.skipped, Label.practice, Label.undone_at, Label.shown_at,
             Label.client_shown_at, Label.answered_at, Label.response_ms, seg_a.true_return, seg_b.true_return,
@@ -170,7 +173,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
     meaningful = ctx.experiment.ground_truth_meaningful
     for batch in _stream(session, statement):
         rows = []
-        for (label_id, client_id, code, run_id, query_id, kind, score, clip_a_id, clip_b_id, seg_a_id, seg_b_id,
+        for (label_id, client_id, code, external_id, run_id, query_id, kind, score, clip_a_id, clip_b_id, seg_a_id, seg_b_id,
              rating, preference, cant_tell, skipped, practice, undone_at, shown_at, client_shown_at, answered_at,
              response_ms, return_a, return_b, repeat_of, repeats_label_id, is_check, expected_class,
              preferred_clip_id) in batch:  # fmt: skip
@@ -178,7 +181,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
             labels = run.class_labels
             rating_label = labels[rating] if rating is not None and 0 <= rating < len(labels) else None
             rows.append([
-                label_id, client_id, code, condition_name(run.feedback_kind, run.n_classes), run.feedback_kind, run.n_classes, run_id,
+                label_id, client_id, code, external_id, condition_name(run.feedback_kind, run.n_classes), run.feedback_kind, run.n_classes, run_id,
                 query_id, kind, score, _joined(clip_a_id, clip_b_id), _joined(seg_a_id, seg_b_id), rating,
                 rating_label, preference, cant_tell, skipped, practice, undone_at, shown_at, client_shown_at,
                 answered_at, response_ms, return_a if meaningful else None, return_b if meaningful else None,
@@ -240,7 +243,7 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
             Participant.stage_started_at, Assignment.run_id, Assignment.started_at, Assignment.ends_at,
             Assignment.finished_at, counts.c.labels, counts.c.skipped,
             Participant.external_id, Participant.url_params, Participant.declined_at,
-            Assignment.pauses, Assignment.paused_s, Assignment.paused_since,
+            Assignment.pauses, Assignment.paused_s, Assignment.paused_since, Participant.turned_away_at,
         )
         .outerjoin(Assignment, Assignment.participant_id == Participant.id)
         .outerjoin(
@@ -250,6 +253,7 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
         .order_by(Participant.id, Assignment.position)
     )  # fmt: skip
     checks = {r.participant_id: r for r in attention.results(session, experiment=ctx.experiment)}
+    link = enrolment.get_link(session, experiment_id=ctx.experiment.id)
     carry: list[Sequence[Any]] = []  # a participant's rows split across two batches
 
     def row(group: list[Sequence[Any]]) -> list[Any]:
@@ -277,6 +281,15 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
         else:
             out += [0, 0, None, False]
         external_id, url_params, declined_at = group[0][11:14]
+        turned_away_at = group[0][17]
+        last = flow.stages_for(ctx.experiment, len(assignments))[-1]
+        left = declined_at is not None or turned_away_at is not None
+        finished = last.kind == "thanks" and stage_index == last.index and not left
+        out += enrolment.ending_values(
+            link, external_id=external_id, created_at=created_at, declined_at=declined_at,
+            turned_away_at=turned_away_at, finished_at=stage_started_at if finished else None,
+            failed_checks=check is not None and check.failed,
+        )  # fmt: skip
         return out + enrolment.export_values(
             enrolled, external_id=external_id, url_params=url_params, declined_at=declined_at
         )
@@ -389,7 +402,7 @@ def _table(session: Session, ctx: _Context, table: str) -> tuple[list[str], Iter
     if table == "sessions":
         n = _max_assignments(session, ctx)
         enrolled = enrolment.export_columns(session, experiment_id=ctx.experiment.id)
-        return _session_columns(n) + enrolled, _session_rows(session, ctx, n, enrolled)
+        return _session_columns(n) + enrolment.ENDING_COLUMNS + enrolled, _session_rows(session, ctx, n, enrolled)
     if table == "questionnaires":
         return QUESTIONNAIRE_COLUMNS, _questionnaire_rows(session, ctx)
     if table == "runs":
@@ -403,7 +416,7 @@ def _table(session: Session, ctx: _Context, table: str) -> tuple[list[str], Iter
 
 
 CONSISTENCY_COLUMNS = [
-    "participant_code", "condition", "condition_number", "run_id", "repeats_shown", "pairs", "agreement", "kappa",
+    "participant_code", "condition", "condition_number", "run_id", "repeats_shown", "repeats_answered", "pairs", "agreement", "kappa",
     "decisive", "ties", "ties_repeated", "cant_tell", "cant_tell_repeated",
 ]  # fmt: skip
 
@@ -423,7 +436,7 @@ def _consistency_rows(session: Session, ctx: _Context, enrolled: list[str]) -> I
         a = c.agreement
         external_id, url_params, declined_at = people[c.participant_id]
         rows.append([
-            c.participant_code, c.condition, c.position + 1, c.run_id, c.repeats_shown, a.pairs, a.agreement, a.kappa,
+            c.participant_code, c.condition, c.position + 1, c.run_id, c.repeats_shown, c.repeats_answered, a.pairs, a.agreement, a.kappa,
             a.decisive, a.ties, a.ties_repeated, a.cant_tell, a.cant_tell_repeated,
             *enrolment.export_values(enrolled, external_id=external_id, url_params=url_params, declined_at=declined_at),
         ])  # fmt: skip

@@ -83,6 +83,17 @@ def _assignments(session: Session, participant: Participant) -> list[Assignment]
     return list(participant.assignments)
 
 
+def has_left(participant: Participant) -> bool:
+    """Declined consent or turned away (app.enrolment.enrolment): their page is the last one, whatever the stage."""
+    return participant.declined_at is not None or participant.turned_away_at is not None
+
+
+def check_in_study(participant: Participant) -> None:
+    """Conflict `left_study` for a participant who has left: the page reloads to show its end."""
+    if has_left(participant):
+        raise Conflict("you have left the study: reload the page for your code", code=ErrorCode.left_study)
+
+
 def stages_of(session: Session, participant: Participant) -> list[Stage]:
     return stages_for(_experiment(session, participant), len(_assignments(session, participant)))
 
@@ -208,8 +219,8 @@ def start(session: Session, *, participant: Participant, now: datetime) -> None:
             _begin_stage(session, participant=participant, now=now)
         else:
             participant.stage_started_at = now
-    if participant.declined_at is not None:
-        return  # declined consent (app.enrolment.enrolment): nobody will label their runs
+    if has_left(participant):
+        return  # declined or turned away (app.enrolment.enrolment): nobody will label their runs
     run_ids = [a.run_id for a in _assignments(session, participant)]
     session.execute(
         update(Run).where(Run.id.in_(run_ids), Run.status == RunStatus.waiting.value).values(status=RunStatus.queued.value)
@@ -234,6 +245,7 @@ def labelling_target(
 
     An undo is allowed after the last practice label, so that label can still be taken back.
     """
+    check_in_study(participant)
     state = current_state(session, participant=participant, now=now)
     if state.stage.kind not in ("practice", "condition") or state.assignment is None:
         raise Conflict("no labelling condition is open for this participant", code=ErrorCode.no_labelling_stage)

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session, contains_eager
 from app.errors import Conflict, ErrorCode, Gone, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
 from app.participants import admission
-from app.participants.flow import LabellingTarget, labelling_target
+from app.participants.flow import LabellingTarget, check_in_study, labelling_target
 from app.raters import attention, repeats
 from app.schemas import LabelIn
 from app.vocabulary import PREFERENCE, RATING, given
@@ -207,8 +207,8 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
         if admission.should_turn_away(session, participant=participant, since=since, now=now):
             from app.enrolment.enrolment import turn_away  # enrolment builds on the flow, as this does
 
-            turn_away(session, participant=participant, now=now)  # their next request finds the end
-            return NextQueries(target, [], labels_given)
+            turn_away(session, participant=participant, now=now)
+            check_in_study(participant)  # raises: the page goes to the last page, with the full code, at once
         wait = admission.wait_info(session, participant=participant, run_id=target.run.id, since=since, now=now)
     session.commit()
     return NextQueries(target, served, labels_given, wait)

@@ -60,7 +60,8 @@ def participant_page(token: str, request: Request, db: SessionDep) -> HTMLRespon
         context["anchors"] = anchors.for_condition(
             db, experiment=experiment, kind=stage.condition.kind, n_classes=len(stage.condition.classes)
         )
-    if stage.kind in ("consent", "thanks"):  # a self-enrolled participant's way out: codes, redirect
+    left = flow.has_left(participant)  # the open flow has no thanks stage: who left gets the page anyway
+    if stage.kind in ("consent", "thanks") or left:  # a self-enrolled participant's way out: codes, redirect
         context["completion"] = enrolment.completion(db, participant=participant)
         context["completion_redirect_s"] = enrolment.REDIRECT_S
     if stage.kind == "questionnaire" and stage.questionnaire:
@@ -72,7 +73,8 @@ def participant_page(token: str, request: Request, db: SessionDep) -> HTMLRespon
             for item in definition.items
             if isinstance(item, questionnaires.ChoiceItem)
         }
-    return pages.render(request, _TEMPLATES[stage.kind], context, headers=NO_STORE)
+    template = _TEMPLATES["thanks"] if left else _TEMPLATES[stage.kind]
+    return pages.render(request, template, context, headers=NO_STORE)
 
 
 @router.post("/api/participant/{token}/start", response_model=StageOut)

@@ -39,6 +39,7 @@ def stage_out(session: Session, *, participant: Participant, now: datetime) -> S
         practice_left=state.practice_left,
         condition=condition,
         labels_given=labels_given,
+        left=flow.has_left(participant),
     )
 
 

@@ -153,7 +153,8 @@ class Consistency:
     run_id: int
     condition: str
     position: int
-    repeats_shown: int  # repeat queries served to them, answered or not
+    repeats_shown: int  # repeat queries served to them, answered or not (the one on screen too)
+    repeats_answered: int  # of those, answered for real (app.vocabulary.given: not undone, skipped or practice)
     agreement: Agreement  # over the repeats answered, each against the answer it repeats
 
 
@@ -208,6 +209,16 @@ def consistency_rows(session: Session, *, experiment_id: int, run_id: int | None
             .group_by(Query.participant_id, Query.run_id)
         )
     )
+    answered_repeats = dict(
+        ((pid, rid), n)
+        for pid, rid, n in session.execute(
+            select(Label.participant_id, Label.run_id, func.count(Label.id))
+            .join(Query, Query.id == Label.query_id)
+            .join(Run, Run.id == Label.run_id)
+            .where(*runs_where, Query.repeat_of_query_id.is_not(None), *given())
+            .group_by(Label.participant_id, Label.run_id)
+        )
+    )
     rows = []
     for assignment, code, run in session.execute(
         select(Assignment, Participant.code, Run)
@@ -226,6 +237,7 @@ def consistency_rows(session: Session, *, experiment_id: int, run_id: int | None
                 condition=condition_name(run.feedback_kind, run.n_classes),
                 position=assignment.position,
                 repeats_shown=shown.get(key, 0),
+                repeats_answered=answered_repeats.get(key, 0),
                 agreement=retest_agreement(run.feedback_kind, pairs.get(key, []), n_classes=run.n_classes),  # type: ignore[arg-type]
             )
         )

@@ -85,10 +85,10 @@ class Labeller {
       onTimeUp: () => this.showTimeUp(),
       onSync: (stage) => this.stillHere(stage),
       say: (text) => this.screen.say(text),
-      paused: () => this.phase === "time-up" || this.phase === "stale" || this.fatal,
+      paused: () => this.phase === "time-up" || this.phase === "stale" || this.phase === "left" || this.fatal,
     });
 
-    this.phase = "loading"; // loading | ready | waiting | practice-done | time-up | stale | error
+    this.phase = "loading"; // loading | ready | waiting | practice-done | time-up | stale | left | error
     this.current = null; // {query, set, shown, shownAtIso, playStart}
     this.upcoming = null; // {query, set}
     this.version = 0; // bumped by every local action; a `next` answer older than it is stale
@@ -245,7 +245,7 @@ class Labeller {
           sent = true;
           this.render();
         }
-        if (this.fatal || this.phase === "time-up" || this.phase === "stale") break;
+        if (this.fatal || this.phase === "time-up" || this.phase === "stale" || this.phase === "left") break;
         if (this.practice && sent) await this.refreshPractice();
         const version = this.version;
         const result = await this.fetchNext(version);
@@ -307,6 +307,9 @@ class Labeller {
       case "study_closed":
         window.location.reload(); // the server shows the "study is closed" page
         return;
+      case "left_study":
+        this.leave(); // turned away (the study is full) or declined: the last page, with its code
+        return;
       case "participant_not_found":
         this.fail(`This link does not work (${error.message}).`);
         return;
@@ -341,10 +344,10 @@ class Labeller {
   }
 
   handleNext(result) {
-    if (this.phase === "time-up" || this.phase === "stale" || this.fatal) return; // decided meanwhile
+    if (this.phase === "time-up" || this.phase === "stale" || this.phase === "left" || this.fatal) return; // decided meanwhile
     if (result.status === 200) this.reconcile(result.body);
     else if (result.status === 204) this.showWaiting(result.retryMs, result.wait);
-    else if (["time_up", "practice_finished", "study_closed", "participant_not_found"].includes(result.error.code)) {
+    else if (["time_up", "practice_finished", "study_closed", "left_study", "participant_not_found"].includes(result.error.code)) {
       this.refused(result.error, "Cannot load a clip");
     } else if (result.status === 409) this.showStale(); // no labelling here any more: the stage moved on
     else this.fail(`Cannot load a clip: ${result.error.message}.`);
@@ -488,6 +491,10 @@ class Labeller {
 
   /** Whether the server still has the participant in this page's stage; if not, say so. */
   stillHere(stage) {
+    if (stage.left) {
+      this.leave();
+      return false;
+    }
     if (stage.index === this.stageIndex) return true;
     this.showStale();
     return false;
@@ -526,6 +533,17 @@ class Labeller {
     this.screen.showDone("Time is up", "Thank you! This part is over. Press Continue to go on.", "Continue");
     this.screen.say("Time is up.");
     this.render();
+  }
+
+  /** The participant left the study (turned away, declined): the page reloads to its last page at once. */
+  leave() {
+    if (this.phase === "left") return;
+    this.phase = "left";
+    this.current = null;
+    this.upcoming = null;
+    this.clearPoll();
+    this.blank("");
+    window.location.reload();
   }
 
   /** The study moved on elsewhere (another tab, the researcher): the page must be reloaded. */

@@ -177,17 +177,17 @@ def lines(*rows: str) -> str:
 def test_labels_csv(session_factory: sessionmaker[Session], ids: Ids) -> None:
     i = ids
     assert table(session_factory, i.experiment, "labels") == lines(
-        "label_id,client_id,participant_code,condition,feedback_kind,n_classes,run_id,query_id,query_kind,"
+        "label_id,client_id,participant_code,external_id,condition,feedback_kind,n_classes,run_id,query_id,query_kind,"
         "query_score,clip_ids,segment_ids,rating,rating_label,preference,cant_tell,skipped,practice,undone_at,"
         "shown_at,client_shown_at,answered_at,response_ms,true_return_a,true_return_b,repeat_of_query_id,"
         "repeats_label_id,attention_check,attention_passed",
-        f"{i.l1},a1,ABCD2345,rating-2,rating,2,{i.r1},{i.q1},rating,0.125,{i.c1},{i.s1},1,très bien,,false,false,"
+        f"{i.l1},a1,ABCD2345,,rating-2,rating,2,{i.r1},{i.q1},rating,0.125,{i.c1},{i.s1},1,très bien,,false,false,"
         "false,,2024-05-01T10:02:00.000000Z,2024-05-01T10:02:00.250000Z,2024-05-01T10:02:01.234500Z,1234.5,12.5,,,,"
         "false,",
-        f"{i.l2},a2,ABCD2345,preference,preference,,{i.r2},{i.q2},preference,,{i.c2};{i.c3},{i.s2};{i.s3},,,0.5,"
+        f"{i.l2},a2,ABCD2345,,preference,preference,,{i.r2},{i.q2},preference,,{i.c2};{i.c3},{i.s2};{i.s3},,,0.5,"
         "false,false,false,2024-05-01T10:42:05.000000Z,2024-05-01T10:42:00.000000Z,,2024-05-01T10:42:03.000000Z,"
         "3000.0,-3.25,4.0,,,false,",
-        f"{i.l3},a3,ABCD2345,preference,preference,,{i.r2},{i.q2},preference,,{i.c2};{i.c3},{i.s2};{i.s3},,,,"
+        f"{i.l3},a3,ABCD2345,,preference,preference,,{i.r2},{i.q2},preference,,{i.c2};{i.c3},{i.s2};{i.s3},,,,"
         "true,false,false,,2024-05-01T10:42:05.000000Z,,2024-05-01T10:43:00.000000Z,55000.0,-3.25,4.0,,,false,",
     )
 
@@ -198,6 +198,7 @@ SESSION_HEADER = ",".join(
        ["run_id", "condition", "started_at", "ends_at", "finished_at", "labels", "skipped", "labels_per_minute",
         "pauses", "paused_minutes"]]
     + ["attention_checks", "attention_passed", "attention_pass_rate", "attention_failed"]
+    + ["arrived_at", "turned_away_at", "finished_at", "code_shown", "code_kind"]  # how their study ended
     + ["external_id", "declined_at"]  # self-enrolment; these participants were added by hand
 )  # fmt: skip
 
@@ -217,8 +218,8 @@ def test_sessions_csv_has_a_column_group_per_condition(session_factory: sessionm
         f"{ids.r1},rating-2,2024-05-01T10:01:00.000000Z,2024-05-01T10:31:00.000000Z,2024-05-01T10:31:00.000000Z,"
         f"1,0,0.03333333333333333,0,0.0,"
         f"{ids.r2},preference,2024-05-01T10:41:00.000000Z,2024-05-01T11:11:00.000000Z,,1,0,0.03333333333333333,"
-        "0,0.0,0,0,,false,,",
-        "WXYZ6789,2024-05-01T10:00:01.000000Z,0," + "," * 22 + "0,0,,false,,",
+        "0,0.0,0,0,,false,,,,,,,",
+        "WXYZ6789,2024-05-01T10:00:01.000000Z,0," + "," * 22 + "0,0,,false,,,,,,,",
     )
 
 

@@ -132,7 +132,9 @@ def test_a_recruit_who_waits_too_long_is_told_the_study_is_full(session_factory:
         result = labelling.next_queries(session, participant=participant, now=now + timedelta(minutes=2))
         assert result.wait is not None and result.wait.max_wait_s == 180
         assert participant.turned_away_at is None
-        labelling.next_queries(session, participant=participant, now=now + timedelta(minutes=3))
+        with pytest.raises(Conflict) as refused:  # the page goes to the last page at once
+            labelling.next_queries(session, participant=participant, now=now + timedelta(minutes=3))
+        assert refused.value.code == "left_study"
         session.refresh(participant)
         assert participant.turned_away_at is not None
         assert flow.current_state(session, participant=participant).stage.kind == "thanks"

@@ -260,6 +260,7 @@ def test_the_failed_check_code_ends_the_study_of_who_failed(
     with_checks(session_factory, study, share=0.2, threshold=0.5)
     with session_factory() as session:
         experiment = experiment_of(session, study)
+        experiment.flow = "study"  # the open flow shows no completion codes: its link refuses them
         enrolment.open_link(
             session, experiment=experiment, now=utcnow(),
             data=enrolment.parse_link({
