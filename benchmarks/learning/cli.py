@@ -54,7 +54,7 @@ from benchmarks.learning.results import (
 )
 
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # the repository
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:

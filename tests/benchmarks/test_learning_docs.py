@@ -22,3 +22,8 @@ def test_the_learning_section_is_rebuilt_unchanged_from_the_committed_csvs(tmp_p
     rebuilt = _section((tmp_path / "benchmarks.md").read_text())
     committed = _section((DOCS / "benchmarks.md").read_text())
     assert rebuilt == committed, "docs/benchmarks.md's Learning section differs from its CSVs: run --replot"
+
+
+def test_the_default_paths_are_the_repositorys() -> None:
+    assert cli.ROOT == DOCS.parent
+    assert (cli.ROOT / "docs" / "benchmarks.md").is_file()
