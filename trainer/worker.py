@@ -662,7 +662,7 @@ def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunS
             return RunStatus.running  # taken while saving: the new owner finishes it
         store_final_video(session, run_id=loop.run_id, model=model, config=config, steps=steps)
         # Its last clips are queued before the run is done: a page that finds the run ended and
-        # no clip on offer may end a participant's condition (app.participants.admission.end_dry).
+        # no clip on offer may end a participant's condition (app.participants.clock.end_dry).
         loop.clips.close()
         store.finish_run(session, run_id=loop.run_id, worker_id=loop.worker_id, status=RunStatus.done, env_steps=steps)
     return RunStatus.done

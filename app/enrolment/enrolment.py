@@ -38,7 +38,7 @@ from sqlalchemy.orm import Session
 from app.errors import Conflict, Invalid, NotFound, ServiceError, nothing_on_refusal
 from app.experiments.researcher import add_balanced_participant
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus
-from app.participants import admission, flow
+from app.participants import clock, flow
 from app.raters import attention
 
 # The parameters each platform appends to a study's URL; the first identifies the person.
@@ -379,7 +379,7 @@ def turn_away(session: Session, *, participant: Participant, now: datetime) -> N
         return
     for assignment in participant.assignments:
         if assignment.started_at is not None and assignment.finished_at is None:
-            admission.end_pause(assignment, now)
+            clock.end_pause(assignment, now)
             assignment.finished_at = now
     participant.turned_away_at = now
     _leave(session, participant=participant, now=now)

@@ -1,17 +1,9 @@
-"""Admission: a condition's clock runs only while a clip is on offer, and who waits is told why.
-
-A participant enters a timed condition when the flow says so, but its clock (Assignment's
-ends_at) stands still from the moment no clip is on offer to them (none served to them, none
-pending in their run): at entry, before the first clip (not admitted yet), or when the queue
-runs dry mid-condition (a worker died, a busy host). Each pause is counted (`pauses`,
-`paused_s`) and moves the end on by its length; app.vocabulary.active_time leaves pauses out of
-the active minutes and labels per minute. Clips come only from a worker training the run, so
-"a clip on offer" is "a worker trains their run and clips are ready", with any clips left by a
-worker that stopped used up first.
+"""Admission: who waits for clips is told why, and who waits too long is turned away.
 
 While waiting, the page shows their place in line and an estimated wait (`wait_info`). A
 self-enrolled participant who waited longer than the link's max_wait_minutes before giving any
 label (practice included) is turned away with its "study is full right now" code (app.enrolment.enrolment).
+A condition's clock, which stands still while they wait, is app.participants.clock.
 """
 
 from __future__ import annotations
@@ -23,63 +15,9 @@ from datetime import datetime, timedelta
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.models import Assignment, EnrolmentLink, Label, Participant, Run, RunStatus
+from app.models import Assignment, EnrolmentLink, Label, Participant
 from app.participants import capacity
 from app.vocabulary import current_end
-
-
-def pause(assignment: Assignment, now: datetime) -> None:
-    """No clip on offer: the clock stands still from now (a pause going on stays as it is)."""
-    if assignment.paused_since is None:
-        assignment.paused_since = now
-        assignment.pauses = (assignment.pauses or 0) + 1
-
-
-def end_pause(assignment: Assignment, now: datetime) -> None:
-    """Count the pause going on (if any) without moving the end: the condition is over."""
-    if assignment.paused_since is not None:
-        assignment.paused_s = (assignment.paused_s or 0.0) + max(0.0, (now - assignment.paused_since).total_seconds())
-        assignment.paused_since = None
-
-
-def resume(assignment: Assignment, now: datetime) -> None:
-    """A clip is on offer again: the clock runs, its end moved on by the pause."""
-    if assignment.paused_since is None:
-        return
-    assignment.ends_at = current_end(assignment.ends_at, assignment.paused_since, now)
-    end_pause(assignment, now)
-
-
-def set_offer(assignment: Assignment, *, offered: bool, now: datetime) -> None:
-    """Run or stop a started, unfinished condition's clock by whether a clip is on offer."""
-    if assignment.started_at is None or assignment.finished_at is not None:
-        return
-    if offered:
-        resume(assignment, now)
-    else:
-        pause(assignment, now)
-
-
-def run_ended(run: Run) -> bool:
-    """Done, failed or stopped by a researcher: no worker will make another clip of it. (While a participant's timed
-    condition goes on, a worker keeps serving clips of a run whose steps are spent:
-    trainer.worker.serve_past_budget; this is for what is left, a failed run or a worker gone.)"""
-    return run.status in (RunStatus.done.value, RunStatus.failed.value, RunStatus.stopped.value)
-
-
-def end_dry(assignment: Assignment, now: datetime) -> None:
-    """Nothing on offer and the run has ended: the timed condition ends now instead of standing
-    still for good. A pause going on is counted, so its active time stops where that began."""
-    if assignment.started_at is None or assignment.finished_at is not None or assignment.ends_at is None:
-        return
-    end_pause(assignment, now)
-    assignment.ends_at = now
-
-
-def update_clock(session: Session, *, participant: Participant, assignment: Assignment, now: datetime) -> None:
-    set_offer(
-        assignment, offered=capacity.has_clip(session, participant_id=participant.id, run_id=assignment.run_id), now=now
-    )
 
 
 # --- waiting: place in line, estimated wait, and the maximum wait -----------------------------------

@@ -22,7 +22,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, selectinload
 
 from app.errors import NotFound
-from app.models import Assignment, Participant, Query, QueryStatus, Run, RunStatus, WorkerHeartbeat
+from app.models import Assignment, Participant, Run, RunStatus, WorkerHeartbeat
+from app.participants.clock import has_clip
+from app.participants.flow import current_state
 from app.vocabulary import condition_name
 
 NEED_NOW = 0
@@ -85,8 +87,6 @@ def _started_participants(session: Session, experiment_id: int | None) -> list[P
 
 
 def _current(session: Session, participant: Participant):  # type: ignore[no-untyped-def]
-    from app.participants.flow import current_state  # flow imports nothing of this module; keeps it so
-
     try:
         return current_state(session, participant=participant)
     except NotFound:  # a participant past their stages: no need for anyone
@@ -128,14 +128,6 @@ def _needs_and_labellers(
 def run_needs(session: Session, *, now: datetime, experiment_id: int | None = None) -> dict[int, RunNeed]:
     """Every run somebody who has started still needs, by run id (see the module's rule)."""
     return _needs_and_labellers(session, experiment_id=experiment_id, now=now)[0]
-
-
-def has_clip(session: Session, *, participant_id: int, run_id: int) -> bool:
-    served = select(Query.id).where(
-        Query.run_id == run_id, Query.participant_id == participant_id, Query.status == QueryStatus.served.value
-    )
-    pending = select(Query.id).where(Query.run_id == run_id, Query.status == QueryStatus.pending.value)
-    return bool(session.scalar(select(served.exists())) or session.scalar(select(pending.exists())))
 
 
 def labellers(session: Session, *, now: datetime, experiment_id: int | None = None) -> list[Labeller]:

@@ -20,8 +20,7 @@ from sqlalchemy.orm import Session
 
 from app.errors import Conflict, ErrorCode, NotFound
 from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus, utcnow
-from app.participants import admission
-from app.participants.capacity import has_clip
+from app.participants import clock
 from app.vocabulary import current_end, practice_answers
 
 StageKind = Literal["consent", "samples", "practice", "condition", "questionnaire", "break", "thanks"]
@@ -132,10 +131,10 @@ def current_state(session: Session, *, participant: Participant, now: datetime |
 
 
 def _run_ended_dry(session: Session, participant: Participant, assignment: Assignment) -> bool:
-    """The assignment's run has ended and has no clip left to offer them (admission.run_ended)."""
-    if not admission.run_ended(assignment.run):
+    """The assignment's run has ended and has no clip left to offer them (clock.run_ended)."""
+    if not clock.run_ended(assignment.run):
         return False  # the common case: no query
-    return not has_clip(session, participant_id=participant.id, run_id=assignment.run_id)
+    return not clock.has_clip(session, participant_id=participant.id, run_id=assignment.run_id)
 
 
 def _may_leave(state: StageState, now: datetime) -> None:
@@ -171,7 +170,7 @@ def _begin_stage(session: Session, *, participant: Participant, now: datetime) -
             if experiment.flow == "study":
                 assignment.ends_at = now + timedelta(minutes=experiment.condition_minutes)
             # No clip on offer yet: the clock stands still until one is (app.participants.admission).
-            admission.update_clock(session, participant=participant, assignment=assignment, now=now)
+            clock.update_clock(session, participant=participant, assignment=assignment, now=now)
 
 
 def enter_stage(session: Session, *, participant: Participant, index: int, now: datetime) -> None:
@@ -182,7 +181,7 @@ def enter_stage(session: Session, *, participant: Participant, index: int, now: 
     assignments = _assignments(session, participant)
     previous = stages_for(experiment, len(assignments))[participant.stage_index]
     if previous.kind == "condition" and previous.position is not None:
-        admission.end_pause(assignments[previous.position], now)
+        clock.end_pause(assignments[previous.position], now)
         assignments[previous.position].finished_at = now  # the participant moved on
     participant.stage_index = index
     _begin_stage(session, participant=participant, now=now)

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session, contains_eager
 
 from app.errors import Conflict, ErrorCode, Gone, Invalid, NotFound
 from app.models import Assignment, Label, Participant, Query, QueryStatus, Run
-from app.participants import admission
+from app.participants import admission, clock
 from app.participants.flow import LabellingTarget, check_in_study, labelling_target
 from app.raters import attention, repeats
 from app.schemas import LabelIn
@@ -197,9 +197,9 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
         served[0].shown_at = now  # the preloaded query comes on screen now
     if not target.practice:
         # The clock counts only time with a clip on offer (app.participants.admission).
-        admission.set_offer(target.assignment, offered=bool(served), now=now)
-        if not served and admission.run_ended(target.run):
-            admission.end_dry(target.assignment, now)  # none will come: their next request finds time up
+        clock.set_offer(target.assignment, offered=bool(served), now=now)
+        if not served and clock.run_ended(target.run):
+            clock.end_dry(target.assignment, now)  # none will come: their next request finds time up
     labels_given = count_labels(session, participant=participant, run_id=target.run.id, practice=target.practice)
     wait = None
     if not served:

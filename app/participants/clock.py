@@ -1,0 +1,84 @@
+"""A timed condition's clock: it runs only while a clip is on offer.
+
+A participant enters a timed condition when the flow says so, but its clock (Assignment's
+ends_at) stands still from the moment no clip is on offer to them (none served to them, none
+pending in their run): at entry, before the first clip (not admitted yet), or when the queue
+runs dry mid-condition (a worker died, a busy host). Each pause is counted (`pauses`,
+`paused_s`) and moves the end on by its length; app.vocabulary.active_time leaves pauses out of
+the active minutes and labels per minute. Clips come only from a worker training the run, so
+"a clip on offer" is "a worker trains their run and clips are ready", with any clips left by a
+worker that stopped used up first.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.models import Assignment, Participant, Query, QueryStatus, Run, RunStatus
+from app.vocabulary import current_end
+
+
+def has_clip(session: Session, *, participant_id: int, run_id: int) -> bool:
+    """A clip is on offer to them: one served to them and not answered, or one pending in the run."""
+    served = select(Query.id).where(
+        Query.run_id == run_id, Query.participant_id == participant_id, Query.status == QueryStatus.served.value
+    )
+    pending = select(Query.id).where(Query.run_id == run_id, Query.status == QueryStatus.pending.value)
+    return bool(session.scalar(select(served.exists())) or session.scalar(select(pending.exists())))
+
+
+def pause(assignment: Assignment, now: datetime) -> None:
+    """No clip on offer: the clock stands still from now (a pause going on stays as it is)."""
+    if assignment.paused_since is None:
+        assignment.paused_since = now
+        assignment.pauses = (assignment.pauses or 0) + 1
+
+
+def end_pause(assignment: Assignment, now: datetime) -> None:
+    """Count the pause going on (if any) without moving the end: the condition is over."""
+    if assignment.paused_since is not None:
+        assignment.paused_s = (assignment.paused_s or 0.0) + max(0.0, (now - assignment.paused_since).total_seconds())
+        assignment.paused_since = None
+
+
+def resume(assignment: Assignment, now: datetime) -> None:
+    """A clip is on offer again: the clock runs, its end moved on by the pause."""
+    if assignment.paused_since is None:
+        return
+    assignment.ends_at = current_end(assignment.ends_at, assignment.paused_since, now)
+    end_pause(assignment, now)
+
+
+def set_offer(assignment: Assignment, *, offered: bool, now: datetime) -> None:
+    """Run or stop a started, unfinished condition's clock by whether a clip is on offer."""
+    if assignment.started_at is None or assignment.finished_at is not None:
+        return
+    if offered:
+        resume(assignment, now)
+    else:
+        pause(assignment, now)
+
+
+def run_ended(run: Run) -> bool:
+    """Done, failed or stopped by a researcher: no worker will make another clip of it. (While a participant's timed
+    condition goes on, a worker keeps serving clips of a run whose steps are spent:
+    trainer.worker.serve_past_budget; this is for what is left, a failed run or a worker gone.)"""
+    return run.status in (RunStatus.done.value, RunStatus.failed.value, RunStatus.stopped.value)
+
+
+def end_dry(assignment: Assignment, now: datetime) -> None:
+    """Nothing on offer and the run has ended: the timed condition ends now instead of standing
+    still for good. A pause going on is counted, so its active time stops where that began."""
+    if assignment.started_at is None or assignment.finished_at is not None or assignment.ends_at is None:
+        return
+    end_pause(assignment, now)
+    assignment.ends_at = now
+
+
+def update_clock(session: Session, *, participant: Participant, assignment: Assignment, now: datetime) -> None:
+    set_offer(
+        assignment, offered=has_clip(session, participant_id=participant.id, run_id=assignment.run_id), now=now
+    )
