@@ -562,14 +562,19 @@ def _key_of_run(run: Run) -> tuple[Any, ...]:
 
 
 def order_counts(session: Session, *, experiment: Experiment) -> Counter[tuple[int, ...]]:
-    """How many of the experiment's participants have each condition order (tuples of condition indices)."""
+    """How many of the experiment's participants who take part have each condition order (tuples
+    of condition indices). Who declined consent or was turned away takes no part: their orders
+    go to the next arrivals."""
     conditions = parse_conditions(experiment.conditions)
     index = {_key_of_condition(c): i for i, c in enumerate(conditions)}
     rows = session.execute(
         select(Assignment.participant_id, Assignment.position, Run)
         .join(Run, Run.id == Assignment.run_id)
         .join(Participant, Participant.id == Assignment.participant_id)
-        .where(Participant.experiment_id == experiment.id)
+        .where(
+            Participant.experiment_id == experiment.id, Participant.declined_at.is_(None),
+            Participant.turned_away_at.is_(None),
+        )
         .order_by(Assignment.participant_id, Assignment.position)
     )
     orders: dict[int, list[int | None]] = {}
@@ -595,6 +600,7 @@ def add_participants(
     if not 1 <= n <= MAX_PARTICIPANTS_AT_ONCE:
         raise Invalid(f"add between 1 and {MAX_PARTICIPANTS_AT_ONCE} participants at once")
     conditions = _conditions_to_add(experiment)
+    _lock_orders(session, experiment)
     counts = order_counts(session, experiment=experiment)
     added = [
         _add_with_next_order(session, experiment=experiment, conditions=conditions, counts=counts, rng=rng)
@@ -612,6 +618,7 @@ def add_balanced_participant(
     gives it, and the recruiting platform's id and URL parameters (self-enrolment). Flushes and
     does not commit: a taken external id is an IntegrityError for the caller to settle."""
     conditions = _conditions_to_add(experiment)
+    _lock_orders(session, experiment)
     counts = order_counts(session, experiment=experiment)
     participant = _add_with_next_order(session, experiment=experiment, conditions=conditions, counts=counts, rng=rng)
     if external_id is not None:
@@ -619,6 +626,12 @@ def add_balanced_participant(
         participant.url_params = dict(url_params or {})
         session.flush()
     return participant
+
+
+def _lock_orders(session: Session, experiment: Experiment) -> None:
+    """Take the experiment's row lock until commit (PostgreSQL; SQLite has one writer at a time),
+    so that arrivals at the same moment count each other's orders, one after another."""
+    session.execute(select(Experiment.id).where(Experiment.id == experiment.id).with_for_update())
 
 
 def _conditions_to_add(experiment: Experiment) -> list[AnyCondition]:

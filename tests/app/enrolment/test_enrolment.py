@@ -208,6 +208,35 @@ def test_the_cap_holds_under_20_concurrent_arrivals(live_server: str, session_fa
         assert sorted(researcher_service.order_counts(session, experiment=experiment).values()) == [3, 4]  # type: ignore[arg-type]
 
 
+def test_orders_are_balanced_among_those_who_take_part_as_they_arrive_together(
+    live_server: str, session_factory: sessionmaker[Session]
+) -> None:
+    experiment_id = make_experiment(session_factory)
+    link = open_link(session_factory, experiment_id, cap=20)
+
+    def orders() -> Counter[tuple[int, ...]]:
+        with session_factory() as session:
+            experiment = session.get(Experiment, experiment_id)
+            return researcher_service.order_counts(session, experiment=experiment)  # type: ignore[arg-type]
+
+    first = _arrive_together(live_server, link.slug, [f"first{i}" for i in range(8)])
+    assert all(r.status_code == 303 for r in first)
+    assert sorted(orders().values()) == [4, 4]  # eight at once: four of each, none counted twice
+    # The four rating-first arrivals decline: their places in the balance go to the next arrivals.
+    with session_factory() as session:
+        people = session.scalars(select(Participant).where(Participant.experiment_id == experiment_id)).all()
+        rating_first = [p.id for p in people if min(p.assignments, key=lambda a: a.position).run.feedback_kind == "rating"]
+    assert len(rating_first) == 4
+    for participant_id in rating_first:
+        with session_factory() as session:
+            enrolment.decline(session, participant=session.get(Participant, participant_id), from_stage=0, now=utcnow())  # type: ignore[arg-type]
+    one_order = (0, 1)  # rating (condition 0) first
+    assert sorted(orders().values()) == [4] and one_order not in orders()
+    second = _arrive_together(live_server, link.slug, [f"second{i}" for i in range(4)])
+    assert all(r.status_code == 303 for r in second)
+    assert orders() == Counter({(0, 1): 4, (1, 0): 4})  # all four took the decliners' order
+
+
 def test_20_concurrent_arrivals_with_one_id_make_one_participant(
     live_server: str, session_factory: sessionmaker[Session]
 ) -> None:
