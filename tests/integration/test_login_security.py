@@ -107,10 +107,11 @@ def test_an_old_cookie_replayed_after_logout_opens_nothing(start_web: Callable[.
     with web.client() as attacker:  # someone who copied the cookie before the logout
         attacker.cookies.set("rbrl_session", cookie)
         assert attacker.get("/api/researcher/experiments").status_code == 401
+        # A download answers 401 whatever it accepts; a page sends the browser to the login.
         assert attacker.get(export, headers={"accept": "application/json"}).status_code == 401
-        page = attacker.get(export)
-        assert page.status_code == 303 and page.headers["location"].startswith("/login?next=")
-        assert attacker.get("/").status_code == 303
+        assert attacker.get(export).status_code == 401
+        page = attacker.get("/")
+        assert page.status_code == 303 and page.headers["location"].startswith("/login")
 
 
 def test_spoofed_forwarded_for_headers_do_not_reset_the_limit(start_web: Callable[..., Web]) -> None:
