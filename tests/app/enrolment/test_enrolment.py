@@ -268,6 +268,8 @@ def test_declining_consent_ends_with_the_declined_code_and_frees_the_place(
     assert client.post(f"/api/participant/{token}/start").status_code == 200  # a late start queues nothing
     page = client.get(f"/p/{token}")
     assert "You chose not to take part" in page.text and "NOCONSENT" in page.text
+    assert "study-step" not in page.text  # they skipped the steps: no "Step 11 of 11"
+    assert "Your code:" in page.text and "completion code" not in page.text
     url = "https://app.prolific.com/submissions/complete?cc=NOCONSENT"
     assert f'content="{enrolment.REDIRECT_S};url={url}"' in page.text and f'href="{url}"' in page.text
     (participant,) = participants(session_factory, experiment_id)
