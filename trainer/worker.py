@@ -613,7 +613,7 @@ def serve_past_budget(loop: FeedbackLoop, model: PPO) -> None:
     their clips coming from the final policy, its envs stepped without learning, and the reward
     model retraining on what they give, until their time is up. Without this the run's queue
     runs dry, and their condition's clock, which stands still while no clip is on offer
-    (app.participants.admission), would never run out.
+    (app.participants.clock), would never run out.
 
     The envs are stepped below the learned reward and the normalisation (the recorder keeps
     the segments), so PPO's buffer, its step count and its observation statistics stay as

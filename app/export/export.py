@@ -196,7 +196,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
 
 _ASSIGNMENT_FIELDS = (
     "run_id", "condition", "started_at", "ends_at", "finished_at", "labels", "skipped", "labels_per_minute",
-    "pauses", "paused_minutes",  # the clock stood still with no clip on offer (app.participants.admission)
+    "pauses", "paused_minutes",  # the clock stood still with no clip on offer (app.participants.clock)
 )  # fmt: skip
 
 

@@ -169,7 +169,7 @@ def _begin_stage(session: Session, *, participant: Participant, now: datetime) -
             assignment.started_at = now
             if experiment.flow == "study":
                 assignment.ends_at = now + timedelta(minutes=experiment.condition_minutes)
-            # No clip on offer yet: the clock stands still until one is (app.participants.admission).
+            # No clip on offer yet: the clock stands still until one is (app.participants.clock).
             clock.update_clock(session, participant=participant, assignment=assignment, now=now)
 
 

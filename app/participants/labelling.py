@@ -196,7 +196,7 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
     if served and served[0].shown_at is None:
         served[0].shown_at = now  # the preloaded query comes on screen now
     if not target.practice:
-        # The clock counts only time with a clip on offer (app.participants.admission).
+        # The clock counts only time with a clip on offer (app.participants.clock).
         clock.set_offer(target.assignment, offered=bool(served), now=now)
         if not served and clock.run_ended(target.run):
             clock.end_dry(target.assignment, now)  # none will come: their next request finds time up
