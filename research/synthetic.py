@@ -491,15 +491,6 @@ def _run_status(factory: Any, run_id: int) -> str:
         return str(session.get(Run, run_id).status)
 
 
-def _run_steps(factory: Any, run_id: int) -> int:
-    from sqlalchemy import select
-
-    from app.models import Run
-
-    with factory() as session:
-        return int(session.scalar(select(Run.env_steps).where(Run.id == run_id)) or 0)
-
-
 def _answers_given(factory: Any, run_id: int) -> int:
     from sqlalchemy import func, select
 

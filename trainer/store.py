@@ -9,7 +9,7 @@ from datetime import datetime, timedelta
 from typing import BinaryIO
 
 import numpy as np
-from sqlalchemy import case, delete, func, or_, select, update
+from sqlalchemy import delete, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from app.arrays import array_from_bytes, array_to_bytes
@@ -24,7 +24,6 @@ from app.models import (
     Query,
     QueryStatus,
     Run,
-    RunRequest,
     RunStatus,
     Segment,
     utcnow,
@@ -68,8 +67,9 @@ def claim_run(session: Session, *, worker_id: str, lease_s: float, now: datetime
     updates a row and the other updates none and tries the next candidate.
     """
     now = now or utcnow()
-    runs.release_orphans(session, now=now)
-    claimable = _claimable(now, runs.dead_workers(session, now=now))
+    dead = runs.dead_workers(session, now=now)
+    runs.release_orphans(session, now=now, dead=dead)
+    claimable = _claimable(now, dead)
     candidates = session.execute(select(Run.id, Run.started_at).where(claimable)).all()
     if not candidates:
         session.commit()
@@ -167,20 +167,11 @@ def release_run(session: Session, *, run_id: int, worker_id: str, env_steps: int
     """Give a run back (the worker stops, yields, or lets it go as asked): queued for another
     worker, or paused or stopped if a researcher asked (app.runs.service). Returns the status
     it now has; None if the run was no longer this worker's."""
-    requested_stop = Run.requested == RunRequest.stop.value
     # One UPDATE reads the request it honours: one made meanwhile cannot be lost.
     result = session.execute(
         update(Run)
         .where(Run.id == run_id, Run.worker_id == worker_id, Run.status == RunStatus.running.value)
-        .values(
-            status=case(
-                (Run.requested == RunRequest.pause.value, RunStatus.paused.value),
-                (requested_stop, RunStatus.stopped.value),
-                else_=RunStatus.queued.value,
-            ),
-            finished_at=case((requested_stop, utcnow()), else_=Run.finished_at),
-            requested=None, worker_id=None, lease_expires_at=None, env_steps=env_steps,
-        )
+        .values(**runs.let_go_values(utcnow()), env_steps=env_steps)
         .execution_options(synchronize_session=False)
     )
     session.commit()

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime
+from typing import Any
 
 from sqlalchemy import ColumnElement, and_, case, exists, false, or_, select, update
 from sqlalchemy.orm import Session
@@ -184,27 +185,34 @@ def orphaned(now: datetime, dead: list[str]) -> ColumnElement[bool]:
     )
 
 
-def release_orphans(session: Session, *, now: datetime | None = None) -> list[int]:
+def let_go_values(now: datetime) -> dict[str, Any]:
+    """The columns of a run its worker lets go (or lost): queued again, or paused or stopped as a
+    researcher asked, the request cleared. One rule for the worker's release and the orphans'."""
+    requested_stop = Run.requested == RunRequest.stop.value
+    return dict(
+        status=case(
+            (Run.requested == RunRequest.pause.value, RunStatus.paused.value),
+            (requested_stop, RunStatus.stopped.value),
+            else_=RunStatus.queued.value,
+        ),
+        finished_at=case((requested_stop, now), else_=Run.finished_at),
+        requested=None, worker_id=None, lease_expires_at=None,
+    )
+
+
+def release_orphans(
+    session: Session, *, now: datetime | None = None, dead: list[str] | None = None
+) -> list[int]:
     """Queue the orphans again, or pause or stop those with a request; returns their ids.
-    Writes (and commits) only when there are any, so a page that calls it adds no lock."""
+    `dead`: the dead workers, if the caller has read them already. Writes (and commits) only
+    when there are any, so a page that calls it adds no lock."""
     now = now or utcnow()
-    dead = dead_workers(session, now=now)
+    dead = dead_workers(session, now=now) if dead is None else dead
     ids = list(session.scalars(select(Run.id).where(orphaned(now, dead))))
     if not ids:
         return []
-    requested_stop = Run.requested == RunRequest.stop.value
     session.execute(
-        update(Run)
-        .where(Run.id.in_(ids), orphaned(now, dead))
-        .values(
-            status=case(
-                (Run.requested == RunRequest.pause.value, RunStatus.paused.value),
-                (requested_stop, RunStatus.stopped.value),
-                else_=RunStatus.queued.value,
-            ),
-            finished_at=case((requested_stop, now), else_=Run.finished_at),
-            requested=None, worker_id=None, lease_expires_at=None,
-        )
+        update(Run).where(Run.id.in_(ids), orphaned(now, dead)).values(**let_go_values(now))
         .execution_options(synchronize_session=False)
     )
     session.commit()

@@ -156,11 +156,19 @@ def same(a: list, b: list) -> bool:
     return json.dumps([asdict(x) for x in a]) == json.dumps([asdict(x) for x in b])
 
 
+def _steps_of_run_1(factory) -> int:  # type: ignore[no-untyped-def]
+    from sqlalchemy import select
+
+    from app.models import Run
+
+    with factory() as session:
+        return int(session.scalar(select(Run.env_steps).where(Run.id == 1)) or 0)
+
+
 def _stop_at(folder: Path, steps: int, stop: threading.Event) -> None:
     from sqlalchemy.exc import OperationalError
 
     from app.db import make_engine, make_session_factory
-    from research.synthetic import _run_steps
 
     factory = None
     while not stop.is_set():
@@ -168,7 +176,7 @@ def _stop_at(folder: Path, steps: int, stop: threading.Event) -> None:
         if factory is None and (folder / "run.db").exists():
             factory = make_session_factory(make_engine(f"sqlite:///{folder / 'run.db'}"))
         try:
-            if factory is not None and _run_steps(factory, 1) >= steps:
+            if factory is not None and _steps_of_run_1(factory) >= steps:
                 stop.set()
         except OperationalError:  # the file is there before its tables (a loaded machine shows it)
             continue
