@@ -27,6 +27,9 @@ class PPOConfig:
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_range: float = 0.2
+    clip_schedule: str = "constant"
+    """"constant", or "linear": from clip_range at the first update down to 0 at the run's last
+    step (BPref's PPO)."""
     ent_coef: float = 0.0
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
@@ -36,6 +39,11 @@ class PPOConfig:
     """"tanh" or "relu"."""
     log_std_init: float = 0.0
     ortho_init: bool = True
+    use_sde: bool = False
+    """Explore with generalised state-dependent noise (SB3's gSDE) instead of noise drawn anew
+    at every step: smoother motions, as BPref's PPO explores."""
+    sde_sample_freq: int = -1
+    """With gSDE, draw new noise weights every this many steps; -1: once per rollout."""
     normalize_observations: bool = False
     """Running mean/std normalisation of what the policy sees (SB3's VecNormalize); the reward
     model and the segments always see the env's own observations."""
@@ -67,6 +75,8 @@ class PPOConfig:
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
+        if self.clip_schedule not in CLIP_SCHEDULES:
+            raise ValueError(f"clip_schedule must be one of {CLIP_SCHEDULES}, got {self.clip_schedule!r}")
         check_bounds(self, PPO_BOUNDS, above_zero=("learning_rate", "clip_range", "max_grad_norm"))
         if self.n_steps % self.n_envs:
             raise ValueError(f"n_envs must be positive and divide n_steps ({self.n_steps}), got {self.n_envs}")
@@ -80,13 +90,14 @@ PPO_BOUNDS: Bounds = {
     "n_steps": (1, 1_000_000), "batch_size": (1, 1_000_000), "n_epochs": (1, 10_000), "learning_rate": (0.0, 1.0),
     "gamma": (0.0, 1.0), "gae_lambda": (0.0, 1.0), "clip_range": (0.0, 10.0), "ent_coef": (0.0, 100.0),
     "vf_coef": (0.0, 100.0), "max_grad_norm": (0.0, 1e6), "log_std_init": (-20.0, 20.0), "n_envs": (1, 256),
-    "torch_threads": (1, 256),
+    "torch_threads": (1, 256), "sde_sample_freq": (-1, 1_000_000),
 }  # fmt: skip
 MAX_LAYERS = 16
 MAX_LAYER_WIDTH = 4096
 
 
 ACTIVATIONS = ("tanh", "relu")
+CLIP_SCHEDULES = ("constant", "linear")
 
 # rl-baselines3-zoo's tuned PPO hyperparameters for the MuJoCo tasks (hyperparams/ppo.yml, the
 # "-v3" entries, which the v5 envs keep the reward of), with its `normalize: true` as
@@ -110,13 +121,14 @@ PPO_PRESETS: dict[str, dict[str, Any]] = {
         clip_range=0.1, ent_coef=0.000585045, vf_coef=0.871923, max_grad_norm=1.0,
         normalize_observations=True, normalize_reward=True,
     ),
-    # The RbRL paper's DeepMind Control runs take BPref's PrefPPO settings (its walker_walk
-    # scripts: 32 envs of 500 steps, minibatch 64, lr 5e-5, GAE λ 0.92, clip 0.4, no entropy
-    # bonus, three layers of 256, normalised observations). BPref anneals the clip range from
-    # 0.4; PPOConfig's is constant.
+    # The RbRL paper's DeepMind Control runs take BPref's PrefPPO settings: its walker_walk
+    # scripts' 32 envs of 500 steps, minibatch 64, lr 5e-5, GAE λ 0.92, clip 0.4 annealed to 0,
+    # no entropy bonus, three layers of 256; its defaults' 20 epochs, gSDE drawn every 4 steps
+    # and normalised observations with the reward as it comes (r̂ is bounded by its tanh).
     "bpref-dmc": dict(
-        n_steps=16_000, n_envs=32, batch_size=64, n_epochs=10, learning_rate=5e-5, gamma=0.99, gae_lambda=0.92,
-        clip_range=0.4, ent_coef=0.0, net_arch=(256, 256, 256), normalize_observations=True, normalize_reward=True,
+        n_steps=16_000, n_envs=32, batch_size=64, n_epochs=20, learning_rate=5e-5, gamma=0.99, gae_lambda=0.92,
+        clip_range=0.4, clip_schedule="linear", ent_coef=0.0, net_arch=(256, 256, 256), use_sde=True,
+        sde_sample_freq=4, normalize_observations=True, normalize_reward=False,
     ),
     # The zoo's untuned MuJoCo entry (Ant): SB3's defaults with normalisation; Swimmer adds γ.
     "zoo-mujoco": dict(normalize_observations=True, normalize_reward=True),
@@ -177,6 +189,11 @@ class RunConfig:
     distribution) or "uniform"."""
     candidates_multiple: int = 5
     """Disagreement is ranked over up to this many × the queries needed."""
+    unsupervised_steps: int = 0
+    """Env steps at the start in which PPO learns from a state-entropy reward instead of the
+    reward model's, to explore before labels shape it (BPref's unsupervised pre-training,
+    trainer.rl.exploration); labels given meanwhile train the reward model, which takes over at
+    the first rollout end past these steps. 0: none."""
     seed: int = 0
     checkpoint_dir: Path = Path("./data/checkpoints")
     checkpoint_every: int = 102_400
@@ -197,6 +214,7 @@ class RunConfig:
 # RunConfig's own numbers a trainer_config may set; the experiment's fields have the form's bounds.
 RUN_BOUNDS: Bounds = {
     "retrain_idle_s": (0.0, 1e9), "pool_size": (1, 100_000), "candidates_multiple": (1, 1_000),
+    "unsupervised_steps": (0, 10**12),
     "seed": (0, 2**32 - 1), "checkpoint_every": (1, 10**12), "final_video_seconds": (0.0, 600.0),
     "lease_s": (0.0, 86_400.0),
 }  # fmt: skip

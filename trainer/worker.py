@@ -50,9 +50,11 @@ from trainer.rl.learned_reward import (
     LearnedRewardVecEnv,
     RelabellingRolloutBuffer,
     ReturnScaler,
+    RewardFn,
     RewardSnapshot,
 )
 from trainer.rl.evaluation import held_out_spearman
+from trainer.rl.exploration import state_entropy_reward
 from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, require_finite, saved_n_envs, use_torch_settings
 from trainer.rl.render import SegmentRenderer
 from trainer.rl.reward_model import RewardEnsemble, TrainReport
@@ -149,9 +151,19 @@ class FeedbackLoop:
         # The env's own returns of the episodes that ended in the current rollout.
         self.rollout_returns: list[float] = []
 
+    def learner_reward(self, steps: int) -> RewardFn:
+        """What the next rollout is rewarded by: the state-entropy reward while the run explores
+        (its first `unsupervised_steps`), the reward model's r̂ after."""
+        if steps < self.config.unsupervised_steps:
+            return state_entropy_reward
+        return RewardSnapshot.from_ensemble(self.ensemble)
+
     def between_rollouts(self, model: PPO) -> None:
         require_finite(model)
         steps = int(model.num_timesteps)
+        if self.reward_env.reward_fn is state_entropy_reward and steps >= self.config.unsupervised_steps:
+            log.info("run %s: explored for %d steps: the reward model's reward takes over", self.run_id, steps)
+            self.reward_env.set_reward_fn(self.learner_reward(steps))
         with session_scope(self.session_factory) as session:
             if not self._keep_lease(session, steps):
                 return
@@ -281,7 +293,7 @@ class FeedbackLoop:
         self.progress.trained_label_ids = tuple(done.labels.label_ids)
         self.labelled = done.labels
         # We are between rollouts: the new reward labels the next rollout.
-        self.reward_env.set_reward_fn(RewardSnapshot.from_ensemble(self.ensemble))
+        self.reward_env.set_reward_fn(self.learner_reward(steps))
         self.save_checkpoint(session, model, steps)
         values = {
             MetricName.REWARD_LOSS: done.report.loss,
@@ -601,6 +613,7 @@ def train_run(
         )
         if resume_from is not None:
             loop.rng.bit_generator.state = json.loads((resume_from / "rng.json").read_text())
+        reward_env.set_reward_fn(loop.learner_reward(int(model.num_timesteps)))
         try:
             return _learn_and_finish(loop, model, config)
         finally:

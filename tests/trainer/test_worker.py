@@ -343,3 +343,35 @@ def test_a_run_holds_once_its_queue_is_full_until_its_participant_reaches_it(
         stop.set()
         thread.join(120)
     assert not thread.is_alive()
+
+
+def test_a_run_explores_for_its_unsupervised_steps_then_learns_from_the_reward_model(
+    session_factory: sessionmaker[Session], client: TestClient, real_segment: SegmentData, real_clip: EncodedClip,
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The rollouts of a run's first `unsupervised_steps` are rewarded by state entropy, even
+    once labels have trained the reward model; every rollout after them by the reward model."""
+    from trainer.rl.exploration import state_entropy_reward
+
+    run_id = make_labelled_run(session_factory, client, real_segment, real_clip, total_steps=2048)
+    with session_factory() as session:
+        experiment = session.get(Experiment, session.get(Run, run_id).experiment_id)
+        experiment.trainer_config = {**experiment.trainer_config, "unsupervised_steps": 1024, "retrain_blocking": True}
+        session.commit()
+    rewarded_by: list[tuple[int, str, int]] = []
+    original = worker.FeedbackLoop.between_rollouts
+
+    def recording(loop: worker.FeedbackLoop, model) -> None:  # type: ignore[no-untyped-def]
+        used = model.rollout_buffer._reward_fn  # the reward the rollout just ended was labelled by
+        kind = "entropy" if used is state_entropy_reward else type(used).__name__
+        rewarded_by.append((int(model.num_timesteps), kind, len(loop.progress.trained_label_ids)))
+        original(loop, model)
+
+    monkeypatch.setattr(worker.FeedbackLoop, "between_rollouts", recording)
+    ended = worker.work(session_factory=session_factory, data_dir=tmp_path, stop=threading.Event(), worker_id="a",
+                        poll_s=0.1, max_runs=1)
+    assert ended == 1
+    assert [(steps, kind) for steps, kind, _ in rewarded_by] == [
+        (512, "entropy"), (1024, "entropy"), (1536, "RewardSnapshot"), (2048, "RewardSnapshot"),
+    ]
+    assert rewarded_by[1][2] == 5  # the labels had trained the reward model while it explored
