@@ -22,6 +22,9 @@ DEFAULT_CLASSES = (2, 3, 4, 5, 6)
 # and, since segments never cross an episode's end, the reward model would never see a fall.
 # `--terminate` keeps the envs' own termination.
 NO_TERMINATION = {"Walker2d-v5": {"terminate_when_unhealthy": False}, "Hopper-v5": {"terminate_when_unhealthy": False}}
+# BPref's PrefPPO scripts for DeepMind Control, which the paper's runs use: 32,000 steps of
+# exploration on a state-entropy reward (trainer.rl.exploration) before the first queries.
+UNSUPERVISED_STEPS = {"dm_control/walker-walk-v0": 32_000, "dm_control/quadruped-walk-v0": 32_000}
 
 
 @dataclass(frozen=True)
@@ -97,21 +100,25 @@ def build_configs(
             )
             if size.ceiling:
                 configs.append(SyntheticConfig(feedback="true-reward", **common))
+            explore = 0 if quick else UNSUPERVISED_STEPS.get(env_id, 0)
+            learned = common if not explore else dict(
+                common, run={"unsupervised_steps": explore}, first_feedback_steps=max(size.first_feedback, explore)
+            )
             if size.preference:
-                configs.append(SyntheticConfig(feedback="preference", **common))
+                configs.append(SyntheticConfig(feedback="preference", **learned))
             for n in size.classes:
-                configs.append(SyntheticConfig(feedback="rating", n_classes=n, **common))
+                configs.append(SyntheticConfig(feedback="rating", n_classes=n, **learned))
             for section, key, value in overrides:
-                changed = {**common, section: {**common.get(section, {}), key: value}}
+                changed = {**learned, section: {**learned.get(section, {}), key: value}}
                 for n in size.classes:
                     configs.append(SyntheticConfig(feedback="rating", n_classes=n, **changed))
             for selection in query_selections:
                 for n in size.classes:
-                    configs.append(SyntheticConfig(feedback="rating", n_classes=n, query_selection=selection, **common))
+                    configs.append(SyntheticConfig(feedback="rating", n_classes=n, query_selection=selection, **learned))
             for window in scale_windows:
                 for n in size.classes:
                     noise = RatingNoise(scale_window=window)
-                    configs.append(SyntheticConfig(feedback="rating", n_classes=n, rating_noise=noise, **common))
+                    configs.append(SyntheticConfig(feedback="rating", n_classes=n, rating_noise=noise, **learned))
     return configs
 
 

@@ -11,6 +11,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from trainer.config import PPOConfig
@@ -74,6 +75,14 @@ def normalize_for_ppo(venv: VecEnv, config: PPOConfig, *, learned_reward: bool) 
     return VecNormalize(venv, norm_obs=config.normalize_observations, norm_reward=norm_reward, gamma=config.gamma)
 
 
+def clip_range(config: PPOConfig) -> float | LinearSchedule:
+    """PPO's clip range, or its schedule: SB3 calls a schedule with the share of the run's steps
+    still to come, so over a resume it goes on from where it was."""
+    if config.clip_schedule == "linear":
+        return LinearSchedule(config.clip_range, 0.0, 1.0)
+    return config.clip_range
+
+
 def make_ppo(
     env: VecEnv, config: PPOConfig, *, seed: int, rollout_buffer_class: type[RolloutBuffer] | None = None
 ) -> PPO:
@@ -91,8 +100,10 @@ def make_ppo(
         learning_rate=config.learning_rate,
         gamma=config.gamma,
         gae_lambda=config.gae_lambda,
-        clip_range=config.clip_range,
+        clip_range=clip_range(config),
         ent_coef=config.ent_coef,
+        use_sde=config.use_sde,
+        sde_sample_freq=config.sde_sample_freq,
         vf_coef=config.vf_coef,
         max_grad_norm=config.max_grad_norm,
         policy_kwargs=policy_kwargs(config),

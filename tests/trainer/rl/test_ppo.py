@@ -129,3 +129,28 @@ def test_a_diverged_policy_is_an_error_that_names_the_parameter_and_the_step() -
         model.policy.log_std.fill_(float("nan"))
     with pytest.raises(FloatingPointError, match=r"policy parameter log_std is not finite at 12,288 env steps"):
         require_finite(model)
+
+
+def test_bprefs_ppo_explores_with_state_dependent_noise_and_anneals_its_clip_range_over_the_run() -> None:
+    """The paper's DeepMind Control PPO (BPref's): gSDE noise redrawn every 4 steps, 20 epochs,
+    and a clip range from 0.4 at the first update to 0 at the run's last step, resumed where it
+    was (SB3 calls the schedule with the share of the run still to come)."""
+    from stable_baselines3.common.distributions import StateDependentNoiseDistribution
+
+    from trainer.config import ppo_config
+
+    config = ppo_config("dm_control/walker-walk-v0", {"n_steps": 64, "n_envs": 2, "n_epochs": 1})
+    assert (config.use_sde, config.sde_sample_freq, config.clip_schedule) == (True, 4, "linear")
+    assert ppo_config("dm_control/walker-walk-v0").n_epochs == 20
+    model = make_ppo(DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2), config, seed=0)
+    assert isinstance(model.policy.action_dist, StateDependentNoiseDistribution) and model.sde_sample_freq == 4
+    assert [model.clip_range(left) for left in (1.0, 0.25, 0.0)] == pytest.approx([0.4, 0.1, 0.0])
+    model.learn(total_timesteps=128)
+    assert model.logger.name_to_value["train/clip_range"] == 0.0  # the run's last update: its steps all taken
+    constant = make_ppo(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), PPOConfig(n_steps=64, n_envs=1), seed=0)
+    assert constant.clip_range(0.0) == 0.2
+
+
+def test_an_unknown_clip_schedule_is_refused() -> None:
+    with pytest.raises(ValueError, match="clip_schedule must be one of"):
+        PPOConfig(clip_schedule="cosine")
