@@ -31,8 +31,10 @@ class RunProgress:
 
     def line(self) -> str:
         shown = "–" if not math.isfinite(self.true_return) else f"{self.true_return:.0f}"
+        # A run's first row is its clock's start (its wall_s about 0): no pace to give yet.
+        elapsed = self.wall_s if self.wall_s >= 1.0 else 0.0
         return tqdm.format_meter(
-            self.env_steps, self.total_steps, self.wall_s, ncols=150, prefix=self.name, unit=" steps",
+            self.env_steps, self.total_steps, elapsed, ncols=150, prefix=self.name, unit=" steps",
             unit_scale=True, postfix=f"labels {self.labels}/{self.label_budget}, return {shown}",
         )
 

@@ -209,7 +209,7 @@ def measure_ppo(
             models[name] = make_ppo(reward_env, ppo_cfg, seed=SEED, rollout_buffer_class=RelabellingRolloutBuffer)
             reward_env.attach(models[name])  # r̂ of the rollout, in batches as it goes
     results = {name: PPOResult(name, [], [], n_steps) for name in reward_fns}
-    for name, model in models.items():  # warm-up rollout + update
+    for model in models.values():  # warm-up rollout + update
         model.learn(total_timesteps=n_steps, reset_num_timesteps=False)
     for _ in range(repeats):
         for name, model in models.items():

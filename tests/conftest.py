@@ -9,6 +9,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import shutil  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
@@ -56,6 +57,15 @@ def postgres_template(postgres_server: PostgresServer) -> str:
     return url.rsplit("/", 1)[1]
 
 
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A SQLite database migrated once, copied for each test: a migration costs 0.3-0.5 s here,
+    a copy under a millisecond."""
+    path = tmp_path_factory.mktemp("sqlite-template") / "rbrl.db"
+    upgrade(f"sqlite:///{path}")
+    return path
+
+
 @pytest.fixture(params=["sqlite", "postgresql"])
 def backend(request: pytest.FixtureRequest) -> str:
     """Every database test runs on both supported engines. A module that needs one only says
@@ -66,8 +76,8 @@ def backend(request: pytest.FixtureRequest) -> str:
 @pytest.fixture
 def settings(tmp_path: Path, backend: str, request: pytest.FixtureRequest) -> Settings:
     if backend == "sqlite":
+        shutil.copyfile(request.getfixturevalue("sqlite_template"), tmp_path / "rbrl.db")
         database_url = f"sqlite:///{tmp_path / 'rbrl.db'}"
-        upgrade(database_url)
     else:
         template = request.getfixturevalue("postgres_template")
         database_url = request.getfixturevalue("postgres_server").create_database(template)

@@ -20,6 +20,11 @@ def test_a_line_gives_steps_labels_return_and_the_time_left() -> None:
     assert "return –" in RunProgress("E", 10, 100, 0, 0, float("nan"), 1.0).line()
 
 
+def test_a_runs_first_row_gives_no_pace_rather_than_a_billion_steps_a_second() -> None:
+    line = RunProgress("E preference seed 0", 16_000, 1_000_000, 0, 1000, float("nan"), 8e-06).line()
+    assert "16.0k/1.00M" in line and "G steps/s" not in line and "? steps/s" in line
+
+
 def test_the_quick_grids_runs_read_back_finished_with_their_labels(tmp_path: Path) -> None:
     configs = grid.build_configs(grid.QUICK_SIZE, terminate=False, quick=True)
     work = tmp_path / "runs"

@@ -147,14 +147,14 @@ def test_agreement_per_participant_on_the_dashboard_and_in_the_exports(
     with session_factory() as session:
         table = b"".join(export.iter_csv(session, experiment_id=study.experiment_id, table="consistency"))
         labels = b"".join(export.iter_csv(session, experiment_id=study.experiment_id, table="labels"))
-        stored = {l.client_id: l for l in session.scalars(select(Label))}
+        stored = {label.client_id: label for label in session.scalars(select(Label))}
     (row,) = [r for r in csv.DictReader(io.StringIO(table.decode())) if r["pairs"] != "0"]
     assert float(row["kappa"]) == pytest.approx(expected.kappa)
     assert float(row["agreement"]) == pytest.approx(expected.agreement)
     assert row["repeats_shown"] == str(len(pairs)) and row["condition_number"] == "1" and row["decisive"] == ""
     # labels.csv: each repeat names the query it re-shows and the label it repeats; others neither.
     by_client = {r["client_id"]: r for r in csv.DictReader(io.StringIO(labels.decode()))}
-    originals = {l.query_id: l.id for l in stored.values()}
+    originals = {label.query_id: label.id for label in stored.values()}
     for query, client_id in shown:
         line = by_client[client_id]
         if query.repeat_of_query_id is None:
@@ -170,7 +170,7 @@ def test_the_trainer_learns_from_first_answers_unless_told_otherwise(
     study = rating_study(session_factory, real_segment, real_clip, n=12, share=0.5)
     shown = label_all(client, session_factory, study.token, lambda q: {"rating": 2})
     with session_factory() as session:
-        ids = {l.client_id: l.id for l in session.scalars(select(Label))}
+        ids = {label.client_id: label.id for label in session.scalars(select(Label))}
     first_answers = sorted(ids[c] for q, c in shown if q.repeat_of_query_id is None)
     everything = sorted(ids[c] for _, c in shown)
     assert len(everything) > len(first_answers) == 12
