@@ -3,7 +3,7 @@
 Every JSON error the app answers is ``{"detail": <message for people>, "code": <ErrorCode>}``
 (app.main installs the handlers); programs, the participant's pages among them, branch on
 ``code`` only: the message may be reworded at any time, the codes are part of the API and
-listed in the README's API section.
+listed in docs/api.md, "Error codes".
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 
 class ErrorCode(StrEnum):
-    """Every ``code`` an error body can carry. Adding one means documenting it in the README."""
+    """Every ``code`` an error body can carry. Adding one means documenting it in docs/api.md."""
 
     # Generic: the default of each error class, and the framework's own errors.
     bad_request = "bad_request"

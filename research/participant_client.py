@@ -7,7 +7,7 @@ it uses:
   rater, the benchmarks and the integration tests use it. A busy server (502, 503, 504) or a
   lost connection repeats the identical request (the label's client id makes a repeated POST
   idempotent); any other refusal raises `ParticipantApiError` with the API's machine `code`
-  (README, "Error codes"). Besides labelling it walks the study flow (`start`, `stage`,
+  (docs/api.md, "Error codes"). Besides labelling it walks the study flow (`start`, `stage`,
   `consent`, `advance`, `questionnaire`), undoes, and fetches clips and sample videos.
 - `InProcessParticipant` calls the web app's own service functions (app.participants.labelling)
   on a database session: the same rules and the same rows as over HTTP, without a server.
@@ -38,7 +38,7 @@ front that cannot reach the app. A 500 is a bug, which a repeat does not fix."""
 
 
 class ParticipantApiError(Exception):
-    """A refusal of the participant API: its status and its machine `code` (README's table)."""
+    """A refusal of the participant API: its status and its machine `code` (docs/api.md's table)."""
 
     def __init__(self, response: httpx.Response) -> None:
         self.response = response

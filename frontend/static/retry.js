@@ -2,7 +2,7 @@
  * one request with a time limit, the retry loop (network errors and busy answers are tried
  * again, waiting Retry-After or a growing delay), and the error body read as {status, code}.
  *
- * Pages branch on an error's `code` (the server's list is in the README's API section), never
+ * Pages branch on an error's `code` (the server's list is in docs/api.md, "Error codes"), never
  * on its message, which is for people and may change.
  */
 

@@ -1,5 +1,5 @@
 """Every error body carries a stable machine-readable `code` beside its message, the codes a
-program branches on are the documented ones, and the README lists exactly the codes there are."""
+program branches on are the documented ones, and docs/api.md lists exactly the codes there are."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from app.models import Assignment, Participant, utcnow
 from tests.app.participants.test_flow import NASA_TLX, advance, label, make_study_participant, shift_clock
 from tests.conftest import Study, make_study
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+API_DOCS = Path(__file__).resolve().parents[2] / "docs" / "api.md"
 
 
 def error(response, status: int) -> dict:  # type: ignore[no-untyped-def]
@@ -138,9 +138,10 @@ def test_study_flow_errors_name_what_went_wrong(
     assert code(advance(client, token, 5), 409) == "break_not_over"
 
 
-def test_the_readme_documents_exactly_the_codes_there_are() -> None:
-    text = README.read_text(encoding="utf-8")
-    section = text[text.index("### Error codes"):]
-    section = section[: section.index("\n## ")]
+def test_the_api_docs_document_exactly_the_codes_there_are() -> None:
+    text = API_DOCS.read_text(encoding="utf-8")
+    section = text[text.index("## Error codes"):]
+    end = section.find("\n## ")
+    section = section if end < 0 else section[:end]
     documented = set(re.findall(r"^\| `([a-z_]+)` \|", section, flags=re.MULTILINE))
     assert documented == {c.value for c in ErrorCode}
