@@ -4,7 +4,7 @@
 # on the compose network, and it believes X-Forwarded-* from the proxy's fixed address only.
 # Workers claim runs from the database and keep checkpoints there (CHECKPOINT_STORE=database),
 # so any worker on any host can resume any run; rbrl-data is each host's own cache, never
-# shared and safe to lose (README "Scaling out"). Trainer hosts with an NVIDIA GPU render clips on it (EGL on the NVIDIA
+# shared and safe to lose (docs/scaling.md). Trainer hosts with an NVIDIA GPU render clips on it (EGL on the NVIDIA
 # driver): add -f docker-compose.gpu.yml.
 
 x-app: &app

@@ -498,7 +498,7 @@ class Metric(Base):
 
 
 class CheckpointStore(str, enum.Enum):
-    """Where a checkpoint's bytes live (setting CHECKPOINT_STORE, docs in README's scaling section)."""
+    """Where a checkpoint's bytes live (setting CHECKPOINT_STORE, docs in docs/scaling.md)."""
 
     database = "database"  # chunks in checkpoint_chunk: any worker on any host can resume
     directory = "directory"  # files under the saving worker's DATA_DIR: that host only

@@ -25,7 +25,7 @@ class Settings(BaseSettings):
         default=Path("./data"),
         description="This process's files: the checkpoint cache (or the checkpoints, with CHECKPOINT_STORE=directory).",
     )
-    # --- checkpoints (trainer.checkpoints; README "Scaling out") ---
+    # --- checkpoints (trainer.checkpoints; docs/scaling.md) ---
     checkpoint_store: CheckpointStore = Field(
         default=CheckpointStore.database,
         description=(

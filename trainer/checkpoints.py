@@ -1,4 +1,4 @@
-"""Where a run's checkpoints are kept, so that any worker can resume it (README "Scaling out").
+"""Where a run's checkpoints are kept, so that any worker can resume it (docs/scaling.md).
 
 A checkpoint is a folder of files (the worker writes it, trainer/worker.py). With the database
 store the folder is packed into one tar archive and kept in `checkpoint_chunk` rows, and the

@@ -408,7 +408,7 @@ def test_unknown_table_or_experiment_is_404(researcher_client: TestClient, ids: 
 def test_export_refuses_anonymous_requests_with_401(
     client: TestClient, session_factory: sessionmaker[Session], ids: Ids, path: str
 ) -> None:
-    """As README says: without a session the CSV exports answer 401, not the login page."""
+    """As docs/security.md says: without a session the CSV exports answer 401, not the login page."""
     url = path.format(e=ids.experiment)
     for accept in ("text/csv", "application/json", "text/html,*/*"):
         response = client.get(url, headers={"Accept": accept}, follow_redirects=False)
