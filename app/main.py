@@ -110,7 +110,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.add_middleware(SecurityHeaders)
     app.mount("/static", StaticFiles(directory=str(FRONTEND / "static")), name="static")
-    # One router per feature (README, "Layout").
+    # One router per feature (docs/layout.md).
     for router in (
         participant_routes.router, clips_routes.router, participant_pages.router, enrolment_routes.router,
         accounts_routes.router, experiments_routes.router, raters_routes.router, dashboard_routes.router,
