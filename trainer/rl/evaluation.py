@@ -40,5 +40,14 @@ def held_out_spearman(ensemble: Any, segments: Sequence[SegmentData]) -> float:
     """
     if len(segments) < 2:
         return float("nan")
-    predicted = ensemble.member_segment_returns(*stack_segments(list(segments))).mean(axis=0)
-    return spearman(predicted, np.array([s.true_return for s in segments]))
+    observations, actions = stack_segments(list(segments))
+    return return_spearman(ensemble, observations, actions, np.array([s.true_return for s in segments]))
+
+
+def return_spearman(ensemble: Any, observations: np.ndarray, actions: np.ndarray, true_returns: np.ndarray) -> float:
+    """`held_out_spearman` on segments given as arrays: (N, k, obs_dim), (N, k, act_dim), (N,) true
+    returns (an exported dataset's, research.offline_fit); NaN for fewer than two segments."""
+    if len(true_returns) < 2:
+        return float("nan")
+    predicted = ensemble.member_segment_returns(observations, actions).mean(axis=0)
+    return spearman(predicted, np.asarray(true_returns, dtype=np.float64))
