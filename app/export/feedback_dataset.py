@@ -59,19 +59,26 @@ class MissingExtra(ServiceError):
     code = ErrorCode.extra_not_installed
 
 
-def require_libraries() -> tuple[ModuleType, ModuleType]:
-    """`datasets` and `minari`, or MissingExtra naming what to install (h5py: Minari's storage)."""
+def require_extra(names: Sequence[str], needed_by: str) -> list[ModuleType]:
+    """The modules `names` of the `datasets` extra, or MissingExtra naming what to install.
+
+    `needed_by` names who needs them, for the message ("the dataset export").
+    """
     modules, missing = [], []
-    for name in ("datasets", "minari", "h5py"):
+    for name in names:
         try:
             modules.append(importlib.import_module(name))
         except ImportError:
             missing.append(name)
     if missing:
-        raise MissingExtra(
-            f"the dataset export needs {' and '.join(missing)}: pip install 'rbrl-studio[{EXTRA}]'"
-        )
-    return modules[0], modules[1]
+        raise MissingExtra(f"{needed_by} needs {' and '.join(missing)}: pip install 'rbrl-studio[{EXTRA}]'")
+    return modules
+
+
+def require_libraries() -> tuple[ModuleType, ModuleType]:
+    """`datasets` and `minari`, or MissingExtra naming what to install (h5py: Minari's storage)."""
+    datasets, minari, _ = require_extra(("datasets", "minari", "h5py"), "the dataset export")
+    return datasets, minari
 
 
 def software_version() -> str:
