@@ -49,7 +49,7 @@ DEFAULT_HELD_OUT = 0.2
 # feedback.parquet's columns this reads (docs/datasets.md, "What is in it").
 _SCALARS = (
     "label_id", "condition", "feedback_kind", "n_classes", "rating", "rating_label", "preference", "undone_at",
-    "practice", "skipped", "attention_check", "segment_id_a", "segment_id_b", "true_return_a", "true_return_b",
+    "practice", "skipped", "cant_tell", "attention_check", "segment_id_a", "segment_id_b", "true_return_a", "true_return_b",
 )  # fmt: skip
 _ARRAYS = ("observations_a", "actions_a", "observations_b", "actions_b")
 
@@ -131,7 +131,7 @@ def _read(dataset_dir: Path) -> _Rows:
 
 
 # Why a row is no label given for real, in the order they are looked for and reported.
-LEFT_OUT = ("undone", "practice", "attention check", "skipped", "no answer")
+LEFT_OUT = ("undone", "practice", "attention check", "skipped", "can't tell", "no answer")
 
 
 def _left_out_reason(row: dict[str, Any]) -> str | None:
@@ -144,8 +144,10 @@ def _left_out_reason(row: dict[str, Any]) -> str | None:
         return "attention check"
     if row["skipped"]:
         return "skipped"
+    if row["cant_tell"]:
+        return "can't tell"
     if row["rating" if row["feedback_kind"] == RATING else "preference"] is None:
-        return "no answer"  # "can't tell"
+        return "no answer"
     return None
 
 
@@ -355,7 +357,8 @@ def format_report(report: FitReport) -> str:
     for c in report.conditions:
         if c.left_out:
             reasons = ", ".join(f"{n} {reason}" for reason, n in c.left_out.items())
-            lines.append(f"{c.condition}: {sum(c.left_out.values())} rows left out ({reasons})")
+            n = sum(c.left_out.values())
+            lines.append(f"{c.condition}: {n} row{'s' if n != 1 else ''} left out ({reasons})")
     for c in report.conditions:
         if c.classes:
             lines += ["", f"{c.condition}, held-out labels per class:"]

@@ -207,7 +207,7 @@ def test_the_fit_uses_the_labels_given_for_real_and_holds_a_fifth_out(study: Stu
     # The four labels that are not given for real are in the dataset, and left out.
     assert rating.left_out == {"undone": 1, "practice": 1, "attention check": 1, "skipped": 1}
     assert rating.rows == rating.labels + 4
-    assert _condition(report, "preference").left_out == {"no answer": 1}  # the "can't tell"
+    assert _condition(report, "preference").left_out == {"can't tell": 1}
 
 
 def test_the_per_class_counts_are_the_held_out_labels(study: Study, report: FitReport) -> None:
@@ -304,6 +304,7 @@ def test_the_command_line_prints_the_report_as_an_aligned_table(
         f"{preference.accuracy:.2f} ({preference.correct} of {preference.judged})"
     )
     assert "rating-4: 4 rows left out (1 undone, 1 practice, 1 attention check, 1 skipped)" in lines
+    assert "preference: 1 row left out (1 can't tell)" in lines
     per_class = lines[lines.index("rating-4, held-out labels per class:") + 1 :]
     assert [line.split()[:2] for line in per_class[1:]] == [["0", "very"], ["1", "bad"], ["2", "good"], ["3", "very"]]
     assert [int(line.split()[-4]) for line in per_class[1:]] == [c.given for c in rating.classes]
