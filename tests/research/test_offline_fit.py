@@ -54,7 +54,7 @@ pytest.importorskip("minari")
 # 100 segments of random behaviour, 30 steps each: 100 ratings, and the same segments paired
 # into 50 preferences. A fifth held out is 20 ratings and 10 pairs, and the study takes seconds.
 # Measured over the fit's seeds 0–5 on this study: held-out Spearman 0.36–0.87 for the ratings,
-# 0.14–0.79 for the preferences (one training round stops after 2 epochs there, at the
+# 0.14–0.79 for the preferences (one training round stops after 2 or 3 epochs there, at the
 # trainer's target accuracy); at seed 0, which the tests use, 0.79 and 0.79.
 N_SEGMENTS = 100
 STEPS = 30
