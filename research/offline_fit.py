@@ -49,7 +49,8 @@ DEFAULT_HELD_OUT = 0.2
 # feedback.parquet's columns this reads (docs/datasets.md, "What is in it").
 _SCALARS = (
     "label_id", "condition", "feedback_kind", "n_classes", "rating", "rating_label", "preference", "undone_at",
-    "practice", "skipped", "cant_tell", "attention_check", "segment_id_a", "segment_id_b", "true_return_a", "true_return_b",
+    "practice", "skipped", "cant_tell", "attention_check", "segment_id_a", "segment_id_b", "true_return_a",
+    "true_return_b",
 )  # fmt: skip
 _ARRAYS = ("observations_a", "actions_a", "observations_b", "actions_b")
 
@@ -192,7 +193,6 @@ def fit(
 class _Labels:
     """One condition's labels given for real, in the dataset's order, split in two."""
 
-    name: str
     rows: list[dict[str, Any]]  # their _SCALARS columns
     arrays: dict[str, np.ndarray]  # each of _ARRAYS (those of side b for preferences only): (B, k, dim)
     train: np.ndarray  # positions in `rows`, ascending
@@ -225,9 +225,8 @@ def _fit_condition(rows: _Rows, name: str, *, held_out: float, seed: int, reward
     rng = np.random.default_rng(seed)
     order = rng.permutation(len(used))
     labels = _Labels(
-        name=name, rows=[rows.scalars[i] for i in used], arrays=arrays,
-        train=np.sort(order[n_held:]), held=np.sort(order[:n_held]),
-    )  # fmt: skip
+        rows=[rows.scalars[i] for i in used], arrays=arrays, train=np.sort(order[n_held:]), held=np.sort(order[:n_held])
+    )
     common: dict[str, Any] = {
         "condition": name, "kind": kind, "n_classes": n_classes, "rows": len(indices),
         "left_out": {reason: reasons[reason] for reason in LEFT_OUT if reasons[reason]},
