@@ -6,6 +6,7 @@ RUN apt-get update && apt-get install -y --no-install-recommends libegl1 libgl1-
 WORKDIR /srv
 COPY pyproject.toml README.md alembic.ini ./
 COPY app app
+COPY run_settings run_settings
 COPY trainer trainer
 COPY frontend frontend
 COPY migrations migrations

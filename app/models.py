@@ -110,7 +110,8 @@ class Experiment(Base):
     questionnaire_after_condition: Mapped[str | None] = mapped_column(String(100), nullable=True, default="nasa-tlx")
     questionnaire_final: Mapped[str | None] = mapped_column(String(100), nullable=True, default="comparison")
     ground_truth_meaningful: Mapped[bool] = mapped_column(Boolean, default=True)
-    # Extra trainer settings (seed, PPO hyperparameters); validated by trainer.config.
+    # Extra trainer settings (seed, PPO hyperparameters): run_settings.run.RunConfig fields, checked by
+    # app.experiments.trainer_settings.
     trainer_config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)

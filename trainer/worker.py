@@ -35,9 +35,9 @@ from app.db import session_scope
 from app.environments import make_env
 from app.models import Experiment, Run, RunStatus, utcnow
 from app.vocabulary import DEFAULT_SEGMENT_SECONDS, MetricName
+from run_settings.run import RunConfig, run_config_from_experiment
 from trainer import checkpoints, store
 from trainer.clip_writer import ClipJob, ClipWriter
-from trainer.config import RunConfig, run_config_from_experiment
 from trainer.heartbeat import Heartbeat
 from trainer.rl.envs import (
     PhysicsStateInfo,

@@ -1,7 +1,7 @@
 """An experiment's `trainer_config`: per-experiment trainer settings, checked when the experiment
 is made so that a bad one is refused then, not when a worker claims its first run.
 
-The checks are the trainer's own: the settings must build a `trainer.config.RunConfig` through
+The checks are the trainer's own: the settings must build a `run_settings.run.RunConfig` through
 `run_config_from_experiment` (unknown keys, a PPO preset, the dataclasses' own checks), and each
 value must have the type its dataclass field declares. Nothing here lists the fields, so a field
 the trainer gains is settable at once. The sections (`ppo`, `reward`, `render`) are the
@@ -18,6 +18,8 @@ from types import SimpleNamespace
 from typing import Any
 
 from pydantic import TypeAdapter, ValidationError
+
+from run_settings.run import RunConfig, run_config_from_experiment
 
 # RunConfig fields an experiment's own settings or each run decide; trainer_config may not.
 SET_ELSEWHERE = (
@@ -81,15 +83,13 @@ def _check_value(key: str, hint: Any, value: Any) -> None:
 
 def check_trainer_config(trainer_config: Any, *, env_id: str) -> dict[str, Any]:
     """`trainer_config` if the trainer accepts it for this env, else TrainerConfigError naming
-    the first bad key. `{}` (no settings) needs no check, and imports nothing of the trainer."""
+    the first bad key. `{}` (no settings) needs no check."""
     if not isinstance(trainer_config, dict):
         raise TrainerConfigError("", 'must be a JSON object, e.g. {"ppo": {"learning_rate": 0.0001}}')
     if not trainer_config:
         return {}
     check_nesting(trainer_config)
-    from trainer import config as trainer  # deferred: the web app needs it only for this check
-
-    top = _fields(trainer.RunConfig)
+    top = _fields(RunConfig)
     sections = {name: hint for name, hint in top.items() if dataclasses.is_dataclass(hint)}
     for key, value in trainer_config.items():
         if key in SET_ELSEWHERE:
@@ -107,7 +107,7 @@ def check_trainer_config(trainer_config: Any, *, env_id: str) -> dict[str, Any]:
             known = sorted(k for k in top if k not in SET_ELSEWHERE)
             raise TrainerConfigError(key, f"is not a trainer setting; settings: {', '.join(known)}")
     # The trainer's own assembly: unknown keys within a section, presets, the dataclasses' checks.
-    problem = _assembly_problem(trainer, trainer_config, env_id)
+    problem = _assembly_problem(trainer_config, env_id)
     if problem is None:
         return trainer_config
     # Name the key: the first setting the trainer refuses on its own, else the section whose
@@ -115,13 +115,13 @@ def check_trainer_config(trainer_config: Any, *, env_id: str) -> dict[str, Any]:
     for key, value in trainer_config.items():
         for name, inner in (value.items() if key in sections else [(None, value)]):
             single = {key: {name: inner}} if name is not None else {key: value}
-            alone = _assembly_problem(trainer, single, env_id)
+            alone = _assembly_problem(single, env_id)
             if alone is not None:
                 raise TrainerConfigError(key if name is None else f"{key}.{name}", alone)
     raise TrainerConfigError(next((k for k in trainer_config if k in sections), ""), problem)
 
 
-def _assembly_problem(trainer: Any, trainer_config: dict[str, Any], env_id: str) -> str | None:
+def _assembly_problem(trainer_config: dict[str, Any], env_id: str) -> str | None:
     """Why `run_config_from_experiment` refuses these settings for a stand-in experiment, or None."""
     experiment = SimpleNamespace(
         trainer_config=trainer_config, env_id=env_id, env_kwargs={}, query_selection="disagreement",
@@ -129,7 +129,7 @@ def _assembly_problem(trainer: Any, trainer_config: dict[str, Any], env_id: str)
     )
     run = SimpleNamespace(id=0, feedback_kind="rating", n_classes=2, total_steps=1, seed=0)
     try:
-        trainer.run_config_from_experiment(experiment, run, segment_steps=1, data_dir=Path("."))
+        run_config_from_experiment(experiment, run, segment_steps=1, data_dir=Path("."))
     except (ValueError, TypeError) as exc:
         return str(exc)
     return None

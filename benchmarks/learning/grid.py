@@ -127,7 +127,7 @@ RUN_OPTIONS = ("pool_size",)
 
 
 def _parse_override(option: str, *, section: str = "reward") -> tuple[str, Any]:
-    from trainer.rl.configs import RewardModelConfig
+    from run_settings.sections import RewardModelConfig
 
     key, sep, raw = option.partition("=")
     names = {f.name for f in dataclasses.fields(RewardModelConfig)} if section == "reward" else set(RUN_OPTIONS)

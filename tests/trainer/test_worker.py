@@ -17,10 +17,10 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition
 from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Experiment, Metric, Run, Segment
+from run_settings.run import PPOConfig
 from tests.conftest import make_study
 from trainer import checkpoints, store, worker
 from trainer.checkpoints import CheckpointOptions
-from trainer.config import PPOConfig
 from trainer.rl.envs import make_vec_env
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData, load_pool

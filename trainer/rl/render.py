@@ -26,8 +26,8 @@ import av  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from trainer.rl.configs import RenderConfig  # noqa: E402
 from app.environments import make_env, mujoco_model_data  # noqa: E402
+from run_settings.sections import RenderConfig  # noqa: E402
 
 __all__ = [
     "EncodedClip",

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from trainer.rl.configs import RewardModelConfig
+from run_settings.sections import RewardModelConfig
 from trainer.rl.losses import (
     normalize_returns,
     preference_loss,

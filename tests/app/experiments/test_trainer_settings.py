@@ -19,9 +19,9 @@ from app import cli
 from app.experiments.trainer_settings import TrainerConfigError, check_trainer_config
 from app.models import Experiment, Run
 from app.settings import Settings
+from run_settings.run import run_config_from_experiment
 from tests.app.conftest import page_csrf
 from tests.app.experiments.test_researcher import count, create, experiment_form, get
-from trainer.config import run_config_from_experiment
 
 ROOT = Path(__file__).resolve().parents[3]
 EXAMPLE = ROOT / "examples" / "paper-study.yaml"

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from research.harness import record_segment
-from trainer.config import default_ppo_preset, ppo_config
-from trainer.rl.configs import RenderConfig
 from app.environments import make_env, mujoco_model_data
+from research.harness import record_segment
+from run_settings.run import default_ppo_preset, ppo_config
+from run_settings.sections import RenderConfig
 from trainer.rl.envs import env_dt, make_vec_env, segment_steps_for
 from trainer.rl.render import SegmentRenderer
 from trainer.rl.segments import SegmentRecorder

@@ -1,4 +1,4 @@
-"""Trainer configuration: one dataclass per part, built from an experiment's database row."""
+"""A trainer run's configuration: one dataclass per part, built from an experiment's database row."""
 
 from __future__ import annotations
 
@@ -7,8 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from app.environments import is_dm_control
-from trainer.rl.configs import Bounds, RenderConfig, RewardModelConfig, check_bounds
+from run_settings.sections import Bounds, RenderConfig, RewardModelConfig, check_bounds
 
 T = TypeVar("T")
 QUERY_SELECTIONS = ("disagreement", "entropy", "uniform", "balanced")
@@ -134,15 +133,19 @@ PPO_PRESETS: dict[str, dict[str, Any]] = {
     "zoo-mujoco": dict(normalize_observations=True, normalize_reward=True),
     "zoo-swimmer": dict(gamma=0.9999, normalize_observations=True, normalize_reward=True),
 }
-_PRESET_BY_ENV = {"HalfCheetah": "zoo-halfcheetah", "Hopper": "zoo-hopper", "Walker2d": "zoo-walker2d", "Swimmer": "zoo-swimmer"}
+# Each env family's preset: gymnasium's MuJoCo tasks by name, DeepMind Control's by the namespace
+# shimmy registers its tasks under (app.environments.DM_CONTROL_PREFIX).
+_PRESET_BY_ENV = {
+    "HalfCheetah": "zoo-halfcheetah", "Hopper": "zoo-hopper", "Walker2d": "zoo-walker2d", "Swimmer": "zoo-swimmer",
+    "dm_control": "bpref-dmc",
+}  # fmt: skip
 
 
 def default_ppo_preset(env_id: str) -> str:
     """The zoo preset for an env id ("HalfCheetah-v5" -> "zoo-halfcheetah"), BPref's for DeepMind
     Control ("dm_control/walker-walk-v0" -> "bpref-dmc"); "zoo-mujoco" otherwise."""
-    if is_dm_control(env_id):
-        return "bpref-dmc"
-    return _PRESET_BY_ENV.get(env_id.split("-")[0], "zoo-mujoco")
+    namespace, slash, _ = env_id.partition("/")
+    return _PRESET_BY_ENV.get(namespace if slash else env_id.split("-")[0], "zoo-mujoco")
 
 
 def ppo_config(env_id: str, overrides: dict[str, Any] | None = None) -> PPOConfig:

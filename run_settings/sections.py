@@ -1,8 +1,5 @@
-"""The RL core's settings: the reward ensemble's and the clip renderer's.
-
-Plain dataclasses in a module that imports neither torch nor MuJoCo nor FFmpeg, so the web app
-checks an experiment's trainer_config (app.experiments.trainer_settings) without loading them.
-"""
+"""The sections of a trainer run's settings: the reward ensemble's and the clip renderer's, and
+the range check every section's numbers go through."""
 
 from __future__ import annotations
 
