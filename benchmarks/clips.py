@@ -67,8 +67,9 @@ from benchmarks.common import (
     update_section,
     versions,
 )
+from run_settings.sections import RenderConfig
 from trainer.rl.envs import PhysicsStateInfo, route_mujoco_warnings, segment_steps_for
-from trainer.rl.render import X264_PRESET, RenderConfig, SegmentRenderer, encode_mp4
+from trainer.rl.render import X264_PRESET, SegmentRenderer, encode_mp4
 
 SECTION = "Clip pipeline"
 # A subsection of the section that --write-docs carries over from the file as it was:

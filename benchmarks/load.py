@@ -186,8 +186,9 @@ def setup(database_url: str, n_participants: int, queries_per_participant: int) 
     from app.migrate import upgrade
     from app.models import Experiment, Query, QueryStatus, utcnow
     from app.participants.flow import stages_for
+    from run_settings.sections import RenderConfig
     from trainer import store
-    from trainer.rl.render import RenderConfig, SegmentRenderer
+    from trainer.rl.render import SegmentRenderer
 
     upgrade(database_url)
     segment = record_segment()

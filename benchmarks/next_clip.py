@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     from app.migrate import upgrade
     from app.settings import Settings
     from research.harness import free_port, record_segment
-    from trainer.rl.render import RenderConfig, SegmentRenderer
+    from run_settings.sections import RenderConfig
+    from trainer.rl.render import SegmentRenderer
 
     with tempfile.TemporaryDirectory(prefix="rbrl-next-") as tmp:
         url = f"sqlite:///{tmp}/next.db"

@@ -61,8 +61,9 @@ from benchmarks.common import (
     update_section,
     versions,
 )
+from run_settings.sections import RewardModelConfig
 from trainer.rl.envs import route_mujoco_warnings
-from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig
+from trainer.rl.reward_model import RewardEnsemble
 
 from trainer.rl.learned_reward import CHUNK_STEPS, RewardSnapshot
 

@@ -30,9 +30,10 @@ from app.models import Experiment, Participant, Run, utcnow  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from research.harness import free_port, record_segment  # noqa: E402,F401  (tests import them from here)
 from research.postgres import PostgresServer  # noqa: E402
+from run_settings.sections import RenderConfig  # noqa: E402
 from trainer import store  # noqa: E402
 from trainer.rl.envs import route_mujoco_warnings  # noqa: E402
-from trainer.rl.render import EncodedClip, RenderConfig, SegmentRenderer  # noqa: E402
+from trainer.rl.render import EncodedClip, SegmentRenderer  # noqa: E402
 from trainer.rl.segments import SegmentData  # noqa: E402
 
 CLASSES = ["very bad", "bad", "good", "very good"]

@@ -14,7 +14,7 @@ import queue
 from dataclasses import dataclass
 from typing import Any
 
-from trainer.rl.render import RenderConfig
+from run_settings.sections import RenderConfig
 from trainer.rl.segments import SegmentData
 
 log = logging.getLogger(__name__)

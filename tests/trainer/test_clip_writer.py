@@ -15,8 +15,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import Clip, Query
 from app.settings import Settings
+from run_settings.sections import RenderConfig
 from trainer.clip_writer import CLIP_NICENESS, ClipJob, ClipWriter
-from trainer.rl.render import RenderConfig, decode_mp4
+from trainer.rl.render import decode_mp4
 
 pytestmark = pytest.mark.slow
 
@@ -51,8 +52,8 @@ def test_the_clip_process_exits_when_its_worker_is_killed(settings: Settings, st
         import sys, time
         sys.path.insert(0, {str(os.getcwd())!r})
         from tests.conftest import record_segment
+        from run_settings.sections import RenderConfig
         from trainer.clip_writer import CLIP_NICENESS, ClipJob, ClipWriter
-        from trainer.rl.render import RenderConfig
         clips = ClipWriter(database_url={settings.database_url!r}, run_id={study.run_id}, env_id="HalfCheetah-v5",
                            env_kwargs={{}}, render=RenderConfig())
         clips.submit(ClipJob("rating", (record_segment(),), 0.0))

@@ -31,7 +31,6 @@ from run_settings.sections import RenderConfig  # noqa: E402
 
 __all__ = [
     "EncodedClip",
-    "RenderConfig",
     "SegmentRenderer",
     "decode_mp4",
     "encode_mp4",

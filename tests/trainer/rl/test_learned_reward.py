@@ -163,7 +163,8 @@ def test_a_failing_reward_fn_fails_the_rollout_and_close_stops_the_thread() -> N
 
 def test_reward_snapshot_equals_the_ensemble_and_does_not_follow_later_training() -> None:
     from trainer.rl.learned_reward import RewardSnapshot
-    from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig
+    from run_settings.sections import RewardModelConfig
+    from trainer.rl.reward_model import RewardEnsemble
 
     rng = np.random.default_rng(0)
     ensemble = RewardEnsemble(17, 6, RewardModelConfig(epochs=5), seed=1)

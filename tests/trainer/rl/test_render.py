@@ -10,9 +10,9 @@ import mujoco
 import numpy as np
 import pytest
 
+from run_settings.sections import RenderConfig
 from trainer.rl.render import (
     EncodedClip,
-    RenderConfig,
     SegmentRenderer,
     decode_mp4,
     encode_mp4,

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
+from run_settings.sections import RewardModelConfig
+from trainer.rl.reward_model import RewardEnsemble, TrainReport
 
 OBS_DIM, ACT_DIM, T = 4, 2, 5
 TRUE_WEIGHTS = np.array([1.0, -0.5, 0.25, 0.0])
