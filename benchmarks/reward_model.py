@@ -178,7 +178,7 @@ def measure_ppo(
     reward function, interleaved; None: PPO on the env's own reward (no wrapper)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from run_settings.run import PPOConfig
+    from run_settings.sections import PPOConfig
     from trainer.rl.envs import make_vec_env
     from trainer.rl.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer
     from trainer.rl.ppo import make_ppo

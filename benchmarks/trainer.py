@@ -4,7 +4,7 @@
     python -m benchmarks.trainer --updates 10    # one PPO update: SB3 as it is, each lever, the worker's
 
 All sides: HalfCheetah-v5, the same PPO hyperparameters (the env's zoo preset in
-`run_settings.run.PPO_PRESETS`, the worker's default), one torch thread, on this machine,
+`run_settings.sections.PPO_PRESETS`, the worker's default), one torch thread, on this machine,
 interleaved (plain 1 env, plain N envs, learned N envs; the next repeat in reverse, as the
 machine's speed drifts). The baselines are
 plain SB3 PPO on SB3's own env stack, its own Adam and its own update: one env (the zoo's setting, and the
@@ -64,7 +64,7 @@ def _plain_ppo(steps: int, seed: int, n_envs: int) -> Rate:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
 
-    from run_settings.run import ppo_config
+    from run_settings.sections import ppo_config
     from trainer.rl.ppo import make_ppo, normalize_for_ppo, use_torch_settings
 
     class Clock(BaseCallback):
@@ -109,7 +109,7 @@ def _update_times(updates: int, n_envs: int) -> dict[str, list[float]]:
     `UPDATE_SIDES`, interleaved, the worker's preset otherwise."""
     from stable_baselines3.common.env_util import make_vec_env
 
-    from run_settings.run import ppo_config
+    from run_settings.sections import ppo_config
     from trainer.rl.ppo import make_ppo, normalize_for_ppo, use_torch_settings
 
     sides = {}
@@ -287,7 +287,7 @@ def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset
 
 
 def main(argv: list[str] | None = None) -> int:
-    from run_settings.run import ppo_config
+    from run_settings.sections import ppo_config
 
     parser = argparse.ArgumentParser(prog="python -m benchmarks.trainer", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

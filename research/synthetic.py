@@ -79,7 +79,7 @@ class SyntheticConfig:
     query_selection: str = "disagreement"
     seed: int = 0
     ppo: Mapping[str, Any] = field(default_factory=dict)
-    """A `preset` and PPOConfig overrides (run_settings.run.ppo_config); the env's preset by default."""
+    """A `preset` and PPOConfig overrides (run_settings.sections.ppo_config); the env's preset by default."""
     reward: Mapping[str, Any] = field(default_factory=dict)
     """RewardModelConfig overrides; the worker's defaults otherwise."""
     run: Mapping[str, Any] = field(default_factory=dict)
@@ -237,7 +237,8 @@ def _run_true_reward(config: SyntheticConfig, workdir: Path, stop: threading.Eve
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from run_settings.run import RunConfig, ppo_config
+    from run_settings.run import RunConfig
+    from run_settings.sections import ppo_config
     from trainer.rl.envs import make_vec_env, route_mujoco_warnings
     from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, require_finite, saved_n_envs, use_torch_settings
 

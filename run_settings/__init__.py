@@ -1,7 +1,7 @@
 """The settings of a trainer run, the one definition the web app and the trainer share.
 
 `run.RunConfig` is everything one run needs to know, built from an experiment's row and its
-`trainer_config` JSON by `run.run_config_from_experiment`; its sections (`PPOConfig`,
+`trainer_config` JSON by `run.run_config_from_experiment`; its sections (`sections.PPOConfig`,
 `RewardModelConfig`, `RenderConfig`) are what that JSON's `ppo`, `reward` and `render` set. The
 web app checks an experiment's settings with them when it is made
 (app.experiments.trainer_settings); the trainer runs by them.

@@ -138,7 +138,7 @@ def markdown_section(
         "over `research.teachers.DEFAULT_RANGES`; preferences pick the larger true return). Every condition has "
         "the same label budget and schedule (a preference label is one pair of 50-step segments), the same PPO "
         "steps and the same PPO settings (each env's preset: rl-baselines3-zoo's for gymnasium's tasks, BPref's, "
-        "the paper's, for DeepMind Control's; `run_settings.run.PPO_PRESETS`), "
+        "the paper's, for DeepMind Control's; `run_settings.sections.PPO_PRESETS`), "
         "against PPO on the env's own reward (the ceiling). At each rollout end the learner waits until the "
         "teacher has given what the schedule allows by then, and for the retraining those labels start, so the "
         "labels come at the same env steps on any machine. The clip process renders every query's clip as for "
@@ -157,7 +157,7 @@ def markdown_section(
     if size is not None:
         lines += [
             f"- Size: {', '.join(sorted({s['env'] for s in summary}))}; {size.seeds} seeds; {size.steps:,} PPO env "
-            "steps per run (each env's PPO preset, `run_settings.run.default_ppo_preset`; an env's table gives its "
+            "steps per run (each env's PPO preset, `run_settings.sections.default_ppo_preset`; an env's table gives its "
             "runs' own steps); "
             f"label budget {size.label_budget} ({size.labels_per_round} per round, first round at "
             f"{size.first_feedback:,} steps, then every {size.feedback_every:,}); the worker's default "

@@ -73,7 +73,7 @@ def test_the_plain_baseline_is_sb3_as_it_is_after_a_learned_run_in_the_same_proc
     import torch
     from stable_baselines3 import PPO
 
-    from run_settings.run import PPOConfig, ppo_config
+    from run_settings.sections import PPOConfig, ppo_config
     from trainer.rl.ppo import ppo_class, use_torch_settings
 
     use_torch_settings(PPOConfig())  # as train_run leaves the process

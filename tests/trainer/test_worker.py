@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition
 from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Experiment, Metric, Run, Segment
-from run_settings.run import PPOConfig
+from run_settings.sections import PPOConfig
 from tests.conftest import make_study
 from trainer import checkpoints, store, worker
 from trainer.checkpoints import CheckpointOptions

@@ -8,8 +8,7 @@ import pytest
 
 from app.environments import make_env, mujoco_model_data
 from research.harness import record_segment
-from run_settings.run import default_ppo_preset, ppo_config
-from run_settings.sections import RenderConfig
+from run_settings.sections import RenderConfig, default_ppo_preset, ppo_config
 from trainer.rl.envs import env_dt, make_vec_env, segment_steps_for
 from trainer.rl.render import SegmentRenderer
 from trainer.rl.segments import SegmentRecorder

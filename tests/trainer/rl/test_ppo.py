@@ -9,7 +9,7 @@ import gymnasium as gym
 import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from run_settings.run import PPOConfig
+from run_settings.sections import PPOConfig
 from trainer.rl.ppo import load_ppo, make_ppo
 
 
@@ -37,7 +37,7 @@ def test_learning_and_resuming_leave_no_log_folder(temp_dir: Path, tmp_path: Pat
 
 
 def test_each_benchmark_env_gets_its_zoo_preset_and_overrides_win() -> None:
-    from run_settings.run import PPO_PRESETS, default_ppo_preset, ppo_config
+    from run_settings.sections import PPO_PRESETS, default_ppo_preset, ppo_config
 
     cheetah = ppo_config("HalfCheetah-v5")
     assert (cheetah.n_steps, cheetah.batch_size, cheetah.n_epochs, cheetah.gamma) == (512, 64, 20, 0.98)
@@ -53,7 +53,7 @@ def test_each_benchmark_env_gets_its_zoo_preset_and_overrides_win() -> None:
 
 
 def test_a_preset_builds_the_networks_it_names() -> None:
-    from run_settings.run import ppo_config
+    from run_settings.sections import ppo_config
 
     env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
     model = make_ppo(env, ppo_config("HalfCheetah-v5", {"n_steps": 64}), seed=0)
@@ -84,7 +84,7 @@ def test_fused_adam_takes_the_same_steps_as_sb3s_own_adam() -> None:
 
 
 def test_every_preset_runs_its_envs_within_its_own_rollout() -> None:
-    from run_settings.run import PPO_PRESETS, ppo_config
+    from run_settings.sections import PPO_PRESETS, ppo_config
 
     for preset in PPO_PRESETS:
         config = ppo_config("HalfCheetah-v5", {"preset": preset})
@@ -137,7 +137,7 @@ def test_bprefs_ppo_explores_with_state_dependent_noise_and_anneals_its_clip_ran
     was (SB3 calls the schedule with the share of the run still to come)."""
     from stable_baselines3.common.distributions import StateDependentNoiseDistribution
 
-    from run_settings.run import ppo_config
+    from run_settings.sections import ppo_config
 
     config = ppo_config("dm_control/walker-walk-v0", {"n_steps": 64, "n_envs": 2, "n_epochs": 1})
     assert (config.use_sde, config.sde_sample_freq, config.clip_schedule) == (True, 4, "linear")

@@ -12,7 +12,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from run_settings.run import PPOConfig
+from run_settings.sections import PPOConfig
 from trainer.rl import ppo_update
 from trainer.rl.ppo import load_ppo, make_ppo, policy_kwargs, ppo_class, without_log_folder
 from trainer.rl.ppo_update import CompiledLossPPO
