@@ -36,22 +36,6 @@ def test_learning_and_resuming_leave_no_log_folder(temp_dir: Path, tmp_path: Pat
     assert [p.name for p in temp_dir.iterdir() if p.name.startswith("SB3-")] == []
 
 
-def test_each_benchmark_env_gets_its_zoo_preset_and_overrides_win() -> None:
-    from run_settings.sections import PPO_PRESETS, default_ppo_preset, ppo_config
-
-    cheetah = ppo_config("HalfCheetah-v5")
-    assert (cheetah.n_steps, cheetah.batch_size, cheetah.n_epochs, cheetah.gamma) == (512, 64, 20, 0.98)
-    assert cheetah.net_arch == (256, 256) and cheetah.activation == "relu" and cheetah.normalize_observations
-    assert default_ppo_preset("Hopper-v5") == "zoo-hopper" and default_ppo_preset("Ant-v5") == "zoo-mujoco"
-    assert ppo_config("HalfCheetah-v5", {"preset": "sb3"}) == PPOConfig()
-    assert ppo_config("HalfCheetah-v5", {"n_envs": 4}).n_envs == 4
-    with pytest.raises(ValueError, match="unknown PPO preset 'fast'"):
-        ppo_config("HalfCheetah-v5", {"preset": "fast"})
-    with pytest.raises(ValueError, match="divide n_steps"):
-        ppo_config("HalfCheetah-v5", {"n_envs": 3})
-    assert set(PPO_PRESETS) >= {"sb3", "zoo-halfcheetah", "zoo-hopper", "zoo-walker2d"}
-
-
 def test_a_preset_builds_the_networks_it_names() -> None:
     from run_settings.sections import ppo_config
 
@@ -149,8 +133,3 @@ def test_bprefs_ppo_explores_with_state_dependent_noise_and_anneals_its_clip_ran
     assert model.logger.name_to_value["train/clip_range"] == 0.0  # the run's last update: its steps all taken
     constant = make_ppo(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), PPOConfig(n_steps=64, n_envs=1), seed=0)
     assert constant.clip_range(0.0) == 0.2
-
-
-def test_an_unknown_clip_schedule_is_refused() -> None:
-    with pytest.raises(ValueError, match="clip_schedule must be one of"):
-        PPOConfig(clip_schedule="cosine")

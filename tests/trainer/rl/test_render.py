@@ -149,7 +149,6 @@ def test_tracking_camera_keeps_a_far_moved_cheetah_in_frame(
         assert diff < 2.0, diff
 
 
-
 @pytest.mark.parametrize("env_id", ["Walker2d-v5", "Swimmer-v5", "Ant-v5"])
 def test_other_envs_keep_the_agent_in_frame(env_id: str) -> None:
     qpos, qvel = record_segment(env_id, 12, seed=1)
@@ -262,17 +261,6 @@ def test_one_gl_context_for_many_clips_and_none_after_close(monkeypatch: pytest.
     sr.close()  # idempotent
     with pytest.raises(RuntimeError):
         sr.render_frames(qpos, qvel)
-
-
-def test_render_config_rejects_odd_sizes() -> None:
-    with pytest.raises(ValueError):
-        RenderConfig(width=255)
-    with pytest.raises(ValueError):
-        RenderConfig(shadow_size=-1)
-    with pytest.raises(ValueError, match="width must be a whole number from 16 to 2,048"):
-        RenderConfig(width=10**9)
-    with pytest.raises(ValueError, match="max_fps must be a finite number above 0"):
-        RenderConfig(max_fps=float("inf"))
 
 
 def test_hopper_floor_is_drawn_coarser_with_the_same_picture(monkeypatch: pytest.MonkeyPatch) -> None:

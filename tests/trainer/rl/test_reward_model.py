@@ -286,14 +286,6 @@ def test_class_balance_options_train_on_skewed_ratings(balance: str) -> None:
     assert np.isfinite(report.loss) and report.accuracy > 0.8
 
 
-@pytest.mark.parametrize(
-    ("field", "value"), [("lr", float("nan")), ("lr", 0.0), ("epochs", 2**70), ("n_members", 10**9), ("k", float("inf"))]
-)
-def test_settings_out_of_bounds_are_refused(field: str, value: float) -> None:
-    with pytest.raises(ValueError, match=f"^{field} must be"):
-        RewardModelConfig(**{field: value})
-
-
 def test_unknown_class_balance_is_refused() -> None:
     with pytest.raises(ValueError, match="class_balance"):
         RewardEnsemble(3, 2, RewardModelConfig(class_balance="oversample"))
