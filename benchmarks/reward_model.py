@@ -61,8 +61,9 @@ from benchmarks.common import (
     update_section,
     versions,
 )
+from run_settings.sections import RewardModelConfig
 from trainer.rl.envs import route_mujoco_warnings
-from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig
+from trainer.rl.reward_model import RewardEnsemble
 
 from trainer.rl.learned_reward import CHUNK_STEPS, RewardSnapshot
 
@@ -177,7 +178,7 @@ def measure_ppo(
     reward function, interleaved; None: PPO on the env's own reward (no wrapper)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from trainer.config import PPOConfig
+    from run_settings.sections import PPOConfig
     from trainer.rl.envs import make_vec_env
     from trainer.rl.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer
     from trainer.rl.ppo import make_ppo

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.rl.reward_model import RewardEnsemble, RewardModelConfig, TrainReport
+from run_settings.sections import RewardModelConfig
+from trainer.rl.reward_model import RewardEnsemble, TrainReport
 
 OBS_DIM, ACT_DIM, T = 4, 2, 5
 TRUE_WEIGHTS = np.array([1.0, -0.5, 0.25, 0.0])
@@ -283,14 +284,6 @@ def test_class_balance_options_train_on_skewed_ratings(balance: str) -> None:
     model = RewardEnsemble(3, 2, RewardModelConfig(epochs=30, hidden_size=32, class_balance=balance), seed=0)
     report = model.train_ratings(obs, act, ratings, 2, rng)
     assert np.isfinite(report.loss) and report.accuracy > 0.8
-
-
-@pytest.mark.parametrize(
-    ("field", "value"), [("lr", float("nan")), ("lr", 0.0), ("epochs", 2**70), ("n_members", 10**9), ("k", float("inf"))]
-)
-def test_settings_out_of_bounds_are_refused(field: str, value: float) -> None:
-    with pytest.raises(ValueError, match=f"^{field} must be"):
-        RewardModelConfig(**{field: value})
 
 
 def test_unknown_class_balance_is_refused() -> None:

@@ -1,17 +1,45 @@
-"""Trainer configuration: one dataclass per part, built from an experiment's database row."""
+"""The sections of a trainer run's settings, one frozen dataclass each: PPO's (with the published
+presets it starts from), the reward ensemble's and the clip renderer's; and the range check and
+the build from JSON overrides that every section goes through."""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
-from pathlib import Path
+import math
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from app.environments import is_dm_control
-from trainer.rl.configs import Bounds, RenderConfig, RewardModelConfig, check_bounds
-
 T = TypeVar("T")
-QUERY_SELECTIONS = ("disagreement", "entropy", "uniform", "balanced")
+# field -> (least, most): the range a config's number must lie in.
+Bounds = dict[str, tuple[float, float]]
+
+
+def _show(number: float) -> str:
+    return f"{int(number):,}" if float(number).is_integer() else f"{number:g}"
+
+
+def check_bounds(config: Any, bounds: Bounds, *, above_zero: tuple[str, ...] = ()) -> None:
+    """ValueError naming the first field of `config` outside its bounds: NaN and infinity are
+    outside every one, and `above_zero` fields must be more than their least of 0. None passes."""
+    for name, (least, most) in bounds.items():
+        value = getattr(config, name)
+        if value is None:
+            continue
+        finite = isinstance(value, int) or math.isfinite(value)  # a huge int overflows isfinite
+        low_ok = value > least if name in above_zero else value >= least
+        if not (finite and low_ok and value <= most):
+            span = f"above {_show(least)} and at most" if name in above_zero else f"from {_show(least)} to"
+            what = "a whole number" if isinstance(most, int) else "a finite number"
+            raise ValueError(f"{name} must be {what} {span} {_show(most)}, got {value!r}")
+
+
+def build_section(cls: type[T], overrides: dict[str, Any]) -> T:
+    """A frozen config dataclass from defaults plus overrides; unknown keys are an error."""
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = set(overrides) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} settings: {sorted(unknown)}")
+    return cls(**overrides)
 
 
 @dataclass(frozen=True)
@@ -134,15 +162,19 @@ PPO_PRESETS: dict[str, dict[str, Any]] = {
     "zoo-mujoco": dict(normalize_observations=True, normalize_reward=True),
     "zoo-swimmer": dict(gamma=0.9999, normalize_observations=True, normalize_reward=True),
 }
-_PRESET_BY_ENV = {"HalfCheetah": "zoo-halfcheetah", "Hopper": "zoo-hopper", "Walker2d": "zoo-walker2d", "Swimmer": "zoo-swimmer"}
+# Each env family's preset: gymnasium's MuJoCo tasks by name, DeepMind Control's by the namespace
+# shimmy registers its tasks under (app.environments.DM_CONTROL_PREFIX).
+_PRESET_BY_ENV = {
+    "HalfCheetah": "zoo-halfcheetah", "Hopper": "zoo-hopper", "Walker2d": "zoo-walker2d", "Swimmer": "zoo-swimmer",
+    "dm_control": "bpref-dmc",
+}  # fmt: skip
 
 
 def default_ppo_preset(env_id: str) -> str:
     """The zoo preset for an env id ("HalfCheetah-v5" -> "zoo-halfcheetah"), BPref's for DeepMind
     Control ("dm_control/walker-walk-v0" -> "bpref-dmc"); "zoo-mujoco" otherwise."""
-    if is_dm_control(env_id):
-        return "bpref-dmc"
-    return _PRESET_BY_ENV.get(env_id.split("-")[0], "zoo-mujoco")
+    namespace, slash, _ = env_id.partition("/")
+    return _PRESET_BY_ENV.get(namespace if slash else env_id.split("-")[0], "zoo-mujoco")
 
 
 def ppo_config(env_id: str, overrides: dict[str, Any] | None = None) -> PPOConfig:
@@ -156,111 +188,93 @@ def ppo_config(env_id: str, overrides: dict[str, Any] | None = None) -> PPOConfi
         preset = default_ppo_preset(env_id)
     if preset not in PPO_PRESETS:
         raise ValueError(f"unknown PPO preset {preset!r}; use one of {sorted(PPO_PRESETS)} or 'auto'")
-    return _build(PPOConfig, {**PPO_PRESETS[preset], **overrides})
+    return build_section(PPOConfig, {**PPO_PRESETS[preset], **overrides})
 
 
 @dataclass(frozen=True)
-class RunConfig:
-    """Everything one trainer run needs to know."""
+class RewardModelConfig:
+    """Hyper-parameters of the reward ensemble and its training."""
 
-    env_id: str
-    env_kwargs: dict[str, Any]
-    feedback_kind: str
-    """"rating" or "preference": the run's condition."""
-    n_classes: int | None
-    """Rating classes; None for preference runs."""
-    segment_steps: int
-    """Steps per segment: from the experiment's seconds ÷ env dt, or given directly."""
-    total_steps: int
-    """PPO keeps learning after people stop, until this many env steps."""
-    queue_size: int = 10
-    """Unlabelled queries kept ready per run, so a participant never waits."""
-    retrain_every: int = 10
-    """Retrain the reward model after this many new labels."""
-    retrain_idle_s: float = 30.0
-    """...or once the newest untrained label is this old, so a few last labels still count."""
-    retrain_blocking: bool = False
-    """Wait for each retraining before the next rollout, instead of training in the background
-    while PPO goes on: for benchmarks, so that results do not depend on the machine's speed."""
-    pool_size: int = 500
-    """Newest candidate segments kept in memory for query selection."""
-    query_selection: str = "disagreement"
-    """"disagreement" (std over members), "entropy" (of the mean predicted class or preference
-    distribution) or "uniform"."""
-    candidates_multiple: int = 5
-    """Disagreement is ranked over up to this many × the queries needed."""
-    unsupervised_steps: int = 0
-    """Env steps at the start in which PPO learns from a state-entropy reward instead of the
-    reward model's, to explore before labels shape it (BPref's unsupervised pre-training,
-    trainer.rl.exploration); labels given meanwhile train the reward model, which takes over at
-    the first rollout end past these steps. 0: none."""
-    seed: int = 0
-    checkpoint_dir: Path = Path("./data/checkpoints")
-    checkpoint_every: int = 102_400
-    """Env steps between checkpoints when no retraining makes one (so a long run resumes near
-    where it stopped)."""
-    final_video_seconds: float = 10.0
-    """Length of the finished policy's video on the researcher's run page."""
-    lease_s: float = 120.0
-    """A run whose worker has not renewed its lease for this long may be claimed by another."""
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    reward: RewardModelConfig = field(default_factory=RewardModelConfig)
-    render: RenderConfig = field(default_factory=RenderConfig)
+    n_members: int = 3
+    """Ensemble size; disagreement between members drives query selection."""
+    hidden_size: int = 256
+    """Width of each hidden layer."""
+    n_hidden_layers: int = 3
+    """Number of hidden layers of each member's MLP."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    batch_size: int = 128
+    """Labels (segments or pairs) per minibatch; also the batch rating boundaries are fitted to."""
+    epochs: int = 50
+    """Most epochs over all labels in one retraining round."""
+    target_accuracy: float = 0.97
+    """Stop a round early once training-label accuracy reaches this (as BPref does); above 1: never."""
+    gamma: float = 1.0
+    """Discount of rewards within a segment return; 1 sums them (the authors' code)."""
+    k: float = 30.0
+    """Sharpness of the rating class probabilities Q."""
+    class_balance: str = "none"
+    """Against skewed ratings (the paper's open problem): "none", "inverse_frequency" (weight
+    each label's loss by 1 / its class's share) or "balanced_sampling" (draw minibatches with
+    every class equally likely)."""
+    replay_size: int | None = 512
+    """Most labels per epoch in a round that has old labels: all labels new since the last
+    round, topped up with a fresh random sample of the older ones each epoch. Keeps a round's
+    cost from growing with the study (all 2,000 labels every epoch took 10 s of CPU a round).
+    None: every epoch goes over all labels, as in the authors' code."""
 
     def __post_init__(self) -> None:
-        check_bounds(self, RUN_BOUNDS, above_zero=("final_video_seconds", "lease_s"))
+        check_bounds(self, REWARD_BOUNDS, above_zero=("lr", "k"))
 
 
-# RunConfig's own numbers a trainer_config may set; the experiment's fields have the form's bounds.
-RUN_BOUNDS: Bounds = {
-    "retrain_idle_s": (0.0, 1e9), "pool_size": (1, 100_000), "candidates_multiple": (1, 1_000),
-    "unsupervised_steps": (0, 10**12),
-    "seed": (0, 2**32 - 1), "checkpoint_every": (1, 10**12), "final_video_seconds": (0.0, 600.0),
-    "lease_s": (0.0, 86_400.0),
+REWARD_BOUNDS: Bounds = {
+    "n_members": (1, 100), "hidden_size": (1, 4096), "n_hidden_layers": (0, 16), "lr": (0.0, 1.0),
+    "batch_size": (1, 100_000), "epochs": (1, 10_000), "target_accuracy": (0.0, 2.0), "gamma": (0.0, 1.0),
+    "k": (0.0, 10_000.0), "replay_size": (1, 10_000_000),
 }  # fmt: skip
 
 
-def _build(cls: type[T], overrides: dict[str, Any]) -> T:
-    """A frozen config dataclass from defaults plus overrides; unknown keys are an error."""
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = set(overrides) - names
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} settings: {sorted(unknown)}")
-    return cls(**overrides)
+@dataclass(frozen=True)
+class RenderConfig:
+    """How clips are rendered.
 
+    The defaults are chosen so a clip renders and encodes at least 5x faster than real
+    time on one CPU core through llvmpipe (docs/benchmarks.md, "Clip pipeline"; one frame
+    of each setting is in docs/render-settings/): no shadows and no multisampling. On a
+    GPU host, or for nicer clips at about half the speed, set e.g. shadow_size=1024 and
+    msaa_samples=4 in an experiment's trainer_config "render" section.
 
-def run_config_from_experiment(
-    experiment: Any, run: Any, *, segment_steps: int, data_dir: Path
-) -> RunConfig:
-    """Combine an experiment row, its run and its `trainer_config` JSON into a RunConfig.
+    ``shadow_size`` is the shadow-map side in pixels (0 turns shadows off); on
+    llvmpipe shadows dominate the cost (HalfCheetah 256x256, one renderer: about
+    50 frames/s at 1024, 33 at 2048, 13 at MuJoCo's default 4096, 125 with none).
 
-    `trainer_config` may hold `ppo` (a `preset` name plus PPOConfig fields; the env's zoo preset
-    by default), `reward` and `render` sections and top-level RunConfig fields (e.g.
-    `pool_size`); anything it does not name keeps its default.
+    ``msaa_samples``: thin limbs alias and shimmer in motion without it, and 4x costs
+    about 1.6x per frame on llvmpipe (82 -> 50 frames/s at 256x256 with 1024 shadows).
+    llvmpipe gives the same image for 2, 4 and 8 (it appears to support 4x only); 0
+    turns multisampling off.
+
+    Width and height must be even: H.264 in yuv420p subsamples chroma by 2.
     """
-    extra = dict(experiment.trainer_config or {})
-    ppo = ppo_config(experiment.env_id, extra.pop("ppo", {}))
-    reward = _build(RewardModelConfig, extra.pop("reward", {}))
-    render = _build(RenderConfig, extra.pop("render", {}))
-    if experiment.query_selection not in QUERY_SELECTIONS:
-        raise ValueError(f"unknown query selection {experiment.query_selection!r}; use one of {QUERY_SELECTIONS}")
-    base = dict(
-        env_id=experiment.env_id,
-        env_kwargs=dict(experiment.env_kwargs or {}),
-        feedback_kind=run.feedback_kind,
-        n_classes=run.n_classes,
-        query_selection=experiment.query_selection,
-        segment_steps=segment_steps,
-        total_steps=run.total_steps,
-        queue_size=experiment.queue_size,
-        retrain_every=experiment.retrain_every,
-        seed=run.seed,
-        checkpoint_dir=data_dir / "checkpoints" / f"run-{run.id}",
-        ppo=ppo,
-        reward=reward,
-        render=render,
-    )
-    unknown = set(extra) - {f.name for f in dataclasses.fields(RunConfig)}
-    if unknown:
-        raise ValueError(f"unknown trainer settings: {sorted(unknown)}")
-    return RunConfig(**{**base, **extra})
+
+    width: int = 256
+    height: int = 256
+    shadow_size: int = 0
+    reflections: bool = False
+    msaa_samples: int = 0
+    max_fps: float = 30.0
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0 or self.width % 2 or self.height % 2:
+            raise ValueError(f"width and height must be positive and even, got {self.width}x{self.height}")
+        if self.shadow_size < 0:
+            raise ValueError(f"shadow_size must be >= 0, got {self.shadow_size}")
+        if self.msaa_samples < 0:
+            raise ValueError(f"msaa_samples must be >= 0, got {self.msaa_samples}")
+        if not self.max_fps > 0:
+            raise ValueError(f"max_fps must be > 0, got {self.max_fps}")
+        check_bounds(self, RENDER_BOUNDS, above_zero=("max_fps",))
+
+
+RENDER_BOUNDS: Bounds = {
+    "width": (16, 2048), "height": (16, 2048), "shadow_size": (0, 8192), "msaa_samples": (0, 16), "max_fps": (0.0, 240.0),
+}  # fmt: skip
