@@ -39,7 +39,7 @@ import numpy as np
 
 from app.export.feedback_dataset import PARQUET, MissingExtra, require_extra
 from app.vocabulary import PREFERENCE, RATING
-from trainer.rl.configs import RewardModelConfig
+from run_settings.sections import RewardModelConfig
 from trainer.rl.evaluation import return_spearman
 from trainer.rl.reward_model import RewardEnsemble
 from trainer.rl.selection import class_probabilities

@@ -41,7 +41,7 @@ from research.teachers import (
 )
 from tests.conftest import CLASSES, add_rating_queries, record_segment
 from trainer import store
-from trainer.rl.configs import RewardModelConfig
+from run_settings.sections import RewardModelConfig
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData
 
