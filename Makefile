@@ -8,7 +8,7 @@ TORCH  ?= torch==2.13.0
 WORKERS ?= 1
 APT    := DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends
 
-.PHONY: run test system-deps test-deps clean bench bench-learning bench-load bench-study
+.PHONY: run test check system-deps test-deps clean bench bench-learning bench-load bench-study
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -32,8 +32,15 @@ test-deps:
 run: $(STAMP) system-deps
 	MUJOCO_GL=egl $(PY) -m app run --workers $(WORKERS)
 
+# The whole suite, spread over every core (pytest-xdist): before a push, and in CI.
 test: $(STAMP) system-deps test-deps
-	MUJOCO_GL=egl $(PY) -m pytest
+	MUJOCO_GL=egl $(PY) -m pytest -n auto
+
+# The inner loop, before each commit: lint, then the tests that run neither the trainer nor a
+# browser, on SQLite only (docs/layout.md, "Tests").
+check: $(STAMP) system-deps
+	$(PY) -m ruff check .
+	MUJOCO_GL=egl $(PY) -m pytest -n auto -q -m "not slow" -k "not postgresql"
 
 # Benchmarks print each figure beside its baseline, measured in the same run.
 bench: $(STAMP) system-deps
