@@ -90,6 +90,9 @@ class Experiment(Base):
     env_id: Mapped[str] = mapped_column(String(100))
     env_kwargs: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     instructions: Mapped[str] = mapped_column(Text, default="")  # Markdown
+    # The researcher's own consent text (Markdown): ethics approval, pay, duration, contact. The
+    # consent page shows it beside the summary the app writes from the settings.
+    consent_text: Mapped[str] = mapped_column(Text, default="", server_default=text("''"))
     # The conditions, e.g. [{"kind": "rating", "n_classes": 2, "class_labels": [...]},
     # {"kind": "preference"}]; validated by app.conditions.Condition. Each run copies one.
     conditions: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list)
@@ -239,6 +242,13 @@ class Participant(Base):
     # Waited longer than the link's max_wait_minutes for clips before labelling anything
     # (app.participants.admission): sent to the end with the "study is full right now" code.
     turned_away_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    # The code their last page showed and which ending it was (app.enrolment.codes), stored when
+    # they reach that page, so that a later change of the link's codes does not rewrite it.
+    code_shown: Mapped[str | None] = mapped_column(String(100), nullable=True)
+    code_kind: Mapped[str | None] = mapped_column(String(20), nullable=True)
+    # Every platform session id they arrived with (Prolific's SESSION_ID, MTurk's assignmentId),
+    # first arrival first: a second device or a retaken submission adds its own.
+    session_ids: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
 
     experiment: Mapped[Experiment] = relationship()
     assignments: Mapped[list[Assignment]] = relationship(
@@ -355,6 +365,9 @@ class EnrolmentLink(Base):
     enrolled: Mapped[int] = mapped_column(Integer, default=0)
     # URL parameter names to store; the first identifies the participant (e.g. PROLIFIC_PID).
     parameters: Mapped[list[str]] = mapped_column(JSON, default=list)
+    # The recruiting platform the link is for ("prolific", "mturk"; "": not said). A Prolific
+    # link takes only ids in Prolific's format, compared without regard to case.
+    platform: Mapped[str] = mapped_column(String(20), default="", server_default=text("''"))
     # Where the thanks page sends people, "{code}" replaced by their code; None: no redirect.
     completion_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)
     completion_code: Mapped[str] = mapped_column(String(100), default="")

@@ -104,6 +104,8 @@ class ExperimentIn(BaseModel):
     env_id: str = Field(min_length=1, max_length=100)
     env_kwargs: dict[str, Any] = Field(default_factory=dict)
     instructions: str = Field(default="", max_length=20_000)
+    # Markdown for the consent page, beside the summary the app writes: ethics approval, pay, duration, contact.
+    consent_text: str = Field(default="", max_length=20_000)
     # Told apart by `kind`, so a bad condition gets one error (not one per kind it is not).
     conditions: list[Condition] = Field(min_length=1, max_length=MAX_CONDITIONS)
     segment_seconds: float = Field(default=DEFAULT_SEGMENT_SECONDS, ge=0.2, le=10)
@@ -198,6 +200,7 @@ FIELD_LABELS = {
     "env_id": "Environment id",
     "env_kwargs": "Environment options",
     "instructions": "Task instructions",
+    "consent_text": "Consent text",
     "conditions": "Conditions",
     "segment_seconds": "Clip length",
     "condition_minutes": "Condition length",
@@ -246,7 +249,7 @@ def _parse_condition_slot(form: Mapping[str, str], i: int) -> AnyCondition | Non
         raise ValueError("; ".join(_message(e) for e in exc.errors())) from None
 
 
-_FORM_ORDER = ["name", "env_id", "env_kwargs", "instructions", "ground_truth_meaningful", "conditions"] + [
+_FORM_ORDER = ["name", "env_id", "env_kwargs", "instructions", "consent_text", "ground_truth_meaningful", "conditions"] + [
     f"condition_{i}" for i in range(MAX_CONDITIONS)
 ] + ["flow", "condition_minutes", "break_minutes", "practice_queries", "segment_seconds", "total_steps",
      "queue_size", "retrain_every", "query_selection", "repeat_share", "repeats_train", "attention_share",
@@ -312,7 +315,7 @@ def form_values(experiment: Experiment | None) -> dict[str, Any]:
             for key, info in defaults.items()
             if key not in ("conditions", "env_kwargs", "trainer_config")
         }
-        values.update(name="", env_id="HalfCheetah-v5", env_kwargs="{}", instructions="", trainer_config="{}")
+        values.update(name="", env_id="HalfCheetah-v5", env_kwargs="{}", instructions="", consent_text="", trainer_config="{}")
         conditions: list[AnyCondition] = [RatingCondition(n_classes=2), PreferenceCondition()]
     else:
         values = {key: getattr(experiment, key) for key in FIELD_LABELS if key not in ("conditions", "env_kwargs")}
@@ -349,6 +352,7 @@ def _apply(experiment: Experiment, data: ExperimentIn) -> None:
     experiment.env_id = data.env_id
     experiment.env_kwargs = dict(data.env_kwargs)
     experiment.instructions = data.instructions
+    experiment.consent_text = data.consent_text
     experiment.conditions = dump_conditions(data.conditions)
     experiment.segment_seconds = data.segment_seconds
     experiment.segment_steps = data.segment_steps  # None: clips are set in seconds
@@ -426,7 +430,7 @@ def update_experiment(session: Session, *, experiment: Experiment, data: Experim
 
 
 _COPIED = (
-    "env_id", "env_kwargs", "instructions", "conditions", "segment_seconds", "segment_steps", "total_steps",
+    "env_id", "env_kwargs", "instructions", "consent_text", "conditions", "segment_seconds", "segment_steps", "total_steps",
     "queue_size", "retrain_every", "query_selection", "flow", "condition_minutes", "break_minutes",
     "practice_queries", "questionnaire_after_condition", "questionnaire_final", "ground_truth_meaningful",
     "trainer_config", "repeat_share", "repeats_train", "attention_share", "attention_min_pass_rate",

@@ -25,6 +25,7 @@ from app.experiments import researcher as service
 from app.markdown import render_markdown
 from app.middleware import NO_STORE
 from app.models import Experiment, utcnow
+from app.participants.study import consent_summary
 from app.raters import anchors, attention
 from app.runs import service as runs
 
@@ -124,6 +125,8 @@ def render_experiment_page(
         {
             "experiment": experiment,
             "instructions_html": render_markdown(experiment.instructions),
+            "consent_html": render_markdown(experiment.consent_text),
+            "consent_summary": consent_summary(experiment),
             "samples": service.list_samples(db, experiment=experiment),
             "rows": rows,
             "condition_names": [c.name for c in parse_conditions(experiment.conditions)],

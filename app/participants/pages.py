@@ -53,6 +53,9 @@ def participant_page(token: str, request: Request, db: SessionDep) -> HTMLRespon
         "classes": stage.condition.classes if stage.condition else [],
         "instructions_html": render_markdown(experiment.instructions),
     }
+    if stage.kind == "consent":
+        context["consent_summary"] = study.consent_summary(experiment)
+        context["consent_html"] = render_markdown(experiment.consent_text)
     if stage.kind == "samples":
         context["samples"] = study.sample_videos(db, experiment_id=participant.experiment_id)
         context["anchor_groups"] = anchors.for_samples(db, experiment=experiment)

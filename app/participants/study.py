@@ -43,6 +43,32 @@ def stage_out(session: Session, *, participant: Participant, now: datetime) -> S
     )
 
 
+_WAYS = ("one", "two", "three", "four", "five")
+
+
+def duration_words(minutes: float) -> str:
+    """A length as a participant reads it: "1 minute", "2 minutes", "1.5 minutes", "30 seconds"."""
+    if minutes < 1:
+        seconds = round(minutes * 60)
+        return f"{seconds} second{'' if seconds == 1 else 's'}"
+    return f"{minutes:g} minute{'' if minutes == 1 else 's'}"
+
+
+def consent_summary(experiment: Experiment) -> str:
+    """The consent page's account of the study, written from its settings (the researcher's own
+    consent text follows it): how many ways, how long each, questionnaires, the break."""
+    n = len(experiment.conditions)
+    text = "You will teach a simulated robot by labelling short clips of its behaviour"
+    if n > 1:
+        text += f", in {_WAYS[n - 1] if n <= len(_WAYS) else n} ways"
+    text += f", for {duration_words(experiment.condition_minutes)}{' each' if n > 1 else ''}"
+    if experiment.questionnaire_after_condition:
+        text += f", with a short questionnaire after {'each' if n > 1 else 'it'}"
+    if n > 1 and experiment.break_minutes > 0:
+        text += " and a break in between"
+    return text + ". Your answers are stored under a random code, not your name."
+
+
 def condition_names(session: Session, *, participant: Participant) -> list[str]:
     """The participant's conditions, in their order, as questionnaires name them."""
     experiment = session.get(Experiment, participant.experiment_id)
