@@ -416,7 +416,8 @@ def _json_flag(parser: argparse.ArgumentParser) -> None:
 def _link_row(settings: Settings, link: Any) -> dict[str, Any]:
     return {
         "url": enrolment.join_url(settings.base_url, link), "open": link.is_open, "enrolled": link.enrolled,
-        "cap": link.cap, "parameters": ",".join(link.parameters), "completion_url": link.completion_url,
+        "cap": link.cap, "platform": link.platform, "parameters": ",".join(link.parameters),
+        "completion_url": link.completion_url,
         "completion_code": link.completion_code, "declined_code": link.declined_code,
         "failed_check_code": link.failed_check_code, "full_code": link.full_code,
         "max_wait_minutes": link.max_wait_minutes,
@@ -445,6 +446,8 @@ def enrolment_open(settings: Settings, session: Session, args: argparse.Namespac
     experiment = researcher.get_experiment(session, args.experiment)
     values = dict(enrolment.link_panel(session, experiment=experiment, base_url=settings.base_url).values)
     if args.platform is not None:
+        values["platform"] = "" if args.platform == "other" else args.platform
+    if args.platform in enrolment.PLATFORMS:
         values["parameters"] = ",".join(enrolment.PLATFORMS[args.platform])
         if args.platform != "prolific" and values["completion_url"] == enrolment.PROLIFIC_COMPLETION_URL:
             values["completion_url"] = ""
@@ -557,7 +560,11 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     opener = links.add_parser("open", help="open the link, or change its settings; prints it")
     opener.add_argument("experiment", type=int)
     opener.add_argument("--cap", type=int, help="participants at most (needed for a new link)")
-    opener.add_argument("--platform", choices=["prolific", "mturk"], help="its URL parameters (default: prolific)")
+    opener.add_argument(
+        "--platform", choices=["prolific", "mturk", "other"],
+        help="its URL parameters; prolific also checks the ids (24 hex characters, any case) (default: prolific; "
+             "other: your own --params)",
+    )  # fmt: skip
     opener.add_argument("--params", help="URL parameter names, comma-separated, the participant's id first")
     opener.add_argument("--completion-url", help='where the last page sends people; "{code}" becomes their code')
     opener.add_argument("--completion-code")

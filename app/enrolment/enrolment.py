@@ -17,6 +17,10 @@ with them, and sends them to their own page, /p/{token}.
 - The thanks page shows the completion code and sends them on to the completion URL, with
   "{code}" in it replaced by the code (Prolific: https://app.prolific.com/submissions/complete?cc={code}).
   Who failed the attention checks (app.raters.attention) gets the failed-check code instead.
+  The code is stored when they reach that page (app.enrolment.codes), and the export says it.
+- A link for Prolific (`platform`) takes only ids in Prolific's format, 24 hexadecimal characters,
+  stored lower-case: the same id typed or copied in capitals is the same person.
+- Every platform session id a participant arrives with is kept (`Participant.session_ids`).
 """
 
 from __future__ import annotations
@@ -35,17 +39,26 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app.enrolment.codes import EndingKind, current_ending, ending, record_ending
 from app.errors import Conflict, Invalid, NotFound, ServiceError, nothing_on_refusal
 from app.experiments.researcher import add_balanced_participant
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus
 from app.participants import clock, flow
-from app.raters import attention
+
+__all__ = ["EndingKind", "ending"]  # the rule of codes lives in app.enrolment.codes; callers find it here too
 
 # The parameters each platform appends to a study's URL; the first identifies the person.
 PLATFORMS: dict[str, tuple[str, ...]] = {
     "prolific": ("PROLIFIC_PID", "STUDY_ID", "SESSION_ID"),
     "mturk": ("workerId", "assignmentId", "hitId"),
 }
+Platform = Literal["", "prolific", "mturk"]  # "": not said (the link's parameters are the researcher's own)
+PLATFORM_NAMES = {"prolific": "Prolific", "mturk": "MTurk", "": "Other"}
+# The URL parameters that name one platform session (a Prolific submission, an MTurk assignment):
+# a participant's second device or retaken submission brings another, and each one is kept.
+SESSION_PARAMETERS = ("SESSION_ID", "assignmentId")
+# A Prolific participant id: 24 hexadecimal characters (compared without regard to case).
+_PROLIFIC_ID = re.compile(r"^[0-9a-fA-F]{24}$")
 PROLIFIC_COMPLETION_URL = "https://app.prolific.com/submissions/complete?cc={code}"
 CODE_PLACEHOLDER = "{code}"
 REDIRECT_S = 5  # the thanks page shows the code this long before it goes to the completion URL
@@ -72,6 +85,7 @@ class LinkIn(BaseModel):
     model_config = ConfigDict(extra="forbid", str_strip_whitespace=True)
 
     cap: int = Field(ge=1, le=MAX_CAP)
+    platform: Platform = ""
     # Names of the URL parameters to store, the participant's id first; text is split at commas.
     parameters: list[str] = Field(min_length=1, max_length=MAX_PARAMETERS)
     completion_url: str | None = Field(default=None, max_length=2000)
@@ -123,6 +137,24 @@ class LinkIn(BaseModel):
     def _default_wait(cls, value: Any) -> Any:
         return 10.0 if isinstance(value, str) and not value.strip() else value  # a form left empty
 
+    @field_validator("platform", mode="before")
+    @classmethod
+    def _platform_name(cls, value: Any) -> Any:
+        if isinstance(value, str) and value.strip().lower() in ("", "other", "none"):
+            return ""
+        return value.strip().lower() if isinstance(value, str) else value
+
+    @model_validator(mode="after")
+    def _platform_id(self) -> LinkIn:
+        if self.platform:
+            id_name = PLATFORMS[self.platform][0]
+            if self.parameters[0] != id_name:
+                raise ValueError(
+                    f"a {PLATFORM_NAMES[self.platform]} link's first URL parameter is {id_name}, the id "
+                    f"{PLATFORM_NAMES[self.platform]} sends (it is {self.parameters[0]}); or choose Other as the platform (--platform other)"
+                )
+        return self
+
     @model_validator(mode="after")
     def _code_for_url(self) -> LinkIn:
         # The full code alone serves the open flow (check_flow decides by the experiment's flow).
@@ -134,6 +166,7 @@ class LinkIn(BaseModel):
 
 FIELD_LABELS = {
     "cap": "Participants at most",
+    "platform": "Platform",
     "parameters": "URL parameters",
     "completion_url": "Completion URL",
     "completion_code": "Completion code",
@@ -153,6 +186,8 @@ def parse_link(data: Mapping[str, Any]) -> LinkIn:
         for error in exc.errors():
             field = str(error["loc"][0]) if error["loc"] else ""
             message = str(error["msg"]).removeprefix("Value error, ")
+            if field == "platform" and error["type"] == "literal_error":
+                message = "choose Prolific, MTurk or Other"
             problems.append(f"{FIELD_LABELS.get(field, field or 'link')}: {message}" if field else message)
         raise Invalid("; ".join(problems)) from None
 
@@ -186,7 +221,14 @@ def open_link(session: Session, *, experiment: Experiment, data: LinkIn, now: da
             "people have already enrolled through this link, so its URL parameters can no longer change "
             f"(they are {', '.join(link.parameters)}); clone the experiment for another set"
         )
+    elif link.platform != data.platform and _has_enrolled(session, experiment.id):
+        # The ids stored so far were taken under the old platform's rules (case, format).
+        raise Conflict(
+            "people have already enrolled through this link, so its platform can no longer change "
+            f"(it is {PLATFORM_NAMES[link.platform]}); clone the experiment for another"
+        )
     link.cap = data.cap
+    link.platform = data.platform
     link.parameters = list(data.parameters)
     link.completion_url = data.completion_url
     link.completion_code = data.completion_code
@@ -262,24 +304,27 @@ class LinkPanel:
     url: str | None
     values: dict[str, str]
     platforms: dict[str, tuple[str, ...]]
+    platform_names: dict[str, str]
 
 
 def link_panel(session: Session, *, experiment: Experiment, base_url: str) -> LinkPanel:
     link = get_link(session, experiment_id=experiment.id)
     if link is None:
         values = {
-            "cap": "", "parameters": ", ".join(PLATFORMS["prolific"]), "completion_url": PROLIFIC_COMPLETION_URL,
+            "cap": "", "platform": "prolific", "parameters": ", ".join(PLATFORMS["prolific"]),
+            "completion_url": PROLIFIC_COMPLETION_URL,
             "completion_code": "", "declined_code": "", "failed_check_code": "", "full_code": "",
             "max_wait_minutes": "10",
         }  # fmt: skip
-        return LinkPanel(None, None, values, PLATFORMS)
+        return LinkPanel(None, None, values, PLATFORMS, PLATFORM_NAMES)
     values = {
-        "cap": str(link.cap), "parameters": ", ".join(link.parameters), "completion_url": link.completion_url or "",
+        "cap": str(link.cap), "platform": link.platform, "parameters": ", ".join(link.parameters),
+        "completion_url": link.completion_url or "",
         "completion_code": link.completion_code, "declined_code": link.declined_code,
         "failed_check_code": link.failed_check_code, "full_code": link.full_code,
         "max_wait_minutes": f"{link.max_wait_minutes:g}",
     }  # fmt: skip
-    return LinkPanel(link, join_url(base_url, link), values, PLATFORMS)
+    return LinkPanel(link, join_url(base_url, link), values, PLATFORMS, PLATFORM_NAMES)
 
 
 # --- arriving ----------------------------------------------------------------------------------
@@ -304,6 +349,41 @@ def _clean_value(name: str, value: str) -> str:
     return value
 
 
+def participant_id(link: EnrolmentLink, raw: str) -> str:
+    """The external id an arrival's id parameter stands for, by the link's platform: on a Prolific
+    link 24 hexadecimal characters, lower-cased (an id copied in capitals is the same person);
+    on any other link the value as sent. Invalid otherwise."""
+    id_name = link.parameters[0]
+    value = _clean_value(id_name, raw)
+    if link.platform == "prolific":
+        if not _PROLIFIC_ID.match(value):
+            raise Invalid(
+                f"the {id_name} in this link is not a Prolific ID (those are 24 characters, the digits 0-9 and "
+                "the letters a-f): open the study from its page on Prolific, or check the ID you typed"
+            )
+        return value.lower()
+    return value
+
+
+def session_parameter(link: EnrolmentLink) -> str | None:
+    """The link's URL parameter that names a platform session (SESSION_PARAMETERS), if it lists one."""
+    return next((name for name in link.parameters[1:] if name in SESSION_PARAMETERS), None)
+
+
+def _session_id(link: EnrolmentLink, params: Mapping[str, str]) -> str | None:
+    name = session_parameter(link)
+    raw = (params.get(name) or "").strip() if name else ""
+    return _clean_value(name, raw) if name and raw else None
+
+
+def _note_session(session: Session, participant: Participant, session_id: str | None) -> None:
+    """Keep a session id the participant had not come with before (commits); nothing else changes."""
+    if session_id is None or session_id in (participant.session_ids or []):
+        return
+    participant.session_ids = [*(participant.session_ids or []), session_id]  # a new list: JSON columns see it
+    session.commit()
+
+
 @nothing_on_refusal
 def enrol(
     session: Session, *, slug: str, params: Mapping[str, str], now: datetime, rng: random.Random | None = None
@@ -318,9 +398,11 @@ def enrol(
     raw_id = (params.get(id_name) or "").strip()
     if not raw_id:
         raise Invalid(f"this link needs your {id_name}: open it from the recruiting platform's study page")
-    external_id = _clean_value(id_name, raw_id)
+    external_id = participant_id(link, raw_id)
+    session_id = _session_id(link, params)
     existing = _find(session, link.experiment_id, external_id)
     if existing is not None:
+        _note_session(session, existing, session_id)
         return Arrival(existing, created=False)
     url_params = {
         name: _clean_value(name, params[name]) for name in link.parameters if (params.get(name) or "").strip()
@@ -339,6 +421,7 @@ def enrol(
         session.rollback()
         existing = _find(session, link.experiment_id, external_id)  # the last place went to this id, racing
         if existing is not None:
+            _note_session(session, existing, session_id)
             return Arrival(existing, created=False)
         raise StudyFull("this study is full")
     try:
@@ -346,6 +429,7 @@ def enrol(
             session, experiment=experiment, rng=rng or random.SystemRandom(), external_id=external_id,
             url_params=url_params,
         )
+        participant.session_ids = [session_id] if session_id else None
         session.commit()
     except IntegrityError:
         # The same id arrived at the same moment and was stored first: that one is theirs (and
@@ -354,6 +438,7 @@ def enrol(
         existing = _find(session, link.experiment_id, external_id)
         if existing is None:
             raise
+        _note_session(session, existing, session_id)
         return Arrival(existing, created=False)
     return Arrival(participant, created=True)
 
@@ -389,6 +474,7 @@ def _leave(session: Session, *, participant: Participant, now: datetime) -> None
     stages = flow.stages_of(session, participant)
     participant.stage_index = stages[-1].index  # the thanks page, with its code
     participant.stage_started_at = now
+    record_ending(session, participant=participant)
     run_ids = [a.run_id for a in participant.assignments]
     session.execute(
         update(Run)
@@ -431,19 +517,12 @@ def completion_url(template: str | None, code: str) -> str | None:
     return template
 
 
-EndingKind = Literal["completion", "declined", "failed_checks", "full"]
-
-
-def ending(link: EnrolmentLink, *, declined: bool, full: bool, failed_checks: bool) -> tuple[EndingKind, str]:
-    """Which ending a participant's last page shows, and its code (empty: none set). The one rule
-    for the page and the export's `code_kind` and `code_shown`."""
-    if full:
-        return "full", link.full_code or link.declined_code  # none set: as if they had not taken part
-    if declined:
-        return "declined", link.declined_code
-    if failed_checks:
-        return "failed_checks", link.failed_check_code or link.completion_code  # none set: checks are only reported
-    return "completion", link.completion_code
+def stored_or_current(session: Session, *, participant: Participant, link: EnrolmentLink) -> tuple[EndingKind, str]:
+    """The ending stored when the participant reached their last page (app.enrolment.codes); for
+    one who reached it before codes were stored, what the link's settings give now."""
+    if participant.code_kind is not None:
+        return participant.code_kind, participant.code_shown or ""  # type: ignore[return-value]
+    return current_ending(session, participant=participant, link=link)
 
 
 def completion(session: Session, *, participant: Participant) -> Completion | None:
@@ -453,39 +532,41 @@ def completion(session: Session, *, participant: Participant) -> Completion | No
     link = get_link(session, experiment_id=participant.experiment_id)
     if link is None:
         return None
-    declined = participant.declined_at is not None
-    full = participant.turned_away_at is not None
-    failed = not declined and not full and attention.result_for(session, participant=participant).failed
-    _, code = ending(link, declined=declined, full=full, failed_checks=failed)
+    kind, code = stored_or_current(session, participant=participant, link=link)
     return Completion(
-        code=code, declined=declined, redirect_url=completion_url(link.completion_url, code), failed_checks=failed,
-        full=full,
-    )
+        code=code, declined=kind == "declined", redirect_url=completion_url(link.completion_url, code),
+        failed_checks=kind == "failed_checks", full=kind == "full",
+    )  # fmt: skip
 
 
 # --- the export: every table with a row per participant gets these columns ------------------------
 
 # sessions.csv's columns of how each participant's study ended (`ending_values`), before `export_columns`.
-ENDING_COLUMNS = ["arrived_at", "turned_away_at", "finished_at", "code_shown", "code_kind"]
+ENDING_COLUMNS = ["arrived_at", "turned_away_at", "finished_at", "code_shown", "code_kind", "session_ids"]
 
 
 def ending_values(
     link: EnrolmentLink | None, *, external_id: str | None, created_at: datetime, declined_at: datetime | None,
-    turned_away_at: datetime | None, finished_at: datetime | None, failed_checks: bool,
+    turned_away_at: datetime | None, finished_at: datetime | None, failed_checks: bool, code_shown: str | None,
+    code_kind: str | None, session_ids: list[str] | None,
 ) -> list[Any]:
     """One participant's values for ENDING_COLUMNS: when they arrived through the link, were turned
-    away or reached the last page, and the code that page showed them (blank until they reach it,
-    and for who was added by hand). `finished_at`: reached the last page without leaving early."""
+    away or reached the last page, the code that page showed them as stored when they reached it
+    (blank until then, and for who was added by hand), and their platform session ids, `a;b`.
+    `finished_at`: reached the last page without leaving early."""
     if external_id is None or link is None:
-        return [None, turned_away_at, finished_at, None, None]
+        return [None, turned_away_at, finished_at, None, None, None]
+    sessions = ";".join(session_ids or []) or None
+    if code_kind is not None:
+        return [created_at, turned_away_at, finished_at, code_shown or None, code_kind, sessions]
     if declined_at is None and turned_away_at is None and finished_at is None:
-        return [created_at, None, None, None, None]  # still in the study: no code shown yet
+        return [created_at, None, None, None, None, sessions]  # still in the study: no code shown yet
+    # Reached the last page before codes were stored (migration 0008): the rule, with today's settings.
     kind, code = ending(
         link, declined=declined_at is not None, full=turned_away_at is not None,
         failed_checks=failed_checks and declined_at is None and turned_away_at is None,
     )  # fmt: skip
-    return [created_at, turned_away_at, finished_at, code, kind]
-
+    return [created_at, turned_away_at, finished_at, code or None, kind, sessions]
 
 
 def export_columns(session: Session, *, experiment_id: int) -> list[str]:

@@ -11,7 +11,8 @@ passed, pass rate and whether they failed (app.raters.attention). Every table wi
 (`sessions`, `consistency`) ends with what self-enrolment stored: `external_id`, `declined_at`
 and a `url_<name>` column per URL parameter of the enrolment link (app.enrolment.enrolment);
 before them `sessions` says how each study ended (enrolment.ENDING_COLUMNS: arrival, turned
-away, finished, and the code the last page showed, with its kind). `labels` names `external_id`.
+away, finished, the code the last page showed, with its kind, as stored when it was shown, and
+every platform session id they arrived with). `labels` names `external_id`.
 
 In `sessions`, a condition's *labels* are the labels given for real (app.vocabulary.given:
 neither practice, undone nor skipped) — the number the participant's own "Labels given"
@@ -244,6 +245,7 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
             Assignment.finished_at, counts.c.labels, counts.c.skipped,
             Participant.external_id, Participant.url_params, Participant.declined_at,
             Assignment.pauses, Assignment.paused_s, Assignment.paused_since, Participant.turned_away_at,
+            Participant.code_shown, Participant.code_kind, Participant.session_ids,
         )
         .outerjoin(Assignment, Assignment.participant_id == Participant.id)
         .outerjoin(
@@ -281,14 +283,15 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
         else:
             out += [0, 0, None, False]
         external_id, url_params, declined_at = group[0][11:14]
-        turned_away_at = group[0][17]
+        turned_away_at, code_shown, code_kind, session_ids = group[0][17:21]
         last = flow.stages_for(ctx.experiment, len(assignments))[-1]
         left = declined_at is not None or turned_away_at is not None
         finished = last.kind == "thanks" and stage_index == last.index and not left
         out += enrolment.ending_values(
             link, external_id=external_id, created_at=created_at, declined_at=declined_at,
             turned_away_at=turned_away_at, finished_at=stage_started_at if finished else None,
-            failed_checks=check is not None and check.failed,
+            failed_checks=check is not None and check.failed, code_shown=code_shown, code_kind=code_kind,
+            session_ids=session_ids,
         )  # fmt: skip
         return out + enrolment.export_values(
             enrolled, external_id=external_id, url_params=url_params, declined_at=declined_at

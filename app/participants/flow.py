@@ -18,6 +18,7 @@ from typing import Literal
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
+from app.enrolment.codes import record_ending
 from app.errors import Conflict, ErrorCode, NotFound
 from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus, utcnow
 from app.participants import clock
@@ -185,6 +186,8 @@ def enter_stage(session: Session, *, participant: Participant, index: int, now: 
         assignments[previous.position].finished_at = now  # the participant moved on
     participant.stage_index = index
     _begin_stage(session, participant=participant, now=now)
+    if stages_for(experiment, len(assignments))[index].kind == "thanks":
+        record_ending(session, participant=participant)  # the code their last page shows, kept as shown
     session.commit()
 
 

@@ -198,7 +198,7 @@ SESSION_HEADER = ",".join(
        ["run_id", "condition", "started_at", "ends_at", "finished_at", "labels", "skipped", "labels_per_minute",
         "pauses", "paused_minutes"]]
     + ["attention_checks", "attention_passed", "attention_pass_rate", "attention_failed"]
-    + ["arrived_at", "turned_away_at", "finished_at", "code_shown", "code_kind"]  # how their study ended
+    + ["arrived_at", "turned_away_at", "finished_at", "code_shown", "code_kind", "session_ids"]  # how their study ended
     + ["external_id", "declined_at"]  # self-enrolment; these participants were added by hand
 )  # fmt: skip
 
@@ -218,8 +218,8 @@ def test_sessions_csv_has_a_column_group_per_condition(session_factory: sessionm
         f"{ids.r1},rating-2,2024-05-01T10:01:00.000000Z,2024-05-01T10:31:00.000000Z,2024-05-01T10:31:00.000000Z,"
         f"1,0,0.03333333333333333,0,0.0,"
         f"{ids.r2},preference,2024-05-01T10:41:00.000000Z,2024-05-01T11:11:00.000000Z,,1,0,0.03333333333333333,"
-        "0,0.0,0,0,,false,,,,,,,",
-        "WXYZ6789,2024-05-01T10:00:01.000000Z,0," + "," * 22 + "0,0,,false,,,,,,,",
+        "0,0.0,0,0,,false,,,,,,,,",
+        "WXYZ6789,2024-05-01T10:00:01.000000Z,0," + "," * 22 + "0,0,,false,,,,,,,,",
     )
 
 
