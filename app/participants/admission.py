@@ -15,7 +15,7 @@ from datetime import datetime, timedelta
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.models import Assignment, EnrolmentLink, Label, Participant
+from app.models import Assignment, EnrolmentLink, Label, Participant, Run, RunStatus
 from app.participants import capacity
 from app.vocabulary import current_end
 
@@ -53,39 +53,54 @@ def _run_free_at(session: Session, run_id: int, needs: dict[int, capacity.RunNee
     return max(max(e for e in ends if e is not None), now)
 
 
+def _held_runs(session: Session, worker_ids: list[str]) -> dict[str, int]:
+    """Which run each of these workers holds now, by the runs' own rows (status running, its
+    worker): the claim sets both in one statement, where a heartbeat names the run up to a beat
+    later and goes on naming it a beat after the worker let it go."""
+    if not worker_ids:
+        return {}
+    rows = session.execute(
+        select(Run.worker_id, Run.id).where(Run.status == RunStatus.running.value, Run.worker_id.in_(worker_ids))
+    )
+    return {worker_id: run_id for worker_id, run_id in rows}
+
+
 def wait_info(
     session: Session, *, participant: Participant, run_id: int, since: datetime | None, now: datetime
 ) -> WaitInfo:
-    """Place in line and an estimated wait, from what is known: the live workers, what they train
-    and when it frees them, the runs ahead of theirs in the claim order (app.participants.capacity),
-    and the condition length each of those will hold a worker for."""
+    """Place in line and an estimated wait: the one computation behind the waiting page's words
+    and the API's Wait-* headers. From what is known: the live workers, the runs they hold and
+    when those free them, the runs ahead of theirs in the claim order (app.participants.capacity),
+    and the condition length each of those will hold a worker for. No estimate (None) when it
+    cannot be told: no worker alive, or a worker busy with an untimed condition; and none while a
+    worker holds their own run (clips are coming)."""
     state = capacity.capacity(session, now=now)
     needs = capacity.run_needs(session, now=now)
     link = session.scalar(select(EnrolmentLink).where(EnrolmentLink.experiment_id == participant.experiment_id))
     max_wait_s = link.max_wait_minutes * 60 if link is not None and participant.external_id is not None else None
-    if run_id in state.training:
-        return WaitInfo(since, None, state.alive, None, max_wait_s)
+    live = [w.worker_id for w in state.workers if w.alive]
+    held = _held_runs(session, live)
+    if run_id in held.values():
+        return WaitInfo(since, None, len(live), None, max_wait_s)
     waiting_runs = sorted(
-        {p.run_id for p in state.waiting if p.run_id not in state.training} | {run_id},
+        {p.run_id for p in state.waiting if p.run_id not in held.values()} | {run_id},
         key=lambda r: needs[r].key if r in needs else (capacity.NO_NEED, participant.id, r),
     )
     place = waiting_runs.index(run_id) + 1
-    if state.alive == 0:
+    if not live:
         return WaitInfo(since, place, 0, None, max_wait_s)
     free: list[datetime] = []
-    for worker in state.workers:
-        if not worker.alive:
-            continue
-        at = now if worker.run_id is None else _run_free_at(session, worker.run_id, needs, now)
+    for worker_id in live:
+        at = now if worker_id not in held else _run_free_at(session, held[worker_id], needs, now)
         if at is None:
-            return WaitInfo(since, place, state.alive, None, max_wait_s)
+            return WaitInfo(since, place, len(live), None, max_wait_s)
         free.append(at)
     heapq.heapify(free)
     hold = timedelta(minutes=participant.experiment.condition_minutes)
     for _ in range(place - 1):  # each run ahead holds the next free worker for one condition
         heapq.heappush(free, heapq.heappop(free) + hold)
     start = heapq.heappop(free)
-    return WaitInfo(since, place, state.alive, max(0.0, (start - now).total_seconds()), max_wait_s)
+    return WaitInfo(since, place, len(live), max(0.0, (start - now).total_seconds()), max_wait_s)
 
 
 def should_turn_away(session: Session, *, participant: Participant, since: datetime | None, now: datetime) -> bool:

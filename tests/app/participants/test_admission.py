@@ -8,6 +8,7 @@ import io
 from datetime import timedelta
 
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
@@ -15,7 +16,7 @@ from app.enrolment import enrolment
 from app.errors import Conflict
 from app.experiments.experiments import assign, create_participant, create_run
 from app.export import export
-from app.models import Assignment, EnrolmentLink, Experiment, Label, Participant, utcnow
+from app.models import Assignment, EnrolmentLink, Experiment, Label, Participant, Run, utcnow
 from app.participants import admission, flow, labelling
 from app.vocabulary import active_time
 from tests.conftest import add_rating_queries
@@ -232,3 +233,47 @@ def test_practice_on_a_run_that_has_ended_with_no_clip_left_is_finished(
         # With a clip still on offer, practice goes on.
         add_rating_queries(session, run_id=run.id, segment=real_segment, clip=real_clip, n=1)
         assert flow.current_state(session, participant=participant, now=now).practice_left == 2
+
+
+def test_the_estimate_follows_what_workers_hold_not_a_heartbeat_a_beat_behind(
+    session_factory: sessionmaker[Session], client: TestClient
+) -> None:
+    """The page's figure and the API's Wait-* headers are one computation (wait_info), and it reads
+    which run a worker holds from the runs' rows: a heartbeat names a claimed run up to a beat late
+    and a released one a beat too long, which made the figure jump (1 minute, 30 minutes, none)."""
+    now = utcnow()
+    with session_factory() as session:
+        _, (first, second) = _arrive(session, n=2)
+        runs = [_enter_condition(session, p, now).run_id for p in (first, second)]
+        token = second.token
+
+        def hold(run_id: int | None, *, heartbeat_names: int | None) -> admission.WaitInfo:
+            for run in session.query(Run).filter(Run.id.in_(runs)):
+                run.status, run.worker_id = ("running", "w1") if run.id == run_id else ("queued", None)
+            session.commit()
+            heartbeat.beat(session, worker_id="w1", run_id=heartbeat_names, beat_s=3600, now=now)
+            return admission.wait_info(session, participant=second, run_id=runs[1], since=now, now=now)
+
+        # The worker took the first arrival's run; its heartbeat still says it polls.
+        assert (hold(runs[0], heartbeat_names=None).place, hold(runs[0], heartbeat_names=None).estimated_wait_s) == (
+            1, MINUTES * 60
+        )
+        assert hold(runs[0], heartbeat_names=runs[0]).estimated_wait_s == MINUTES * 60  # a beat later: the same
+        # It let that run go (a yield, a checkpoint), its heartbeat still naming it: the worker is free,
+        # and takes the first arrival's run before theirs, for one condition. The same figure.
+        released = hold(None, heartbeat_names=runs[0])
+        assert (released.place, released.estimated_wait_s) == (2, MINUTES * 60)
+        # It took theirs: clips are coming, no figure, even before its heartbeat says so.
+        info = hold(runs[1], heartbeat_names=runs[0])
+        assert (info.place, info.estimated_wait_s, info.workers_alive) == (None, None, 1)
+
+        hold(runs[0], heartbeat_names=runs[0])
+        expected = admission.wait_info(session, participant=second, run_id=runs[1], since=now, now=utcnow())
+    waiting = client.get(f"/api/participant/{token}/next")
+    assert waiting.status_code == 204
+    assert waiting.headers["Wait-Place"] == str(expected.place) == "1"
+    assert abs(int(waiting.headers["Wait-Estimate-S"]) - (expected.estimated_wait_s or 0)) <= 2  # seconds apart
+    with session_factory() as session:
+        heartbeat.stopped(session, worker_id="w1")
+    no_worker = client.get(f"/api/participant/{token}/next")  # no estimate: none shown, no figure made up
+    assert no_worker.headers["Wait-Workers"] == "0" and "Wait-Estimate-S" not in no_worker.headers
