@@ -33,6 +33,7 @@ from app.models import (
 )
 from app.models import Query as QueryRow
 from app.participants.capacity import Capacity, capacity
+from app.participants.flow import left_as
 from app.raters.agreement import Agreement
 from app.raters.attention import AttentionResult
 from app.raters.attention import results as attention_results
@@ -80,6 +81,10 @@ class AssignmentRate:
     per_minute: float | None  # None while no time has passed
     median_response_ms: float | None
     state: str  # "not started", "labelling", "time up", "finished"
+    pauses: int = 0  # times the condition's clock stood still for want of clips (app.participants.clock)
+    paused_minutes: float = 0.0
+    external_id: str | None = None  # the recruiting platform's id (self-enrolled)
+    left: str | None = None  # "declined" or "turned away (full)": they left the study early (LEFT_WORDS)
 
 
 @dataclass(frozen=True)
@@ -134,6 +139,11 @@ class Dashboard:
     capacity: Capacity | None = None
     # Every run a live worker holds, of any experiment, archived ones included (app.runs.service).
     held: tuple[HeldRun, ...] = ()
+
+    @property
+    def platform_ids(self) -> bool:
+        """Someone came through the enrolment link: the per-participant table names their platform id."""
+        return any(a.external_id is not None for a in self.rates)
 
     @property
     def live(self) -> bool:
@@ -210,6 +220,10 @@ def _label_counts(session: Session, where: list[ColumnElement[bool]]) -> dict[tu
     return {(p, r): (int(n or 0), int(s or 0)) for p, r, n, s in rows}
 
 
+# How the dashboard names who left the study early (app.participants.flow.left_as), in the Stage column.
+LEFT_WORDS = {"declined": "declined", "full": "turned away (full)"}
+
+
 def labelling_rates(
     session: Session, *, experiment_id: int, now: datetime, run_id: int | None = None
 ) -> list[AssignmentRate]:
@@ -223,14 +237,17 @@ def labelling_rates(
         where=[Label.run_id.in_(select(Run.id).where(*where)), *given()],
     )
     rows = session.execute(
-        select(Assignment, Participant.code, Participant.stage_index, Run.feedback_kind, Run.n_classes)
+        select(
+            Assignment, Participant.code, Participant.stage_index, Run.feedback_kind, Run.n_classes,
+            Participant.external_id, Participant.declined_at, Participant.turned_away_at,
+        )
         .join(Participant, Participant.id == Assignment.participant_id)
         .join(Run, Run.id == Assignment.run_id)
         .where(*where)
         .order_by(Participant.id, Assignment.position)
     )
     rates = []
-    for assignment, code, stage_index, kind, n_classes in rows:
+    for assignment, code, stage_index, kind, n_classes, external_id, declined_at, turned_away_at in rows:
         labels, skipped = counts.get((assignment.participant_id, assignment.run_id), (0, 0))
         active = active_time(
             started_at=assignment.started_at, ends_at=assignment.ends_at, finished_at=assignment.finished_at, now=now,
@@ -253,6 +270,10 @@ def labelling_rates(
                 per_minute=active.labels_per_minute(labels),
                 median_response_ms=medians.get((assignment.participant_id, assignment.run_id)),
                 state=active.state.value,
+                pauses=assignment.pauses or 0,
+                paused_minutes=active.paused_minutes,
+                external_id=external_id,
+                left=LEFT_WORDS.get(left_as(declined_at=declined_at, turned_away_at=turned_away_at) or ""),
             )
         )
     return rates
@@ -534,7 +555,8 @@ def fields(dashboard: Dashboard) -> dict[str, str]:
         out[f"{p}-mean-rate"] = _fmt(c.mean_per_minute)
     for a in dashboard.rates:
         p = f"a-{a.assignment_id}"
-        out[f"{p}-stage"] = str(a.stage_index)
+        out[f"{p}-stage"] = a.left or str(a.stage_index)  # a decliner's stage is the last page's: say why
+        out[f"{p}-pauses"] = f"{a.pauses} ({a.paused_minutes:.1f} min)" if a.pauses else "0"
         out[f"{p}-state"] = a.state
         out[f"{p}-labels"] = _fmt_int(a.labels)
         out[f"{p}-skipped"] = _fmt_int(a.skipped)
@@ -687,6 +709,10 @@ def summary(dashboard: Dashboard) -> dict[str, Any]:
                 "skipped": a.skipped,
                 "labels_per_minute": a.per_minute,
                 "median_response_ms": a.median_response_ms,
+                "pauses": a.pauses,
+                "paused_minutes": a.paused_minutes,
+                "external_id": a.external_id,
+                "left": a.left,
             }
             for a in dashboard.rates
         ],
