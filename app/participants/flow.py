@@ -83,9 +83,22 @@ def _assignments(session: Session, participant: Participant) -> list[Assignment]
     return list(participant.assignments)
 
 
+LeftAs = Literal["declined", "full"]
+
+
+def left_as(*, declined_at: datetime | None, turned_away_at: datetime | None) -> LeftAs | None:
+    """Why a participant left the study before its end: they declined consent, or were turned away
+    because it was full (app.enrolment.enrolment); None while they take part or finished it."""
+    if turned_away_at is not None:
+        return "full"
+    if declined_at is not None:
+        return "declined"
+    return None
+
+
 def has_left(participant: Participant) -> bool:
     """Declined consent or turned away (app.enrolment.enrolment): their page is the last one, whatever the stage."""
-    return participant.declined_at is not None or participant.turned_away_at is not None
+    return left_as(declined_at=participant.declined_at, turned_away_at=participant.turned_away_at) is not None
 
 
 def check_in_study(participant: Participant) -> None:

@@ -64,6 +64,8 @@ def participant_page(token: str, request: Request, db: SessionDep) -> HTMLRespon
             db, experiment=experiment, kind=stage.condition.kind, n_classes=len(stage.condition.classes)
         )
     left = flow.has_left(participant)  # the open flow has no thanks stage: who left gets the page anyway
+    # Declined or turned away, through the link or not: the last page says so, with no "Step 11 of 11".
+    context["left_as"] = flow.left_as(declined_at=participant.declined_at, turned_away_at=participant.turned_away_at)
     if stage.kind in ("consent", "thanks") or left:  # a self-enrolled participant's way out: codes, redirect
         context["completion"] = enrolment.completion(db, participant=participant)
         context["completion_redirect_s"] = enrolment.REDIRECT_S
