@@ -36,21 +36,27 @@ import { Screen } from "./screen.js";
 import { RETRY_MIN_MS, backoff, readError, retryAfterMs, send, sleep, untilAnswered } from "./retry.js";
 import { Countdown, fetchStage, leaveStage } from "./stage.js";
 
+/** The server's estimated wait in words: its Wait-Estimate-S header, rounded to minutes. */
+function waitWords(seconds) {
+  const minutes = Math.round(seconds / 60);
+  if (minutes < 1) return "less than a minute";
+  return `about ${minutes} minute${minutes === 1 ? "" : "s"}`;
+}
+
 /**
- * What the waiting page says while no clip is ready, from the server's Wait-* headers
- * (app.participants.admission): the clock stands still, their place in line, the estimated wait.
+ * What the waiting page says while no clip is ready, from the server's Wait-* headers, which one
+ * function computes (app.participants.admission.wait_info): the clock stands still, their place
+ * in line, and the estimated wait when the server sends one. Without one the page names no
+ * figure: it never makes up its own.
  */
 function waitingText(response) {
   const place = response.headers.get("Wait-Place");
-  const estimate = Number(response.headers.get("Wait-Estimate-S"));
+  const estimate = response.headers.get("Wait-Estimate-S");
   const workers = response.headers.get("Wait-Workers");
   if (place === null) return "Preparing the next clip… Your time stands still until it is ready.";
   let text = `Waiting for a trainer to make clips for you: you are number ${place} in line`;
   if (workers === "0") text += " (no trainer is running right now)";
-  else if (response.headers.has("Wait-Estimate-S")) {
-    const minutes = Math.max(1, Math.round(estimate / 60));
-    text += `, about ${minutes} minute${minutes === 1 ? "" : "s"}`;
-  }
+  else if (estimate !== null) text += `, ${waitWords(Number(estimate))}`;
   return `${text}. Your time stands still meanwhile.`;
 }
 
@@ -423,7 +429,6 @@ class Labeller {
     this.stage.dataset.queryId = String(entry.query.query_id);
     this.stage.dataset.preloaded = String(preloaded);
     this.stage.classList.remove("is-empty");
-    this.screen.overlay("");
     if (this.screen.statusTransient) {
       this.screen.say(this.kind === "preference" ? "Watch both clips, then choose." : "Rate this clip.");
     }
@@ -449,7 +454,7 @@ class Labeller {
 
   showWaiting(pollMs, text = "Preparing the next clip…") {
     this.current = null;
-    this.blank(text);
+    this.blank(); // the message is said once, in the status line below the clips, not over them
     this.screen.say(text, true);
     // The server's clock stands still while nothing is on offer: show its time left, not ours.
     if (this.countdown.deadline !== null) this.countdown.sync();
@@ -458,13 +463,12 @@ class Labeller {
     this.render();
   }
 
-  /** Nothing on screen: the overlay shows `text`. */
-  blank(text) {
+  /** Nothing on screen: the stage shows its spinner; what is going on is the status line's to say. */
+  blank() {
     this.players.clear();
     this.stage.dataset.queryId = "";
     this.stage.dataset.preloaded = "";
     this.stage.classList.add("is-empty");
-    this.screen.overlay(text);
     this.screen.unflash();
   }
 
@@ -511,7 +515,7 @@ class Labeller {
   showPracticeDone() {
     if (this.phase === "practice-done") return;
     this.current = null;
-    this.blank("");
+    this.blank();
     this.phase = "practice-done";
     this.screen.showDone(
       "Practice done",
@@ -527,7 +531,7 @@ class Labeller {
     this.countdown.stop();
     this.current = null;
     this.upcoming = null;
-    this.blank("");
+    this.blank();
     this.phase = "time-up";
     this.clearPoll();
     this.screen.showDone("Time is up", "Thank you! This part is over. Press Continue to go on.", "Continue");
@@ -542,7 +546,7 @@ class Labeller {
     this.current = null;
     this.upcoming = null;
     this.clearPoll();
-    this.blank("");
+    this.blank();
     window.location.reload();
   }
 
@@ -551,7 +555,7 @@ class Labeller {
     if (this.phase === "stale") return;
     this.current = null;
     this.upcoming = null;
-    this.blank("");
+    this.blank();
     this.phase = "stale";
     this.clearPoll();
     this.screen.showDone("This part is over", "Press Continue to go on.", "Continue");
@@ -628,7 +632,7 @@ class Labeller {
     this.current = null;
     this.upcoming = null;
     this.clearPoll();
-    this.blank("");
+    this.blank();
     this.screen.showProblem(message, true);
     this.screen.say("");
     this.render();

@@ -1,7 +1,7 @@
 /**
  * What the labelling page says, apart from the clips: the live status line, the problem line,
- * the counter, practice labels left, the stage overlay, the "done" panel (practice done, time
- * up) and the brief flash of the button just pressed. participant.js decides what to say;
+ * the counter, practice labels left, the "done" panel (practice done, time up) and the brief
+ * flash of the button just pressed. participant.js decides what to say;
  * this module owns the elements and how they change.
  */
 
@@ -10,8 +10,9 @@ const FLASH_MS = 180;
 export class Screen {
   constructor(root) {
     this.root = root;
-    this.overlayText = root.querySelector(".stage-overlay-text");
     this.counter = root.querySelector("#counter");
+    // In practice the counter says "Practice 2 of 3": practice labels train nothing, so they are no "labels given".
+    this.practiceTotal = root.dataset.stageKind === "practice" ? Number(root.dataset.practiceTotal || 0) : null;
     this.practiceCount = root.querySelector("#practice-left");
     this.status = root.querySelector("#status");
     this.problem = root.querySelector("#problem");
@@ -46,20 +47,19 @@ export class Screen {
     this.problem.textContent = "";
   }
 
-  /** Labels given, as the server counts them. */
+  /** Labels given, as the server counts them (not in practice: see setPracticeLeft). */
   setCounter(value) {
-    if (typeof value !== "number") return;
+    if (typeof value !== "number" || this.practiceTotal !== null) return;
     this.counterSet = true;
     this.counter.textContent = String(value);
   }
 
+  /** Practice labels left: the banner's "N left" and the counter's "Practice K of M", from one number. */
   setPracticeLeft(value) {
     if (this.practiceCount) this.practiceCount.textContent = String(value);
-  }
-
-  /** The text over an empty stage. */
-  overlay(text) {
-    this.overlayText.textContent = text;
+    if (this.practiceTotal !== null) {
+      this.counter.textContent = `${Math.min(this.practiceTotal, Math.max(0, this.practiceTotal - value))} of ${this.practiceTotal}`;
+    }
   }
 
   showDone(title, text, button) {
