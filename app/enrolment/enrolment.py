@@ -45,8 +45,6 @@ from app.experiments.researcher import add_balanced_participant
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus
 from app.participants import clock, flow
 
-__all__ = ["EndingKind", "ending"]  # the rule of codes lives in app.enrolment.codes; callers find it here too
-
 # The parameters each platform appends to a study's URL; the first identifies the person.
 PLATFORMS: dict[str, tuple[str, ...]] = {
     "prolific": ("PROLIFIC_PID", "STUDY_ID", "SESSION_ID"),
@@ -349,7 +347,7 @@ def _clean_value(name: str, value: str) -> str:
     return value
 
 
-def participant_id(link: EnrolmentLink, raw: str) -> str:
+def external_id_of(link: EnrolmentLink, raw: str) -> str:
     """The external id an arrival's id parameter stands for, by the link's platform: on a Prolific
     link 24 hexadecimal characters, lower-cased (an id copied in capitals is the same person);
     on any other link the value as sent. Invalid otherwise."""
@@ -371,16 +369,22 @@ def session_parameter(link: EnrolmentLink) -> str | None:
 
 
 def _session_id(link: EnrolmentLink, params: Mapping[str, str]) -> str | None:
+    """The arrival's platform session id, if it has one a platform could send. One that is not is
+    left out here: it never keeps a participant from their session (a new arrival's parameters are
+    checked, and refused, with the rest)."""
     name = session_parameter(link)
-    raw = (params.get(name) or "").strip() if name else ""
-    return _clean_value(name, raw) if name and raw else None
+    value = (params.get(name) or "").strip() if name else ""
+    return value if value and len(value) <= MAX_VALUE_LENGTH and _VALUE.match(value) else None
 
 
 def _note_session(session: Session, participant: Participant, session_id: str | None) -> None:
     """Keep a session id the participant had not come with before (commits); nothing else changes."""
     if session_id is None or session_id in (participant.session_ids or []):
         return
-    participant.session_ids = [*(participant.session_ids or []), session_id]  # a new list: JSON columns see it
+    # Two devices arriving at once: the row lock (PostgreSQL; SQLite has one writer) keeps both ids.
+    session.refresh(participant, attribute_names=["session_ids"], with_for_update=True)
+    if session_id not in (participant.session_ids or []):
+        participant.session_ids = [*(participant.session_ids or []), session_id]  # a new list: JSON columns see it
     session.commit()
 
 
@@ -398,7 +402,7 @@ def enrol(
     raw_id = (params.get(id_name) or "").strip()
     if not raw_id:
         raise Invalid(f"this link needs your {id_name}: open it from the recruiting platform's study page")
-    external_id = participant_id(link, raw_id)
+    external_id = external_id_of(link, raw_id)
     session_id = _session_id(link, params)
     existing = _find(session, link.experiment_id, external_id)
     if existing is not None:

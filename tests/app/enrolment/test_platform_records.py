@@ -152,9 +152,12 @@ def test_every_session_id_a_person_came_with_is_kept_and_exported(
     row = sessions_csv(session_factory, experiment_id)[PID]
     assert row["session_ids"] == "6a0b1c2d3e4f5a6b7c8d9e0f;7b0b1c2d3e4f5a6b7c8d9e0f"
     assert row["url_SESSION_ID"] == "6a0b1c2d3e4f5a6b7c8d9e0f"
-    # A session id that is not one a platform sends is refused, and the participant keeps theirs.
-    assert arrive(client, link.slug, PROLIFIC_PID=PID, SESSION_ID="<b>").status_code == 422
+    # A session id no platform sends is not kept, and never keeps them from their session; a new
+    # arrival with one is refused, as any parameter no platform sends.
+    assert token_of(arrive(client, link.slug, PROLIFIC_PID=PID, SESSION_ID="<b>")) == token
     assert participants(session_factory, experiment_id)[0].session_ids == participant.session_ids
+    assert arrive(client, link.slug, PROLIFIC_PID="e" * 24, SESSION_ID="<b>").status_code == 422
+    assert len(participants(session_factory, experiment_id)) == 1
 
 
 def test_an_mturk_link_keeps_each_assignment(client: TestClient, session_factory: sessionmaker[Session]) -> None:
