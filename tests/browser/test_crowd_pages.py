@@ -5,18 +5,20 @@ with the researcher's own text."""
 
 from __future__ import annotations
 
+import re
 from datetime import timedelta
 
 import httpx
 import pytest
 from playwright.sync_api import Browser, Page, expect
-from sqlalchemy import update
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, dump_conditions
 from app.experiments.experiments import assign, create_participant, create_run
 from app.models import Experiment, Run, RunStatus, utcnow
 from app.participants import flow
+from tests.app.conftest import PASSWORD, set_test_password
 from tests.browser.conftest import DESKTOP, PHONE, TIMEOUT_MS, open_page
 from tests.browser.test_study_page import PRACTICE, PRACTICE_QUERIES, go_to, make_participant
 from tests.conftest import add_preference_queries
@@ -166,3 +168,40 @@ def test_the_consent_page_shows_the_researchers_text_beside_the_summary(
         page.get_by_label("I have read the above and agree to take part.").check()
         page.get_by_role("button", name="Continue").click()
         expect(page.locator("#study")).to_have_attribute("data-kind", "samples", timeout=TIMEOUT_MS)
+
+
+def test_the_dashboards_waiting_warning_is_a_notice_shown_only_while_someone_waits(
+    browser: Browser, live_server: str, session_factory: sessionmaker[Session], real_segment, real_clip  # type: ignore[no-untyped-def]
+) -> None:
+    _waiting_pair(session_factory, real_segment, real_clip)
+    with session_factory() as session:
+        experiment_id = session.query(Experiment.id).scalar()
+    set_test_password(session_factory)
+    context = browser.new_context(base_url=live_server, viewport=DESKTOP)
+    try:
+        page = context.new_page()
+        page.set_default_timeout(TIMEOUT_MS)
+        page.goto("/login")
+        page.get_by_label("Username").fill("researcher")
+        page.get_by_label("Password").fill(PASSWORD)
+        page.keyboard.press("Enter")
+        page.wait_for_url(re.compile(r"/$"))
+        page.goto(f"/experiments/{experiment_id}/dashboard")
+        warning = page.locator("p.capacity-warning")
+        # The other participant waits for clips of a run a worker trains: the researcher is told, in a notice.
+        expect(warning).to_be_visible()
+        expect(warning).to_have_text(re.compile(r"^1 participant waits for clips"))
+        style = warning.evaluate("e => { const s = getComputedStyle(e); return [s.borderLeftWidth, s.backgroundColor]; }")
+        notice = page.evaluate(
+            "() => { const p = document.createElement('p'); p.className = 'notice notice-error'; p.textContent = 'x';"
+            " document.body.append(p); const w = getComputedStyle(p).borderLeftWidth; p.remove(); return w; }"
+        )
+        assert style[0] == notice == "4px" and style[1] != "rgba(0, 0, 0, 0)"  # framed as the other notices, tinted
+        with session_factory() as session:  # clips for everyone: nobody waits any more
+            for run_id in session.scalars(select(Run.id)):
+                add_preference_queries(session, run_id=run_id, segment=real_segment, clip=real_clip, n=1)
+        page.reload()
+        expect(warning).to_be_hidden()
+        assert warning.inner_text() == ""
+    finally:
+        context.close()
