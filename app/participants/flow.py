@@ -18,6 +18,7 @@ from typing import Literal
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
+from app.enrolment.codes import record_ending
 from app.errors import Conflict, ErrorCode, NotFound
 from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus, utcnow
 from app.participants import clock
@@ -82,9 +83,22 @@ def _assignments(session: Session, participant: Participant) -> list[Assignment]
     return list(participant.assignments)
 
 
+LeftAs = Literal["declined", "full"]
+
+
+def left_as(*, declined_at: datetime | None, turned_away_at: datetime | None) -> LeftAs | None:
+    """Why a participant left the study before its end: they declined consent, or were turned away
+    because it was full (app.enrolment.enrolment); None while they take part or finished it."""
+    if turned_away_at is not None:
+        return "full"
+    if declined_at is not None:
+        return "declined"
+    return None
+
+
 def has_left(participant: Participant) -> bool:
     """Declined consent or turned away (app.enrolment.enrolment): their page is the last one, whatever the stage."""
-    return participant.declined_at is not None or participant.turned_away_at is not None
+    return left_as(declined_at=participant.declined_at, turned_away_at=participant.turned_away_at) is not None
 
 
 def check_in_study(participant: Participant) -> None:
@@ -185,6 +199,8 @@ def enter_stage(session: Session, *, participant: Participant, index: int, now: 
         assignments[previous.position].finished_at = now  # the participant moved on
     participant.stage_index = index
     _begin_stage(session, participant=participant, now=now)
+    if stages_for(experiment, len(assignments))[index].kind == "thanks":
+        record_ending(session, participant=participant)  # the code their last page shows, kept as shown
     session.commit()
 
 
