@@ -14,7 +14,6 @@ from sqlalchemy.orm import Session, aliased
 
 from app.arrays import array_from_bytes, array_to_bytes
 from app.models import (
-    Assignment,
     Checkpoint,
     CheckpointChunk,
     CheckpointStore,
@@ -28,8 +27,8 @@ from app.models import (
     Segment,
     utcnow,
 )
+from app.participants import capacity
 from app.participants.capacity import NEED_LATER, NEED_NEXT, NEED_NOW, NO_NEED, RunNeed, run_needs
-from app.participants.flow import current_state
 from app.raters.repeats import trains_on_repeats
 from app.runs import service as runs
 from app.vocabulary import RATING, trainable
@@ -100,22 +99,10 @@ def ahead_of_people(session: Session, *, run_id: int, now: datetime | None = Non
     return need is not None and need.need in (NEED_NEXT, NEED_LATER)
 
 
-def in_timed_condition(session: Session, *, run_id: int, now: datetime | None = None) -> bool:
-    """True while a participant is in a timed condition of this run with time left (its clock
-    running or paused): they need its clips until their time is up."""
-    now = now or utcnow()
-    assignments = session.scalars(
-        select(Assignment).where(
-            Assignment.run_id == run_id, Assignment.started_at.is_not(None), Assignment.finished_at.is_(None),
-            Assignment.ends_at.is_not(None),
-        )
-    )
-    for assignment in assignments:
-        state = current_state(session, participant=assignment.participant, now=now)
-        if (state.stage.kind == "condition" and state.assignment is assignment
-                and state.ends_at is not None and now < state.ends_at):
-            return True
-    return False
+def clips_needed(session: Session, *, run_id: int, now: datetime | None = None) -> RunNeed | None:
+    """How soon a participant still needs this run's clips (app.participants.capacity.clips_needed,
+    the one rule), or None: nobody will label it again. A run past its steps is kept while not None."""
+    return capacity.clips_needed(session, run_id=run_id, now=now or utcnow())
 
 
 def should_yield(session: Session, *, run_id: int, now: datetime | None = None) -> bool:

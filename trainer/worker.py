@@ -222,12 +222,13 @@ class FeedbackLoop:
 
     def between_serving_rollouts(self, model: PPO) -> None:
         """Between the rollouts a run past its steps makes for people (`serve_past_budget`): the
-        lease, the queue and retraining go on; nothing is logged as a rollout of PPO."""
+        lease, the queue and retraining go on; nothing is logged as a rollout of PPO. It is let go
+        as a training run is: asked to, or for a run needed sooner while its people are elsewhere."""
         steps = int(model.num_timesteps)
         with session_scope(self.session_factory) as session:
             if not self._keep_lease(session, steps):
                 return
-            if self._let_go(session):
+            if self._let_go(session) or store.should_yield(session, run_id=self.run_id):
                 self.yield_run = True
                 return
             self._top_up_queries(session)
@@ -622,11 +623,13 @@ def train_run(
 
 
 def serve_past_budget(loop: FeedbackLoop, model: PPO) -> None:
-    """PPO's steps are spent while a participant is still in a timed condition of this run: keep
-    their clips coming from the final policy, its envs stepped without learning, and the reward
-    model retraining on what they give, until their time is up. Without this the run's queue
-    runs dry, and their condition's clock, which stands still while no clip is on offer
-    (app.participants.clock), would never run out.
+    """PPO's steps are spent while a participant still needs this run's clips
+    (store.clips_needed: they are in its practice round or timed condition, or have yet to reach
+    them): keep their clips coming from the final policy, its envs stepped without learning, and
+    the reward model retraining on what they give, until nobody needs them. Without this the
+    run's queue runs dry, and their condition ends early (app.participants.clock.end_dry). While
+    they are elsewhere in the study and its queue is full, it waits for them instead of stepping,
+    as a training run does (FeedbackLoop._hold_for_people).
 
     The envs are stepped below the learned reward and the normalisation (the recorder keeps
     the segments), so PPO's buffer, its step count and its observation statistics stay as
@@ -636,21 +639,40 @@ def serve_past_budget(loop: FeedbackLoop, model: PPO) -> None:
     obs = None
     while not (loop.stop.is_set() or loop.lease_lost or loop.yield_run):
         with session_scope(loop.session_factory) as session:
-            if not store.in_timed_condition(session, run_id=loop.run_id):
-                break
-        if obs is None:
-            obs = recorder.reset()
-            log.info("run %s: its steps are spent and a participant's condition goes on: serving clips", loop.run_id)
-        for _ in range(model.n_steps):
-            seen = normalization.normalize_obs(obs) if normalization is not None else obs
-            actions, _ = model.predict(seen, deterministic=False)
-            obs, _, _, _ = recorder.step(actions)
+            need = store.clips_needed(session, run_id=loop.run_id)
+            elsewhere = need is not None and need.need != store.NEED_NOW
+            ready = elsewhere and (store.pending_query_count(session, run_id=loop.run_id) + loop.clips.in_flight
+                                   >= loop.config.queue_size)
+        if need is None:
+            break
+        if ready:
+            loop.stop.wait(HOLD_POLL_S)  # their clips are queued: nothing to make until they come
+        else:
+            if obs is None:
+                obs = recorder.reset()
+                log.info("run %s: its steps are spent and a participant still needs its clips: serving", loop.run_id)
+            for _ in range(model.n_steps):
+                seen = normalization.normalize_obs(obs) if normalization is not None else obs
+                actions, _ = model.predict(seen, deterministic=False)
+                obs, _, _, _ = recorder.step(actions)
         loop.between_serving_rollouts(model)
+
+
+def _goes_on(session: Session, loop: FeedbackLoop, steps: int) -> bool:
+    """A run let go (its worker stops, yields, or a researcher asked) is given back, not done, while
+    it has steps left, a researcher's pause or stop waits for it, or a participant still needs
+    its clips (store.clips_needed): whichever worker takes it next serves them. Marked done, it
+    would end their condition early."""
+    if steps < loop.config.total_steps:
+        return True
+    run = session.get(Run, loop.run_id)
+    return (run is not None and run.requested is not None) or store.clips_needed(session, run_id=loop.run_id) is not None
 
 
 def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunStatus:
     """Learn to the run's total steps, or until stopped, yielded or let go (a pause or stop asked,
-    nobody wants it); then checkpoint and hand the run on."""
+    nobody wants it); serve its people past its steps (`serve_past_budget`); then checkpoint and
+    hand the run on, or finish it once nobody needs its clips."""
     remaining = config.total_steps - int(model.num_timesteps)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=_FeedbackCallback(loop), reset_num_timesteps=False)
@@ -660,7 +682,7 @@ def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunS
     with session_scope(loop.session_factory) as session:
         if loop.lease_lost:
             return RunStatus.running  # someone else owns it now
-        if (loop.stop.is_set() or loop.yield_run) and steps < config.total_steps:
+        if (loop.stop.is_set() or loop.yield_run) and _goes_on(session, loop, steps):
             # Keep what was learnt so far, so the run resumes here.
             if not loop.finish_retrain(session, model, steps, wait=True):
                 loop.save_checkpoint(session, model, steps)

@@ -2,7 +2,8 @@
 
 A worker trains one run at a time and each participant's condition has its own run, so with
 fewer workers than people labelling somebody waits. One rule, used by the trainer's claim
-order (trainer.store.claim_run, should_yield), the dashboard and `python -m app status`:
+order (trainer.store.claim_run, should_yield), whether a run past its steps keeps serving clips
+(`clips_needed`), the dashboard and `python -m app status`:
 
 - need 0, "now": a participant is in the run's practice or condition stage;
 - need 1, "next": the run's condition is the participant's next one (consent, samples, a
@@ -22,7 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, selectinload
 
 from app.errors import NotFound
-from app.models import Assignment, Participant, Run, RunStatus, WorkerHeartbeat
+from app.models import Assignment, Experiment, Participant, Run, RunStatus, WorkerHeartbeat
 from app.participants.clock import has_clip
 from app.participants.flow import current_state
 from app.vocabulary import condition_name
@@ -86,9 +87,9 @@ def _started_participants(session: Session, experiment_id: int | None) -> list[P
     )
 
 
-def _current(session: Session, participant: Participant):  # type: ignore[no-untyped-def]
+def _current(session: Session, participant: Participant, now: datetime):  # type: ignore[no-untyped-def]
     try:
-        return current_state(session, participant=participant)
+        return current_state(session, participant=participant, now=now)  # a paused clock's end as of `now`
     except NotFound:  # a participant past their stages: no need for anyone
         return None
 
@@ -105,7 +106,7 @@ def _needs_and_labellers(
             needs[run_id] = candidate
 
     for participant in _started_participants(session, experiment_id):
-        state = _current(session, participant)
+        state = _current(session, participant, now)
         if state is None or state.stage.kind == "thanks":
             continue
         current = None
@@ -128,6 +129,28 @@ def _needs_and_labellers(
 def run_needs(session: Session, *, now: datetime, experiment_id: int | None = None) -> dict[int, RunNeed]:
     """Every run somebody who has started still needs, by run id (see the module's rule)."""
     return _needs_and_labellers(session, experiment_id=experiment_id, now=now)[0]
+
+
+def clips_needed(session: Session, *, run_id: int, now: datetime) -> RunNeed | None:
+    """How soon someone in the study still needs this run's clips, or None: nobody will label it
+    again. The one rule for keeping a run whose steps are spent (trainer.worker.serve_past_budget).
+
+    Needed: a participant who has started the study and not left it (declined, turned away)
+    will still label this run in a timed condition: they are in its practice round, in its
+    condition with time left, or in a stage before them (consent, samples, an earlier condition,
+    a questionnaire, a break). The need is `run_needs`' (now, next, later). Why all of these: a
+    timed condition must last its time, and its clock stands still while no clip is on offer;
+    a run done before its participant reaches the condition (practice drained it, or it trained
+    while they were elsewhere) would leave them only the clips queued already, and their
+    condition would end early at the next request (app.participants.clock.end_dry).
+
+    Not needed: a condition whose time is up or that they moved on from, anyone who left, and an
+    untimed ("open" flow) condition: it has no end to serve up to, so its run ends at its steps
+    as it always has (the demo, scripted raters)."""
+    experiment = session.scalar(select(Experiment).join(Run, Run.experiment_id == Experiment.id).where(Run.id == run_id))
+    if experiment is None or experiment.flow != "study":
+        return None
+    return run_needs(session, now=now, experiment_id=experiment.id).get(run_id)
 
 
 def labellers(session: Session, *, now: datetime, experiment_id: int | None = None) -> list[Labeller]:

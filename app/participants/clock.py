@@ -63,9 +63,9 @@ def set_offer(assignment: Assignment, *, offered: bool, now: datetime) -> None:
 
 
 def run_ended(run: Run) -> bool:
-    """Done, failed or stopped by a researcher: no worker will make another clip of it. (While a participant's timed
-    condition goes on, a worker keeps serving clips of a run whose steps are spent:
-    trainer.worker.serve_past_budget; this is for what is left, a failed run or a worker gone.)"""
+    """Done, failed or stopped by a researcher: no worker will make another clip of it. (While a participant
+    still needs its clips, in its practice, its condition or before them, a worker keeps serving a run whose steps
+    are spent: trainer.worker.serve_past_budget; this is for what is left: a failed run, a stopped one.)"""
     return run.status in (RunStatus.done.value, RunStatus.failed.value, RunStatus.stopped.value)
 
 

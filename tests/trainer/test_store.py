@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import uuid
-from datetime import timedelta
+from datetime import datetime, timedelta
 
 from fastapi.testclient import TestClient
 from sqlalchemy import update
@@ -189,24 +189,52 @@ def test_a_later_condition_yields_to_a_current_one_and_current_ones_never_to_eac
         assert not store.should_yield(session, run_id=first[1])  # nobody needs a worker sooner
 
 
-def test_a_run_is_in_a_timed_condition_only_while_someone_has_time_left_in_it(
+def test_a_runs_clips_are_needed_from_the_study_start_through_practice_to_the_end_of_its_condition(
     session_factory: sessionmaker[Session], study: Study
 ) -> None:
-    from app.models import Assignment, Experiment
+    """The one rule that keeps a run past its steps serving (store.clips_needed): a participant in
+    the study who will still label it in a timed condition, in its practice, in the condition
+    with time left, or before them; nobody once its time is up, they moved on or left."""
+    from app.conditions import RatingCondition, dump_conditions
+    from app.experiments.experiments import assign, create_participant, create_run
+    from app.models import Experiment
+    from app.participants import flow
+    from app.participants.capacity import NEED_LATER, NEED_NEXT, NEED_NOW
 
     with session_factory() as session:
-        # The demo's open flow: untimed, so a run past its steps is never held for it.
-        assert not store.in_timed_condition(session, run_id=study.run_id)
-        experiment = session.get(Experiment, study.experiment_id)
-        experiment.flow, experiment.practice_queries = "study", 0
-        assignments = session.query(Assignment).filter(Assignment.run_id == study.run_id).all()
-        for a in assignments:
-            a.participant.stage_index = 2  # consent, samples, then the condition
-            a.ends_at = utcnow() + timedelta(minutes=5)
+        # The demo's open flow: untimed, so a run past its steps is never kept for it.
+        assert store.clips_needed(session, run_id=study.run_id) is None
+        conditions = [RatingCondition(n_classes=2), RatingCondition(n_classes=3)]
+        experiment = Experiment(name="s", env_id="HalfCheetah-v5", flow="study", practice_queries=2,
+                                condition_minutes=10, conditions=dump_conditions(conditions))  # fmt: skip
+        session.add(experiment)
+        session.flush()
+        participant = create_participant(session, experiment=experiment)
+        runs = [create_run(session, experiment=experiment, condition=c) for c in conditions]
+        for position, run in enumerate(runs):
+            assign(session, participant=participant, run=run, position=position)
         session.commit()
-        assert store.in_timed_condition(session, run_id=study.run_id)
-        # One's time is up, the other moved on: nobody needs the run's clips any more.
-        assignments[0].ends_at = utcnow() - timedelta(seconds=1)
-        assignments[1].finished_at = utcnow()
+        first, second = (r.id for r in runs)
+
+        def needs(now: datetime | None = None) -> list[int | None]:
+            found = [store.clips_needed(session, run_id=run_id, now=now) for run_id in (first, second)]
+            return [None if need is None else need.need for need in found]
+
+        assert needs() == [None, None]  # not in the study yet: their runs wait
+        now = utcnow()
+        flow.start(session, participant=participant, now=now)  # consent
+        assert needs() == [NEED_NEXT, NEED_LATER]
+        stages = {(s.kind, s.position): s.index for s in flow.stages_of(session, participant)}
+        flow.enter_stage(session, participant=participant, index=stages["practice", 0], now=now)
+        assert needs() == [NEED_NOW, NEED_LATER]
+        flow.enter_stage(session, participant=participant, index=stages["condition", 0], now=now)
+        later = now + timedelta(minutes=11)
+        assert needs(later) == [NEED_NOW, NEED_LATER]  # no clip on offer yet: its clock stands still
+        participant.assignments[0].paused_since = None
         session.commit()
-        assert not store.in_timed_condition(session, run_id=study.run_id)
+        assert needs(later) == [None, NEED_NEXT]  # its time is up: the first run is needed no more
+        flow.enter_stage(session, participant=participant, index=stages["practice", 1], now=later)
+        assert needs(later) == [None, NEED_NOW]
+        participant.declined_at = later  # gone (as after a decline)
+        session.commit()
+        assert needs(later) == [None, None]

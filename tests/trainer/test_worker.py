@@ -280,6 +280,91 @@ def test_a_run_past_its_steps_serves_clips_until_its_participants_time_is_up(
         assert set(final.label_ids) == given and len(given) >= 2  # the labels given past the steps trained it
 
 
+def test_a_run_whose_steps_run_out_in_practice_serves_the_practice_and_then_the_condition(
+    session_factory: sessionmaker[Session], tmp_path: Path
+) -> None:
+    """Issue #27: PPO's steps ran out while the participant was still in practice, the run was
+    done, and their condition ended after 25 of its 60 s. Now practice keeps the run serving, its
+    condition gets clips past the steps too; a worker stopped meanwhile gives the run back (another
+    serves on), and the run is done only once nobody needs its clips."""
+    from app.conditions import dump_conditions
+    from app.experiments.experiments import assign, create_participant, create_run
+    from app.models import Assignment, Clip, Query, utcnow
+    from app.participants import flow, labelling
+    from app.schemas import LabelIn
+
+    condition = RatingCondition(n_classes=2)
+    with session_factory() as session:
+        experiment = Experiment(
+            name="practice drains", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
+            flow="study", practice_queries=50, condition_minutes=30, break_minutes=0,
+            questionnaire_after_condition=None, questionnaire_final=None, segment_seconds=1.5,
+            total_steps=1024, queue_size=2, retrain_every=1,
+            trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}, "retrain_idle_s": 0.1},
+        )  # fmt: skip
+        session.add(experiment)
+        session.flush()
+        run = create_run(session, experiment=experiment, condition=condition)
+        participant = create_participant(session, experiment=experiment)
+        assign(session, participant=participant, run=run, position=0)
+        session.commit()
+        run_id, token = run.id, participant.token
+        flow.start(session, participant=participant, now=utcnow())
+        stages = flow.stages_of(session, participant)
+        practice, labelled = (next(s.index for s in stages if s.kind == kind) for kind in ("practice", "condition"))
+        flow.enter_stage(session, participant=participant, index=practice, now=utcnow())
+        assert store.claim_run(session, worker_id="w", lease_s=60).id == run_id
+
+    def label_past_the_steps(n: int, thread: threading.Thread) -> list[bool]:
+        """Label until `n` clips from past PPO's last step were answered; their practice flags."""
+        practice_flags: list[bool] = []
+        deadline = time.monotonic() + 300
+        while len(practice_flags) < n and thread.is_alive() and time.monotonic() < deadline:
+            with session_factory() as session:
+                participant = labelling.get_participant(session, token=token)
+                queries = labelling.next_queries(session, participant=participant, now=utcnow()).queries
+                if not queries:
+                    time.sleep(0.2)
+                    continue
+                result = labelling.submit_label(session, participant=participant, now=utcnow(),
+                                                data=LabelIn(id=uuid.uuid4().hex, query_id=queries[0].id, rating=1))
+                step = session.scalar(select(Segment.env_step).join(Clip, Clip.segment_id == Segment.id)
+                                      .join(Query, Query.clip_a_id == Clip.id).where(Query.id == queries[0].id))
+                if step > 1024:
+                    practice_flags.append(result.label.practice)
+        return practice_flags
+
+    stop = threading.Event()
+    result: list[object] = []
+    thread = threading.Thread(target=lambda: result.append(train_run(
+        session_factory=session_factory, run_id=run_id, worker_id="w", data_dir=tmp_path, stop=stop)))
+    thread.start()
+    assert label_past_the_steps(2, thread) == [True, True], "practice got no clip from past the run's steps"
+    with session_factory() as session:
+        assert session.get(Run, run_id).status == "running"  # still serving: practice goes on
+        participant = labelling.get_participant(session, token=token)
+        flow.enter_stage(session, participant=participant, index=labelled, now=utcnow())
+    assert label_past_the_steps(1, thread) == [False], "the condition got no clip from past the run's steps"
+
+    # The worker stops while the condition goes on: the run is given back, not done.
+    stop.set()
+    thread.join(120)
+    assert not thread.is_alive() and [getattr(r, "value", r) for r in result] == ["queued"]
+    with session_factory() as session:
+        run = session.get(Run, run_id)
+        assert (run.status, run.env_steps, run.worker_id) == ("queued", 1024, None)
+        assignment = session.scalars(select(Assignment).where(Assignment.run_id == run_id)).one()
+        # Their time is up: the next worker to take the run finishes it at once.
+        assignment.ends_at, assignment.paused_since = utcnow() - timedelta(seconds=1), None
+        session.commit()
+        assert store.claim_run(session, worker_id="w2", lease_s=60).id == run_id
+    status = train_run(session_factory=session_factory, run_id=run_id, worker_id="w2", data_dir=tmp_path / "b",
+                       stop=threading.Event())
+    assert status.value == "done"
+    with session_factory() as session:
+        assert (session.get(Run, run_id).status, session.get(Run, run_id).env_steps) == ("done", 1024)
+
+
 def test_a_run_holds_once_its_queue_is_full_until_its_participant_reaches_it(
     session_factory: sessionmaker[Session], tmp_path: Path
 ) -> None:
