@@ -265,6 +265,9 @@ class Assignment(Base):
     paused_s: Mapped[float] = mapped_column(Float, default=0.0, server_default=text("0"))
     paused_since: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     pauses: Mapped[int] = mapped_column(Integer, default=0, server_default=text("0"))
+    # Why the timed condition ended before its time, an app.vocabulary.EarlyEnd value (None: it ran
+    # its time, or goes on); set by app.participants.clock.cut_short.
+    ended_early: Mapped[str | None] = mapped_column(String(20), nullable=True)
 
     participant: Mapped[Participant] = relationship(back_populates="assignments")
     run: Mapped[Run] = relationship()

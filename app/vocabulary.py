@@ -10,8 +10,8 @@ count differently (docs/study-protocol.md describes the quantities):
   `trainable`, `attention_answers` (SQL predicates on `Label`) and `count_given` /
   `count_skips` (sums to use with `answered()`); answers to attention checks are none of
   the others;
-- `ConditionState` and `active_time`: a condition's state and active window, and labels per
-  minute over it;
+- `ConditionState` and `active_time`: a condition's state and active window (the time a clip was
+  on offer), and labels per minute over it; `EarlyEnd`: why a timed condition was cut short;
 - `MetricName`: the metrics the trainer logs and the dashboard, export and plots read;
 - defaults shared by the form, the demo and the trainer (`DEFAULT_SEGMENT_SECONDS`).
 """
@@ -124,6 +124,33 @@ class ConditionState(str, enum.Enum):
     labelling = "labelling"
     time_up = "time up"  # its time ran out; the participant has not moved on yet
     finished = "finished"  # the participant moved on
+
+
+class EarlyEnd(str, enum.Enum):
+    """Why a timed condition ended before its time (Assignment.ended_early; None: it ran its time,
+    or it is still going on). Set where it ends (app.participants.clock.cut_short): a `run_*` cause
+    when its run had ended with no clip left for them (clock.end_dry, at their next request for
+    one), `turned_away` when they were sent away over capacity (app.enrolment.enrolment). A
+    condition that stands still for want of clips (no worker yet, a worker lost, a run paused) has
+    not ended: its clock waits, and it gets its time once clips come."""
+
+    run_done = "run_done"  # its run was done: its steps spent and nobody left needing its clips
+    run_failed = "run_failed"  # its run failed (its error is on the run's page and in runs.csv)
+    run_stopped = "run_stopped"  # a researcher stopped its run
+    turned_away = "turned_away"  # the participant waited too long for a first clip (app.participants.admission)
+
+    @property
+    def description(self) -> str:
+        """What the dashboard says, after "cut short: "."""
+        return _EARLY_END_DESCRIPTIONS[self]
+
+
+_EARLY_END_DESCRIPTIONS: Final = {
+    EarlyEnd.run_done: "its run had finished, with no clip left for them",
+    EarlyEnd.run_failed: "its run failed",
+    EarlyEnd.run_stopped: "a researcher stopped its run",
+    EarlyEnd.turned_away: "turned away, no clip within the longest wait",
+}
 
 
 @dataclass(frozen=True)

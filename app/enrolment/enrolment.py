@@ -40,6 +40,7 @@ from app.experiments.researcher import add_balanced_participant
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus
 from app.participants import clock, flow
 from app.raters import attention
+from app.vocabulary import EarlyEnd
 
 # The parameters each platform appends to a study's URL; the first identifies the person.
 PLATFORMS: dict[str, tuple[str, ...]] = {
@@ -379,6 +380,7 @@ def turn_away(session: Session, *, participant: Participant, now: datetime) -> N
         return
     for assignment in participant.assignments:
         if assignment.started_at is not None and assignment.finished_at is None:
+            clock.cut_short(assignment, EarlyEnd.turned_away, now)
             clock.end_pause(assignment, now)
             assignment.finished_at = now
     participant.turned_away_at = now

@@ -8,6 +8,11 @@ runs dry mid-condition (a worker died, a busy host). Each pause is counted (`pau
 the active minutes and labels per minute. Clips come only from a worker training the run, so
 "a clip on offer" is "a worker trains their run and clips are ready", with any clips left by a
 worker that stopped used up first.
+
+A condition ends before its time only when no clip can come (its run done, failed or stopped by a
+researcher, none left for them: `end_dry`) or its participant is turned away over capacity; each
+records why (`cut_short`, an app.vocabulary.EarlyEnd on Assignment.ended_early), for the dashboard
+and sessions.csv.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.models import Assignment, Participant, Query, QueryStatus, Run, RunStatus
-from app.vocabulary import current_end
+from app.vocabulary import EarlyEnd, current_end
 
 
 def has_clip(session: Session, *, participant_id: int, run_id: int) -> bool:
@@ -62,18 +67,44 @@ def set_offer(assignment: Assignment, *, offered: bool, now: datetime) -> None:
         pause(assignment, now)
 
 
+# A run in one of these statuses makes no more clips; what a condition cut short by it records.
+_RUN_ENDED: dict[str, EarlyEnd] = {
+    RunStatus.done.value: EarlyEnd.run_done,
+    RunStatus.failed.value: EarlyEnd.run_failed,
+    RunStatus.stopped.value: EarlyEnd.run_stopped,
+}
+
+
+def run_end_cause(run: Run) -> EarlyEnd | None:
+    """Why no worker will make another clip of this run (done, failed, or stopped by a researcher),
+    or None while one may. (While a participant still needs its clips, in its practice, its
+    condition or before them, a worker keeps serving a run whose steps are spent:
+    trainer.worker.serve_past_budget; this is for what is left: a failed run, a stopped one.)"""
+    return _RUN_ENDED.get(run.status)
+
+
 def run_ended(run: Run) -> bool:
-    """Done, failed or stopped by a researcher: no worker will make another clip of it. (While a participant
-    still needs its clips, in its practice, its condition or before them, a worker keeps serving a run whose steps
-    are spent: trainer.worker.serve_past_budget; this is for what is left: a failed run, a stopped one.)"""
-    return run.status in (RunStatus.done.value, RunStatus.failed.value, RunStatus.stopped.value)
+    return run_end_cause(run) is not None
 
 
-def end_dry(assignment: Assignment, now: datetime) -> None:
-    """Nothing on offer and the run has ended: the timed condition ends now instead of standing
-    still for good. A pause going on is counted, so its active time stops where that began."""
+def cut_short(assignment: Assignment, cause: EarlyEnd, now: datetime) -> None:
+    """Record why a started timed condition ends now, before its time (its end as of now, a pause
+    going on included, is still to come). Untimed and finished conditions, and ones whose time
+    is up, are left as they are; the first cause stays."""
+    end = current_end(assignment.ends_at, assignment.paused_since, now)
+    if assignment.started_at is None or assignment.finished_at is not None or end is None or now >= end:
+        return
+    if assignment.ended_early is None:
+        assignment.ended_early = cause.value
+
+
+def end_dry(assignment: Assignment, now: datetime, cause: EarlyEnd) -> None:
+    """Nothing on offer and the run has ended (`cause`, from run_end_cause): the timed condition ends
+    now instead of standing still for good, flagged with why. A pause going on is counted, so its
+    active time stops where that began: labels per minute are over the time clips were on offer."""
     if assignment.started_at is None or assignment.finished_at is not None or assignment.ends_at is None:
         return
+    cut_short(assignment, cause, now)
     end_pause(assignment, now)
     assignment.ends_at = now
 

@@ -198,8 +198,9 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
     if not target.practice:
         # The clock counts only time with a clip on offer (app.participants.clock).
         clock.set_offer(target.assignment, offered=bool(served), now=now)
-        if not served and clock.run_ended(target.run):
-            clock.end_dry(target.assignment, now)  # none will come: their next request finds time up
+        cause = clock.run_end_cause(target.run) if not served else None
+        if cause is not None:
+            clock.end_dry(target.assignment, now, cause)  # none will come: their next request finds time up
     labels_given = count_labels(session, participant=participant, run_id=target.run.id, practice=target.practice)
     wait = None
     if not served:

@@ -354,6 +354,7 @@ def test_a_run_whose_steps_run_out_in_practice_serves_the_practice_and_then_the_
         run = session.get(Run, run_id)
         assert (run.status, run.env_steps, run.worker_id) == ("queued", 1024, None)
         assignment = session.scalars(select(Assignment).where(Assignment.run_id == run_id)).one()
+        assert assignment.ended_early is None  # its clips never ran out: nothing cut it short
         # Their time is up: the next worker to take the run finishes it at once.
         assignment.ends_at, assignment.paused_since = utcnow() - timedelta(seconds=1), None
         session.commit()
