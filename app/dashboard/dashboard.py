@@ -41,6 +41,7 @@ from app.runs.service import HeldRun, held_runs, release_orphans
 from app.vocabulary import (
     PREFERENCE,
     RATING,
+    EarlyEnd,
     MetricName,
     active_time,
     answered,
@@ -80,6 +81,7 @@ class AssignmentRate:
     per_minute: float | None  # None while no time has passed
     median_response_ms: float | None
     state: str  # "not started", "labelling", "time up", "finished"
+    ended_early: EarlyEnd | None = None  # cut short, and why (sessions.csv's ended_early)
 
 
 @dataclass(frozen=True)
@@ -253,6 +255,7 @@ def labelling_rates(
                 per_minute=active.labels_per_minute(labels),
                 median_response_ms=medians.get((assignment.participant_id, assignment.run_id)),
                 state=active.state.value,
+                ended_early=EarlyEnd(assignment.ended_early) if assignment.ended_early is not None else None,
             )
         )
     return rates
@@ -603,7 +606,8 @@ def layout(dashboard: Dashboard) -> str:
     """A token for what rows and sections the page has; the page reloads when it changes."""
     return _version(
         [(r.run.id, r.run.status, r.latest_clip_id) for r in dashboard.runs],
-        [(a.assignment_id, a.started_at is not None) for a in dashboard.rates],
+        # A condition cut short adds its warning to the participant's row.
+        [(a.assignment_id, a.started_at is not None, a.ended_early) for a in dashboard.rates],
         dashboard.experiment.ground_truth_meaningful,
     )
 
@@ -687,6 +691,7 @@ def summary(dashboard: Dashboard) -> dict[str, Any]:
                 "skipped": a.skipped,
                 "labels_per_minute": a.per_minute,
                 "median_response_ms": a.median_response_ms,
+                "ended_early": None if a.ended_early is None else a.ended_early.value,
             }
             for a in dashboard.rates
         ],

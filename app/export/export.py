@@ -16,9 +16,11 @@ away, finished, and the code the last page showed, with its kind). `labels` name
 In `sessions`, a condition's *labels* are the labels given for real (app.vocabulary.given:
 neither practice, undone nor skipped) — the number the participant's own "Labels given"
 counter shows; skips are counted in `skipped`. Its *labels per minute* are those labels over
-its active minutes (app.vocabulary.active_time, the dashboard's window: from `started_at` to
-`finished_at`, or to `ends_at` if the time ran out first); blank while the condition has not
-started or is still running, since the number would still change.
+its `active_minutes` (app.vocabulary.active_time, the dashboard's window: from `started_at` to
+`finished_at`, or to `ends_at` if the time ran out first, less the pauses with no clip on
+offer); blank while the condition has not started or is still running, since the number would
+still change. `ended_early` says why a timed condition was cut short (app.vocabulary.EarlyEnd:
+`run_done`, `run_failed`, `run_stopped`, `turned_away`), blank when it ran its time.
 
 CSV as Python's `csv` module writes it (RFC 4180: comma, double quotes, CRLF), UTF-8 without
 a byte-order mark, one header row. Times are ISO-8601 in UTC with a `Z`, to the microsecond;
@@ -197,6 +199,8 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
 _ASSIGNMENT_FIELDS = (
     "run_id", "condition", "started_at", "ends_at", "finished_at", "labels", "skipped", "labels_per_minute",
     "pauses", "paused_minutes",  # the clock stood still with no clip on offer (app.participants.clock)
+    "active_minutes",  # the time a clip was on offer: what labels_per_minute divides by
+    "ended_early",  # why it was cut short (app.vocabulary.EarlyEnd); blank: it ran its time, or goes on
 )  # fmt: skip
 
 
@@ -244,6 +248,7 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
             Assignment.finished_at, counts.c.labels, counts.c.skipped,
             Participant.external_id, Participant.url_params, Participant.declined_at,
             Assignment.pauses, Assignment.paused_s, Assignment.paused_since, Participant.turned_away_at,
+            Assignment.ended_early,
         )
         .outerjoin(Assignment, Assignment.participant_id == Participant.id)
         .outerjoin(
@@ -271,8 +276,10 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
                     paused_s=paused_s or 0.0, paused_since=paused_since,
                 )  # fmt: skip
                 rate = active.final_labels_per_minute(labels)
+                started = started_at is not None
                 out += [run_id, conditions[i], started_at, ends_at, finished_at, labels, skipped, rate,
-                        int(pauses or 0), active.paused_minutes if started_at is not None else None]  # fmt: skip
+                        int(pauses or 0), active.paused_minutes if started else None,
+                        active.minutes if started else None, assignments[i][18]]  # fmt: skip
             else:
                 out += [None] * len(_ASSIGNMENT_FIELDS)
         check = checks.get(group[0][0])

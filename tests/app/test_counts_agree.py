@@ -364,12 +364,16 @@ def check_surfaces(
                 model.name, str(model.given), str(model.skipped)
             ), where
             assert (s[p + "started_at"] != "", s[p + "finished_at"] != "") == (model.started, model.finished), where
+            assert (s[p + "ended_early"], a["ended_early"]) == ("", None), where  # no run ends in these histories
             # Labels per minute: over the whole condition once its time is up (a study condition
             # ends when its time is up, however late the participant moves on), live before.
             if state in ("time up", "finished"):
                 expected = model.given / CONDITION_MINUTES
                 assert a["labels_per_minute"] == pytest.approx(expected), where
                 assert float(s[p + "labels_per_minute"]) == pytest.approx(expected), where
+                # Over the minutes a clip was on offer: the whole condition (its clips never ran out).
+                assert float(s[p + "active_minutes"]) == pytest.approx(CONDITION_MINUTES), where
+                assert a["active_minutes"] == pytest.approx(CONDITION_MINUTES), where
             else:
                 assert s[p + "labels_per_minute"] == "", where
                 if state == "labelling" and model.elapsed >= 0.5:

@@ -196,7 +196,7 @@ SESSION_HEADER = ",".join(
     ["participant_code", "created_at", "stage_index", "stage_started_at", "condition_order"]
     + [f"condition_{n}_{c}" for n in (1, 2) for c in
        ["run_id", "condition", "started_at", "ends_at", "finished_at", "labels", "skipped", "labels_per_minute",
-        "pauses", "paused_minutes"]]
+        "pauses", "paused_minutes", "active_minutes", "ended_early"]]
     + ["attention_checks", "attention_passed", "attention_pass_rate", "attention_failed"]
     + ["arrived_at", "turned_away_at", "finished_at", "code_shown", "code_kind"]  # how their study ended
     + ["external_id", "declined_at"]  # self-enrolment; these participants were added by hand
@@ -216,10 +216,10 @@ def test_sessions_csv_has_a_column_group_per_condition(session_factory: sessionm
         SESSION_HEADER,
         f"ABCD2345,2024-05-01T10:00:00.000000Z,3,2024-05-01T10:40:00.000000Z,rating-2;preference,"
         f"{ids.r1},rating-2,2024-05-01T10:01:00.000000Z,2024-05-01T10:31:00.000000Z,2024-05-01T10:31:00.000000Z,"
-        f"1,0,0.03333333333333333,0,0.0,"
+        f"1,0,0.03333333333333333,0,0.0,30.0,,"
         f"{ids.r2},preference,2024-05-01T10:41:00.000000Z,2024-05-01T11:11:00.000000Z,,1,0,0.03333333333333333,"
-        "0,0.0,0,0,,false,,,,,,,",
-        "WXYZ6789,2024-05-01T10:00:01.000000Z,0," + "," * 22 + "0,0,,false,,,,,,,",
+        "0,0.0,30.0,,0,0,,false,,,,,,,",
+        "WXYZ6789,2024-05-01T10:00:01.000000Z,0," + "," * 26 + "0,0,,false,,,,,,,",
     )
 
 
