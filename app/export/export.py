@@ -18,7 +18,7 @@ neither practice, undone nor skipped) — the number the participant's own "Labe
 counter shows; skips are counted in `skipped`. Its *labels per minute* are those labels over
 its `active_minutes` (app.vocabulary.active_time, the dashboard's window: from `started_at` to
 `finished_at`, or to `ends_at` if the time ran out first, less the pauses with no clip on
-offer); blank while the condition has not started or is still running, since the number would
+offer); both are blank while the condition has not started or is still running, since they would
 still change. `ended_early` says why a timed condition was cut short (app.vocabulary.EarlyEnd:
 `run_done`, `run_failed`, `run_stopped`, `turned_away`), blank when it ran its time.
 
@@ -199,7 +199,7 @@ def _label_rows(session: Session, ctx: _Context) -> Iterator[list[list[Any]]]:
 _ASSIGNMENT_FIELDS = (
     "run_id", "condition", "started_at", "ends_at", "finished_at", "labels", "skipped", "labels_per_minute",
     "pauses", "paused_minutes",  # the clock stood still with no clip on offer (app.participants.clock)
-    "active_minutes",  # the time a clip was on offer: what labels_per_minute divides by
+    "active_minutes",  # the time a clip was on offer, what labels_per_minute divides by; blank as it is
     "ended_early",  # why it was cut short (app.vocabulary.EarlyEnd); blank: it ran its time, or goes on
 )  # fmt: skip
 
@@ -276,10 +276,9 @@ def _session_rows(session: Session, ctx: _Context, n: int, enrolled: list[str]) 
                     paused_s=paused_s or 0.0, paused_since=paused_since,
                 )  # fmt: skip
                 rate = active.final_labels_per_minute(labels)
-                started = started_at is not None
                 out += [run_id, conditions[i], started_at, ends_at, finished_at, labels, skipped, rate,
-                        int(pauses or 0), active.paused_minutes if started else None,
-                        active.minutes if started else None, assignments[i][18]]  # fmt: skip
+                        int(pauses or 0), active.paused_minutes if started_at is not None else None,
+                        active.minutes if active.over else None, assignments[i][18]]  # fmt: skip
             else:
                 out += [None] * len(_ASSIGNMENT_FIELDS)
         check = checks.get(group[0][0])
