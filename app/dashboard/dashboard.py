@@ -42,6 +42,7 @@ from app.runs.service import HeldRun, held_runs, release_orphans
 from app.vocabulary import (
     PREFERENCE,
     RATING,
+    EarlyEnd,
     MetricName,
     active_time,
     answered,
@@ -85,6 +86,7 @@ class AssignmentRate:
     paused_minutes: float = 0.0
     external_id: str | None = None  # the recruiting platform's id (self-enrolled)
     left: str | None = None  # "declined" or "turned away (full)": they left the study early (LEFT_WORDS)
+    ended_early: EarlyEnd | None = None  # cut short, and why (sessions.csv's ended_early)
 
 
 @dataclass(frozen=True)
@@ -274,6 +276,7 @@ def labelling_rates(
                 paused_minutes=active.paused_minutes,
                 external_id=external_id,
                 left=LEFT_WORDS.get(left_as(declined_at=declined_at, turned_away_at=turned_away_at) or ""),
+                ended_early=EarlyEnd(assignment.ended_early) if assignment.ended_early is not None else None,
             )
         )
     return rates
@@ -625,7 +628,8 @@ def layout(dashboard: Dashboard) -> str:
     """A token for what rows and sections the page has; the page reloads when it changes."""
     return _version(
         [(r.run.id, r.run.status, r.latest_clip_id) for r in dashboard.runs],
-        [(a.assignment_id, a.started_at is not None) for a in dashboard.rates],
+        # A condition cut short adds its warning to the participant's row.
+        [(a.assignment_id, a.started_at is not None, a.ended_early) for a in dashboard.rates],
         dashboard.experiment.ground_truth_meaningful,
     )
 
@@ -713,6 +717,7 @@ def summary(dashboard: Dashboard) -> dict[str, Any]:
                 "paused_minutes": a.paused_minutes,
                 "external_id": a.external_id,
                 "left": a.left,
+                "ended_early": None if a.ended_early is None else a.ended_early.value,
             }
             for a in dashboard.rates
         ],
