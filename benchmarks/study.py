@@ -101,14 +101,16 @@ def per_minute(kind: str) -> float:
 
 class Pace:
     """How long to watch a query before answering: its clips' length (the longer of a pair,
-    which play side by side), and no less than one pace interval after the previous answer
-    (or the condition's start), as a person at the paper's labels-a-minute would."""
+    which play side by side), and no less than one pace interval, as a person at the paper's
+    labels-a-minute would. The interval counts from when the query is shown: time spent waiting
+    for a clip, while the condition's clock stood still, earns no pace (counted from the previous
+    answer instead, a wait let the next answers come at once and beat the paper's pace over the
+    time clips were on offer)."""
 
     def __init__(self, participant: ParticipantClient, session_factory: Any, labels_per_minute: float) -> None:
         self.participant = participant
         self.session_factory = session_factory
         self.interval_s = 60.0 / labels_per_minute
-        self.previous = time.monotonic()
 
     def clip_seconds(self, query: ServedQuery) -> float:
         from sqlalchemy import select
@@ -123,9 +125,7 @@ class Pace:
         shown = time.monotonic()
         for url in query.clip_urls:  # the page loads each clip before it plays
             self.participant.media(url)
-        wait = max(shown + self.clip_seconds(query), self.previous + self.interval_s) - time.monotonic()
-        self.previous = time.monotonic() + max(0.0, wait)
-        return wait
+        return shown + max(self.clip_seconds(query), self.interval_s) - time.monotonic()
 
 
 @dataclass
