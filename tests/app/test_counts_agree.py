@@ -40,6 +40,8 @@ from app.settings import Settings
 from tests.app.participants.test_flow import open_link
 from tests.conftest import add_preference_queries, add_rating_queries
 
+pytestmark = pytest.mark.slow
+
 CONDITION_MINUTES = 3.0
 BREAK_MINUTES = 1.0
 QUERIES_PER_RUN = 40  # more than a history can answer

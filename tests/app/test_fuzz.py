@@ -42,6 +42,8 @@ from hypothesis.errors import Unsatisfiable  # noqa: E402
 from schemathesis import GenerationMode  # noqa: E402
 from schemathesis.checks import response_schema_conformance  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 # Examples per operation and generation mode: 15 operations x 2 modes (x 2 for researcher
 # routes, with and without login) stay well under a minute per backend.
 MAX_EXAMPLES = 12

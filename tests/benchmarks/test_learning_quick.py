@@ -33,6 +33,7 @@ def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
 LEARNED = ("preference", f"rating-{grid.QUICK_SIZE.classes[0]}")
 
 
+@pytest.mark.slow
 def test_runs_csv_has_the_header_and_rows_per_condition(quick: Path) -> None:
     header, rows = read_csv(quick / "learning-runs.csv")
     assert header == list(results.RUN_FIELDS)
@@ -58,6 +59,7 @@ def test_runs_csv_has_the_header_and_rows_per_condition(quick: Path) -> None:
         assert all(0.0 <= float(r["reward_accuracy"]) <= 1.0 for r in runs if r["reward_accuracy"])
 
 
+@pytest.mark.slow
 def test_rounds_csv_records_every_retraining(quick: Path) -> None:
     header, rows = read_csv(quick / "learning-rounds.csv")
     assert header == list(results.ROUND_FIELDS)
@@ -71,6 +73,7 @@ def test_rounds_csv_records_every_retraining(quick: Path) -> None:
     assert not [r for r in rows if r["condition"] == "true-reward"]
 
 
+@pytest.mark.slow
 def test_reward_model_quality_is_reported(quick: Path) -> None:
     # Spearman of predicted vs true returns over unlabelled candidates, after each retraining
     # (that it exceeds 0.5 after a few rounds is checked in tests/research/test_synthetic.py).
@@ -80,6 +83,7 @@ def test_reward_model_quality_is_reported(quick: Path) -> None:
     assert any(r["reward_spearman"] for r in rows)
 
 
+@pytest.mark.slow
 def test_a_second_run_with_merge_keeps_finished_runs(quick: Path) -> None:
     before = (quick / "learning-runs.csv").read_text()
     args = ["--quick", "--jobs", "1", "--out", str(quick), "--no-markdown", "--merge"]
@@ -87,12 +91,14 @@ def test_a_second_run_with_merge_keeps_finished_runs(quick: Path) -> None:
     assert (quick / "learning-runs.csv").read_text() == before
 
 
+@pytest.mark.slow
 def test_png_is_a_real_image(quick: Path) -> None:
     image = iio.imread(quick / "learning-HalfCheetah-v5.png")
     assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 200
     assert np.asarray(image).std() > 0  # not blank
 
 
+@pytest.mark.slow
 def test_markdown_section_replaces_only_its_own_part(quick: Path) -> None:
     text = (quick / "benchmarks.md").read_text()
     assert "## Clip pipeline\n\nkept as it is\n" in text
@@ -280,6 +286,7 @@ def test_two_sets_of_runs_are_compared_at_the_same_steps(tmp_path: Path, capsys)
     assert "no condition is in both files" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_partial_writes_what_the_run_folders_hold(quick: Path, tmp_path: Path) -> None:
     # The quick runs finished: their folders hold the rows the benchmark wrote, nothing trains.
     args = ["--quick", "--partial", "--work", str(quick / "runs"), "--out", str(tmp_path)]

@@ -25,6 +25,7 @@ def test_a_runs_first_row_gives_no_pace_rather_than_a_billion_steps_a_second() -
     assert "16.0k/1.00M" in line and "G steps/s" not in line and "? steps/s" in line
 
 
+@pytest.mark.slow
 def test_the_quick_grids_runs_read_back_finished_with_their_labels(tmp_path: Path) -> None:
     configs = grid.build_configs(grid.QUICK_SIZE, terminate=False, quick=True)
     work = tmp_path / "runs"

@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import re
 
+import pytest
+
 from benchmarks import trainer
+
+pytestmark = pytest.mark.slow
 
 
 def test_quick_trainer_benchmark_prints_every_side_and_both_ratios(capsys) -> None:  # type: ignore[no-untyped-def]

@@ -22,6 +22,8 @@ from tests.app.conftest import csrf_from
 from tests.conftest import free_port
 from tests.integration.processes import RESEARCHER_PASSWORD, Process, _env
 
+pytestmark = pytest.mark.slow
+
 LIMIT = Settings().login_max_failures
 ATTACKER, RESEARCHER = "203.0.113.9", "198.51.100.20"
 

@@ -45,6 +45,8 @@ from run_settings.sections import RewardModelConfig
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData
 
+pytestmark = pytest.mark.slow
+
 pyarrow = pytest.importorskip("pyarrow")
 parquet = pytest.importorskip("pyarrow.parquet")
 pc = pytest.importorskip("pyarrow.compute")

@@ -56,6 +56,7 @@ def preference_run(tmp_path_factory: pytest.TempPathFactory) -> SyntheticResult:
     return run_synthetic(SyntheticConfig(feedback="preference", **TINY), tmp_path_factory.mktemp("preference"))
 
 
+@pytest.mark.slow
 def test_in_process_and_http_teachers_give_the_same_labels_to_the_same_loop(
     rating_runs: dict[str, SyntheticResult],
 ) -> None:
@@ -66,6 +67,7 @@ def test_in_process_and_http_teachers_give_the_same_labels_to_the_same_loop(
     assert [r.reward_loss for r in store.rounds] == pytest.approx([r.reward_loss for r in http.rounds])
 
 
+@pytest.mark.slow
 def test_the_same_run_repeats_row_for_row(rating_runs: dict[str, SyntheticResult], tmp_path: Path) -> None:
     # The same config run again: every figure but the clock's is the same, though the teacher's
     # thread, the clip process and the learner race each other differently each time.
@@ -82,6 +84,7 @@ def test_the_same_run_repeats_row_for_row(rating_runs: dict[str, SyntheticResult
     assert figures(again) == figures(first)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["rating", "preference"])
 def test_answers_follow_the_schedule_in_env_steps(
     which: str, rating_runs: dict[str, SyntheticResult], preference_run: SyntheticResult
@@ -95,6 +98,7 @@ def test_answers_follow_the_schedule_in_env_steps(
     assert result.queries_asked == 12 and result.teacher is not None and result.teacher.answered == 12
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["rating", "preference"])
 def test_every_label_reaches_the_reward_model(
     which: str, rating_runs: dict[str, SyntheticResult], preference_run: SyntheticResult
@@ -108,6 +112,7 @@ def test_every_label_reaches_the_reward_model(
     assert any(row.episodes > 0 and math.isfinite(row.true_return) for row in result.rows)
 
 
+@pytest.mark.slow
 def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
     config = SyntheticConfig(feedback="rating", n_classes=2, **TINY)
     stop = threading.Event()
@@ -131,6 +136,7 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
     assert second.rounds[-1].labels_total == 12
 
 
+@pytest.mark.slow
 def test_a_run_killed_before_its_first_checkpoint_starts_afresh(tmp_path: Path) -> None:
     config = SyntheticConfig(feedback="rating", n_classes=2, **TINY)
     stop = threading.Event()
@@ -182,6 +188,7 @@ def _stop_at(folder: Path, steps: int, stop: threading.Event) -> None:
             continue
 
 
+@pytest.mark.slow
 def test_true_reward_runs_resume_from_their_folder(tmp_path: Path) -> None:
     short = SyntheticConfig(feedback="true-reward", **{**TINY, "total_steps": 1024})
     first = run_synthetic(short, tmp_path)
@@ -196,6 +203,7 @@ def test_true_reward_runs_resume_from_their_folder(tmp_path: Path) -> None:
     assert all(row.labels_used == 0 for row in longer.rows)
 
 
+@pytest.mark.slow
 def test_the_queries_clips_are_rendered_with_the_runs_render_settings(tmp_path: Path) -> None:
     config = SyntheticConfig(feedback="rating", n_classes=2, **{**TINY, "total_steps": 1024, "label_budget": 5})
     result = run_synthetic(config, tmp_path)
@@ -211,6 +219,7 @@ def test_the_queries_clips_are_rendered_with_the_runs_render_settings(tmp_path: 
     assert {c for c in clips if c[0] == "final"} == {("final", 64, 48, 5.0, 50)}
 
 
+@pytest.mark.slow
 def test_class_balanced_selection_runs_in_the_loop_on_every_label(tmp_path: Path) -> None:
     result = run_synthetic(SyntheticConfig(feedback="rating", n_classes=3, query_selection="balanced", **TINY), tmp_path)
     assert result.queries_asked == 12 and result.rounds[-1].labels_total == 12
@@ -241,6 +250,7 @@ def test_the_schedule_opens_a_round_at_the_first_step_and_every_interval_up_to_t
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("feedback", ["rating", "preference"])
 def test_learned_reward_ranks_unseen_halfcheetah_segments_like_the_true_reward(feedback: str, tmp_path: Path) -> None:
     # After a few rounds, predicted returns of unlabelled candidates correlate with their true

@@ -23,6 +23,7 @@ def temp_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     return temp
 
 
+@pytest.mark.slow
 def test_learning_and_resuming_leave_no_log_folder(temp_dir: Path, tmp_path: Path) -> None:
     env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
     config = PPOConfig(n_steps=64, batch_size=32, n_epochs=1)
@@ -80,6 +81,7 @@ def test_every_preset_runs_its_envs_within_its_own_rollout() -> None:
     assert model.n_steps * model.n_envs == 512  # the zoo's rollout, over all envs
 
 
+@pytest.mark.slow
 def test_the_distribution_checks_change_no_number(torch_defaults) -> None:  # type: ignore[no-untyped-def]
     """Turning torch.distributions' argument checks off (the worker's default) is the same
     learning, bit for bit: they only check."""
@@ -115,6 +117,7 @@ def test_a_diverged_policy_is_an_error_that_names_the_parameter_and_the_step() -
         require_finite(model)
 
 
+@pytest.mark.slow
 def test_bprefs_ppo_explores_with_state_dependent_noise_and_anneals_its_clip_range_over_the_run() -> None:
     """The paper's DeepMind Control PPO (BPref's): gSDE noise redrawn every 4 steps, 20 epochs,
     and a clip range from 0.4 at the first update to 0 at the run's last step, resumed where it
