@@ -21,7 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--poll", type=float, default=2.0, help="seconds between looks for a queued run")
     parser.add_argument("--worker-id", default=None)
     parser.add_argument("--heartbeat", type=float, default=5.0,
-                        help="seconds between the worker's signs of life (dead after 3 missed)")
+                        help="seconds between the worker's signs of life (dead after 6 missed)")
     args = parser.parse_args(argv)
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s trainer %(levelname)s %(message)s")

@@ -33,8 +33,10 @@ NEED_NEXT = 1
 NEED_LATER = 2
 NO_NEED = 3  # nobody who has started will label the run
 
-# A worker that missed this many heartbeats in a row is taken for dead.
-MISSED_BEATS = 3
+# A worker that missed this many heartbeats in a row is taken for dead: 30 s at the default 5 s.
+# Three (15 s) let a second worker take the run of a live one whose beats a loaded host delayed
+# (SQLite's lock held past its busy timeout, a compile holding the GIL): seen in the suite.
+MISSED_BEATS = 6
 
 
 @dataclass(frozen=True)

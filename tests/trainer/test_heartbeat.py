@@ -39,13 +39,14 @@ def test_the_heartbeat_keeps_coming_reports_its_run_and_stops(session_factory: s
         assert not state.alive  # gone at once, not after missed beats
 
 
-def test_a_worker_that_stops_beating_is_dead_after_three_missed_beats(session_factory: sessionmaker[Session]) -> None:
+def test_a_worker_that_stops_beating_is_dead_after_six_missed_beats(session_factory: sessionmaker[Session]) -> None:
+    """30 s at the default beat: a loaded host's late beats (15 s seen) do not make a live worker dead."""
     beat = Heartbeat(session_factory, worker_id="w", beat_s=5)
     beat.beat_now()  # never started: no more beats come, as from a killed process
     row = _row(session_factory, "w")
     assert row is not None
-    assert capacity.is_alive(row, row.seen_at + timedelta(seconds=15))
-    assert not capacity.is_alive(row, row.seen_at + timedelta(seconds=15.1))
+    assert capacity.is_alive(row, row.seen_at + timedelta(seconds=30))
+    assert not capacity.is_alive(row, row.seen_at + timedelta(seconds=30.1))
 
 
 def test_work_beats_while_it_polls_and_says_so_when_it_stops(session_factory: sessionmaker[Session], tmp_path) -> None:

@@ -20,6 +20,7 @@ from app.experiments import researcher
 from app.experiments.experiments import assign, create_participant, create_run
 from app.migrate import alembic_config, upgrade
 from app.models import Experiment, Participant, Run, RunStatus, utcnow
+from app.participants.capacity import MISSED_BEATS
 from app.runs import service
 from app.settings import Settings
 from tests.app.conftest import page_csrf
@@ -223,11 +224,11 @@ def test_a_dead_workers_run_is_claimable_within_seconds_and_before_the_participa
     assert _claim(session_factory, "dead", lease_s=120) == later_ids[0]
     with session_factory() as session:
         beat(session, worker_id="dead", run_id=later_ids[0], beat_s=1.0, now=utcnow() - timedelta(seconds=2))
-    # Alive (within three beats): its run is not taken.
+    # Alive (within MISSED_BEATS beats): its run is not taken.
     assert _claim(session_factory, "new") == later_ids[1]
     with session_factory() as session:
         store.release_run(session, run_id=later_ids[1], worker_id="new", env_steps=0)
-        beat(session, worker_id="dead", run_id=later_ids[0], beat_s=1.0, now=utcnow() - timedelta(seconds=4))
+        beat(session, worker_id="dead", run_id=later_ids[0], beat_s=1.0, now=utcnow() - timedelta(seconds=MISSED_BEATS + 1))
         # The dashboard and `status` see it queued, not running, once its worker is gone.
         assert service.release_orphans(session) == [later_ids[0]]
     status, _, worker = _status(session_factory, later_ids[0])
