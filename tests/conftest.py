@@ -75,6 +75,14 @@ def backend(request: pytest.FixtureRequest) -> str:
 
 
 @pytest.fixture
+def unmigrated_database_url(tmp_path: Path, backend: str, request: pytest.FixtureRequest) -> str:
+    """An empty database of the test's backend, for a migration test to upgrade step by step."""
+    if backend == "sqlite":
+        return f"sqlite:///{tmp_path / 'm.db'}"
+    return str(request.getfixturevalue("postgres_server").create_database())
+
+
+@pytest.fixture
 def settings(tmp_path: Path, backend: str, request: pytest.FixtureRequest) -> Settings:
     if backend == "sqlite":
         shutil.copyfile(request.getfixturevalue("sqlite_template"), tmp_path / "rbrl.db")

@@ -229,14 +229,11 @@ def test_who_reached_the_end_before_codes_were_stored_gets_them_worked_out(
 
 
 def test_migration_0008_keeps_the_first_session_id_and_downgrades(
-    backend: str, tmp_path, request: pytest.FixtureRequest  # type: ignore[no-untyped-def]
+    unmigrated_database_url: str
 ) -> None:
     from alembic import command
 
-    if backend == "sqlite":
-        url = f"sqlite:///{tmp_path / 'm.db'}"
-    else:
-        url = request.getfixturevalue("postgres_server").create_database()
+    url = unmigrated_database_url
     upgrade(url, "0007")
     engine = create_engine(url)
     with engine.begin() as db:

@@ -173,14 +173,11 @@ def _at(minutes: float) -> datetime:
 
 
 def test_migration_0009_flags_the_conditions_that_ended_early_and_downgrades(
-    backend: str, tmp_path, request: pytest.FixtureRequest
+    unmigrated_database_url: str
 ) -> None:
     from alembic import command
 
-    if backend == "sqlite":
-        url = f"sqlite:///{tmp_path / 'm.db'}"
-    else:
-        url = request.getfixturevalue("postgres_server").create_database()
+    url = unmigrated_database_url
     upgrade(url, "0008")
     meta = sa.MetaData()
     engine = sa.create_engine(url)

@@ -366,14 +366,11 @@ def test_the_experiment_page_pauses_resumes_and_stops_runs_with_csrf(
 
 
 def test_migration_0007_pauses_archived_experiments_runs_and_downgrades(
-    backend: str, tmp_path, request: pytest.FixtureRequest
+    unmigrated_database_url: str
 ) -> None:
     from alembic import command
 
-    if backend == "sqlite":
-        url = f"sqlite:///{tmp_path / 'm.db'}"
-    else:
-        url = request.getfixturevalue("postgres_server").create_database()
+    url = unmigrated_database_url
     upgrade(url, "0006")
     engine = create_engine(url)
     with engine.begin() as db:
