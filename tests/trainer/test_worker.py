@@ -16,7 +16,7 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition
-from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Experiment, Metric, Run, Segment
+from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Experiment, Metric, Participant, Run, Segment
 from run_settings.sections import PPOConfig
 from tests.conftest import make_study
 from trainer import checkpoints, store, worker
@@ -216,29 +216,13 @@ def test_a_run_past_its_steps_serves_clips_until_its_participants_time_is_up(
     gets clips, from the final policy, and what they give after trains the final reward model;
     the run ends when their time is up, its step count PPO's. Before, the queue ran dry, the
     condition's clock stood still with no clip on offer, and the participant waited for good."""
-    from app.conditions import dump_conditions
-    from app.experiments.experiments import assign, create_participant, create_run
     from app.models import Assignment, Clip, Label, Query, utcnow
     from app.participants import flow, labelling
     from app.schemas import LabelIn
 
-    condition = RatingCondition(n_classes=2)
     with session_factory() as session:
-        experiment = Experiment(
-            name="fast host", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
-            flow="study", practice_queries=0, condition_minutes=30, break_minutes=0,
-            questionnaire_after_condition=None, questionnaire_final=None, segment_seconds=1.5,
-            total_steps=1024, queue_size=2, retrain_every=1,
-            trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}, "retrain_idle_s": 0.1},
-        )  # fmt: skip
-        session.add(experiment)
-        session.flush()
-        run = create_run(session, experiment=experiment, condition=condition)
-        participant = create_participant(session, experiment=experiment)
-        assign(session, participant=participant, run=run, position=0)
-        session.commit()
-        run_id, token = run.id, participant.token
-        flow.start(session, participant=participant, now=utcnow())
+        participant = _started_one_condition_study(session, name="fast host", practice_queries=0)
+        run_id, token = participant.assignments[0].run_id, participant.token
         index = next(s.index for s in flow.stages_of(session, participant) if s.kind == "condition")
         flow.enter_stage(session, participant=participant, index=index, now=utcnow())
         assert store.claim_run(session, worker_id="w", lease_s=60).id == run_id
@@ -287,29 +271,13 @@ def test_a_run_whose_steps_run_out_in_practice_serves_the_practice_and_then_the_
     done, and their condition ended after 25 of its 60 s. Now practice keeps the run serving, its
     condition gets clips past the steps too; a worker stopped meanwhile gives the run back (another
     serves on), and the run is done only once nobody needs its clips."""
-    from app.conditions import dump_conditions
-    from app.experiments.experiments import assign, create_participant, create_run
     from app.models import Assignment, Clip, Query, utcnow
     from app.participants import flow, labelling
     from app.schemas import LabelIn
 
-    condition = RatingCondition(n_classes=2)
     with session_factory() as session:
-        experiment = Experiment(
-            name="practice drains", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
-            flow="study", practice_queries=50, condition_minutes=30, break_minutes=0,
-            questionnaire_after_condition=None, questionnaire_final=None, segment_seconds=1.5,
-            total_steps=1024, queue_size=2, retrain_every=1,
-            trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}, "retrain_idle_s": 0.1},
-        )  # fmt: skip
-        session.add(experiment)
-        session.flush()
-        run = create_run(session, experiment=experiment, condition=condition)
-        participant = create_participant(session, experiment=experiment)
-        assign(session, participant=participant, run=run, position=0)
-        session.commit()
-        run_id, token = run.id, participant.token
-        flow.start(session, participant=participant, now=utcnow())
+        participant = _started_one_condition_study(session, name="practice drains", practice_queries=50)
+        run_id, token = participant.assignments[0].run_id, participant.token
         stages = flow.stages_of(session, participant)
         practice, labelled = (next(s.index for s in stages if s.kind == kind) for kind in ("practice", "condition"))
         flow.enter_stage(session, participant=participant, index=practice, now=utcnow())
@@ -461,3 +429,29 @@ def test_a_run_explores_for_its_unsupervised_steps_then_learns_from_the_reward_m
         (512, "entropy"), (1024, "entropy"), (1536, "RewardSnapshot"), (2048, "RewardSnapshot"),
     ]
     assert rewarded_by[1][2] == 5  # the labels had trained the reward model while it explored
+
+
+def _started_one_condition_study(session: Session, *, name: str, practice_queries: int) -> Participant:
+    """A study of one 30-minute rating-2 condition whose run has 1,024 steps, and its participant,
+    started: a run whose steps run out long before their time is."""
+    from app.conditions import dump_conditions
+    from app.experiments.experiments import assign, create_participant, create_run
+    from app.models import utcnow
+    from app.participants import flow
+
+    condition = RatingCondition(n_classes=2)
+    experiment = Experiment(
+        name=name, env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
+        flow="study", practice_queries=practice_queries, condition_minutes=30, break_minutes=0,
+        questionnaire_after_condition=None, questionnaire_final=None, segment_seconds=1.5,
+        total_steps=1024, queue_size=2, retrain_every=1,
+        trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}, "retrain_idle_s": 0.1},
+    )  # fmt: skip
+    session.add(experiment)
+    session.flush()
+    run = create_run(session, experiment=experiment, condition=condition)
+    participant = create_participant(session, experiment=experiment)
+    assign(session, participant=participant, run=run, position=0)
+    session.commit()
+    flow.start(session, participant=participant, now=utcnow())
+    return participant
