@@ -15,6 +15,8 @@ import yaml
 from app.__main__ import serve_command
 from app.settings import Settings
 
+pytestmark = pytest.mark.slow  # every test here runs a compose tool in a subprocess
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

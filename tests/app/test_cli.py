@@ -294,6 +294,7 @@ def test_status_counts_participants_by_stage_runs_by_status_and_labels(
     assert code == 2 and err == "error: no such experiment\n"
 
 
+@pytest.mark.slow
 def test_python_m_app_runs_the_same_commands(
     env: Settings, session_factory: sessionmaker[Session], capsys: pytest.CaptureFixture[str]
 ) -> None:

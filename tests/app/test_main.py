@@ -8,9 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_the_web_app_serves_and_checks_trainer_settings_with_the_trainer_absent(tmp_path: Path) -> None:
     """In a fresh process (other tests' imports would hide one) where `import trainer` fails."""
     script = (

@@ -97,6 +97,7 @@ def test_a_name_cannot_be_taken_twice(
     assert code == 2 and "already exists" in err
 
 
+@pytest.mark.slow
 def test_the_command_runs_as_python_m_app(env: Settings) -> None:
     result = subprocess.run(
         [sys.executable, "-m", "app", "researchers", "add", "grace", "--password-stdin"],

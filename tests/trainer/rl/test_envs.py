@@ -52,6 +52,7 @@ def test_walker_segments_pay_at_most_one_a_step() -> None:
     recorder.close()
 
 
+@pytest.mark.slow
 def test_a_walker_segment_renders_as_a_clip_of_its_own_length() -> None:
     segment = record_segment(WALKER, steps=50, seed=0)
     with SegmentRenderer(WALKER, config=RenderConfig(width=64, height=64)) as renderer:

@@ -18,6 +18,8 @@ from trainer.rl.learned_reward import (
     RewardFn,
 )
 
+pytestmark = pytest.mark.slow  # every test here steps a real env under PPO
+
 
 def constant_reward(value: float) -> RewardFn:
     def reward_fn(obs: np.ndarray, act: np.ndarray) -> np.ndarray:

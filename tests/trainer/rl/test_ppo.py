@@ -48,6 +48,7 @@ def test_a_preset_builds_the_networks_it_names() -> None:
     assert float(model.policy.log_std.detach()[0]) == -2.0
 
 
+@pytest.mark.slow
 def test_fused_adam_takes_the_same_steps_as_sb3s_own_adam() -> None:
     """The trainer's optimiser is a faster kernel of SB3's, not another optimiser: same eps,
     same parameters after learning, to float rounding."""

@@ -17,6 +17,8 @@ from trainer.rl import ppo_update
 from trainer.rl.ppo import load_ppo, make_ppo, policy_kwargs, ppo_class, without_log_folder
 from trainer.rl.ppo_update import CompiledLossPPO
 
+pytestmark = pytest.mark.slow  # every test here runs PPO updates on a real env
+
 SETTINGS: dict[str, Any] = {"n_steps": 64, "batch_size": 16, "n_epochs": 3, "learning_rate": 1e-3, "seed": 0,
                              "device": "cpu", "verbose": 0}
 

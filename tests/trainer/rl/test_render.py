@@ -19,6 +19,8 @@ from trainer.rl.render import (
     frame_stride,
 )
 
+pytestmark = pytest.mark.slow  # every test here renders through MuJoCo
+
 # Small and shadowless: enough to see the agent, cheap to render.
 SMALL = RenderConfig(width=64, height=64, shadow_size=0, msaa_samples=0)
 
