@@ -12,7 +12,7 @@ import time
 
 from app import cli
 from app.db import make_engine, make_session_factory
-from app.experiments.experiments import ensure_demo
+from app.experiments.demo import ensure_demo
 from app.migrate import upgrade
 from app.settings import Settings, get_settings
 

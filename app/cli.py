@@ -42,7 +42,7 @@ from app.conditions import parse_conditions
 from app.db import make_engine, make_session_factory
 from app.enrolment import enrolment
 from app.errors import ServiceError
-from app.experiments import overview, researcher
+from app.experiments import env_options, overview, researcher
 from app.models import Experiment, Run, utcnow
 from app.participants import capacity
 from app.runs import service as run_control
@@ -132,7 +132,7 @@ def load_experiment_file(path: str) -> researcher.ExperimentIn:
     except ValidationError as exc:
         raise InputError(_validation_message(path, exc)) from None
     try:
-        researcher.check_env(experiment.env_id, experiment.env_kwargs)
+        env_options.check_env(experiment.env_id, experiment.env_kwargs)
     except ValueError as exc:
         raise InputError(f"invalid experiment file {path}: {exc}") from None
     return experiment

@@ -182,7 +182,7 @@ def setup(database_url: str, n_participants: int, queries_per_participant: int) 
 
     from app.conditions import RatingCondition, dump_conditions
     from app.db import make_engine, make_session_factory
-    from app.experiments.experiments import assign, create_participant, create_run
+    from app.experiments.records import assign, create_participant, create_run
     from app.migrate import upgrade
     from app.models import Experiment, Query, QueryStatus, utcnow
     from app.participants.flow import stages_for

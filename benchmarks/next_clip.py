@@ -51,7 +51,7 @@ def _study(session_factory, segment, clip, *, n_queries: int) -> str:  # type: i
     """An open-flow rating experiment with one participant and `n_queries` queued queries, each
     with a clip of its own (so no clip is in the browser's cache before it is preloaded)."""
     from app.conditions import RatingCondition, dump_conditions
-    from app.experiments.experiments import assign, create_participant, create_run
+    from app.experiments.records import assign, create_participant, create_run
     from app.models import Experiment, utcnow
     from trainer import store
 

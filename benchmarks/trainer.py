@@ -211,7 +211,7 @@ def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset
 
     from app.conditions import RatingCondition, dump_conditions
     from app.db import make_engine, make_session_factory
-    from app.experiments.experiments import assign, create_participant, create_run
+    from app.experiments.records import assign, create_participant, create_run
     from app.migrate import upgrade
     from app.models import Clip, Experiment, Label, Metric, utcnow
     from research.harness import free_port

@@ -323,7 +323,7 @@ def _set_up(session: Any, config: SyntheticConfig) -> _Study:
     from sqlalchemy import select
 
     from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-    from app.experiments.experiments import assign, create_participant, create_run
+    from app.experiments.records import assign, create_participant, create_run
     from app.models import Experiment, Participant, Run, utcnow
 
     experiment = session.scalar(select(Experiment).limit(1))

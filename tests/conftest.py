@@ -24,7 +24,7 @@ from sqlalchemy.orm import Session, sessionmaker  # noqa: E402
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions  # noqa: E402
 from app.db import make_engine, make_session_factory  # noqa: E402
-from app.experiments.experiments import assign, create_participant, create_run  # noqa: E402
+from app.experiments.records import assign, create_participant, create_run  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.migrate import upgrade  # noqa: E402
 from app.models import Experiment, Participant, Run, utcnow  # noqa: E402

@@ -24,7 +24,9 @@ from app.conditions import (
     parse_conditions,
 )
 from app.errors import Conflict, Invalid, NotFound, nothing_on_refusal
-from app.experiments.experiments import assign, create_participant, create_run, edit_refusal, env_kwargs_problem
+from app.experiments.editable import edit_refusal
+from app.experiments.env_options import check_env_id, env_kwargs_problem
+from app.experiments.records import assign, create_participant, create_run
 from app.experiments.trainer_settings import TrainerConfigError, check_nesting, check_trainer_config
 from app.experiments.uploads import video_problem
 from app.models import Assignment, Clip, Experiment, Label, Participant, ResearcherAccount, Run, RunStatus, SampleVideo
@@ -66,33 +68,6 @@ class FormErrors(Exception):
 
 
 # --- the experiment form --------------------------------------------------------------------
-
-
-def check_env_id(env_id: str) -> Any:
-    """The gymnasium spec of a registered MuJoCo env id, else ValueError with gymnasium's reason."""
-    import gymnasium  # deferred: registering envs costs a little, and only this form needs it
-
-    from app.environments import is_mujoco_env, register_envs
-
-    register_envs()
-    try:
-        spec = gymnasium.spec(env_id)
-    except gymnasium.error.Error as exc:
-        raise ValueError(f"unknown gymnasium environment: {exc}") from None
-    if not is_mujoco_env(env_id, spec.entry_point):
-        raise ValueError(f"{env_id} is not a MuJoCo environment; clips are rendered from MuJoCo states")
-    return spec
-
-
-def check_env(env_id: str, env_kwargs: Mapping[str, Any]) -> Any:
-    """The form's checks of the env, for input from elsewhere (the CLI): ValueError if the id is
-    not a registered MuJoCo env or its options are not ones it takes, with values it takes; else
-    its gymnasium spec."""
-    spec = check_env_id(env_id)
-    problem = env_kwargs_problem(env_id, spec, env_kwargs)
-    if problem:
-        raise ValueError(problem)
-    return spec
 
 
 class ExperimentIn(BaseModel):

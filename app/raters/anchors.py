@@ -7,7 +7,7 @@ participant sees them in the sample-videos stage, and again on the rating page w
 running (the clock is the server's).
 
 Anchors are part of the study's set-up: changed only until the experiment starts, like sample
-videos (app.experiments.experiments.edit_refusal), and copied by a clone. The clips may come from any
+videos (app.experiments.editable.edit_refusal), and copied by a clone. The clips may come from any
 experiment on the same environment (e.g. a pilot's runs).
 """
 
@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, defer
 
 from app.conditions import RatingCondition, parse_conditions
 from app.errors import Conflict, Invalid, NotFound, nothing_on_refusal
-from app.experiments.experiments import edit_refusal
+from app.experiments.editable import edit_refusal
 from app.experiments.uploads import video_problem
 from app.models import ClassAnchor, Experiment
 from app.raters.attention import clip_of_task

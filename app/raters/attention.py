@@ -32,7 +32,7 @@ from sqlalchemy.orm import Session
 
 from app.conditions import RatingCondition, parse_conditions
 from app.errors import Conflict, Invalid, NotFound, nothing_on_refusal
-from app.experiments.experiments import edit_refusal
+from app.experiments.editable import edit_refusal
 from app.models import AttentionCheck, Clip, Experiment, Label, Participant, Query, QueryStatus, Run, Segment
 from app.raters.repeats import last_answered_query
 from app.vocabulary import PREFERENCE, RATING, answered, attention_answers, condition_name

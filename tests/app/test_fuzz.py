@@ -27,7 +27,7 @@ from sqlalchemy import LargeBinary, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.experiments.experiments import create_participant
+from app.experiments.records import create_participant
 from app.main import create_app
 from app.models import Base, Clip, Experiment, Label, Participant, Query, SampleVideo
 from app.settings import Settings

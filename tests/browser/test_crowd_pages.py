@@ -15,7 +15,7 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, dump_conditions
-from app.experiments.experiments import assign, create_participant, create_run
+from app.experiments.records import assign, create_participant, create_run
 from app.models import Experiment, Run, RunStatus, utcnow
 from app.participants import flow
 from tests.app.conftest import PASSWORD, set_test_password

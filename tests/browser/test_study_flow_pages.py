@@ -15,7 +15,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.experiments.experiments import create_participant
+from app.experiments.records import create_participant
 from app.models import Assignment, Experiment, Participant, QuestionnaireResponse, SampleVideo
 from tests.app.participants.test_flow import NASA_TLX, shift_clock
 from tests.browser.conftest import DESKTOP, PHONE, SCREENSHOTS, open_page

@@ -13,7 +13,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.experiments.experiments import assign, create_participant, create_run
+from app.experiments.records import assign, create_participant, create_run
 from app.models import Experiment, Participant
 from tests.app.participants.test_flow import shift_clock
 from tests.browser.conftest import (

@@ -15,7 +15,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
-from app.experiments.experiments import assign, create_participant, create_run
+from app.experiments.records import assign, create_participant, create_run
 from app.models import Assignment, Experiment, Participant, utcnow
 from app.participants import capacity
 from app.settings import Settings

@@ -15,7 +15,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.experiments.experiments import assign, create_participant, create_run
+from app.experiments.records import assign, create_participant, create_run
 from app.models import Checkpoint, Clip, Experiment, Label, Metric, Run, Segment, utcnow
 from app.settings import Settings
 from research.participant_client import ParticipantClient, ServedQuery

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
 from app.experiments import researcher
-from app.experiments.experiments import create_run
+from app.experiments.records import create_run
 from app.models import Checkpoint, Experiment, Run, WorkerHeartbeat, utcnow
 from app.runs import service
 from app.settings import Settings

@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.db import make_engine, make_session_factory
-from app.experiments.experiments import assign, create_participant, create_run
+from app.experiments.records import assign, create_participant, create_run
 from app.export.feedback_dataset import write_dataset
 from app.main import create_app
 from app.migrate import upgrade

@@ -78,7 +78,7 @@ def test_only_current_real_labels_train(
 def _people_study(session_factory: sessionmaker[Session], *, started: bool) -> int:
     """A study run whose participant has (or has not) started; returns the run id."""
     from app.conditions import RatingCondition, dump_conditions
-    from app.experiments.experiments import assign, create_participant, create_run
+    from app.experiments.records import assign, create_participant, create_run
     from app.models import Experiment
 
     with session_factory() as session:
@@ -136,7 +136,7 @@ def _two_condition_participants(session_factory: sessionmaker[Session]) -> tuple
     """Two participants of a study (rating, then preference) who arrived in order, both in their
     first condition now. Returns each one's runs, in their condition order."""
     from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-    from app.experiments.experiments import assign, create_participant, create_run
+    from app.experiments.records import assign, create_participant, create_run
     from app.models import Experiment
     from app.participants import flow
 
@@ -196,7 +196,7 @@ def test_a_runs_clips_are_needed_from_the_study_start_through_practice_to_the_en
     the study who will still label it in a timed condition, in its practice, in the condition
     with time left, or before them; nobody once its time is up, they moved on or left."""
     from app.conditions import RatingCondition, dump_conditions
-    from app.experiments.experiments import assign, create_participant, create_run
+    from app.experiments.records import assign, create_participant, create_run
     from app.models import Experiment
     from app.participants import flow
     from app.participants.capacity import NEED_LATER, NEED_NEXT, NEED_NOW

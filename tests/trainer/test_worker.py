@@ -340,7 +340,7 @@ def test_a_run_holds_once_its_queue_is_full_until_its_participant_reaches_it(
     """A participant's second condition: its run fills its queue, then waits instead of training
     PPO on a reward model no label has shaped; it trains on once they reach its condition."""
     from app.conditions import dump_conditions
-    from app.experiments.experiments import assign, create_participant, create_run
+    from app.experiments.records import assign, create_participant, create_run
     from app.models import Assignment, Query, utcnow
     from app.participants import flow
 
@@ -435,7 +435,7 @@ def _started_one_condition_study(session: Session, *, name: str, practice_querie
     """A study of one 30-minute rating-2 condition whose run has 1,024 steps, and its participant,
     started: a run whose steps run out long before their time is."""
     from app.conditions import dump_conditions
-    from app.experiments.experiments import assign, create_participant, create_run
+    from app.experiments.records import assign, create_participant, create_run
     from app.models import utcnow
     from app.participants import flow
 

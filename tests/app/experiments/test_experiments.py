@@ -16,7 +16,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app import cli
-from app.experiments.experiments import env_kwargs_problem
+from app.experiments.env_options import env_kwargs_problem
 from app.models import Experiment, SampleVideo
 from tests.app.conftest import page_csrf
 from tests.app.experiments.test_researcher import create, experiment_form

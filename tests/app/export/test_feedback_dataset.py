@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app import cli
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.errors import Invalid
-from app.experiments.experiments import create_run
+from app.experiments.records import create_run
 from app.export import export, feedback_dataset
 from app.export.feedback_dataset import MissingExtra, write_dataset
 from app.models import Clip, EnrolmentLink, Experiment, Label, Participant, Query, Segment

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import RatingCondition, dump_conditions
 from app.enrolment import enrolment
 from app.errors import Conflict
-from app.experiments.experiments import assign, create_participant, create_run
+from app.experiments.records import assign, create_participant, create_run
 from app.export import export
 from app.models import Assignment, EnrolmentLink, Experiment, Label, Participant, Run, utcnow
 from app.participants import admission, flow, labelling

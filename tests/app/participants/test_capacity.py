@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.dashboard import dashboard
-from app.experiments.experiments import assign, create_participant, create_run
+from app.experiments.records import assign, create_participant, create_run
 from app.models import Experiment, Participant, utcnow
 from app.participants import capacity, flow
 from tests.conftest import add_rating_queries

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
 from app.errors import Conflict
-from app.experiments.experiments import assign, create_participant, create_run
+from app.experiments.records import assign, create_participant, create_run
 from app.export import export
 from app.migrate import alembic_config, upgrade
 from app.models import Assignment, EnrolmentLink, Experiment, Participant, RunStatus, utcnow

@@ -12,7 +12,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.experiments.experiments import create_participant
+from app.experiments.records import create_participant
 from app.main import create_app
 from app.models import Assignment, Experiment, Label, Participant, QuestionnaireResponse, utcnow
 from app.participants import flow

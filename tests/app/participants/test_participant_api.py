@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import event, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.experiments.experiments import assign, create_participant
+from app.experiments.records import assign, create_participant
 from app.models import Experiment, Label, Query, Run, utcnow
 from app.participants import labelling
 from tests.conftest import CLASSES, Study, add_rating_queries

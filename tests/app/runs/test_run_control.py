@@ -17,7 +17,7 @@ from app import cli
 from app.conditions import RatingCondition, dump_conditions
 from app.errors import Conflict
 from app.experiments import researcher
-from app.experiments.experiments import assign, create_participant, create_run
+from app.experiments.records import assign, create_participant, create_run
 from app.migrate import alembic_config, upgrade
 from app.models import Experiment, Participant, Run, RunStatus, utcnow
 from app.participants.capacity import MISSED_BEATS

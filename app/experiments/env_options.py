@@ -1,121 +1,16 @@
-"""Experiments, runs, participants and their assignments; the demo set-up."""
+"""Which env an experiment may name (a registered MuJoCo env) and which keyword options it may
+pass it (`env_kwargs`): options the env's constructor takes, with values of their types and sane sizes."""
 
 from __future__ import annotations
 
 import inspect
 import json
 import math
-import secrets
 import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
-from datetime import datetime
 from typing import Any
-
-from sqlalchemy import select
-from sqlalchemy.orm import Session
-
-from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.models import Assignment, Experiment, Participant, Run, RunStatus, utcnow
-from app.vocabulary import DEFAULT_SEGMENT_SECONDS
-
-DEMO_NAME = "Demo: HalfCheetah, 4 rating classes"
-# Short codes avoid characters people confuse when reading them out (0/O, 1/I/L).
-_CODE_ALPHABET = "ABCDEFGHJKMNPQRSTUVWXYZ23456789"
-
-
-def new_token() -> str:
-    """An unguessable participant token: 32 random bytes (256 bits), URL-safe."""
-    return secrets.token_urlsafe(32)
-
-
-def new_code() -> str:
-    return "".join(secrets.choice(_CODE_ALPHABET) for _ in range(8))
-
-
-def create_run(
-    session: Session, *, experiment: Experiment, condition: RatingCondition | PreferenceCondition, seed: int = 0
-) -> Run:
-    run = Run(
-        experiment_id=experiment.id,
-        feedback_kind=condition.kind,
-        n_classes=condition.n_classes if isinstance(condition, RatingCondition) else None,
-        class_labels=list(condition.class_labels) if isinstance(condition, RatingCondition) else [],
-        status=RunStatus.queued.value,
-        total_steps=experiment.total_steps,
-        seed=seed,
-    )
-    session.add(run)
-    session.flush()
-    return run
-
-
-def create_participant(session: Session, *, experiment: Experiment) -> Participant:
-    participant = Participant(token=new_token(), code=new_code(), experiment_id=experiment.id)
-    session.add(participant)
-    session.flush()
-    return participant
-
-
-def assign(
-    session: Session,
-    *,
-    participant: Participant,
-    run: Run,
-    position: int,
-    started_at: datetime | None = None,
-    ends_at: datetime | None = None,
-) -> Assignment:
-    assignment = Assignment(
-        participant_id=participant.id, run_id=run.id, position=position, started_at=started_at, ends_at=ends_at
-    )
-    session.add(assignment)
-    session.flush()
-    return assignment
-
-
-@dataclass(frozen=True)
-class Demo:
-    experiment: Experiment
-    run: Run
-    participant: Participant
-
-
-def ensure_demo(session: Session) -> Demo:
-    """The demo experiment (HalfCheetah-v5, rating, 4 classes), one run, one untimed participant.
-
-    Created on first start; later starts return the same rows, so the printed link stays valid.
-    """
-    experiment = session.scalar(select(Experiment).where(Experiment.name == DEMO_NAME))
-    if experiment is None:
-        experiment = Experiment(
-            name=DEMO_NAME,
-            env_id="HalfCheetah-v5",
-            env_kwargs={},
-            instructions="Rate how well the cheetah runs forward: fast and upright is very good.",
-            flow="open",
-            conditions=dump_conditions([RatingCondition(n_classes=4)]),
-            segment_seconds=DEFAULT_SEGMENT_SECONDS,
-            total_steps=4_000_000,
-            ground_truth_meaningful=True,
-        )
-        session.add(experiment)
-        session.flush()
-    run = session.scalar(select(Run).where(Run.experiment_id == experiment.id).order_by(Run.id).limit(1))
-    if run is None:
-        run = create_run(session, experiment=experiment, condition=RatingCondition(n_classes=4))
-    participant = session.scalar(
-        select(Participant).where(Participant.experiment_id == experiment.id).order_by(Participant.id).limit(1)
-    )
-    if participant is None:
-        participant = create_participant(session, experiment=experiment)
-        assign(session, participant=participant, run=run, position=0, started_at=utcnow())
-    session.commit()
-    return Demo(experiment=experiment, run=run, participant=participant)
-
-
-# --- environment options (env_kwargs) -------------------------------------------------------
 
 # Bounds on what an option may hold, far beyond any sensible setting of a MuJoCo task, so that
 # what is stored is what the trainer can build an env from.
@@ -128,6 +23,33 @@ CAMERA_KEYS = ("type", "fixedcamid", "trackbodyid", "lookat", "distance", "azimu
 _FILE_SUFFIXES = (".xml", ".mjb", ".urdf", ".stl", ".obj", ".png")
 # Physics steps per env step: 0 or less breaks the env, and a thousand is already minutes a clip.
 MAX_FRAME_SKIP = 1000
+
+
+def check_env_id(env_id: str) -> Any:
+    """The gymnasium spec of a registered MuJoCo env id, else ValueError with gymnasium's reason."""
+    import gymnasium  # deferred: registering envs costs a little, and only this form needs it
+
+    from app.environments import is_mujoco_env, register_envs
+
+    register_envs()
+    try:
+        spec = gymnasium.spec(env_id)
+    except gymnasium.error.Error as exc:
+        raise ValueError(f"unknown gymnasium environment: {exc}") from None
+    if not is_mujoco_env(env_id, spec.entry_point):
+        raise ValueError(f"{env_id} is not a MuJoCo environment; clips are rendered from MuJoCo states")
+    return spec
+
+
+def check_env(env_id: str, env_kwargs: Mapping[str, Any]) -> Any:
+    """The form's checks of the env, for input from elsewhere (the CLI): ValueError if the id is
+    not a registered MuJoCo env or its options are not ones it takes, with values it takes; else
+    its gymnasium spec."""
+    spec = check_env_id(env_id)
+    problem = env_kwargs_problem(env_id, spec, env_kwargs)
+    if problem:
+        raise ValueError(problem)
+    return spec
 
 
 @dataclass(frozen=True)
@@ -296,15 +218,4 @@ def _range_problem(name: str, value: Any) -> str | None:
         return f"must be from 1 to {MAX_FRAME_SKIP}, not {_short(value)}"
     if ("noise" in name or name.endswith("scale")) and value < 0:
         return f"must be 0 or more, not {_short(value)}"
-    return None
-
-
-def edit_refusal(session: Session, experiment: Experiment) -> str | None:
-    """Why this experiment can no longer be edited at all, or None."""
-    if experiment.started_at is not None:
-        return (
-            f"This experiment started on {experiment.started_at:%Y-%m-%d %H:%M} UTC, when its first participant "
-            "began, and can no longer be edited: every participant must see the same study. Clone it to make a "
-            "changed copy."
-        )
     return None
