@@ -42,7 +42,8 @@ from app.conditions import parse_conditions
 from app.db import make_engine, make_session_factory
 from app.enrolment import enrolment
 from app.errors import ServiceError
-from app.experiments import env_options, overview, researcher
+from app.experiments import balancing, env_options, forms, overview, roster
+from app.experiments.service import all_experiments, create_experiment, get_experiment
 from app.models import Experiment, Run, utcnow
 from app.participants import capacity
 from app.runs import service as run_control
@@ -110,7 +111,7 @@ def _validation_message(path: str, exc: ValidationError) -> str:
     return "\n".join(lines)
 
 
-def load_experiment_file(path: str) -> researcher.ExperimentIn:
+def load_experiment_file(path: str) -> forms.ExperimentIn:
     """An experiment file (YAML or JSON), validated as the web form validates; InputError if not."""
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -128,7 +129,7 @@ def load_experiment_file(path: str) -> researcher.ExperimentIn:
         what = "a list" if isinstance(data, list) else f"the single value {data!r}"
         raise InputError(f"{path} must be a mapping of the experiment's fields (name: ..., env_id: ...), not {what}")
     try:
-        experiment = researcher.ExperimentIn.model_validate(data)
+        experiment = forms.ExperimentIn.model_validate(data)
     except ValidationError as exc:
         raise InputError(_validation_message(path, exc)) from None
     try:
@@ -143,7 +144,7 @@ def load_experiment_file(path: str) -> researcher.ExperimentIn:
 
 def experiments_create(settings: Settings, session: Session, args: argparse.Namespace) -> int:
     data = load_experiment_file(args.file)  # every check before anything is stored
-    experiment = researcher.create_experiment(session, data=data)
+    experiment = create_experiment(session, data=data)
     if args.json:
         _print_json({"id": experiment.id, "name": experiment.name})
     else:
@@ -156,23 +157,23 @@ def experiments_list(settings: Settings, session: Session, args: argparse.Namesp
         {"id": e.id, "name": e.name, "env_id": e.env_id, "flow": e.flow,
          "conditions": ", ".join(c.name for c in parse_conditions(e.conditions)),
          "started_at": e.started_at.isoformat() if e.started_at else None, "archived": e.archived}
-        for e in researcher.all_experiments(session)
+        for e in all_experiments(session)
     ]  # fmt: skip
     _print_table(rows, as_json=args.json)
     return 0
 
 
 def participants_add(settings: Settings, session: Session, args: argparse.Namespace) -> int:
-    experiment = researcher.get_experiment(session, args.experiment)
-    added = researcher.add_participants(session, experiment=experiment, n=args.n, rng=random.Random(args.seed))
+    experiment = get_experiment(session, args.experiment)
+    added = balancing.add_participants(session, experiment=experiment, n=args.n, rng=random.Random(args.seed))
     rows = [{"code": p.code, "url": f"{settings.base_url}/p/{p.token}"} for p in added]
     _print_table(rows, as_json=args.json)
     return 0
 
 
 def participants_list(settings: Settings, session: Session, args: argparse.Namespace) -> int:
-    experiment = researcher.get_experiment(session, args.experiment)
-    rows = researcher.participant_rows(session, experiment=experiment, now=utcnow())
+    experiment = get_experiment(session, args.experiment)
+    rows = roster.participant_rows(session, experiment=experiment, now=utcnow())
     if args.json:
         _print_json([
             {"code": r.participant.code, "url": f"{settings.base_url}/p/{r.participant.token}", "stage": r.stage,
@@ -228,7 +229,7 @@ def _counts(counts: Sequence[tuple[str, int]]) -> str:
 def status(settings: Settings, session: Session, args: argparse.Namespace) -> int:
     """Per experiment (one, or every one not archived): participants by stage, runs by status, labels."""
     if args.experiment is not None:
-        experiments = [researcher.get_experiment(session, args.experiment)]
+        experiments = [get_experiment(session, args.experiment)]
     else:
         experiments = list(
             session.scalars(select(Experiment).where(Experiment.archived.is_(False)).order_by(Experiment.id))
@@ -443,7 +444,7 @@ def _print_link(settings: Settings, link: Any, as_json: bool) -> None:
 def enrolment_open(settings: Settings, session: Session, args: argparse.Namespace) -> int:
     """Open the experiment's enrolment link, or change its settings: what is not given stays as
     it was (for a new link: Prolific's parameters and completion URL)."""
-    experiment = researcher.get_experiment(session, args.experiment)
+    experiment = get_experiment(session, args.experiment)
     values = dict(enrolment.link_panel(session, experiment=experiment, base_url=settings.base_url).values)
     if args.platform is not None:
         values["platform"] = "" if args.platform == "other" else args.platform
@@ -462,14 +463,14 @@ def enrolment_open(settings: Settings, session: Session, args: argparse.Namespac
 
 
 def enrolment_set_open(settings: Settings, session: Session, args: argparse.Namespace) -> int:
-    experiment = researcher.get_experiment(session, args.experiment)
+    experiment = get_experiment(session, args.experiment)
     link = enrolment.set_open(session, experiment=experiment, is_open=args.command == "reopen", now=utcnow())
     _print_link(settings, link, args.json)
     return 0
 
 
 def enrolment_show(settings: Settings, session: Session, args: argparse.Namespace) -> int:
-    experiment = researcher.get_experiment(session, args.experiment)
+    experiment = get_experiment(session, args.experiment)
     link = enrolment.get_link(session, experiment_id=experiment.id)
     if link is None:
         raise InputError(f"experiment {experiment.id} has no enrolment link; `enrolment open {experiment.id} --cap N` makes one")
@@ -597,7 +598,7 @@ def main(argv: list[str] | None = None, *, prog: str = "python -m app.cli") -> i
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except (ServiceError, researcher.FormErrors) as exc:
+    except (ServiceError, forms.FormErrors) as exc:
         print(f"error: {getattr(exc, 'message', exc)}", file=sys.stderr)
         return 2
     except OSError as exc:  # e.g. the export's folder filled up

@@ -59,6 +59,7 @@ class PreferenceCondition(BaseModel):
 
 
 Condition = Annotated[RatingCondition | PreferenceCondition, Field(discriminator="kind")]
+AnyCondition = RatingCondition | PreferenceCondition
 _conditions = TypeAdapter(list[Condition])
 
 

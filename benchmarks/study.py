@@ -277,7 +277,7 @@ def set_up(database_url: str, settings: Settings) -> tuple[int, list[str]]:
     """The experiment and its two participants (one per condition order)."""
     from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
     from app.db import make_engine, make_session_factory
-    from app.experiments.researcher import add_participants
+    from app.experiments.balancing import add_participants
     from app.migrate import upgrade
     from app.models import Experiment
 

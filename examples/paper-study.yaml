@@ -9,7 +9,7 @@
 #   python -m app export 1 --out study-1/
 #
 # The fields are those of the experiment form on the researcher's pages (app/experiments/
-# researcher.py, ExperimentIn); any left out take the form's defaults. JSON works too.
+# forms.py, ExperimentIn); any left out take the form's defaults. JSON works too.
 
 name: Hopper backflip — rating vs preference
 env_id: Hopper-v5

@@ -3,7 +3,7 @@
 A researcher opens the link with a cap on participants and the names of the URL parameters the
 platform appends (the first one identifies the person, e.g. PROLIFIC_PID). Arriving through it
 makes a participant with the balanced design's next condition order (the rule participants
-added by hand follow: app.experiments.researcher.add_balanced_participant), stores the parameters
+added by hand follow: app.experiments.balancing.add_balanced_participant), stores the parameters
 with them, and sends them to their own page, /p/{token}.
 
 - The same external id arriving again (a reload, another tab, a second device) goes back to its
@@ -41,7 +41,7 @@ from sqlalchemy.orm import Session
 
 from app.enrolment.codes import EndingKind, current_ending, ending, record_ending
 from app.errors import Conflict, Invalid, NotFound, ServiceError, nothing_on_refusal
-from app.experiments.researcher import add_balanced_participant
+from app.experiments.balancing import add_balanced_participant
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus
 from app.participants import clock, flow
 from app.vocabulary import EarlyEnd

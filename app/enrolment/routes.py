@@ -17,8 +17,8 @@ from app.accounts.auth import ResearcherCsrfDep
 from app.deps import SessionDep, WriterSessionDep
 from app.enrolment import enrolment
 from app.errors import Invalid, ServiceError
-from app.experiments import researcher as researcher_service
 from app.experiments import routes as experiment_pages
+from app.experiments.service import get_experiment
 from app.models import utcnow
 from app.participants.labelling import get_participant
 
@@ -63,7 +63,7 @@ def decline(token: str, db: WriterSessionDep, form: pages.FormDep) -> Response:
 def open_link(
     experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: pages.FormDep
 ) -> Response:
-    experiment = researcher_service.get_experiment(db, experiment_id)
+    experiment = get_experiment(db, experiment_id)
     fields = pages.form_texts(form)
     data = {key: fields.get(key, "") for key in enrolment.FIELD_LABELS}
     try:
@@ -77,7 +77,7 @@ def open_link(
 
 
 def _set_open(request: Request, db: SessionDep, experiment_id: int, *, is_open: bool) -> Response:
-    experiment = researcher_service.get_experiment(db, experiment_id)
+    experiment = get_experiment(db, experiment_id)
     try:
         enrolment.set_open(db, experiment=experiment, is_open=is_open, now=utcnow())
     except ServiceError as exc:

@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.conditions import parse_conditions
-from app.experiments.researcher import participant_rows
+from app.experiments.roster import participant_rows
 from app.models import Checkpoint, Experiment, Label, Metric, Participant, Query, QueryStatus, Run, RunStatus
 from app.participants.capacity import Capacity, capacity
 from app.vocabulary import given

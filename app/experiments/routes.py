@@ -1,7 +1,8 @@
 """The researcher's pages: the overview, and experiments (create, edit, clone, archive, participants).
 
 Every page needs a login (``ResearcherDep``); every POST also a CSRF token (``ResearcherCsrfDep``).
-Views are thin: the work is in ``app.experiments.researcher``.
+Views are thin: the work is in the package's other modules (``service``, ``forms``, ``samples``,
+``balancing``, ``roster``, ``editable``).
 """
 
 from __future__ import annotations
@@ -20,8 +21,7 @@ from app.conditions import MAX_CLASSES, parse_conditions
 from app.deps import SessionDep
 from app.enrolment import enrolment as enrolment_service
 from app.errors import Conflict, ErrorCode, Invalid, ServiceError
-from app.experiments import overview, uploads
-from app.experiments import researcher as service
+from app.experiments import balancing, editable, forms, overview, roster, samples, service, uploads
 from app.markdown import render_markdown
 from app.middleware import NO_STORE
 from app.models import Experiment, utcnow
@@ -86,10 +86,10 @@ def _form_page(
             "experiment": experiment,
             "values": values,
             "errors": errors or {},
-            "labels": service.FIELD_LABELS,
+            "labels": forms.FIELD_LABELS,
             "refusal": refusal,
             "locked": locked,
-            "max_conditions": service.MAX_CONDITIONS,
+            "max_conditions": forms.MAX_CONDITIONS,
             "max_classes": MAX_CLASSES,
         },
         status_code=status_code,
@@ -98,15 +98,15 @@ def _form_page(
 
 @router.get("/experiments/new", response_class=HTMLResponse, include_in_schema=False)
 def new_experiment_page(request: Request, researcher: ResearcherDep) -> HTMLResponse:
-    return _form_page(request, experiment=None, values=service.form_values(None))
+    return _form_page(request, experiment=None, values=forms.form_values(None))
 
 
 @router.post("/experiments/new", response_class=HTMLResponse, include_in_schema=False)
 def create_experiment(request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: pages.FormDep) -> Response:
     fields = pages.form_texts(form)
     try:
-        data = service.parse_experiment_form(fields)
-    except service.FormErrors as exc:
+        data = forms.parse_experiment_form(fields)
+    except forms.FormErrors as exc:
         return _form_page(request, experiment=None, values=fields, errors=exc.errors, status_code=422)
     experiment = service.create_experiment(db, data=data, created_by=researcher)
     return pages.redirect(f"/experiments/{experiment.id}?notice=created")
@@ -117,7 +117,7 @@ def render_experiment_page(
     error: str | None = None, status_code: int = 200,
 ) -> HTMLResponse:
     now = utcnow()
-    rows = service.participant_rows(db, experiment=experiment, now=now)
+    rows = roster.participant_rows(db, experiment=experiment, now=now)
     settings = request.app.state.settings
     return pages.render(
         request,
@@ -127,18 +127,18 @@ def render_experiment_page(
             "instructions_html": render_markdown(experiment.instructions),
             "consent_html": render_markdown(experiment.consent_text),
             "consent_summary": consent_summary(experiment),
-            "samples": service.list_samples(db, experiment=experiment),
+            "samples": samples.list_samples(db, experiment=experiment),
             "rows": rows,
             "condition_names": [c.name for c in parse_conditions(experiment.conditions)],
-            "order_counts": service.order_counts(db, experiment=experiment),
+            "order_counts": balancing.order_counts(db, experiment=experiment),
             "base_url": settings.base_url.rstrip("/"),
-            "refusal": service.edit_refusal(db, experiment),
+            "refusal": editable.edit_refusal(db, experiment),
             "exports": accounts.export_history(db, experiment_id=experiment.id),
             "notice": NOTICES.get(notice or ""),
             "error": error,
-            "format_seconds": service.format_seconds,
+            "format_seconds": roster.format_seconds,
             "max_sample_mb": uploads.MAX_SAMPLE_BYTES // (1024 * 1024),
-            "max_participants": service.MAX_PARTICIPANTS_AT_ONCE,
+            "max_participants": balancing.MAX_PARTICIPANTS_AT_ONCE,
             "enrolment": enrolment_service.link_panel(db, experiment=experiment, base_url=settings.base_url),
             "anchor_groups": anchors.groups(db, experiment=experiment),
             "checks": attention.check_rows(db, experiment=experiment),
@@ -160,9 +160,9 @@ def experiment_page(
 @router.get("/experiments/{experiment_id}/edit", response_class=HTMLResponse, include_in_schema=False)
 def edit_experiment_page(experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherDep) -> HTMLResponse:
     experiment = service.get_experiment(db, experiment_id)
-    refusal = service.edit_refusal(db, experiment)
+    refusal = editable.edit_refusal(db, experiment)
     return _form_page(
-        request, experiment=experiment, values=service.form_values(experiment), refusal=refusal,
+        request, experiment=experiment, values=forms.form_values(experiment), refusal=refusal,
         locked=refusal is not None, status_code=409 if refusal else 200,
     )
 
@@ -173,14 +173,14 @@ def edit_experiment(
 ) -> Response:
     experiment = service.get_experiment(db, experiment_id)
     fields = pages.form_texts(form)
-    refusal = service.edit_refusal(db, experiment)
+    refusal = editable.edit_refusal(db, experiment)
     if refusal:
         return _form_page(
             request, experiment=experiment, values=fields, refusal=refusal, locked=True, status_code=409
         )
     try:
-        data = service.parse_experiment_form(fields)
-    except service.FormErrors as exc:
+        data = forms.parse_experiment_form(fields)
+    except forms.FormErrors as exc:
         return _form_page(request, experiment=experiment, values=fields, errors=exc.errors, status_code=422)
     try:
         service.update_experiment(db, experiment=experiment, data=data)
@@ -234,7 +234,7 @@ def upload_sample(
     if isinstance(upload, UploadFile):
         data = upload.file.read(uploads.MAX_SAMPLE_BYTES + 1)
     try:
-        service.add_sample(
+        samples.add_sample(
             db, experiment=experiment, video=data, desired=form.get("desired") == "desired",
             caption=str(form.get("caption") or ""),
         )
@@ -252,7 +252,7 @@ def sample_from_clip(
     try:
         if not raw.isdigit():
             raise Invalid("the clip id is a whole number")
-        service.add_sample_from_clip(
+        samples.add_sample_from_clip(
             db, experiment=experiment, clip_id=int(raw), desired=form.get("desired") == "desired",
             caption=str(form.get("caption") or ""),
         )
@@ -267,7 +267,7 @@ def delete_sample(
 ) -> Response:
     experiment = service.get_experiment(db, experiment_id)
     try:
-        service.delete_sample(db, experiment=experiment, sample_id=sample_id)
+        samples.delete_sample(db, experiment=experiment, sample_id=sample_id)
     except Conflict as exc:
         return render_experiment_page(request, db, experiment, error=exc.message, status_code=409)
     return pages.redirect(f"/experiments/{experiment_id}?notice=sample-deleted#samples")
@@ -284,7 +284,7 @@ def add_participants(
     raw = str(form.get("n") or "").strip()
     try:
         n = int(raw)
-        service.add_participants(db, experiment=experiment, n=n, rng=random.SystemRandom())
+        balancing.add_participants(db, experiment=experiment, n=n, rng=random.SystemRandom())
     except ValueError:
         return render_experiment_page(
             request, db, experiment, error="Enter how many participants to add, as a whole number.", status_code=422
@@ -328,6 +328,6 @@ def api_participants(
             "labels": row.labels_by_condition,
             "seconds_left": row.seconds_left,
         }
-        for row in service.participant_rows(db, experiment=experiment, now=utcnow())
+        for row in roster.participant_rows(db, experiment=experiment, now=utcnow())
     ]
 

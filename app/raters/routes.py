@@ -21,7 +21,7 @@ from app import pages
 from app.accounts.auth import ResearcherCsrfDep
 from app.deps import SessionDep
 from app.errors import Invalid, ServiceError
-from app.experiments import researcher as service, uploads
+from app.experiments import service, uploads
 from app.experiments.routes import render_experiment_page, upload_size_limit
 from app.models import utcnow
 from app.raters import anchors, attention

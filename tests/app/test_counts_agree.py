@@ -32,7 +32,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app import cli
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.experiments.researcher import add_participants
+from app.experiments.balancing import add_participants
 from app.main import create_app
 from app.models import Assignment, Experiment, Label, Participant, Query, Run
 from app.participants import flow

@@ -27,7 +27,8 @@ from playwright.sync_api import Browser, Page, Response, expect
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition
-from app.experiments import researcher
+from app.experiments import balancing, forms, samples
+from app.experiments.service import create_experiment
 from app.export import export
 from tests.app.conftest import PASSWORD, set_test_password
 from tests.browser.conftest import TIMEOUT_MS, Rater, open_page
@@ -108,15 +109,15 @@ def conflict(response: Response) -> tuple[str, str, str]:
 def make_study(session_factory: sessionmaker[Session], real_segment, real_clip) -> tuple[int, str]:  # type: ignore[no-untyped-def]
     """An experiment made through the researcher's services, one participant, clips queued in both runs."""
     with session_factory() as session:
-        data = researcher.ExperimentIn(
+        data = forms.ExperimentIn(
             name="Keyboard study", env_id="HalfCheetah-v5", instructions="Run **forward**, fast.",
             conditions=[RatingCondition(n_classes=4, class_labels=tuple(CLASSES)), PreferenceCondition()],
             condition_minutes=CONDITION_SECONDS / 60, break_minutes=BREAK_SECONDS / 60,
             practice_queries=PRACTICE_QUERIES,
         )  # fmt: skip
-        experiment = researcher.create_experiment(session, data=data)
-        researcher.add_sample(session, experiment=experiment, video=real_clip.video, desired=True, caption="Forward.")
-        (participant,) = researcher.add_participants(session, experiment=experiment, n=1, rng=random.Random(1))
+        experiment = create_experiment(session, data=data)
+        samples.add_sample(session, experiment=experiment, video=real_clip.video, desired=True, caption="Forward.")
+        (participant,) = balancing.add_participants(session, experiment=experiment, n=1, rng=random.Random(1))
         for assignment in participant.assignments:
             add = add_rating_queries if assignment.run.feedback_kind == "rating" else add_preference_queries
             add(session, run_id=assignment.run_id, segment=real_segment, clip=real_clip, n=QUERIES_PER_RUN)

@@ -16,7 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
-from app.experiments import researcher
+from app.experiments.service import get_experiment, set_archived
 from app.experiments.records import create_run
 from app.models import Checkpoint, Experiment, Run, WorkerHeartbeat, utcnow
 from app.runs import service
@@ -116,13 +116,13 @@ def test_pause_resume_archive_and_stop_reach_a_real_worker_at_its_next_rollout_e
 
         # Archiving pauses the run: the worker is free at its next rollout end.
         with session_factory() as session:
-            researcher.set_archived(session, experiment=researcher.get_experiment(session, experiment_id), archived=True)
+            set_archived(session, experiment=get_experiment(session, experiment_id), archived=True)
         run = _let_go(session_factory, run_id, "paused", worker)
         assert run.paused_by == "archive"
         time.sleep(3)
         assert _run(session_factory, run_id).status == "paused"
         with session_factory() as session:
-            researcher.set_archived(session, experiment=researcher.get_experiment(session, experiment_id), archived=False)
+            set_archived(session, experiment=get_experiment(session, experiment_id), archived=False)
         _training(session_factory, run_id, worker, since=run.env_steps)
 
         stopped = _cli(settings, "runs", "stop", str(run_id))

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.dashboard import dashboard
 from app.enrolment import enrolment
-from app.experiments import researcher as researcher_service
+from app.experiments import balancing
 from app.models import Experiment, Participant, utcnow
 from app.participants import flow, labelling
 from tests.app.enrolment.test_enrolment import make_experiment, open_link
@@ -30,7 +30,7 @@ def test_platform_ids_pauses_and_who_left_are_on_the_dashboard(
         }  # fmt: skip
         experiment = session.get(Experiment, experiment_id)
         assert experiment is not None
-        researcher_service.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
+        balancing.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
         enrolment.decline(session, participant=people["declined"], from_stage=0, now=now)
         enrolment.turn_away(session, participant=people["away"], now=now)
         waiting = people["waiting"]

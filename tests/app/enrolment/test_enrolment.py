@@ -19,7 +19,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.enrolment import enrolment
 from app.errors import Conflict, Invalid
-from app.experiments import researcher as researcher_service
+from app.experiments import balancing
+from app.experiments.service import set_archived
 from app.export import export
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus, utcnow
 from app.participants.flow import stages_of
@@ -114,12 +115,12 @@ def test_arrivals_get_the_balanced_designs_orders(client: TestClient, session_fa
     link = open_link(session_factory, experiment_id)
     with session_factory() as session:  # one added by hand counts in the same balance
         experiment = session.get(Experiment, experiment_id)
-        researcher_service.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))  # type: ignore[arg-type]
+        balancing.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))  # type: ignore[arg-type]
     for i in range(5):
         token_of(arrive(client, link.slug, PROLIFIC_PID=f"pid{i}"))
     with session_factory() as session:
         experiment = session.get(Experiment, experiment_id)
-        counts = researcher_service.order_counts(session, experiment=experiment)  # type: ignore[arg-type]
+        counts = balancing.order_counts(session, experiment=experiment)  # type: ignore[arg-type]
         assert sorted(counts.values()) == [3, 3]
         runs = session.scalars(select(Run).where(Run.experiment_id == experiment_id)).all()
         assert len(runs) == 12 and {r.status for r in runs} == {RunStatus.waiting.value}
@@ -166,7 +167,7 @@ def test_an_archived_experiment_takes_nobody_new(client: TestClient, session_fac
     experiment_id = make_experiment(session_factory)
     link = open_link(session_factory, experiment_id)
     with session_factory() as session:
-        researcher_service.set_archived(session, experiment=session.get(Experiment, experiment_id), archived=True)  # type: ignore[arg-type]
+        set_archived(session, experiment=session.get(Experiment, experiment_id), archived=True)  # type: ignore[arg-type]
     assert arrive(client, link.slug, **PROLIFIC).status_code == 410
     assert participants(session_factory, experiment_id) == []
 
@@ -205,7 +206,7 @@ def test_the_cap_holds_under_20_concurrent_arrivals(live_server: str, session_fa
     assert {f"/p/{p.token}" for p in admitted} == {r.headers["location"] for r in responses if r.status_code == 303}
     with session_factory() as session:  # the arrivals took turns at the balanced design: 4 and 3
         experiment = session.get(Experiment, experiment_id)
-        assert sorted(researcher_service.order_counts(session, experiment=experiment).values()) == [3, 4]  # type: ignore[arg-type]
+        assert sorted(balancing.order_counts(session, experiment=experiment).values()) == [3, 4]  # type: ignore[arg-type]
 
 
 def test_orders_are_balanced_among_those_who_take_part_as_they_arrive_together(
@@ -217,7 +218,7 @@ def test_orders_are_balanced_among_those_who_take_part_as_they_arrive_together(
     def orders() -> Counter[tuple[int, ...]]:
         with session_factory() as session:
             experiment = session.get(Experiment, experiment_id)
-            return researcher_service.order_counts(session, experiment=experiment)  # type: ignore[arg-type]
+            return balancing.order_counts(session, experiment=experiment)  # type: ignore[arg-type]
 
     first = _arrive_together(live_server, link.slug, [f"first{i}" for i in range(8)])
     assert all(r.status_code == 303 for r in first)
@@ -324,7 +325,7 @@ def test_a_participant_added_by_hand_sees_no_codes(client: TestClient, session_f
     open_link(session_factory, experiment_id)
     with session_factory() as session:
         experiment = session.get(Experiment, experiment_id)
-        (participant,) = researcher_service.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))  # type: ignore[arg-type]
+        (participant,) = balancing.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))  # type: ignore[arg-type]
         token = participant.token
     assert 'id="decline"' not in client.get(f"/p/{token}").text
     with session_factory() as session:
@@ -426,7 +427,7 @@ def test_every_per_participant_export_carries_the_platforms_parameters(
     token_of(arrive(client, link.slug, **PROLIFIC))
     token_of(arrive(client, link.slug, PROLIFIC_PID="-2+3"))  # a spreadsheet would run it: escaped
     with session_factory() as session:
-        researcher_service.add_participants(session, experiment=session.get(Experiment, experiment_id), n=1, rng=random.Random(0))  # type: ignore[arg-type]
+        balancing.add_participants(session, experiment=session.get(Experiment, experiment_id), n=1, rng=random.Random(0))  # type: ignore[arg-type]
     for table in ("sessions", "consistency"):
         with session_factory() as session:
             text = b"".join(export.iter_csv(session, experiment_id=experiment_id, table=table)).decode()

@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.experiments import researcher as service
+from app.experiments import balancing, service
 from app.models import Experiment, Participant
 from app.participants.study import consent_summary, duration_words
 from tests.app.conftest import page_csrf
@@ -26,7 +26,7 @@ def _participant_token(session_factory: sessionmaker[Session], experiment_id: in
     with session_factory() as session:
         experiment = session.get(Experiment, experiment_id)
         assert experiment is not None
-        service.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
+        balancing.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
         return session.query(Participant).filter_by(experiment_id=experiment_id).one().token
 
 

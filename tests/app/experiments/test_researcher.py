@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions, parse_conditions
 from app.errors import Conflict, Invalid
-from app.experiments import researcher as service, uploads
+from app.experiments import balancing, forms, roster, service, uploads
 from app.models import Assignment, Experiment, Label, Participant, Run, RunStatus, SampleVideo, utcnow
 from tests.app.conftest import page_csrf
 from tests.conftest import CLASSES, add_rating_queries
@@ -177,8 +177,8 @@ def test_a_class_label_over_its_length_is_refused_where_conditions_are_parsed() 
 
 
 def test_parse_form_reports_every_problem_at_once() -> None:
-    with pytest.raises(service.FormErrors) as caught:
-        service.parse_experiment_form(experiment_form(env_id="Nope-v0", env_kwargs="{", condition_0_n_classes="99"))
+    with pytest.raises(forms.FormErrors) as caught:
+        forms.parse_experiment_form(experiment_form(env_id="Nope-v0", env_kwargs="{", condition_0_n_classes="99"))
     assert {"env_id", "env_kwargs", "condition_0"} <= set(caught.value.errors)
 
 
@@ -280,7 +280,7 @@ def test_edit_refused_after_start(researcher_client: TestClient, session_factory
         with pytest.raises(Conflict):
             service.update_experiment(
                 session, experiment=session.get(Experiment, experiment_id),  # type: ignore[arg-type]
-                data=service.parse_experiment_form(experiment_form(name="x")),
+                data=forms.parse_experiment_form(experiment_form(name="x")),
             )
 
 
@@ -289,7 +289,7 @@ def test_conditions_fixed_once_participants_exist(
 ) -> None:
     experiment_id = create(researcher_client)
     with session_factory() as session:
-        service.add_participants(session, experiment=session.get(Experiment, experiment_id), n=2, rng=random.Random(0))  # type: ignore[arg-type]
+        balancing.add_participants(session, experiment=session.get(Experiment, experiment_id), n=2, rng=random.Random(0))  # type: ignore[arg-type]
     response = edit(researcher_client, experiment_id, condition_0_n_classes="3", condition_0_class_labels="")
     assert response.status_code == 409 and "conditions can no longer change" in response.text
     assert get(session_factory, experiment_id).conditions[0]["n_classes"] == 2
@@ -305,7 +305,7 @@ def test_training_settings_fixed_once_the_trainer_took_a_run(
 ) -> None:
     experiment_id = create(researcher_client)
     with session_factory() as session:
-        service.add_participants(session, experiment=session.get(Experiment, experiment_id), n=1, rng=random.Random(0))  # type: ignore[arg-type]
+        balancing.add_participants(session, experiment=session.get(Experiment, experiment_id), n=1, rng=random.Random(0))  # type: ignore[arg-type]
         session.scalars(select(Run)).first().status = RunStatus.running.value  # type: ignore[union-attr]
         session.commit()
     response = edit(researcher_client, experiment_id, env_id="Walker2d-v5", env_kwargs="{}")
@@ -324,7 +324,7 @@ def test_clone_copies_the_configuration_not_the_participants(
     upload(researcher_client, experiment_id, real_clip.video)
     with session_factory() as session:
         experiment = session.get(Experiment, experiment_id)
-        service.add_participants(session, experiment=experiment, n=2, rng=random.Random(0))  # type: ignore[arg-type]
+        balancing.add_participants(session, experiment=experiment, n=2, rng=random.Random(0))  # type: ignore[arg-type]
         experiment.started_at = utcnow()  # type: ignore[union-attr]
         experiment.trainer_config = {"seed": 7}  # type: ignore[union-attr]
         session.commit()
@@ -495,15 +495,15 @@ def orders(session: Session, experiment: Experiment) -> Counter[tuple[str, ...]]
 def test_add_participants_balances_condition_orders(session_factory: sessionmaker[Session]) -> None:
     with session_factory() as session:
         experiment = make_experiment(session)
-        added = service.add_participants(session, experiment=experiment, n=10, rng=random.Random(1))
+        added = balancing.add_participants(session, experiment=experiment, n=10, rng=random.Random(1))
         assert len(added) == 10
         assert orders(session, experiment) == {("rating", "preference"): 5, ("preference", "rating"): 5}
-        service.add_participants(session, experiment=experiment, n=3, rng=random.Random(2))
+        balancing.add_participants(session, experiment=experiment, n=3, rng=random.Random(2))
         counts = orders(session, experiment)
         assert sum(counts.values()) == 13
         assert abs(counts[("rating", "preference")] - counts[("preference", "rating")]) <= 1
         for _ in range(5):  # one at a time, as a researcher adding latecomers
-            service.add_participants(session, experiment=experiment, n=1, rng=random.Random())
+            balancing.add_participants(session, experiment=experiment, n=1, rng=random.Random())
             counts = orders(session, experiment)
             assert abs(counts[("rating", "preference")] - counts[("preference", "rating")]) <= 1
 
@@ -513,7 +513,7 @@ def test_first_participants_order_depends_on_the_rng(session_factory: sessionmak
     with session_factory() as session:
         for seed in range(12):
             experiment = make_experiment(session)
-            service.add_participants(session, experiment=experiment, n=1, rng=random.Random(seed))
+            balancing.add_participants(session, experiment=experiment, n=1, rng=random.Random(seed))
             firsts.update(orders(session, experiment))
     assert firsts == {("rating", "preference"), ("preference", "rating")}
 
@@ -522,14 +522,14 @@ def test_three_conditions_use_every_order_evenly(session_factory: sessionmaker[S
     conditions = [RatingCondition(n_classes=2), RatingCondition(n_classes=4), PreferenceCondition()]
     with session_factory() as session:
         experiment = make_experiment(session, conditions)
-        service.add_participants(session, experiment=experiment, n=12, rng=random.Random(0))
-        assert sorted(service.order_counts(session, experiment=experiment).values()) == [2] * 6
+        balancing.add_participants(session, experiment=experiment, n=12, rng=random.Random(0))
+        assert sorted(balancing.order_counts(session, experiment=experiment).values()) == [2] * 6
 
 
 def test_add_participants_creates_waiting_runs_and_assignments(session_factory: sessionmaker[Session]) -> None:
     with session_factory() as session:
         experiment = make_experiment(session, total_steps=123_000)
-        participants = service.add_participants(session, experiment=experiment, n=4, rng=random.Random(0))
+        participants = balancing.add_participants(session, experiment=experiment, n=4, rng=random.Random(0))
         conditions = parse_conditions(experiment.conditions)
         for participant in participants:
             assert len(participant.token) >= 43  # 256 random bits, URL-safe
@@ -550,12 +550,12 @@ def test_add_participants_creates_waiting_runs_and_assignments(session_factory: 
         assert len({p.token for p in participants}) == 4
 
 
-@pytest.mark.parametrize("n", [0, -1, service.MAX_PARTICIPANTS_AT_ONCE + 1])
+@pytest.mark.parametrize("n", [0, -1, balancing.MAX_PARTICIPANTS_AT_ONCE + 1])
 def test_add_participants_refuses_bad_counts(session_factory: sessionmaker[Session], n: int) -> None:
     with session_factory() as session:
         experiment = make_experiment(session)
         with pytest.raises(Invalid):
-            service.add_participants(session, experiment=experiment, n=n, rng=random.Random(0))
+            balancing.add_participants(session, experiment=experiment, n=n, rng=random.Random(0))
         assert session.scalar(select(func.count()).select_from(Participant)) == 0
 
 
@@ -590,7 +590,7 @@ def test_pages_that_list_participants_links_are_not_stored(
     with session_factory() as session:
         experiment = session.get(Experiment, experiment_id)
         assert experiment is not None
-        service.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
+        balancing.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
     for path in (f"/experiments/{experiment_id}", f"/api/researcher/experiments/{experiment_id}/participants"):
         response = researcher_client.get(path)
         assert response.status_code == 200 and "/p/" in response.text, path
@@ -607,7 +607,7 @@ def test_participant_table_counts_labels_and_time_left(
     now = utcnow()
     with session_factory() as session:
         experiment = session.get(Experiment, experiment_id)
-        participant, other = service.add_participants(session, experiment=experiment, n=2, rng=random.Random(0))  # type: ignore[arg-type]
+        participant, other = balancing.add_participants(session, experiment=experiment, n=2, rng=random.Random(0))  # type: ignore[arg-type]
         first = participant.assignments[0]
         first.started_at, first.ends_at = now - timedelta(minutes=5), now + timedelta(minutes=25)
         participant.stage_index, participant.stage_started_at = 3, first.started_at  # consent, samples, practice, condition
@@ -618,7 +618,7 @@ def test_participant_table_counts_labels_and_time_left(
             session.add(Label(client_id=f"c{i}", query_id=query_id, participant_id=participant.id,
                               run_id=first.run_id, rating=1, **extra))
         session.commit()
-        rows = service.participant_rows(session, experiment=experiment, now=now)  # type: ignore[arg-type]
+        rows = roster.participant_rows(session, experiment=experiment, now=now)  # type: ignore[arg-type]
         row = next(r for r in rows if r.participant.id == participant.id)
         first_name = row.conditions[0].name
         assert [c.labels for c in row.conditions] == [3, 0]  # undone, skipped and practice left out

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
 from app.enrolment import enrolment
-from app.experiments import researcher as researcher_service
+from app.experiments import balancing
 from app.models import AttentionCheck, Experiment, Label, Participant, Query, utcnow
 from app.participants import flow
 from tests.conftest import add_rating_queries
@@ -79,7 +79,7 @@ def test_who_declined_or_was_turned_away_sees_no_step_count_with_a_link_or_witho
         away = enrolment.enrol(session, slug=slug, params={"PROLIFIC_PID": "p-away"}, now=utcnow()).participant
         enrolment.decline(session, participant=declined, from_stage=0, now=utcnow())
         enrolment.turn_away(session, participant=away, now=utcnow())
-        researcher_service.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
+        balancing.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
         by_hand = session.query(Participant).filter_by(experiment_id=experiment.id, external_id=None).one()
         tokens = {"declined": declined.token, "away": away.token, "by_hand": by_hand.token}
     # Added by hand, they have no decline button; should they decline through the API all the same,

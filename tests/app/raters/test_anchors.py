@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition
 from app.errors import Conflict, Invalid
-from app.experiments import researcher as researcher_service
+from app.experiments.service import clone_experiment
 from app.models import AttentionCheck, ClassAnchor, Clip, Experiment, Participant, Query, utcnow
 from app.raters import anchors, attention
 from tests.app.conftest import page_csrf
@@ -178,7 +178,7 @@ def test_the_experiment_page_adds_lists_and_removes_anchors_and_checks_and_a_clo
         assert (anchor.condition, anchor.class_index, anchor.clip_id) == ("rating-4", 2, clip_id)
         check = session.scalars(select(AttentionCheck)).one()
         assert (check.condition, check.expected_class) == ("rating-4", 0)
-        copy = researcher_service.clone_experiment(session, experiment=experiment_of(session, study))
+        copy = clone_experiment(session, experiment=experiment_of(session, study))
         copied = anchors.list_anchors(session, experiment_id=copy.id)
         assert [(a.condition, a.class_index, a.clip_id) for a in copied] == [("rating-4", 2, clip_id)]
         assert [(c.condition, c.clip_id, c.expected_class) for c in attention.list_checks(session, experiment_id=copy.id)] == [

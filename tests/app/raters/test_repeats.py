@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition
 from app.dashboard import dashboard
-from app.experiments import researcher as researcher_service
+from app.experiments import forms
 from app.export import export
 from app.models import Experiment, Label, Query, utcnow
 from app.raters import repeats
@@ -233,11 +233,11 @@ def test_an_undone_repeat_is_served_again_and_its_new_answer_counts(
 
 
 def test_the_repeat_share_is_an_experiment_setting(session_factory: sessionmaker[Session]) -> None:
-    assert researcher_service.parse_experiment_form(experiment_form(repeat_share="0.1", repeats_train="on")).repeat_share == 0.1
-    parsed = researcher_service.parse_experiment_form(experiment_form())
+    assert forms.parse_experiment_form(experiment_form(repeat_share="0.1", repeats_train="on")).repeat_share == 0.1
+    parsed = forms.parse_experiment_form(experiment_form())
     assert parsed.repeat_share == 0.0 and parsed.repeats_train is False
-    with pytest.raises(researcher_service.FormErrors) as refused:
-        researcher_service.parse_experiment_form(experiment_form(repeat_share="0.9"))
+    with pytest.raises(forms.FormErrors) as refused:
+        forms.parse_experiment_form(experiment_form(repeat_share="0.9"))
     assert "repeat_share" in refused.value.errors
 
 

@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app import cli
 from app.conditions import RatingCondition, dump_conditions
 from app.errors import Conflict
-from app.experiments import researcher
+from app.experiments.service import get_experiment, set_archived
 from app.experiments.records import assign, create_participant, create_run
 from app.migrate import alembic_config, upgrade
 from app.models import Experiment, Participant, Run, RunStatus, utcnow
@@ -161,7 +161,7 @@ def test_archiving_pauses_the_runs_and_unarchiving_resumes_those_it_paused(
     assert _claim(session_factory) == ids[0]
     with session_factory() as session:
         service.pause(session, run=service.get_run(session, ids[2]))  # the researcher's own pause
-        researcher.set_archived(session, experiment=researcher.get_experiment(session, experiment.id), archived=True)
+        set_archived(session, experiment=get_experiment(session, experiment.id), archived=True)
         assert store.let_go_reason(session, run_id=ids[0]) == "a researcher asked to pause it"
     assert [_status(session_factory, i)[:2] for i in ids] == [
         ("running", "pause"), ("paused", None), ("paused", None), ("done", None)
@@ -172,7 +172,7 @@ def test_archiving_pauses_the_runs_and_unarchiving_resumes_those_it_paused(
             service.resume(session, run=service.get_run(session, ids[1]))  # restore the experiment first
     assert _claim(session_factory) is None
     with session_factory() as session:
-        researcher.set_archived(session, experiment=researcher.get_experiment(session, experiment.id), archived=False)
+        set_archived(session, experiment=get_experiment(session, experiment.id), archived=False)
     assert [_status(session_factory, i)[0] for i in ids] == ["queued", "queued", "paused", "done"]
 
 
@@ -262,7 +262,7 @@ def _held_by_worker(session_factory: sessionmaker[Session]) -> tuple[int, int]:
     assert _claim(session_factory, "w1") == run_id
     with session_factory() as session:
         beat(session, worker_id="w1", run_id=run_id, beat_s=60.0)
-        researcher.set_archived(session, experiment=researcher.get_experiment(session, experiment_id), archived=True)
+        set_archived(session, experiment=get_experiment(session, experiment_id), archived=True)
     return experiment_id, run_id
 
 
