@@ -20,7 +20,7 @@ from app.main import create_app
 from app.models import Experiment, ExportRecord, ResearcherAccount
 from app.settings import Settings
 from tests.app.conftest import login, page_csrf
-from tests.app.experiments.test_researcher import create as create_experiment
+from tests.app.experiments.test_forms import create as create_experiment
 
 ROOT = Path(__file__).resolve().parents[3]
 

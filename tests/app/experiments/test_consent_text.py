@@ -13,7 +13,7 @@ from app.experiments import balancing, service
 from app.models import Experiment, Participant
 from app.participants.study import consent_summary, duration_words
 from tests.app.conftest import page_csrf
-from tests.app.experiments.test_researcher import create, edit, experiment_form, get
+from tests.app.experiments.test_forms import create, edit, experiment_form, get
 
 CONSENT = (
     "Approved by the **University Ethics Board** (ref. ERC-2024-117).\n\n"

@@ -21,7 +21,7 @@ from app.models import Experiment, Run
 from app.settings import Settings
 from run_settings.run import run_config_from_experiment
 from tests.app.conftest import page_csrf
-from tests.app.experiments.test_researcher import count, create, experiment_form, get
+from tests.app.experiments.test_forms import count, create, experiment_form, get
 
 ROOT = Path(__file__).resolve().parents[3]
 EXAMPLE = ROOT / "examples" / "paper-study.yaml"

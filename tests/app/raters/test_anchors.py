@@ -17,7 +17,7 @@ from app.experiments.service import clone_experiment
 from app.models import AttentionCheck, ClassAnchor, Clip, Experiment, Participant, Query, utcnow
 from app.raters import anchors, attention
 from tests.app.conftest import page_csrf
-from tests.app.experiments.test_researcher import mp4_header_then_html
+from tests.app.experiments.test_uploads import mp4_header_then_html
 from tests.conftest import CLASSES, Study, make_study
 from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData

@@ -19,7 +19,7 @@ from app.export import export
 from app.models import Experiment, Label, Query, utcnow
 from app.raters import repeats
 from app.raters.agreement import retest_agreement
-from tests.app.experiments.test_researcher import experiment_form
+from tests.app.experiments.test_forms import experiment_form
 from tests.conftest import CLASSES, make_study
 from trainer import store
 from trainer.rl.render import EncodedClip

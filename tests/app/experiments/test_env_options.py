@@ -1,5 +1,5 @@
-"""What an experiment may hold: env options checked against the env's signature, and no NUL in
-any text, the same from the web form and from the CLI's experiment file."""
+"""Env options checked against the env's signature (names, types, ranges, nesting), the same from
+the web form and from the CLI's experiment file; and the envs a study may use."""
 
 from __future__ import annotations
 
@@ -12,14 +12,13 @@ import gymnasium
 import pytest
 import yaml
 from fastapi.testclient import TestClient
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app import cli
 from app.experiments.env_options import env_kwargs_problem
-from app.models import Experiment, SampleVideo
+from app.models import Experiment
 from tests.app.conftest import page_csrf
-from tests.app.experiments.test_researcher import create, experiment_form
+from tests.app.experiments.test_forms import SPEC, count, create, create_from_file, experiment_form, get, post_form
+
 
 # Each is refused, with a message naming the option.
 BAD_OPTIONS = [
@@ -37,6 +36,8 @@ BAD_OPTIONS = [
     ({"default_camera_config": {"distance": 3, "zoom": 2}}, 'option default_camera_config has no key "zoom"'),
     ({"default_camera_config": {"lookat": [0, 0, "up"]}}, 'key "lookat" item 3 must be a number'),
 ]
+
+
 GOOD_OPTIONS = [
     {},
     {"terminate_when_unhealthy": False, "ctrl_cost_weight": 0.01, "frame_skip": 4, "forward_reward_weight": 2},
@@ -66,25 +67,15 @@ def test_unannotated_envs_are_checked_by_their_defaults_and_unions_by_each_membe
     assert "must be a whole number or text, not [1]" in (env_kwargs_problem("Ant-v5", ant, {"main_body": [1]}) or "")
 
 
-def _count(session_factory: sessionmaker[Session]) -> int:
-    with session_factory() as session:
-        return session.scalar(select(func.count(Experiment.id))) or 0
-
-
-def _post_form(client: TestClient, **overrides: str) -> Any:
-    token = page_csrf(client, "/experiments/new")
-    return client.post("/experiments/new", data={"csrf_token": token, **experiment_form(**overrides)})
-
-
 @pytest.mark.parametrize(("options", "message"), BAD_OPTIONS[:5])
 def test_the_form_refuses_a_bad_env_option_with_a_422_naming_it(
     researcher_client: TestClient, session_factory: sessionmaker[Session], options: dict[str, Any], message: str
 ) -> None:
-    response = _post_form(researcher_client, env_kwargs=json.dumps(options))
+    response = post_form(researcher_client, env_kwargs=json.dumps(options))
     assert response.status_code == 422, response.text
     assert 'id="env_kwargs-error"' in response.text
     assert message in html.unescape(response.text)
-    assert _count(session_factory) == 0
+    assert count(session_factory, Experiment) == 0
 
 
 # Of the right type but out of range: the env would fail or run absurdly (issue #28).
@@ -101,7 +92,7 @@ def test_the_form_refuses_an_env_option_out_of_range_on_create_and_edit(
     researcher_client: TestClient, session_factory: sessionmaker[Session], options: dict[str, Any], message: str
 ) -> None:
     experiment_id = create(researcher_client, env_id="HalfCheetah-v5", env_kwargs="{}")
-    created = _post_form(researcher_client, env_id="HalfCheetah-v5", env_kwargs=json.dumps(options))
+    created = post_form(researcher_client, env_id="HalfCheetah-v5", env_kwargs=json.dumps(options))
     token = page_csrf(researcher_client, f"/experiments/{experiment_id}")
     form = experiment_form(env_id="HalfCheetah-v5", env_kwargs=json.dumps(options))
     edited = researcher_client.post(f"/experiments/{experiment_id}/edit", data={"csrf_token": token, **form})
@@ -109,7 +100,7 @@ def test_the_form_refuses_an_env_option_out_of_range_on_create_and_edit(
         assert response.status_code == 422, response.text[:500]
         assert 'id="env_kwargs-error"' in response.text
         assert message in html.unescape(response.text)
-    assert _count(session_factory) == 1
+    assert count(session_factory, Experiment) == 1
     with session_factory() as session:
         assert session.get(Experiment, experiment_id).env_kwargs == {}
 
@@ -125,52 +116,10 @@ def test_deeply_nested_env_options_are_a_422_not_a_500(
     researcher_client: TestClient, session_factory: sessionmaker[Session], depth: int
 ) -> None:
     deep = '{"ctrl_cost_weight": ' + "[" * depth + "]" * depth + "}"
-    response = _post_form(researcher_client, env_kwargs=deep)
+    response = post_form(researcher_client, env_kwargs=deep)
     assert response.status_code == 422, response.text
     assert 'id="env_kwargs-error"' in response.text
-    assert _count(session_factory) == 0
-
-
-@pytest.mark.parametrize(
-    ("overrides", "field"),
-    [
-        ({"name": "Hopper\x00backflip"}, "name"),
-        ({"instructions": "Make it \x00flip."}, "instructions"),
-        ({"condition_0_class_labels": "bad\x00, good"}, "conditions"),
-        ({"env_kwargs": '{"xml_file": "hopper.xml\\u0000"}'}, "env_kwargs"),
-    ],
-)
-def test_the_form_refuses_nul_in_any_text(
-    researcher_client: TestClient, session_factory: sessionmaker[Session], overrides: dict[str, str], field: str
-) -> None:
-    response = _post_form(researcher_client, **overrides)
-    assert response.status_code == 422, response.text
-    assert f'id="{field}-error"' in response.text and "NUL" in response.text
-    assert _count(session_factory) == 0
-
-
-@pytest.fixture
-def cli_env(settings: Any, monkeypatch: pytest.MonkeyPatch) -> Any:
-    monkeypatch.setenv("DATABASE_URL", settings.database_url)
-    return settings
-
-
-SPEC = {
-    "name": "Hopper backflip", "env_id": "Hopper-v5", "conditions": [{"kind": "preference"}],
-}
-
-
-def _create_from_file(
-    tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str], suffix: str = ".json"
-) -> tuple[int, str]:
-    path = tmp_path / f"experiment{suffix}"
-    path.write_text(text, encoding="utf-8")
-    code = cli.main(["experiments", "create", "--file", str(path)])
-    out, err = capsys.readouterr()
-    assert "Traceback" not in err
-    if code != 0:
-        assert out == ""
-    return code, err
+    assert count(session_factory, Experiment) == 0
 
 
 @pytest.mark.parametrize(("options", "message"), BAD_OPTIONS)
@@ -179,10 +128,10 @@ def test_the_cli_refuses_a_bad_env_option_with_the_form_s_message(
     options: dict[str, Any], message: str,
 ) -> None:
     text = yaml.safe_dump({**SPEC, "env_kwargs": options})  # NaN as .nan, 1e300 as 1.0e+300: YAML's numbers
-    code, err = _create_from_file(tmp_path, text, capsys, suffix=".yaml")
+    code, err = create_from_file(tmp_path, text, capsys, suffix=".yaml")
     assert code == 2
     assert message in err, err
-    assert _count(session_factory) == 0
+    assert count(session_factory, Experiment) == 0
 
 
 @pytest.mark.parametrize(("depth", "message"), [(200, "must be a number"), (5000, "nested far too deep")])
@@ -191,36 +140,13 @@ def test_the_cli_refuses_deeply_nested_options(
     depth: int, message: str,
 ) -> None:
     text = json.dumps(SPEC)[:-1] + ', "env_kwargs": {"ctrl_cost_weight": ' + "[" * depth + "]" * depth + "}}"
-    code, err = _create_from_file(tmp_path, text, capsys)
+    code, err = create_from_file(tmp_path, text, capsys)
     assert code == 2 and message in err, err
-    assert _count(session_factory) == 0
+    assert count(session_factory, Experiment) == 0
 
 
-@pytest.mark.parametrize(
-    "fields",
-    [{"name": "a\x00b"}, {"instructions": "x\x00"}, {"conditions": [{"kind": "rating", "n_classes": 2,
-                                                                       "class_labels": ["bad\x00", "good"]}]}],
-)
-def test_the_cli_refuses_nul_in_any_text(
-    cli_env: Any, session_factory: sessionmaker[Session], tmp_path: Path, capsys: pytest.CaptureFixture[str],
-    fields: dict[str, Any],
+def test_the_papers_deepmind_control_walker_can_be_studied(
+    researcher_client: TestClient, session_factory: sessionmaker[Session]  # noqa: F811
 ) -> None:
-    code, err = _create_from_file(tmp_path, json.dumps({**SPEC, **fields}), capsys)
-    assert code == 2 and "NUL" in err, err
-    assert _count(session_factory) == 0
-
-
-def test_a_sample_video_caption_with_nul_is_a_422_and_stores_nothing(
-    researcher_client: TestClient, session_factory: sessionmaker[Session], real_clip: Any
-) -> None:
-    experiment_id = create(researcher_client)
-    token = page_csrf(researcher_client, f"/experiments/{experiment_id}")
-    response = researcher_client.post(
-        f"/experiments/{experiment_id}/samples",
-        data={"csrf_token": token, "desired": "desired", "caption": "a clean\x00 backflip"},
-        files={"video": ("a.mp4", real_clip.video, "video/mp4")},
-        follow_redirects=False,
-    )
-    assert response.status_code == 422 and "NUL" in response.text
-    with session_factory() as session:
-        assert session.scalar(select(func.count(SampleVideo.id))) == 0
+    experiment_id = create(researcher_client, env_id="dm_control/walker-walk-v0", env_kwargs="{}")
+    assert get(session_factory, experiment_id).env_id == "dm_control/walker-walk-v0"
