@@ -37,10 +37,10 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from sqlalchemy.orm import Session
 
-from app.accounts import accounts
+from app.accounts import service as accounts
 from app.conditions import parse_conditions
 from app.db import make_engine, make_session_factory
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import ServiceError
 from app.experiments import balancing, env_options, forms, overview, roster
 from app.experiments.service import all_experiments, create_experiment, get_experiment
@@ -279,23 +279,23 @@ def _experiment_id(text: str | None) -> int:
 def export(settings: Settings, session: Session, args: argparse.Namespace) -> int:
     """Every table as a CSV file in a folder, streamed as the web export is, all as of one moment;
     or, as `export dataset EXPERIMENT`, the study as datasets (export_dataset)."""
-    from app.export import export as export_service
+    from app.export import tables as export_tables
 
     if args.experiment == "dataset":
         return export_dataset(session, args)
     if args.dataset_experiment is not None or args.conditions is not None:
         raise InputError("a second id and --conditions go with `export dataset EXPERIMENT` only")
     args.experiment = _experiment_id(args.experiment)
-    export_service.check_export(session, experiment_id=args.experiment)
+    export_tables.check_export(session, experiment_id=args.experiment)
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"cannot make the folder {out}: {exc}") from None
     now = utcnow()
-    for table in export_service.TABLES:
+    for table in export_tables.TABLES:
         with (out / f"{table}.csv").open("wb") as f:
-            for chunk in export_service.iter_csv(session, experiment_id=args.experiment, table=table, now=now):
+            for chunk in export_tables.iter_csv(session, experiment_id=args.experiment, table=table, now=now):
                 f.write(chunk)
         print(out / f"{table}.csv")
     # The experiment page's export log says who took the data: from the shell, the login user.

@@ -24,7 +24,7 @@ from app.enrolment import routes as enrolment_routes
 from app.errors import ErrorCode, ServiceError, error_body
 from app.experiments import routes as experiments_routes
 from app.experiments.uploads import MAX_SAMPLE_BYTES
-from app.export import export as export_service
+from app.export import tables as export_tables
 from app.export import routes as export_routes
 from app.middleware import BodySizeLimit, JsonBodyCheck, SecurityHeaders
 from app.participants import pages as participant_pages
@@ -97,7 +97,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.session_factory = make_session_factory(app.state.engine)
     app.state.templates = Jinja2Templates(directory=str(FRONTEND / "templates"))
     # The export links on the researcher's pages name the service's tables, so they cannot drift.
-    app.state.templates.env.globals["export_tables"] = export_service.TABLES
+    app.state.templates.env.globals["export_tables"] = export_tables.TABLES
     auth.install(app)  # researcher login: signing key, account, handlers, csrf_field() in templates
     clips_routes.install(app)  # the clip URL key; clip_url() in templates
     install_error_handlers(app)

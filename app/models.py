@@ -234,7 +234,7 @@ class Participant(Base):
     stage_index: Mapped[int] = mapped_column(Integer, default=0)
     stage_started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
-    # Self-enrolled through the experiment's link (app.enrolment.enrolment): the recruiting
+    # Self-enrolled through the experiment's link (app.enrolment.service): the recruiting
     # platform's id for them (e.g. PROLIFIC_PID) and the URL parameters it sent; None when
     # added by the researcher. One participant per external id: the constraint settles races.
     external_id: Mapped[str | None] = mapped_column(String(200), nullable=True)

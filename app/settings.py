@@ -49,7 +49,7 @@ class Settings(BaseSettings):
         default=None,
         description="The password of the account `researcher`; without it one is generated and printed once.",
     )
-    # --- sessions and login (app.accounts.auth, app.accounts.accounts, app.accounts.login_limit) ---
+    # --- sessions and login (app.accounts.auth, app.accounts.service, app.accounts.login_limit) ---
     session_idle_minutes: float = Field(
         default=120.0, gt=0, description="A researcher session ends after this long without a request."
     )

@@ -130,7 +130,7 @@ class EarlyEnd(str, enum.Enum):
     """Why a timed condition ended before its time (Assignment.ended_early; None: it ran its time,
     or it is still going on). Set where it ends (app.participants.clock.cut_short): a `run_*` cause
     when its run had ended with no clip left for them (clock.end_dry, at their next request for
-    one), `turned_away` when they were sent away over capacity (app.enrolment.enrolment). A
+    one), `turned_away` when they were sent away over capacity (app.enrolment.service). A
     condition that stands still for want of clips (no worker yet, a worker lost, a run paused) has
     not ended: its clock waits, and it gets its time once clips come."""
 

@@ -13,7 +13,7 @@ Templates get ``csrf_field(request)`` (a hidden input) and ``csrf_token(request)
 
 The cookie holds a JSON payload and its HMAC-SHA256 under a key kept in ``ServerSecret``, so
 every web process signs and checks alike. A logged-in cookie names a row of
-``researcher_session`` (app.accounts.accounts), so the server can end it: logout, "log out
+``researcher_session`` (app.accounts.service), so the server can end it: logout, "log out
 everywhere", a password change, a disabled account, the idle and absolute time-outs. Each
 researcher has a named account (``python -m app researchers add NAME``); the password of the
 account ``researcher`` comes from ``RESEARCHER_PASSWORD`` or, on the first start without one, is
@@ -44,7 +44,7 @@ from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app import pages
-from app.accounts import accounts
+from app.accounts import service as accounts
 from app.accounts.login_limit import LoginLimits
 from app.accounts.passwords import b64 as _b64
 from app.accounts.passwords import hash_password, verify_password

@@ -25,7 +25,7 @@ from sqlalchemy import delete, select
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
-from app.accounts.accounts import find_account, is_known_address
+from app.accounts.service import find_account, is_known_address
 from app.accounts.passwords import verify_or_waste
 from app.models import LoginThrottle, ResearcherAccount
 from app.settings import Settings

@@ -7,7 +7,8 @@ from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, Response
 
 from app import pages
-from app.accounts import accounts, auth, login_limit
+from app.accounts import auth, login_limit
+from app.accounts import service as accounts
 from app.accounts.auth import ResearcherCsrfDep
 from app.deps import SessionDep
 from app.models import utcnow

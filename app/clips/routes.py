@@ -16,7 +16,7 @@ from sqlalchemy.exc import OperationalError, ProgrammingError
 
 from app.accounts import auth
 from app.accounts.auth import ResearcherDep
-from app.clips import clips as clip_service
+from app.clips import service as clip_service
 from app.deps import SessionDep
 from app.participants.labelling import get_participant
 

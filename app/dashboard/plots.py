@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from app.dashboard.dashboard import AssignmentRate, ClassCount
+    from app.dashboard.service import AssignmentRate, ClassCount
 
 _lock = threading.Lock()
 
@@ -102,7 +102,7 @@ def class_distribution(classes: Sequence[ClassCount]) -> str:
 
 
 def preference_distribution(answers: dict[str, int]) -> str:
-    from app.dashboard.dashboard import PREFERENCE_TITLES
+    from app.dashboard.service import PREFERENCE_TITLES
 
     return bars(
         [PREFERENCE_TITLES.get(k, k) for k in answers], list(answers.values()), title="Preference answers"

@@ -5,7 +5,7 @@ JSON:   GET /api/experiments/{id}/dashboard, GET /api/runs/{id}/dashboard (what 
 Plots:  GET /experiments/{id}/plots/labels_per_minute.svg, GET /runs/{id}/plots/{name}.svg
         with name one of feedback, reward_model, return
 
-Every route needs a researcher login. The numbers come from app.dashboard.dashboard (SQL
+Every route needs a researcher login. The numbers come from app.dashboard.service (SQL
 aggregates), the pictures from app.dashboard.plots (matplotlib, SVG).
 """
 
@@ -18,7 +18,7 @@ from fastapi.responses import HTMLResponse
 
 from app import pages
 from app.accounts.auth import ResearcherDep
-from app.dashboard import dashboard as service
+from app.dashboard import service
 from app.dashboard import plots
 from app.deps import SessionDep
 from app.errors import NotFound

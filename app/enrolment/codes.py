@@ -1,6 +1,6 @@
 """Which code a self-enrolled participant's last page shows, and storing it when they reach it.
 
-Apart from app.enrolment.enrolment, which builds on the participant's flow: the flow records the
+Apart from app.enrolment.service, which builds on the participant's flow: the flow records the
 code when a participant enters the last stage (app.participants.flow.enter_stage), so this
 module must not import the flow.
 """

@@ -1,5 +1,5 @@
 """Self-enrolment: the link a recruiting platform sends people to, declining consent, and the
-researcher's controls of the link (on the experiment page). The work is in app.enrolment.enrolment.
+researcher's controls of the link (on the experiment page). The work is in app.enrolment.service.
 
 GET  /join/{slug}?PROLIFIC_PID=...           -> 303 to the participant's own page /p/{token}
 POST /p/{token}/decline                      (form: from_stage) -> 303 back to /p/{token}
@@ -15,7 +15,7 @@ from fastapi.responses import HTMLResponse, Response
 from app import pages
 from app.accounts.auth import ResearcherCsrfDep
 from app.deps import SessionDep, WriterSessionDep
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import Invalid, ServiceError
 from app.experiments import routes as experiment_pages
 from app.experiments.service import get_experiment

@@ -15,11 +15,11 @@ from fastapi.responses import HTMLResponse, Response
 from starlette.datastructures import UploadFile
 
 from app import pages
-from app.accounts import accounts
+from app.accounts import service as accounts
 from app.accounts.auth import ResearcherCsrfDep, ResearcherDep
 from app.conditions import MAX_CLASSES, parse_conditions
 from app.deps import SessionDep
-from app.enrolment import enrolment as enrolment_service
+from app.enrolment import service as enrolment_service
 from app.errors import Conflict, ErrorCode, Invalid, ServiceError
 from app.experiments import balancing, editable, forms, overview, roster, samples, service, uploads
 from app.markdown import render_markdown

@@ -8,8 +8,8 @@
     DIR/minari/<id>/       each labelled segment an episode; with MINARI_DATASETS_PATH=DIR/minari,
                            `minari.load_dataset(<id>)` reads it
 
-The label columns are labels.csv's (app.export.export `_label_rows`) and the platform ids are
-sessions.csv's (app.enrolment.enrolment `export_values`): one definition of each. Rows are read
+The label columns are labels.csv's (app.export.tables `_label_rows`) and the platform ids are
+sessions.csv's (app.enrolment.service `export_values`): one definition of each. Rows are read
 in batches and written as they are read, so no whole study is held in memory. Both libraries
 are the optional extra `rbrl-studio[datasets]`; without them `MissingExtra` (HTTP 501) says so.
 
@@ -40,9 +40,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, aliased
 
 from app.arrays import array_from_bytes
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import ErrorCode, Invalid, ServiceError
-from app.export import export
+from app.export import tables
 from app.models import Clip, Experiment, Label, Participant, Query, Segment, utcnow
 from app.vocabulary import condition_name
 
@@ -118,7 +118,7 @@ _SPLIT = {"clip_ids": ("clip_id_a", "clip_id_b"), "segment_ids": ("segment_id_a"
 
 def _columns(enrolled: list[str]) -> list[str]:
     columns: list[str] = []
-    for c in export.LABEL_COLUMNS:
+    for c in tables.LABEL_COLUMNS:
         columns += _SPLIT.get(c, (c,))
     columns += enrolled
     columns += ["episode_a", "episode_b"]
@@ -177,12 +177,12 @@ def _people(session: Session, experiment_id: int, enrolled: list[str]) -> dict[s
 
 
 def _records(
-    session: Session, ctx: export._Context, runs: set[int], enrolled: list[str], episodes: dict[int, int]
+    session: Session, ctx: tables._Context, runs: set[int], enrolled: list[str], episodes: dict[int, int]
 ) -> Iterator[dict[str, Any]]:
     """One dict per label, in label order, batch by batch."""
     people = _people(session, ctx.experiment.id, enrolled)
-    for batch in export._label_rows(session, ctx):
-        rows = [dict(zip(export.LABEL_COLUMNS, row)) for row in batch]
+    for batch in tables._label_rows(session, ctx):
+        rows = [dict(zip(tables.LABEL_COLUMNS, row)) for row in batch]
         rows = [r for r in rows if r["run_id"] in runs]
         arrays = _arrays(session, {i for r in rows for i in _segment_ids(r["segment_ids"]) if i is not None})
         for row in rows:
@@ -272,8 +272,8 @@ def _write_minari(
     meaningful = experiment.ground_truth_meaningful
     dataset: Any = None
     try:
-        for start in range(0, max(len(segment_ids), 1), export.CHUNK_ROWS):
-            chunk = segment_ids[start : start + export.CHUNK_ROWS]
+        for start in range(0, max(len(segment_ids), 1), tables.CHUNK_ROWS):
+            chunk = segment_ids[start : start + tables.CHUNK_ROWS]
             arrays = _arrays(session, set(chunk))
             buffers = [_episode(minari, env, arrays[i]) for i in chunk]
             if dataset is None:
@@ -348,7 +348,7 @@ tags:
 
 # {experiment.name}: people's feedback on agent behaviour
 
-Experiment {experiment.id} of an RbRL studio study, exported {export.format_value(now)}:
+Experiment {experiment.id} of an RbRL studio study, exported {tables.format_value(now)}:
 {written.labels} labels of the conditions {", ".join(f"`{c}`" for c in conditions)}, on {written.episodes} segments.
 
 - Environment: `{experiment.env_id}`, gymnasium {gymnasium.__version__}
@@ -424,7 +424,7 @@ def _pending_records(key: str) -> Iterator[dict[str, Any]]:
     yield from _PENDING[key]()
 
 
-def _chosen_runs(ctx: export._Context, conditions: Sequence[str] | None) -> tuple[list[str], set[int]]:
+def _chosen_runs(ctx: tables._Context, conditions: Sequence[str] | None) -> tuple[list[str], set[int]]:
     names = {run_id: condition_name(r.feedback_kind, r.n_classes) for run_id, r in ctx.runs.items()}
     known = [condition_name(c["kind"], c.get("n_classes")) for c in ctx.experiment.conditions]
     chosen = list(conditions) if conditions else known
@@ -441,7 +441,7 @@ def write_dataset(
     """Write the experiment's labels (of `conditions`, default all) and segments under `out`."""
     datasets, minari = require_libraries()
     now = now or utcnow()
-    ctx = export._context(session, experiment_id, now)
+    ctx = tables._context(session, experiment_id, now)
     chosen, runs = _chosen_runs(ctx, conditions)
     out.mkdir(parents=True, exist_ok=True)
     segment_ids = _labelled_segments(session, runs)

@@ -5,7 +5,7 @@ GET /experiments/{id}/export.zip           all of them, labels.csv ... metrics.c
 GET /experiments/{id}/export/dataset.zip   the study as datasets (app.export.feedback_dataset), built
                                            in a temporary folder first; ?conditions=rating-4,...
 
-The CSV exports stream: rows are read in batches and sent as they are written (app.export.export).
+The CSV exports stream: rows are read in batches and sent as they are written (app.export.tables).
 Each export is logged with the researcher who made it (shown on the experiment's page).
 The stream reads through its own session, opened when the body starts and closed when it
 ends, since the request's session may be closed before a streamed body is sent.
@@ -23,11 +23,10 @@ from fastapi.responses import FileResponse, StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.background import BackgroundTask
 
-from app.accounts import accounts
+from app.accounts import service as accounts
 from app.accounts.auth import ResearcherDownloadDep
 from app.deps import SessionDep
-from app.export import export as service
-from app.export import feedback_dataset
+from app.export import feedback_dataset, tables
 from app.models import utcnow
 
 router = APIRouter()
@@ -50,17 +49,17 @@ def _headers(filename: str) -> dict[str, str]:
 def export_table(
     experiment_id: int, table: str, request: Request, db: SessionDep, researcher: ResearcherDownloadDep
 ) -> StreamingResponse:
-    experiment = service.check_export(db, experiment_id=experiment_id, table=table)
+    experiment = tables.check_export(db, experiment_id=experiment_id, table=table)
     now = utcnow()
     accounts.record_export(db, experiment_id=experiment_id, researcher_id=researcher.id, what=table, now=now)
     body = _body(
         request.app.state.session_factory,
-        lambda session: service.iter_csv(session, experiment_id=experiment_id, table=table, now=now),
+        lambda session: tables.iter_csv(session, experiment_id=experiment_id, table=table, now=now),
     )
     return StreamingResponse(
         body,
         media_type="text/csv; charset=utf-8",
-        headers=_headers(service.filename(experiment, table, now) + ".csv"),
+        headers=_headers(tables.filename(experiment, table, now) + ".csv"),
     )
 
 
@@ -68,15 +67,15 @@ def export_table(
 def export_zip(
     experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherDownloadDep
 ) -> StreamingResponse:
-    experiment = service.check_export(db, experiment_id=experiment_id)
+    experiment = tables.check_export(db, experiment_id=experiment_id)
     now = utcnow()
     accounts.record_export(db, experiment_id=experiment_id, researcher_id=researcher.id, what="zip", now=now)
     body = _body(
         request.app.state.session_factory,
-        lambda session: service.iter_zip(session, experiment_id=experiment_id, now=now),
+        lambda session: tables.iter_zip(session, experiment_id=experiment_id, now=now),
     )
     return StreamingResponse(
-        body, media_type="application/zip", headers=_headers(service.filename(experiment, "all", now) + ".zip")
+        body, media_type="application/zip", headers=_headers(tables.filename(experiment, "all", now) + ".zip")
     )
 
 
@@ -87,7 +86,7 @@ def export_dataset(
     """The study as datasets (app.export.feedback_dataset), built in a temporary folder and sent as
     one zip; `?conditions=rating-4,preference` to choose. 501 without the `datasets` extra."""
     feedback_dataset.require_libraries()
-    experiment = service.check_export(db, experiment_id=experiment_id)
+    experiment = tables.check_export(db, experiment_id=experiment_id)
     chosen = [c.strip() for c in conditions.split(",") if c.strip()] if conditions else None
     now = utcnow()
     folder = Path(tempfile.mkdtemp(prefix="rbrl-dataset-"))
@@ -101,6 +100,6 @@ def export_dataset(
         raise
     accounts.record_export(db, experiment_id=experiment_id, researcher_id=researcher.id, what="dataset", now=now)
     return FileResponse(
-        archive, media_type="application/zip", headers=_headers(service.filename(experiment, "dataset", now) + ".zip"),
+        archive, media_type="application/zip", headers=_headers(tables.filename(experiment, "dataset", now) + ".zip"),
         background=BackgroundTask(shutil.rmtree, folder, ignore_errors=True),
     )  # fmt: skip

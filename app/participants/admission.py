@@ -2,7 +2,7 @@
 
 While waiting, the page shows their place in line and an estimated wait (`wait_info`). A
 self-enrolled participant who waited longer than the link's max_wait_minutes before giving any
-label (practice included) is turned away with its "study is full right now" code (app.enrolment.enrolment).
+label (practice included) is turned away with its "study is full right now" code (app.enrolment.service).
 A condition's clock, which stands still while they wait, is app.participants.clock.
 """
 

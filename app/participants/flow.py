@@ -88,7 +88,7 @@ LeftAs = Literal["declined", "full"]
 
 def left_as(*, declined_at: datetime | None, turned_away_at: datetime | None) -> LeftAs | None:
     """Why a participant left the study before its end: they declined consent, or were turned away
-    because it was full (app.enrolment.enrolment); None while they take part or finished it."""
+    because it was full (app.enrolment.service); None while they take part or finished it."""
     if turned_away_at is not None:
         return "full"
     if declined_at is not None:
@@ -97,7 +97,7 @@ def left_as(*, declined_at: datetime | None, turned_away_at: datetime | None) ->
 
 
 def has_left(participant: Participant) -> bool:
-    """Declined consent or turned away (app.enrolment.enrolment): their page is the last one, whatever the stage."""
+    """Declined consent or turned away (app.enrolment.service): their page is the last one, whatever the stage."""
     return left_as(declined_at=participant.declined_at, turned_away_at=participant.turned_away_at) is not None
 
 
@@ -235,7 +235,7 @@ def start(session: Session, *, participant: Participant, now: datetime) -> None:
         else:
             participant.stage_started_at = now
     if has_left(participant):
-        return  # declined or turned away (app.enrolment.enrolment): nobody will label their runs
+        return  # declined or turned away (app.enrolment.service): nobody will label their runs
     run_ids = [a.run_id for a in _assignments(session, participant)]
     session.execute(
         update(Run).where(Run.id.in_(run_ids), Run.status == RunStatus.waiting.value).values(status=RunStatus.queued.value)

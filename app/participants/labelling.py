@@ -206,7 +206,7 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
     if not served:
         since = participant.stage_started_at if target.practice else target.assignment.paused_since
         if admission.should_turn_away(session, participant=participant, since=since, now=now):
-            from app.enrolment.enrolment import turn_away  # enrolment builds on the flow, as this does
+            from app.enrolment.service import turn_away  # enrolment builds on the flow, as this does
 
             turn_away(session, participant=participant, now=now)
             check_in_study(participant)  # raises: the page goes to the last page, with the full code, at once

@@ -9,7 +9,7 @@ from fastapi.responses import HTMLResponse
 from app import pages
 from app import questionnaire as questionnaires
 from app.deps import SessionDep, WriterSessionDep
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import Gone, NotFound
 from app.markdown import render_markdown
 from app.middleware import NO_STORE, no_store

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 
-from app.clips.clips import participant_clip_url
+from app.clips.service import participant_clip_url
 from app.clips.routes import ClipKeyDep
 from app.deps import SessionDep, WriterSessionDep
 from app.middleware import NO_STORE, no_store

@@ -13,7 +13,7 @@ reward model and is not a label given (counter, dashboard, export, trainer). It 
 it gives the known answer (`passes`); a skip, "equally good" or "can't tell" does not. With
 the experiment's `attention_min_pass_rate` set, a participant who answered checks and passed
 fewer than that share *failed* them: their last page shows the enrolment link's
-failed-check code (app.enrolment.enrolment.completion).
+failed-check code (app.enrolment.service.completion).
 
 Checks are part of the study's set-up: added and removed only until the experiment starts, like
 sample videos, and copied by a clone. The clips may come from any experiment on the same

@@ -19,7 +19,7 @@ down_revision = "0007"
 branch_labels = None
 depends_on = None
 
-# The URL parameters that name a platform session (app.enrolment.enrolment.SESSION_PARAMETERS).
+# The URL parameters that name a platform session (app.enrolment.service.SESSION_PARAMETERS).
 _SESSION_PARAMETERS = ("SESSION_ID", "assignmentId")
 
 

@@ -53,7 +53,7 @@ def _cause(
     turned_away_at: datetime | None, run_status: str,
 ) -> str | None:
     if turned_away_at is not None and finished_at == turned_away_at:
-        return "turned_away"  # the turn-away finished it (app.enrolment.enrolment.turn_away)
+        return "turned_away"  # the turn-away finished it (app.enrolment.service.turn_away)
     active_s = (ends_at - started_at).total_seconds() - (paused_s or 0.0)
     if active_s >= minutes * 60 - _TOLERANCE_S:
         return None

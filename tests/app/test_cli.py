@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app import __main__ as app_main
 from app import cli
-from app.export import export as export_service
+from app.export import tables
 from app.models import Assignment, Experiment, Label, Participant, Run, utcnow
 from app.participants import flow
 from app.settings import Settings
@@ -107,8 +107,8 @@ def test_export_writes_every_table_as_the_web_export_does(
 ) -> None:
     code, out, _ = run_cli(capsys, "export", str(study.experiment_id), "--out", str(tmp_path / "csv"))
     assert code == 0
-    assert [line[0] for line in out] == [str(tmp_path / "csv" / f"{t}.csv") for t in export_service.TABLES]
-    for table in export_service.TABLES:
+    assert [line[0] for line in out] == [str(tmp_path / "csv" / f"{t}.csv") for t in tables.TABLES]
+    for table in tables.TABLES:
         web = researcher_client.get(f"/experiments/{study.experiment_id}/export/{table}.csv")
         assert (tmp_path / "csv" / f"{table}.csv").read_bytes() == web.content
 
@@ -116,7 +116,7 @@ def test_export_writes_every_table_as_the_web_export_does(
 def test_an_export_from_the_shell_is_in_the_experiments_export_log(
     env: Settings, study, session_factory: sessionmaker[Session], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from app.accounts.accounts import export_history
+    from app.accounts.service import export_history
 
     code, _, _ = run_cli(capsys, "export", str(study.experiment_id), "--out", str(tmp_path / "csv"))
     assert code == 0

@@ -14,7 +14,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.models import Experiment, Participant, SampleVideo, utcnow
 from tests.browser.conftest import TIMEOUT_MS, labels_of, open_page
 from tests.conftest import CLASSES, add_rating_queries

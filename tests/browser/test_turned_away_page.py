@@ -10,7 +10,7 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.models import EnrolmentLink, Experiment, utcnow
 from tests.browser.conftest import TIMEOUT_MS, open_page
 from tests.browser.test_enrolment_pages import COMPLETE, PROLIFIC, consent, join_path, participant, stub_platform

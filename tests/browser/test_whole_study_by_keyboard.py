@@ -29,7 +29,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import PreferenceCondition, RatingCondition
 from app.experiments import balancing, forms, samples
 from app.experiments.service import create_experiment
-from app.export import export
+from app.export import tables as export_tables
 from tests.app.conftest import PASSWORD, set_test_password
 from tests.browser.conftest import TIMEOUT_MS, Rater, open_page
 from tests.conftest import CLASSES, add_preference_queries, add_rating_queries
@@ -266,7 +266,7 @@ def test_one_participant_by_keyboard_and_the_export_holds_exactly_their_labels_a
     assert sorted(kinds) == ["preference", "rating"]
     set_test_password(session_factory)
     tables = download_export(browser, live_server, experiment_id)
-    assert list(tables) == list(export.TABLES)
+    assert list(tables) == list(export_tables.TABLES)
 
     # labels.csv: exactly the labels given, in the order given, with their values and flags.
     (code,) = {row["participant_code"] for row in tables["sessions"]}

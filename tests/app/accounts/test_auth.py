@@ -14,7 +14,8 @@ from httpx import Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.accounts import accounts, auth
+from app.accounts import auth
+from app.accounts import service as accounts
 from app.experiments import routes as researcher_routes
 from app.main import create_app
 from app.models import ResearcherAccount, ServerSecret, utcnow

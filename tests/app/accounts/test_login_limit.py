@@ -10,7 +10,7 @@ import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.accounts import accounts
+from app.accounts import service as accounts
 from app.accounts.login_limit import FORGET_AFTER, LoginLimits, attempt_succeeded, authenticate, begin_attempt
 from app.models import LoginThrottle, utcnow
 from tests.app.conftest import PASSWORD, set_test_password

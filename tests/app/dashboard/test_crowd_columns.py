@@ -9,12 +9,12 @@ from datetime import timedelta
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.dashboard import dashboard
-from app.enrolment import enrolment
+from app.dashboard import service as dashboard
+from app.enrolment import service as enrolment
 from app.experiments import balancing
 from app.models import Experiment, Participant, utcnow
 from app.participants import flow, labelling
-from tests.app.enrolment.test_enrolment import make_experiment, open_link
+from tests.app.enrolment.test_service import make_experiment, open_link
 
 
 def test_platform_ids_pauses_and_who_left_are_on_the_dashboard(

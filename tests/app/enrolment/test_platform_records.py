@@ -15,15 +15,15 @@ from sqlalchemy import create_engine, text
 from sqlalchemy.orm import Session, sessionmaker
 
 from app import cli
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import Conflict, Invalid
-from app.export import export
+from app.export import tables
 from app.migrate import alembic_config, upgrade
 from app.models import Experiment, Participant, utcnow
 from app.participants import flow
 from app.settings import Settings
 from tests.app.conftest import page_csrf
-from tests.app.enrolment.test_enrolment import arrive, make_experiment, participants, places_taken, token_of
+from tests.app.enrolment.test_service import arrive, make_experiment, participants, places_taken, token_of
 
 PID = "5f1e2d3c4b5a69788796a5b4"
 PROLIFIC_SETTINGS = {"platform": "prolific", "parameters": "PROLIFIC_PID, STUDY_ID, SESSION_ID"}
@@ -42,7 +42,7 @@ def open_link(session_factory: sessionmaker[Session], experiment_id: int, **sett
 
 def sessions_csv(session_factory: sessionmaker[Session], experiment_id: int) -> dict[str, dict[str, str]]:
     with session_factory() as session:
-        data = b"".join(export.iter_csv(session, experiment_id=experiment_id, table="sessions")).decode()
+        data = b"".join(tables.iter_csv(session, experiment_id=experiment_id, table="sessions")).decode()
     return {r["external_id"]: r for r in csv.DictReader(io.StringIO(data))}
 
 

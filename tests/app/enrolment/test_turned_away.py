@@ -11,12 +11,12 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import Invalid
 from app.models import Experiment, Participant, Run, RunStatus, utcnow
 from tests.app.conftest import page_csrf
 from app.conditions import RatingCondition, dump_conditions
-from tests.app.enrolment.test_enrolment import PROLIFIC, arrive, participants, places_taken, token_of
+from tests.app.enrolment.test_service import PROLIFIC, arrive, participants, places_taken, token_of
 
 FULL_URL = "https://app.prolific.com/submissions/complete?cc=FULL"
 

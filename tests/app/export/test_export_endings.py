@@ -14,9 +14,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
-from app.dashboard import dashboard
-from app.enrolment import enrolment
-from app.export import export
+from app.dashboard import service as dashboard
+from app.enrolment import service as enrolment
+from app.export import tables
 from app.models import AttentionCheck, Experiment, Label, Participant, Query, utcnow
 from app.participants import flow
 from app.raters import repeats
@@ -29,12 +29,12 @@ CODES = {"completion_code": "DONE1", "declined_code": "NOPE2", "failed_check_cod
 
 
 def _csv(session: Session, experiment_id: int, table: str) -> list[dict[str, str]]:
-    data = b"".join(export.iter_csv(session, experiment_id=experiment_id, table=table))
+    data = b"".join(tables.iter_csv(session, experiment_id=experiment_id, table=table))
     return list(csv.DictReader(io.StringIO(data.decode())))
 
 
 def _iso(value: datetime) -> str:
-    return export.format_value(value)
+    return tables.format_value(value)
 
 
 def test_sessions_and_labels_say_what_each_participant_got(

@@ -21,7 +21,7 @@ from app import cli
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
 from app.errors import Invalid
 from app.experiments.records import create_run
-from app.export import export, feedback_dataset
+from app.export import feedback_dataset, tables
 from app.export.feedback_dataset import MissingExtra, write_dataset
 from app.models import Clip, EnrolmentLink, Experiment, Label, Participant, Query, Segment
 from app.settings import Settings
@@ -197,7 +197,7 @@ def test_a_preference_study_round_trips_both_sides(
     monkeypatch: pytest.MonkeyPatch, minari_root: None,
 ) -> None:  # fmt: skip
     built = build(session_factory, segments, [PreferenceCondition()])
-    monkeypatch.setattr(export, "CHUNK_ROWS", 4)  # labels and episodes written in several batches
+    monkeypatch.setattr(tables, "CHUNK_ROWS", 4)  # labels and episodes written in several batches
     with session_factory() as session:
         written = write_dataset(session, experiment_id=built.experiment_id, out=tmp_path / "ds")
     assert (written.labels, written.episodes) == (6, 12)

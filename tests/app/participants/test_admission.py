@@ -12,10 +12,10 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import Conflict
 from app.experiments.records import assign, create_participant, create_run
-from app.export import export
+from app.export import tables
 from app.models import Assignment, EnrolmentLink, Experiment, Label, Participant, Run, utcnow
 from app.participants import admission, flow, labelling
 from app.vocabulary import active_time
@@ -89,7 +89,7 @@ def test_the_clock_stands_still_until_a_clip_is_on_offer_and_whenever_the_queue_
         assert flow.current_state(session, participant=participant, now=t3).ends_at == t3 + timedelta(minutes=MINUTES - 1)
 
         # sessions.csv: one label in one active minute; two pauses, 2 + 30 minutes.
-        text = b"".join(export.iter_csv(session, experiment_id=experiment.id, table="sessions", now=t3)).decode()
+        text = b"".join(tables.iter_csv(session, experiment_id=experiment.id, table="sessions", now=t3)).decode()
         rows = list(csv.DictReader(io.StringIO(text.lstrip("\ufeff"))))
         assert (rows[0]["condition_1_pauses"], rows[0]["condition_1_paused_minutes"]) == ("2", "32.0")
         assert rows[0]["condition_1_labels_per_minute"] == ""  # not over: no final rate yet

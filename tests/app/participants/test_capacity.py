@@ -8,7 +8,7 @@ from datetime import timedelta
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.dashboard import dashboard
+from app.dashboard import service as dashboard
 from app.experiments.records import assign, create_participant, create_run
 from app.models import Experiment, Participant, utcnow
 from app.participants import capacity, flow

@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import RatingCondition, dump_conditions
 from app.errors import Conflict
 from app.experiments.records import assign, create_participant, create_run
-from app.export import export
+from app.export import tables
 from app.migrate import alembic_config, upgrade
 from app.models import Assignment, EnrolmentLink, Experiment, Participant, RunStatus, utcnow
 from app.participants import flow, labelling
@@ -61,7 +61,7 @@ def _label_one(session: Session, participant: Participant, *, served_at: datetim
 
 
 def _sessions(session: Session, experiment_id: int) -> dict[str, dict[str, str]]:
-    text = b"".join(export.iter_csv(session, experiment_id=experiment_id, table="sessions")).decode()
+    text = b"".join(tables.iter_csv(session, experiment_id=experiment_id, table="sessions")).decode()
     return {row["participant_code"]: row for row in csv.DictReader(io.StringIO(text))}
 
 

@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import RatingCondition, dump_conditions
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.experiments import balancing
 from app.models import AttentionCheck, Experiment, Label, Participant, Query, utcnow
 from app.participants import flow

@@ -16,10 +16,10 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition
-from app.dashboard import dashboard
-from app.enrolment import enrolment
+from app.dashboard import service as dashboard
+from app.enrolment import service as enrolment
 from app.errors import Conflict, Invalid, NotFound
-from app.export import export
+from app.export import tables
 from app.models import AttentionCheck, Experiment, Label, Participant, Query, utcnow
 from app.raters import attention
 from tests.app.raters.test_repeats import label_all, query_of
@@ -153,10 +153,10 @@ def test_check_answers_never_train_and_are_not_counted_as_labels(
         assert [c.count for c in board.runs[0].classes or []] == [0, 8, 0, 0]  # no check's "good" among them
         assert (board.rates[0].labels, board.rates[0].skipped) == (8, 0)  # the participant's own row
         sessions = list(csv.DictReader(io.StringIO(
-            b"".join(export.iter_csv(session, experiment_id=study.experiment_id, table="sessions")).decode()
+            b"".join(tables.iter_csv(session, experiment_id=study.experiment_id, table="sessions")).decode()
         )))  # fmt: skip
         labels = list(csv.DictReader(io.StringIO(
-            b"".join(export.iter_csv(session, experiment_id=study.experiment_id, table="labels")).decode()
+            b"".join(tables.iter_csv(session, experiment_id=study.experiment_id, table="labels")).decode()
         )))  # fmt: skip
     mine = next(r for r in sessions if r["condition_1_labels"] == "8")
     assert (mine["attention_checks"], mine["attention_passed"], mine["attention_pass_rate"]) == ("2", "2", "1.0")

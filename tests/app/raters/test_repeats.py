@@ -13,9 +13,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition
-from app.dashboard import dashboard
+from app.dashboard import service as dashboard
 from app.experiments import forms
-from app.export import export
+from app.export import tables
 from app.models import Experiment, Label, Query, utcnow
 from app.raters import repeats
 from app.raters.agreement import retest_agreement
@@ -145,8 +145,8 @@ def test_agreement_per_participant_on_the_dashboard_and_in_the_exports(
     assert summary["fields"][f"a-{mine.assignment_id}-consistency"].startswith(f"κ {expected.kappa:.2f}")
 
     with session_factory() as session:
-        table = b"".join(export.iter_csv(session, experiment_id=study.experiment_id, table="consistency"))
-        labels = b"".join(export.iter_csv(session, experiment_id=study.experiment_id, table="labels"))
+        table = b"".join(tables.iter_csv(session, experiment_id=study.experiment_id, table="consistency"))
+        labels = b"".join(tables.iter_csv(session, experiment_id=study.experiment_id, table="labels"))
         stored = {label.client_id: label for label in session.scalars(select(Label))}
     (row,) = [r for r in csv.DictReader(io.StringIO(table.decode())) if r["pairs"] != "0"]
     assert float(row["kappa"]) == pytest.approx(expected.kappa)

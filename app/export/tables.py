@@ -9,7 +9,7 @@ names the query it re-shows and the label it repeats, and an attention check's a
 (`attention_check`, `attention_passed`); `sessions` has each participant's checks answered and
 passed, pass rate and whether they failed (app.raters.attention). Every table with a row per participant
 (`sessions`, `consistency`) ends with what self-enrolment stored: `external_id`, `declined_at`
-and a `url_<name>` column per URL parameter of the enrolment link (app.enrolment.enrolment);
+and a `url_<name>` column per URL parameter of the enrolment link (app.enrolment.service);
 before them `sessions` says how each study ended (enrolment.ENDING_COLUMNS: arrival, turned
 away, finished, the code the last page showed, with its kind, as stored when it was shown, and
 every platform session id they arrived with). `labels` names `external_id`.
@@ -45,7 +45,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, aliased
 
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import NotFound
 from app.models import (
     Assignment,

@@ -17,7 +17,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.export import export
+from app.export import tables
 from app.export import routes as export_routes
 from app.models import (
     Assignment,
@@ -163,7 +163,7 @@ def ids(session_factory: sessionmaker[Session]) -> Ids:
 
 def table(session_factory: sessionmaker[Session], experiment_id: int, name: str) -> str:
     with session_factory() as session:
-        data = b"".join(export.iter_csv(session, experiment_id=experiment_id, table=name))
+        data = b"".join(tables.iter_csv(session, experiment_id=experiment_id, table=name))
     return data.decode("utf-8")
 
 
@@ -205,7 +205,7 @@ SESSION_HEADER = ",".join(
 
 def sessions_table(session_factory: sessionmaker[Session], experiment_id: int, now: datetime) -> str:
     with session_factory() as session:
-        data = b"".join(export.iter_csv(session, experiment_id=experiment_id, table="sessions", now=now))
+        data = b"".join(tables.iter_csv(session, experiment_id=experiment_id, table="sessions", now=now))
     return data.decode("utf-8")
 
 
@@ -298,7 +298,7 @@ def test_true_returns_left_out_where_they_mean_nothing(session_factory: sessionm
 def test_an_experiment_exports_only_its_own_rows(session_factory: sessionmaker[Session], ids: Ids) -> None:
     with session_factory() as session:
         build_export_study(session, codes=("EFGH2345", "STUV6789"))  # another experiment, same shape
-    for name in export.TABLES:
+    for name in tables.TABLES:
         rows = list(csv.DictReader(io.StringIO(table(session_factory, ids.experiment, name))))
         if "run_id" in rows[0]:
             assert {r["run_id"] for r in rows} <= {str(ids.r1), str(ids.r2), ""}, name
@@ -306,7 +306,7 @@ def test_an_experiment_exports_only_its_own_rows(session_factory: sessionmaker[S
 
 def test_every_time_is_iso_8601_utc(session_factory: sessionmaker[Session], ids: Ids) -> None:
     seen = 0
-    for name in export.TABLES:
+    for name in tables.TABLES:
         for row in csv.DictReader(io.StringIO(table(session_factory, ids.experiment, name))):
             for column, value in row.items():
                 if column.endswith("_at") and value:
@@ -318,12 +318,12 @@ def test_every_time_is_iso_8601_utc(session_factory: sessionmaker[Session], ids:
 
 def test_format_value() -> None:
     paris = timezone(timedelta(hours=2))
-    assert export.format_value(datetime(2024, 5, 1, 12, 0, tzinfo=paris)) == "2024-05-01T10:00:00.000000Z"
-    assert [export.format_value(v) for v in (None, True, False, 0, 0.5, "é", ["a"])] == [
+    assert tables.format_value(datetime(2024, 5, 1, 12, 0, tzinfo=paris)) == "2024-05-01T10:00:00.000000Z"
+    assert [tables.format_value(v) for v in (None, True, False, 0, 0.5, "é", ["a"])] == [
         "", "true", "false", "0", "0.5", "é", '["a"]',
     ]  # fmt: skip
     with pytest.raises(ValueError):
-        export.format_value(datetime(2024, 5, 1))
+        tables.format_value(datetime(2024, 5, 1))
 
 
 # --- streaming ------------------------------------------------------------------------------
@@ -332,16 +332,16 @@ def test_format_value() -> None:
 def test_tables_stream_in_chunks_of_rows(
     session_factory: sessionmaker[Session], ids: Ids, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    whole = {name: table(session_factory, ids.experiment, name) for name in export.TABLES}
-    monkeypatch.setattr(export, "CHUNK_ROWS", 1)
+    whole = {name: table(session_factory, ids.experiment, name) for name in tables.TABLES}
+    monkeypatch.setattr(tables, "CHUNK_ROWS", 1)
     with session_factory() as session:
-        chunks = export.iter_csv(session, experiment_id=ids.experiment, table="labels")
+        chunks = tables.iter_csv(session, experiment_id=ids.experiment, table="labels")
         first = next(chunks).decode()
         assert first.count("\r\n") == 2  # the header and one row: nothing more was read yet
         rest = list(chunks)
     assert len(rest) == 2
     assert first + b"".join(rest).decode() == whole["labels"]
-    for name in export.TABLES:  # a participant's rows split across batches still make one row
+    for name in tables.TABLES:  # a participant's rows split across batches still make one row
         assert table(session_factory, ids.experiment, name) == whole[name], name
 
 
@@ -389,7 +389,7 @@ def test_zip_holds_the_same_csvs(researcher_client: TestClient, ids: Ids) -> Non
     )
     archive = zipfile.ZipFile(io.BytesIO(response.content))
     assert archive.testzip() is None
-    assert archive.namelist() == [f"{name}.csv" for name in export.TABLES]
+    assert archive.namelist() == [f"{name}.csv" for name in tables.TABLES]
     for info in archive.infolist():
         assert info.flag_bits & 0x08  # sizes after the data: written as a stream
         single = researcher_client.get(f"/experiments/{ids.experiment}/export/{info.filename}")
@@ -429,7 +429,7 @@ def test_export_refuses_anonymous_requests_with_401(
      ("fine", "fine"), ("a=b", "a=b"), ("", ""), (7, 7), (-3.25, -3.25)],
 )
 def test_text_that_looks_like_a_formula_is_escaped(text: object, exported: object) -> None:
-    assert export.escape_text(text) == exported
+    assert tables.escape_text(text) == exported
 
 
 def test_every_text_cell_of_every_table_is_escaped_by_the_one_rule(

@@ -14,9 +14,9 @@ from fastapi.testclient import TestClient
 from sqlalchemy import event
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.clips.clips import researcher_clip_url
+from app.clips.service import researcher_clip_url
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.dashboard import dashboard
+from app.dashboard import service as dashboard
 from app.dashboard import routes as dashboard_routes
 from app.export import routes as export_routes
 from app.models import (

@@ -17,11 +17,11 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import Conflict, Invalid
 from app.experiments import balancing
 from app.experiments.service import set_archived
-from app.export import export
+from app.export import tables
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus, utcnow
 from app.participants.flow import stages_of
 from tests.app.conftest import page_csrf
@@ -430,7 +430,7 @@ def test_every_per_participant_export_carries_the_platforms_parameters(
         balancing.add_participants(session, experiment=session.get(Experiment, experiment_id), n=1, rng=random.Random(0))  # type: ignore[arg-type]
     for table in ("sessions", "consistency"):
         with session_factory() as session:
-            text = b"".join(export.iter_csv(session, experiment_id=experiment_id, table=table)).decode()
+            text = b"".join(tables.iter_csv(session, experiment_id=experiment_id, table=table)).decode()
         rows = list(csv.DictReader(io.StringIO(text)))
         header = text.splitlines()[0].split(",")
         assert header[-5:] == ["external_id", "declined_at", "url_PROLIFIC_PID", "url_STUDY_ID", "url_SESSION_ID"]

@@ -9,8 +9,8 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.clips import clips as clip_service
-from app.clips.clips import ByteRange, RangeNotSatisfiable, parse_range
+from app.clips import service as clip_service
+from app.clips.service import ByteRange, RangeNotSatisfiable, parse_range
 from app.conditions import RatingCondition
 from app.models import Clip, Query, SampleVideo
 from tests.app.conftest import login, set_test_password
