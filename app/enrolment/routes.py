@@ -1,5 +1,5 @@
 """Self-enrolment: the link a recruiting platform sends people to, declining consent, and the
-researcher's controls of the link (on the experiment page). The work is in app.enrolment.enrolment.
+researcher's controls of the link (on the experiment page). The work is in app.enrolment.service.
 
 GET  /join/{slug}?PROLIFIC_PID=...           -> 303 to the participant's own page /p/{token}
 POST /p/{token}/decline                      (form: from_stage) -> 303 back to /p/{token}
@@ -15,10 +15,10 @@ from fastapi.responses import HTMLResponse, Response
 from app import pages
 from app.accounts.auth import ResearcherCsrfDep
 from app.deps import SessionDep, WriterSessionDep
-from app.enrolment import enrolment
+from app.enrolment import service as enrolment
 from app.errors import Invalid, ServiceError
-from app.experiments import researcher as researcher_service
 from app.experiments import routes as experiment_pages
+from app.experiments.service import get_experiment
 from app.models import utcnow
 from app.participants.labelling import get_participant
 
@@ -63,7 +63,7 @@ def decline(token: str, db: WriterSessionDep, form: pages.FormDep) -> Response:
 def open_link(
     experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: pages.FormDep
 ) -> Response:
-    experiment = researcher_service.get_experiment(db, experiment_id)
+    experiment = get_experiment(db, experiment_id)
     fields = pages.form_texts(form)
     data = {key: fields.get(key, "") for key in enrolment.FIELD_LABELS}
     try:
@@ -77,7 +77,7 @@ def open_link(
 
 
 def _set_open(request: Request, db: SessionDep, experiment_id: int, *, is_open: bool) -> Response:
-    experiment = researcher_service.get_experiment(db, experiment_id)
+    experiment = get_experiment(db, experiment_id)
     try:
         enrolment.set_open(db, experiment=experiment, is_open=is_open, now=utcnow())
     except ServiceError as exc:

@@ -13,13 +13,13 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, RatingCondition
-from app.dashboard import dashboard
-from app.experiments import researcher as researcher_service
-from app.export import export
+from app.dashboard import service as dashboard
+from app.experiments import forms
+from app.export import tables
 from app.models import Experiment, Label, Query, utcnow
 from app.raters import repeats
 from app.raters.agreement import retest_agreement
-from tests.app.experiments.test_researcher import experiment_form
+from tests.app.experiments.test_forms import experiment_form
 from tests.conftest import CLASSES, make_study
 from trainer import store
 from trainer.rl.render import EncodedClip
@@ -145,8 +145,8 @@ def test_agreement_per_participant_on_the_dashboard_and_in_the_exports(
     assert summary["fields"][f"a-{mine.assignment_id}-consistency"].startswith(f"κ {expected.kappa:.2f}")
 
     with session_factory() as session:
-        table = b"".join(export.iter_csv(session, experiment_id=study.experiment_id, table="consistency"))
-        labels = b"".join(export.iter_csv(session, experiment_id=study.experiment_id, table="labels"))
+        table = b"".join(tables.iter_csv(session, experiment_id=study.experiment_id, table="consistency"))
+        labels = b"".join(tables.iter_csv(session, experiment_id=study.experiment_id, table="labels"))
         stored = {label.client_id: label for label in session.scalars(select(Label))}
     (row,) = [r for r in csv.DictReader(io.StringIO(table.decode())) if r["pairs"] != "0"]
     assert float(row["kappa"]) == pytest.approx(expected.kappa)
@@ -233,11 +233,11 @@ def test_an_undone_repeat_is_served_again_and_its_new_answer_counts(
 
 
 def test_the_repeat_share_is_an_experiment_setting(session_factory: sessionmaker[Session]) -> None:
-    assert researcher_service.parse_experiment_form(experiment_form(repeat_share="0.1", repeats_train="on")).repeat_share == 0.1
-    parsed = researcher_service.parse_experiment_form(experiment_form())
+    assert forms.parse_experiment_form(experiment_form(repeat_share="0.1", repeats_train="on")).repeat_share == 0.1
+    parsed = forms.parse_experiment_form(experiment_form())
     assert parsed.repeat_share == 0.0 and parsed.repeats_train is False
-    with pytest.raises(researcher_service.FormErrors) as refused:
-        researcher_service.parse_experiment_form(experiment_form(repeat_share="0.9"))
+    with pytest.raises(forms.FormErrors) as refused:
+        forms.parse_experiment_form(experiment_form(repeat_share="0.9"))
     assert "repeat_share" in refused.value.errors
 
 
