@@ -15,7 +15,7 @@ from app.experiments.editable import edit_refusal
 from app.experiments.forms import FIELD_LABELS, ExperimentIn
 from app.experiments.samples import list_samples
 from app.models import Experiment, Participant, ResearcherAccount, Run, RunStatus, SampleVideo
-from app.raters import attention
+from app.raters import anchors, attention
 from app.runs import service as runs
 
 # Fields whose change alters what the trainer does with a run once it has begun.
@@ -143,7 +143,6 @@ def clone_experiment(
                 mime_type=sample.mime_type, segment_id=None,
             )
         )
-    from app.raters import anchors  # (it uses this module's upload checks)
 
     anchors.copy_anchors(session, source=experiment, target=copy)
     attention.copy_checks(session, source=experiment, target=copy)
