@@ -63,3 +63,8 @@ def mujoco_model_data(env: gymnasium.Env) -> tuple[mujoco.MjModel, mujoco.MjData
     if physics is not None:
         return physics.model.ptr, physics.data.ptr
     return unwrapped.model, unwrapped.data  # type: ignore[attr-defined]
+
+
+def segment_steps_for(seconds: float, dt: float) -> int:
+    """Steps in a segment of `seconds` of simulated time: 1.5 s is 30 HalfCheetah-v5 steps."""
+    return max(1, round(seconds / dt))

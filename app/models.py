@@ -136,6 +136,10 @@ class Experiment(Base):
     # below which the participant fails them (None: checks are only measured).
     attention_share: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     attention_min_pass_rate: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # Clips from an existing Minari dataset instead of a live run (app.experiments.dataset_source):
+    # its folder or its id in the local Minari root. The trainer renders the dataset's segments
+    # and trains no policy (trainer.dataset_run). None: the trainer's own runs.
+    source_dataset: Mapped[str | None] = mapped_column(String(1000), nullable=True)
 
 
 class SampleVideo(Base):

@@ -53,7 +53,7 @@ MAX_PARTICIPANTS_AT_ONCE = 500
 # Fields whose change alters what the trainer does with a run once it has begun.
 TRAINING_FIELDS = (
     "env_id", "env_kwargs", "segment_seconds", "segment_steps", "total_steps", "queue_size", "retrain_every",
-    "query_selection", "trainer_config",
+    "query_selection", "trainer_config", "source_dataset",
 )
 
 
@@ -129,6 +129,9 @@ class ExperimentIn(BaseModel):
     # share of checks to pass (None: checks are only measured).
     attention_share: float = Field(default=0.0, ge=0, le=MAX_ATTENTION_SHARE)
     attention_min_pass_rate: float | None = Field(default=None, ge=0, le=1)
+    # Clips from a Minari dataset instead of a live run (app.experiments.dataset_source); last, so
+    # that its check sees the env and the clip length.
+    source_dataset: str | None = Field(default=None, max_length=1000)
 
     @field_validator("env_kwargs", mode="before")
     @classmethod
@@ -145,7 +148,7 @@ class ExperimentIn(BaseModel):
                 raise ValueError('must be a JSON object, e.g. {"terminate_when_unhealthy": false}')
         return value
 
-    @field_validator("segment_steps", "attention_min_pass_rate", mode="before")
+    @field_validator("segment_steps", "attention_min_pass_rate", "source_dataset", mode="before")
     @classmethod
     def _steps_blank(cls, value: Any) -> Any:
         return None if isinstance(value, str) and not value.strip() else value
@@ -176,6 +179,13 @@ class ExperimentIn(BaseModel):
             return check_trainer_config(value, env_id=env_id)
         except TrainerConfigError as exc:
             raise ValueError(str(exc)) from None
+
+    @field_validator("source_dataset")
+    @classmethod
+    def _dataset_usable(cls, value: str | None, info: ValidationInfo) -> str | None:
+        from app.experiments import dataset_source  # deferred: only an experiment that names a dataset needs it
+
+        return None if value is None else dataset_source.checked_choice(value, info.data)
 
     @field_validator("conditions")
     @classmethod
@@ -218,6 +228,7 @@ FIELD_LABELS = {
     "repeats_train": "Train on re-shown clips",
     "attention_share": "Attention checks",
     "attention_min_pass_rate": "Checks to pass",
+    "source_dataset": "Clips from a dataset",
 }
 
 
@@ -249,7 +260,7 @@ def _parse_condition_slot(form: Mapping[str, str], i: int) -> AnyCondition | Non
         raise ValueError("; ".join(_message(e) for e in exc.errors())) from None
 
 
-_FORM_ORDER = ["name", "env_id", "env_kwargs", "instructions", "consent_text", "ground_truth_meaningful", "conditions"] + [
+_FORM_ORDER = ["name", "env_id", "env_kwargs", "source_dataset", "instructions", "consent_text", "ground_truth_meaningful", "conditions"] + [
     f"condition_{i}" for i in range(MAX_CONDITIONS)
 ] + ["flow", "condition_minutes", "break_minutes", "practice_queries", "segment_seconds", "total_steps",
      "queue_size", "retrain_every", "query_selection", "repeat_share", "repeats_train", "attention_share",
@@ -325,6 +336,7 @@ def form_values(experiment: Experiment | None) -> dict[str, Any]:
         values["env_kwargs"] = json.dumps(experiment.env_kwargs or {})
         values["trainer_config"] = json.dumps(experiment.trainer_config or {}, indent=1) if experiment.trainer_config else "{}"
         values["segment_steps"] = "" if experiment.segment_steps is None else experiment.segment_steps
+        values["source_dataset"] = experiment.source_dataset or ""
         values["attention_min_pass_rate"] = (
             "" if experiment.attention_min_pass_rate is None else experiment.attention_min_pass_rate
         )
@@ -370,6 +382,7 @@ def _apply(experiment: Experiment, data: ExperimentIn) -> None:
     experiment.repeats_train = data.repeats_train
     experiment.attention_share = data.attention_share
     experiment.attention_min_pass_rate = data.attention_min_pass_rate
+    experiment.source_dataset = data.source_dataset
 
 
 def create_experiment(session: Session, *, data: ExperimentIn, created_by: ResearcherAccount | None = None) -> Experiment:
@@ -433,7 +446,7 @@ _COPIED = (
     "env_id", "env_kwargs", "instructions", "consent_text", "conditions", "segment_seconds", "segment_steps", "total_steps",
     "queue_size", "retrain_every", "query_selection", "flow", "condition_minutes", "break_minutes",
     "practice_queries", "questionnaire_after_condition", "questionnaire_final", "ground_truth_meaningful",
-    "trainer_config", "repeat_share", "repeats_train", "attention_share", "attention_min_pass_rate",
+    "trainer_config", "repeat_share", "repeats_train", "attention_share", "attention_min_pass_rate", "source_dataset",
 )
 
 

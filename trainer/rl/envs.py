@@ -12,6 +12,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from app.environments import make_env, mujoco_model_data
+from app.environments import segment_steps_for  # noqa: F401  (the trainer's name for it; the experiment form's too)
 
 log = logging.getLogger(__name__)
 
@@ -51,11 +52,6 @@ def env_dt(env_id: str, env_kwargs: dict[str, Any] | None = None) -> float:
         return float(env.unwrapped.dt)  # type: ignore[attr-defined]
     finally:
         env.close()
-
-
-def segment_steps_for(seconds: float, dt: float) -> int:
-    """Steps in a segment of `seconds` of simulated time: 1.5 s is 30 HalfCheetah-v5 steps."""
-    return max(1, round(seconds / dt))
 
 
 def make_vec_env(env_id: str, env_kwargs: dict[str, Any], *, seed: int, n_envs: int = 1) -> DummyVecEnv:
