@@ -13,7 +13,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import math
 import os
 import shutil
 import socket
@@ -33,10 +32,10 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from app.db import session_scope
 from app.environments import make_env
-from app.models import Experiment, Run, RunStatus, utcnow
+from app.models import Experiment, Run, RunStatus
 from app.vocabulary import DEFAULT_SEGMENT_SECONDS, MetricName
 from run_settings.run import RunConfig, run_config_from_experiment
-from trainer import checkpoints, store
+from trainer import checkpoints, retraining, store
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.heartbeat import Heartbeat
 from trainer.rl.envs import (
@@ -53,7 +52,6 @@ from trainer.rl.learned_reward import (
     RewardFn,
     RewardSnapshot,
 )
-from trainer.rl.evaluation import held_out_spearman
 from trainer.rl.exploration import state_entropy_reward
 from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, require_finite, saved_n_envs, use_torch_settings
 from trainer.rl.render import SegmentRenderer
@@ -63,18 +61,8 @@ from trainer.rl.segments import (
     SegmentRecorder,
     load_pool,
     save_pool,
-    stack_segments,
 )
-from trainer.rl.selection import (
-    class_probabilities,
-    preference_disagreement,
-    preference_entropy,
-    rating_disagreement,
-    rating_entropy,
-    select_class_balanced,
-    select_top,
-    select_uniform,
-)
+from trainer.rl.queries import pick_pairs, pick_ratings
 
 log = logging.getLogger(__name__)
 
@@ -239,19 +227,9 @@ class FeedbackLoop:
     # -- reward model -------------------------------------------------------------------
 
     def _should_retrain(self, session: Session) -> bool:
-        count, newest = store.trainable_label_stats(session, run_id=self.run_id)
-        if count == 0:
-            return False
-        trained = len(self.progress.trained_label_ids)
-        if count - trained >= self.config.retrain_every:
-            return True
-        # Fewer than retrain_every new labels, or undos: retrain once they have settled.
-        stale = newest is not None and (utcnow() - newest).total_seconds() >= self.config.retrain_idle_s
-        return stale and self._label_ids_changed(session)
-
-    def _label_ids_changed(self, session: Session) -> bool:
-        ids = store.trainable_label_ids(session, run_id=self.run_id, kind=self.config.feedback_kind)
-        return tuple(ids) != self.progress.trained_label_ids
+        return retraining.retrain_due(
+            session, run_id=self.run_id, config=self.config, trained_label_ids=self.progress.trained_label_ids
+        )
 
     def _train_copy(
         self, labels: store.RatingLabels | store.PreferenceLabels, new: np.ndarray, rng: np.random.Generator
@@ -260,16 +238,7 @@ class FeedbackLoop:
         the retraining thread)."""
         started = time.perf_counter()
         ensemble = copy.deepcopy(self.ensemble)
-        if isinstance(labels, store.RatingLabels):
-            assert self.config.n_classes is not None
-            report = ensemble.train_ratings(
-                labels.observations, labels.actions, labels.ratings, self.config.n_classes, rng, new=new
-            )
-        else:
-            report = ensemble.train_preferences(
-                labels.observations_a, labels.actions_a, labels.observations_b, labels.actions_b, labels.preferences,
-                rng, new=new,
-            )
+        report = retraining.train_on(ensemble, labels, n_classes=self.config.n_classes, rng=rng, new=new)
         return _Retrained(ensemble, labels, report, time.perf_counter() - started)
 
     def _start_retrain(self, session: Session) -> bool:
@@ -296,17 +265,8 @@ class FeedbackLoop:
         # We are between rollouts: the new reward labels the next rollout.
         self.reward_env.set_reward_fn(self.learner_reward(steps))
         self.save_checkpoint(session, model, steps)
-        values = {
-            MetricName.REWARD_LOSS: done.report.loss,
-            MetricName.REWARD_ACCURACY: done.report.accuracy,
-            MetricName.LABELS_USED: done.report.n_labels,
-            MetricName.REWARD_TRAIN_SECONDS: done.seconds,
-        }
-        # Candidates are unlabelled until taken: a held-out check of the new model (none
-        # while fewer than two, or all of one true return).
-        held_out = held_out_spearman(self.ensemble, self.recorder.newest(500)[1])
-        if math.isfinite(held_out):
-            values[MetricName.REWARD_SPEARMAN] = held_out
+        # Candidates are unlabelled until taken: the held-out check of the new model.
+        values = retraining.round_metrics(self.ensemble, done.report, done.seconds, self.recorder.newest(500)[1])
         store.log_metrics(session, run_id=self.run_id, step=steps, values=values)
         log.info(
             "run %s: reward model v%d on %d labels: loss %.3f, accuracy %.2f (%.1f s)",
@@ -409,34 +369,20 @@ class FeedbackLoop:
             return self._queue_ratings(session, needed)
         return self._queue_preferences(session, needed)
 
-    def _member_returns(self, segments: list[SegmentData]) -> np.ndarray:
-        return self.ensemble.member_segment_returns(*stack_segments(segments))  # (M, N)
-
     def _queue_ratings(self, session: Session, needed: int) -> int:
         needed = min(needed, len(self.recorder.pool))
         if needed == 0:
             return 0
         offset, candidates = self.recorder.newest(needed * self.config.candidates_multiple)
-        selection = self.config.query_selection
-        if selection == "uniform":
-            chosen = select_uniform(len(candidates), needed, self.rng)
-            scores = np.zeros(len(candidates))
-        else:
-            returns = self._member_returns(candidates)
-            scores = rating_disagreement(returns)
-            if selection in ("entropy", "balanced") and isinstance(self.labelled, store.RatingLabels):
-                labelled = self.ensemble.member_segment_returns(self.labelled.observations, self.labelled.actions)
-                assert self.config.n_classes is not None
-                args = (returns, labelled, self.labelled.ratings, self.config.n_classes, self.ensemble.config.k)
-                if selection == "entropy":
-                    scores = rating_entropy(*args)
-                    chosen = select_top(scores, needed)
-                else:
-                    chosen = select_class_balanced(scores, class_probabilities(*args).argmax(axis=1), needed)
-            else:  # disagreement, and entropy or balanced before the first labels have placed boundaries
-                chosen = select_top(scores, needed)
+        labelled = self.labelled
+        chosen, scores = pick_ratings(
+            self.ensemble, candidates, needed, self.config.query_selection, self.rng,
+            labelled=(labelled.observations, labelled.actions, labelled.ratings)
+            if isinstance(labelled, store.RatingLabels) else None,
+            n_classes=self.config.n_classes,
+        )  # fmt: skip
         segments = self.recorder.take([offset + int(i) for i in chosen])
-        for segment, score in zip(segments, scores[chosen]):
+        for segment, score in zip(segments, scores):
             self.clips.submit(ClipJob("rating", (segment,), float(score)))
         return len(segments)
 
@@ -445,22 +391,11 @@ class FeedbackLoop:
         if needed == 0:
             return 0
         offset, candidates = self.recorder.newest(2 * needed * self.config.candidates_multiple)
-        # Random disjoint pairs of candidates; disagreement ranks them.
-        order = self.rng.permutation(len(candidates))
-        pairs = order[: len(order) // 2 * 2].reshape(-1, 2)
-        if self.config.query_selection == "uniform":
-            chosen = select_uniform(len(pairs), needed, self.rng)
-            scores = np.zeros(len(pairs))
-        else:
-            returns = self._member_returns(candidates)
-            score = preference_entropy if self.config.query_selection == "entropy" else preference_disagreement
-            scores = score(returns[:, pairs[:, 0]], returns[:, pairs[:, 1]])
-            chosen = select_top(scores, needed)
-        flat = [offset + int(j) for i in chosen for j in pairs[i]]
-        segments = self.recorder.take(flat)
-        for k, score in enumerate(scores[chosen]):
+        pairs, scores = pick_pairs(self.ensemble, candidates, needed, self.config.query_selection, self.rng)
+        segments = self.recorder.take([offset + int(j) for pair in pairs for j in pair])
+        for k, score in enumerate(scores):
             self.clips.submit(ClipJob("preference", (segments[2 * k], segments[2 * k + 1]), float(score)))
-        return len(chosen)
+        return len(pairs)
 
     # -- metrics ------------------------------------------------------------------------
 
