@@ -18,6 +18,7 @@ from app.models import (
     CheckpointChunk,
     CheckpointStore,
     Clip,
+    Experiment,
     Label,
     Metric,
     Query,
@@ -176,6 +177,18 @@ def pending_query_count(session: Session, *, run_id: int) -> int:
     return session.scalar(
         select(func.count(Query.id)).where(Query.run_id == run_id, Query.status == QueryStatus.pending.value)
     ) or 0
+
+
+def source_dataset(session: Session, *, run_id: int) -> str | None:
+    """The Minari dataset the run's experiment takes its clips from (trainer.dataset_run), or None."""
+    return session.scalar(
+        select(Experiment.source_dataset).join(Run, Run.experiment_id == Experiment.id).where(Run.id == run_id)
+    )
+
+
+def query_segment_steps(session: Session, *, run_id: int) -> set[int]:
+    """The `env_step`s of the segments the run has asked about: which of a dataset's it has taken."""
+    return set(session.scalars(select(Segment.env_step).where(Segment.run_id == run_id, Segment.purpose == "query")))
 
 
 def save_segment(session: Session, *, run_id: int, segment: SegmentData, purpose: str = "query") -> Segment:

@@ -37,6 +37,7 @@ from app.vocabulary import DEFAULT_SEGMENT_SECONDS, MetricName
 from run_settings.run import RunConfig, run_config_from_experiment
 from trainer import checkpoints, retraining, store
 from trainer.clip_writer import ClipJob, ClipWriter
+from trainer.dataset_run import serve_dataset_run
 from trainer.heartbeat import Heartbeat
 from trainer.rl.envs import (
     PhysicsStateInfo,
@@ -651,7 +652,8 @@ def work(
     heartbeat_s: float = 5.0,
     rollout_gate: RolloutGate | None = None,
 ) -> int:
-    """Claim and train runs until stopped (or `max_runs` runs have ended, done or failed).
+    """Claim and train runs until stopped (or `max_runs` runs have ended, done or failed); a run
+    whose experiment takes its clips from a Minari dataset is served from it (trainer.dataset_run).
 
     Returns the number of runs that ended here; runs given back (stop, yield) don't count.
     Meanwhile a heartbeat every `heartbeat_s` says the worker is alive and what it trains
@@ -665,17 +667,23 @@ def work(
             with session_scope(session_factory) as session:
                 run = store.claim_run(session, worker_id=worker_id, lease_s=lease_s)
                 run_id = run.id if run is not None else None
+                from_dataset = run_id is not None and store.source_dataset(session, run_id=run_id) is not None
             if run_id is None:
                 stop.wait(poll_s)
                 continue
             log.info("worker %s: claimed run %s", worker_id, run_id)
             heartbeat.set_run(run_id)
             try:
-                status = train_run(
-                    session_factory=session_factory, run_id=run_id, worker_id=worker_id, data_dir=data_dir, stop=stop,
-                    checkpoint_options=checkpoint_options,
-                    rollout_gate=rollout_gate,
-                )
+                if from_dataset:  # clips of a Minari dataset: no policy to train
+                    status = serve_dataset_run(
+                        session_factory=session_factory, run_id=run_id, worker_id=worker_id, data_dir=data_dir,
+                        stop=stop,
+                    )
+                else:
+                    status = train_run(
+                        session_factory=session_factory, run_id=run_id, worker_id=worker_id, data_dir=data_dir,
+                        stop=stop, checkpoint_options=checkpoint_options, rollout_gate=rollout_gate,
+                    )
                 log.info("worker %s: run %s ended as %s", worker_id, run_id, status.value)
             except Exception as exc:
                 log.exception("run %s failed", run_id)

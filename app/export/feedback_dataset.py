@@ -322,7 +322,7 @@ _SETTINGS = (
     "env_kwargs", "segment_seconds", "segment_steps", "total_steps", "queue_size", "retrain_every", "query_selection",
     "flow", "condition_minutes", "break_minutes", "practice_queries", "questionnaire_after_condition",
     "questionnaire_final", "ground_truth_meaningful", "repeat_share", "repeats_train", "attention_share",
-    "attention_min_pass_rate", "trainer_config",
+    "attention_min_pass_rate", "trainer_config", "source_dataset",
 )  # fmt: skip
 
 
