@@ -6,8 +6,8 @@ segments are all asked about:
      picked by the run's query selection (trainer.rl.queries) once the reward ensemble has
      labels to go by, and at random until then; the clip process (trainer.clip_writer) renders
      them as a live run's, and writes the same segment, clip and query rows;
-  2. retrains the reward ensemble as labels come (trainer.retraining), so that the next picks
-     follow it, and logs the reward model's metrics as a live run does;
+  2. retrains the reward ensemble as labels come (trainer.retraining), in the background as a
+     live run does, so that the next picks follow it, and logs the reward model's metrics;
   3. renews its lease; a pause or stop asked, nobody wanting the run, or a run needed sooner
      (trainer.store.should_yield) lets it go, queued again, and whoever takes it next goes on
      with the segments not yet asked about (a segment's `env_step` says where in the dataset it
@@ -21,10 +21,13 @@ whose replay leaves its stored observations is left out, and the log says so.
 
 from __future__ import annotations
 
+import copy
 import logging
 import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +53,7 @@ from trainer import retraining, store
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.rl.envs import env_dt, segment_steps_for
 from trainer.rl.queries import pick_pairs, pick_ratings
-from trainer.rl.reward_model import RewardEnsemble
+from trainer.rl.reward_model import RewardEnsemble, TrainReport
 from trainer.rl.segments import SegmentData
 
 log = logging.getLogger(__name__)
@@ -161,6 +164,16 @@ class DatasetSegments:
         self.env.close()
 
 
+@dataclass(frozen=True)
+class _Round:
+    """A finished retraining round: the trained copy, what it was trained on, how it went."""
+
+    ensemble: RewardEnsemble
+    labels: store.RatingLabels | store.PreferenceLabels
+    report: TrainReport
+    seconds: float
+
+
 class DatasetLoop:
     """One dataset run on this worker: the queue, the reward ensemble, the lease."""
 
@@ -180,6 +193,10 @@ class DatasetLoop:
         self.ensemble = RewardEnsemble(*segments.dims, config.reward, seed=config.seed)
         self.trained_label_ids: tuple[int, ...] = ()
         self.labelled: store.RatingLabels | store.PreferenceLabels | None = None
+        # Rounds train a copy in a thread of their own, as a live run's do: the queue is topped up
+        # meanwhile with the ensemble it has, and the new one swapped in when done.
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{run_id}")
+        self._retraining: Future[_Round] | None = None
 
     @property
     def steps(self) -> int:
@@ -188,8 +205,8 @@ class DatasetLoop:
 
     def serve(self) -> RunStatus:
         with session_scope(self.session_factory) as session:
-            if store.trainable_label_stats(session, run_id=self.run_id)[0] > 0:
-                self.retrain(session)  # resumed: the picks go by the labels given so far
+            if self.start_retrain(session):  # resumed: the picks go by the labels given so far
+                self.finish_retrain(session, wait=True)
         while True:
             with session_scope(self.session_factory) as session:
                 if not store.renew_lease(
@@ -208,11 +225,12 @@ class DatasetLoop:
                         session, run_id=self.run_id, worker_id=self.worker_id, env_steps=self.steps
                     )
                     return released or RunStatus.running
+                self.finish_retrain(session, wait=False)
                 self.top_up(session)
-                if retraining.retrain_due(
+                if self._retraining is None and retraining.retrain_due(
                     session, run_id=self.run_id, config=self.config, trained_label_ids=self.trained_label_ids
                 ):
-                    self.retrain(session)
+                    self.start_retrain(session)
                 if not self.segments and self.clips.in_flight == 0:
                     # Every segment is queued (and written): its clips are served on, no more are made.
                     self.clips.close()
@@ -276,26 +294,43 @@ class DatasetLoop:
 
     # -- reward model -----------------------------------------------------------------------
 
-    def retrain(self, session: Session) -> bool:
-        """Train the ensemble on every trainable label, here and now; False if none is new."""
+    def start_retrain(self, session: Session) -> bool:
+        """Start a round on a copy of the ensemble, on every trainable label; False if one is
+        under way or no label is new."""
+        if self._retraining is not None:
+            return False
         labels = store.load_labels(session, run_id=self.run_id, kind=self.config.feedback_kind)
         if not labels.label_ids or tuple(labels.label_ids) == self.trained_label_ids:
             return False
         trained = set(self.trained_label_ids)
         new = np.array([label_id not in trained for label_id in labels.label_ids], dtype=bool)
-        started = time.perf_counter()
-        report = retraining.train_on(
-            self.ensemble, labels, n_classes=self.config.n_classes, rng=self.rng.spawn(1)[0], new=new
-        )
-        seconds = time.perf_counter() - started
-        self.trained_label_ids, self.labelled = tuple(labels.label_ids), labels
-        values = retraining.round_metrics(self.ensemble, report, seconds, self.segments.unlabelled())
+        ensemble, rng = copy.deepcopy(self.ensemble), self.rng.spawn(1)[0]
+
+        def train() -> _Round:
+            started = time.perf_counter()
+            report = retraining.train_on(ensemble, labels, n_classes=self.config.n_classes, rng=rng, new=new)
+            return _Round(ensemble, labels, report, time.perf_counter() - started)
+
+        self._retraining = self._executor.submit(train)
+        return True
+
+    def finish_retrain(self, session: Session, *, wait: bool) -> bool:
+        """Swap in a finished round and log its metrics; False if none was ready."""
+        if self._retraining is None or (not wait and not self._retraining.done()):
+            return False
+        done, self._retraining = self._retraining.result(), None
+        self.ensemble, self.labelled = done.ensemble, done.labels
+        self.trained_label_ids = tuple(done.labels.label_ids)
+        values = retraining.round_metrics(self.ensemble, done.report, done.seconds, self.segments.unlabelled())
         store.log_metrics(session, run_id=self.run_id, step=self.steps, values=values)
         log.info(
             "run %s: reward model on %d labels: loss %.3f, accuracy %.2f (%.1f s)",
-            self.run_id, report.n_labels, report.loss, report.accuracy, seconds,
+            self.run_id, done.report.n_labels, done.report.loss, done.report.accuracy, done.seconds,
         )  # fmt: skip
         return True
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
 
 
 def serve_dataset_run(
@@ -333,6 +368,9 @@ def serve_dataset_run(
                 session_factory=session_factory, run_id=run_id, worker_id=worker_id, config=config,
                 segments=segments, clips=clips, stop=stop, poll_s=POLL_S if poll_s is None else poll_s,
             )  # fmt: skip
-            return loop.serve()
+            try:
+                return loop.serve()
+            finally:
+                loop.close()
     finally:
         segments.close()

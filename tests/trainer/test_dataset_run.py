@@ -131,17 +131,32 @@ def workers(session_factory: sessionmaker[Session], tmp_path: Path) -> Iterator[
         assert not thread.is_alive()
 
 
+def retrained(session_factory: sessionmaker[Session], run_id: int) -> bool:
+    with session_factory() as session:
+        return session.scalar(
+            select(func.count(Metric.id)).where(Metric.run_id == run_id, Metric.name == MetricName.REWARD_LOSS)
+        ) > 0
+
+
 def label(client: TestClient, token: str, session_factory: sessionmaker[Session], run_id: int, *,
-          max_labels: int | None = None, deadline_s: float = 600) -> int:  # fmt: skip
+          max_labels: int | None = None, wait_for_model: int | None = None, deadline_s: float = 600) -> int:  # fmt: skip
     """A scripted rater answers by the true return until the run is done and all is answered (or
-    `max_labels`); returns its labels."""
+    `max_labels`); returns its labels. `wait_for_model`: after that many answers it waits for
+    the reward model's first round (which a fast rater would otherwise outrun)."""
     rater = ScriptedRater(rating=RatingTeacher(RANGE), preference=PreferenceTeacher())
     started = time.monotonic()
+
+    def allowance() -> int | None:
+        if wait_for_model is None or retrained(session_factory, run_id):
+            return None
+        return wait_for_model
+
     with ParticipantClient(f"/p/{token}", http=client) as participant:
         participant.start()
         stats = label_queries(
             participant, session_factory, rater, rng=np.random.default_rng(0), max_labels=max_labels,
             done=lambda: finished(session_factory, run_id) or time.monotonic() - started > deadline_s,
+            allowance=allowance,
         )  # fmt: skip
     assert stats.stopped in ("done", "max_labels") and time.monotonic() - started <= deadline_s
     return stats.labels
@@ -197,8 +212,8 @@ def test_a_minari_dataset_labelled_end_to_end(
     workers("a")
     app = create_app(shell)
     with TestClient(app) as client:
-        rated = label(client, rating_token, session_factory, rating_run)
-        compared = label(client, preference_token, session_factory, preference_run)
+        rated = label(client, rating_token, session_factory, rating_run, wait_for_model=RETRAIN_EVERY)
+        compared = label(client, preference_token, session_factory, preference_run, wait_for_model=RETRAIN_EVERY)
     app.state.engine.dispose()
     segments_in_dataset = EPISODES * EPISODE_STEPS // STEPS
     assert (rated, compared) == (segments_in_dataset, segments_in_dataset // 2)
@@ -216,7 +231,7 @@ def test_a_minari_dataset_labelled_end_to_end(
             assert any(q.score is not None and q.score > 0 for q in queries[QUEUE:])
             losses = session.scalars(select(Metric.value).where(Metric.run_id == run_id,
                                                                 Metric.name == MetricName.REWARD_LOSS)).all()  # fmt: skip
-            assert len(losses) >= 2
+            assert losses  # the rounds run beside the queue; the last may end after the run
         assert session.scalar(select(func.count(Label.id))) == rated + compared
 
     out = tmp_path / "study-dataset"
