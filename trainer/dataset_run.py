@@ -353,6 +353,8 @@ def serve_dataset_run(
         choice = experiment.source_dataset
         taken = store.query_segment_steps(session, run_id=run_id)
     segments = DatasetSegments(choice, config, taken=taken)
+    with session_scope(session_factory) as session:  # its steps are the dataset's, not PPO's
+        store.set_total_steps(session, run_id=run_id, total_steps=segments.total * config.segment_steps)
     log.info(
         "run %s: %d of the %d segments of dataset %s (%s) to ask about, states from %s",
         run_id, len(segments), segments.total, segments.source.dataset_id, segments.source.choice,

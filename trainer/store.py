@@ -135,6 +135,12 @@ def renew_lease(session: Session, *, run_id: int, worker_id: str, lease_s: float
     return result.rowcount == 1
 
 
+def set_total_steps(session: Session, *, run_id: int, total_steps: int) -> None:
+    """The steps a run is to make in all: a dataset run's are its segments' steps (trainer.dataset_run)."""
+    session.execute(update(Run).where(Run.id == run_id).values(total_steps=total_steps))
+    session.commit()
+
+
 def finish_run(
     session: Session,
     *,

@@ -222,7 +222,8 @@ def test_a_minari_dataset_labelled_end_to_end(
     with session_factory() as session:
         for run_id, kind in ((rating_run, "rating"), (preference_run, "preference")):
             run = session.get(Run, run_id)
-            assert run is not None and run.status == "done" and run.env_steps == segments_in_dataset * STEPS
+            assert run is not None and run.status == "done"
+            assert run.env_steps == run.total_steps == segments_in_dataset * STEPS  # counted in the dataset's steps
             assert len(check_segments(session, run_id, truth)) == segments_in_dataset  # every segment, once
             queries = list(session.scalars(select(Query).where(Query.run_id == run_id).order_by(Query.id)))
             assert {q.kind for q in queries} == {kind}
