@@ -18,6 +18,7 @@ from app.models import (
     CheckpointChunk,
     CheckpointStore,
     Clip,
+    Experiment,
     Label,
     Metric,
     Query,
@@ -134,6 +135,12 @@ def renew_lease(session: Session, *, run_id: int, worker_id: str, lease_s: float
     return result.rowcount == 1
 
 
+def set_total_steps(session: Session, *, run_id: int, total_steps: int) -> None:
+    """The steps a run is to make in all: a dataset run's are its segments' steps (trainer.dataset_run)."""
+    session.execute(update(Run).where(Run.id == run_id).values(total_steps=total_steps))
+    session.commit()
+
+
 def finish_run(
     session: Session,
     *,
@@ -176,6 +183,18 @@ def pending_query_count(session: Session, *, run_id: int) -> int:
     return session.scalar(
         select(func.count(Query.id)).where(Query.run_id == run_id, Query.status == QueryStatus.pending.value)
     ) or 0
+
+
+def source_dataset(session: Session, *, run_id: int) -> str | None:
+    """The Minari dataset the run's experiment takes its clips from (trainer.dataset_run), or None."""
+    return session.scalar(
+        select(Experiment.source_dataset).join(Run, Run.experiment_id == Experiment.id).where(Run.id == run_id)
+    )
+
+
+def query_segment_steps(session: Session, *, run_id: int) -> set[int]:
+    """The `env_step`s of the segments the run has asked about: which of a dataset's it has taken."""
+    return set(session.scalars(select(Segment.env_step).where(Segment.run_id == run_id, Segment.purpose == "query")))
 
 
 def save_segment(session: Session, *, run_id: int, segment: SegmentData, purpose: str = "query") -> Segment:

@@ -21,7 +21,7 @@ from app.runs import service as runs
 # Fields whose change alters what the trainer does with a run once it has begun.
 TRAINING_FIELDS = (
     "env_id", "env_kwargs", "segment_seconds", "segment_steps", "total_steps", "queue_size", "retrain_every",
-    "query_selection", "trainer_config",
+    "query_selection", "trainer_config", "source_dataset",
 )
 
 
@@ -55,6 +55,7 @@ def _apply(experiment: Experiment, data: ExperimentIn) -> None:
     experiment.repeats_train = data.repeats_train
     experiment.attention_share = data.attention_share
     experiment.attention_min_pass_rate = data.attention_min_pass_rate
+    experiment.source_dataset = data.source_dataset
 
 
 def create_experiment(session: Session, *, data: ExperimentIn, created_by: ResearcherAccount | None = None) -> Experiment:
@@ -118,7 +119,7 @@ _COPIED = (
     "env_id", "env_kwargs", "instructions", "consent_text", "conditions", "segment_seconds", "segment_steps", "total_steps",
     "queue_size", "retrain_every", "query_selection", "flow", "condition_minutes", "break_minutes",
     "practice_queries", "questionnaire_after_condition", "questionnaire_final", "ground_truth_meaningful",
-    "trainer_config", "repeat_share", "repeats_train", "attention_share", "attention_min_pass_rate",
+    "trainer_config", "repeat_share", "repeats_train", "attention_share", "attention_min_pass_rate", "source_dataset",
 )
 
 
