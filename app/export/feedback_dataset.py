@@ -9,9 +9,15 @@
                            `minari.load_dataset(<id>)` reads it
 
 The label columns are labels.csv's (app.export.export `_label_rows`) and the platform ids are
-sessions.csv's (app.enrolment.enrolment `export_values`): one definition of each. Rows are read
-in batches and written as they are read, so no whole study is held in memory. Both libraries
-are the optional extra `rbrl-studio[datasets]`; without them `MissingExtra` (HTTP 501) says so.
+sessions.csv's (app.enrolment.enrolment `export_values`): one definition of each.
+
+No whole study is held in memory: labels are read `export.CHUNK_ROWS` at a time with their
+segments' arrays, and each batch becomes one Parquet row group (built in Arrow straight from
+the numpy arrays) before the next is read; Minari's episodes are replayed and appended chunk by
+chunk. What is kept for the whole study is the sorted ids of the labelled segments (8 bytes
+each, to give each row its episode index) and the participants' platform ids.
+`benchmarks/dataset.py` measures it (docs/datasets.md). Both libraries are the optional extra
+`rbrl-studio[datasets]`; without them `MissingExtra` (HTTP 501) says so.
 
 A segment stores the k observations its actions were taken in, not the one after the last
 action, nor per-step rewards; Minari needs both, so they are replayed in the env from the
@@ -24,11 +30,9 @@ import importlib
 import importlib.metadata
 import json
 import os
-import tempfile
 import threading
-import uuid
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -176,15 +180,16 @@ def _people(session: Session, experiment_id: int, enrolled: list[str]) -> dict[s
     }
 
 
-def _records(
-    session: Session, ctx: export._Context, runs: set[int], enrolled: list[str], episodes: dict[int, int]
-) -> Iterator[dict[str, Any]]:
-    """One dict per label, in label order, batch by batch."""
+def _record_batches(
+    session: Session, ctx: export._Context, runs: set[int], enrolled: list[str], episodes: np.ndarray
+) -> Iterator[list[dict[str, Any]]]:
+    """One dict per label, in label order, a batch of labels (and their segments) at a time."""
     people = _people(session, ctx.experiment.id, enrolled)
     for batch in export._label_rows(session, ctx):
         rows = [dict(zip(export.LABEL_COLUMNS, row)) for row in batch]
         rows = [r for r in rows if r["run_id"] in runs]
         arrays = _arrays(session, {i for r in rows for i in _segment_ids(r["segment_ids"]) if i is not None})
+        records = []
         for row in rows:
             record: dict[str, Any] = {}
             for column, value in row.items():
@@ -195,14 +200,15 @@ def _records(
             record.update(zip(enrolled, people[row["participant_code"]]))
             for side in ("a", "b"):
                 segment_id = record[f"segment_id_{side}"]
-                record[f"episode_{side}"] = episodes.get(segment_id) if segment_id is not None else None
+                record[f"episode_{side}"] = _episode_index(episodes, segment_id) if segment_id is not None else None
                 for name in ARRAYS:
                     record[f"{name}_{side}"] = arrays[segment_id][name] if segment_id is not None else None
-            yield record
+            records.append(record)
+        yield records
 
 
-def _labelled_segments(session: Session, runs: set[int]) -> list[int]:
-    """The segments of the exported labels, in id order: Minari's episodes 0, 1, ..."""
+def _labelled_segments(session: Session, runs: set[int]) -> np.ndarray:
+    """The ids of the exported labels' segments, sorted (int64): Minari's episodes 0, 1, ..."""
     clip_a, clip_b = aliased(Clip), aliased(Clip)
     rows = session.execute(
         select(clip_a.segment_id, clip_b.segment_id)
@@ -213,7 +219,71 @@ def _labelled_segments(session: Session, runs: set[int]) -> list[int]:
         .where(Label.run_id.in_(runs))
         .distinct()
     )
-    return sorted({i for pair in rows for i in pair if i is not None})
+    return np.unique(np.fromiter((i for pair in rows for i in pair if i is not None), dtype=np.int64))
+
+
+def _episode_index(episodes: np.ndarray, segment_id: int) -> int:
+    return int(np.searchsorted(episodes, segment_id))
+
+
+# --- Parquet ----------------------------------------------------------------------------
+
+
+def _nested(pa: ModuleType, arrays: list[np.ndarray | None], type_: Any) -> Any:
+    """(steps, dim) arrays, None where a row has no segment on that side, as one Arrow array of
+    `type_` (list of steps, each a list of numbers), built from the arrays' memory at once."""
+    step_type = type_.value_type
+    dtype = np.float32 if step_type.value_type == pa.float32() else np.float64
+    present = [np.asarray(a, dtype) for a in arrays if a is not None]
+    steps = np.zeros(len(arrays) + 1, np.int32)  # each row's first step
+    np.cumsum([0 if a is None else len(a) for a in arrays], out=steps[1:])
+    numbers = np.zeros(int(steps[-1]) + 1, np.int32)  # each step's first number
+    if present:
+        np.cumsum(np.repeat([a.shape[1] for a in present], [len(a) for a in present]), out=numbers[1:])
+    flat = np.concatenate([a.reshape(-1) for a in present]) if present else np.zeros(0, dtype)
+    rows = pa.ListArray.from_arrays(pa.array(numbers), pa.array(flat), type=step_type)
+    return pa.ListArray.from_arrays(
+        pa.array(steps), rows, type=type_, mask=pa.array([a is None for a in arrays], pa.bool_())
+    )
+
+
+def _table(pa: ModuleType, schema: Any, records: list[dict[str, Any]]) -> Any:
+    """One batch of records as an Arrow table of the dataset's schema."""
+    columns = []
+    for field in schema:
+        values = [r[field.name] for r in records]
+        if field.name.removesuffix("_a").removesuffix("_b") in ARRAYS:
+            columns.append(_nested(pa, values, field.type))
+        else:
+            columns.append(pa.array(values, type=field.type))
+    return pa.Table.from_arrays(columns, schema=schema)
+
+
+def _write_parquet(
+    datasets: ModuleType, path: Path, features: Any, batches: Iterator[list[dict[str, Any]]]
+) -> int:
+    """Each batch of records as one row group of `path`, written as it comes; the rows written.
+
+    The file is what `Dataset.to_parquet` writes (the features' schema with their `huggingface`
+    metadata, and the same writer options), without the dataset's Arrow cache in between.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    schema = features.arrow_schema
+    # datasets >= 4.1 writes Parquet with content-defined chunking (the Hub deduplicates its
+    # pages) and a page index, and says so in the file's metadata; as its own writer does.
+    cdc = getattr(datasets.config, "DEFAULT_CDC_OPTIONS", None)
+    options = {"use_content_defined_chunking": cdc, "write_page_index": True} if cdc else {}
+    written = 0
+    with pq.ParquetWriter(path, schema, **options) as writer:
+        for records in batches:
+            if records:
+                writer.write_table(_table(pa, schema, records))
+                written += len(records)
+        if cdc:
+            writer.add_key_value_metadata({"content_defined_chunking": json.dumps(cdc)})
+    return written
 
 
 # --- Minari ---------------------------------------------------------------------------------
@@ -261,7 +331,7 @@ def _episode(minari: ModuleType, env: Any, arrays: dict[str, np.ndarray]) -> Any
 
 
 def _write_minari(
-    session: Session, minari: ModuleType, experiment: Experiment, segment_ids: list[int], root: Path, description: str
+    session: Session, minari: ModuleType, experiment: Experiment, segment_ids: np.ndarray, root: Path, description: str
 ) -> None:
     import gymnasium
     import mujoco
@@ -273,7 +343,7 @@ def _write_minari(
     dataset: Any = None
     try:
         for start in range(0, max(len(segment_ids), 1), export.CHUNK_ROWS):
-            chunk = segment_ids[start : start + export.CHUNK_ROWS]
+            chunk = segment_ids[start : start + export.CHUNK_ROWS].tolist()
             arrays = _arrays(session, set(chunk))
             buffers = [_episode(minari, env, arrays[i]) for i in chunk]
             if dataset is None:
@@ -415,15 +485,6 @@ those states in `infos["qpos"]`, `infos["qvel"]`. Episode metadata names its `se
 # --- the export ---------------------------------------------------------------------------
 
 
-# `datasets` hashes the generator and its arguments (with dill) to name its cache: a session
-# cannot be hashed, so the generator gets a fresh key to the rows it is to yield.
-_PENDING: dict[str, Callable[[], Iterator[dict[str, Any]]]] = {}
-
-
-def _pending_records(key: str) -> Iterator[dict[str, Any]]:
-    yield from _PENDING[key]()
-
-
 def _chosen_runs(ctx: export._Context, conditions: Sequence[str] | None) -> tuple[list[str], set[int]]:
     names = {run_id: condition_name(r.feedback_kind, r.n_classes) for run_id, r in ctx.runs.items()}
     known = [condition_name(c["kind"], c.get("n_classes")) for c in ctx.experiment.conditions]
@@ -445,30 +506,11 @@ def write_dataset(
     chosen, runs = _chosen_runs(ctx, conditions)
     out.mkdir(parents=True, exist_ok=True)
     segment_ids = _labelled_segments(session, runs)
-    any_labels = bool(segment_ids)  # every label has a segment
-    episodes = {segment_id: i for i, segment_id in enumerate(segment_ids)}
     enrolled = enrolment.export_columns(session, experiment_id=experiment_id)
-    columns = _columns(enrolled)
-    key = uuid.uuid4().hex
-    _PENDING[key] = lambda: _records(session, ctx, runs, enrolled, episodes)
-    bars = datasets.is_progress_bar_enabled()
-    datasets.disable_progress_bars()  # a server's log and the command's output are no terminal
-    try:
-        with tempfile.TemporaryDirectory(prefix="rbrl-dataset-") as cache:
-            features = _features(datasets, columns)
-            if any_labels:
-                feedback = datasets.Dataset.from_generator(
-                    _pending_records, features=features, cache_dir=cache, gen_kwargs={"key": key}
-                )
-            else:  # from_generator refuses to make an empty dataset
-                feedback = datasets.Dataset.from_dict({c: [] for c in columns}, features=features)
-            feedback.to_parquet(str(out / PARQUET))
-            labels = len(feedback)
-            del feedback  # its memory-mapped Arrow file is in `cache`
-    finally:
-        del _PENDING[key]
-        if bars:
-            datasets.enable_progress_bars()
+    features = _features(datasets, _columns(enrolled))
+    labels = _write_parquet(
+        datasets, out / PARQUET, features, _record_batches(session, ctx, runs, enrolled, segment_ids)
+    )
     written = Written(out=out, labels=labels, episodes=len(segment_ids), minari_id=minari_id(experiment_id))
     description = f"Segments of experiment {experiment_id} ({ctx.experiment.name}) that people labelled; see README.md."
     _write_minari(session, minari, ctx.experiment, segment_ids, out / MINARI_DIR, description)
