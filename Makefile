@@ -8,7 +8,7 @@ TORCH  ?= torch==2.13.0
 WORKERS ?= 1
 APT    := DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends
 
-.PHONY: run test check system-deps test-deps clean bench bench-learning bench-load bench-study
+.PHONY: run test check system-deps test-deps clean bench bench-learning bench-load bench-study bench-dataset
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -59,6 +59,11 @@ bench-load: $(STAMP) system-deps
 # conditions, then training to 1 M steps; see benchmarks/study.py).
 bench-study: $(STAMP) system-deps
 	MUJOCO_GL=egl $(PY) -m benchmarks.study
+
+# The dataset export (`python -m app export dataset`) of a 20,000-label study and of a 2,000-label
+# one, each beside the CSV labels export: time and peak memory (see benchmarks/dataset.py).
+bench-dataset: $(STAMP) system-deps
+	MUJOCO_GL=egl $(PY) -m benchmarks.dataset --tracemalloc
 
 clean:
 	rm -rf $(VENV) data .pytest_cache
