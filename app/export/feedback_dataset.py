@@ -271,8 +271,8 @@ def _write_parquet(
     import pyarrow.parquet as pq
 
     schema = features.arrow_schema
-    # datasets >= 4.1 writes Parquet with content-defined chunking (the Hub deduplicates its
-    # pages) and a page index, and says so in the file's metadata; as its own writer does.
+    # A `datasets` with DEFAULT_CDC_OPTIONS writes Parquet with content-defined chunking (so
+    # that the Hub deduplicates its pages) and a page index, and says so in the file's metadata.
     cdc = getattr(datasets.config, "DEFAULT_CDC_OPTIONS", None)
     options = {"use_content_defined_chunking": cdc, "write_page_index": True} if cdc else {}
     written = 0
