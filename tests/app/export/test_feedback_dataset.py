@@ -206,6 +206,26 @@ def test_a_preference_study_round_trips_both_sides(
     assert sum(r["cant_tell"] for r in rows) == 1 and sum(r["skipped"] for r in rows) == 1
 
 
+def test_the_parquet_file_is_the_one_datasets_writes_one_row_group_a_batch(
+    session_factory: sessionmaker[Session], segments: list[SegmentData], tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch, minari_root: None,
+) -> None:  # fmt: skip
+    """Written batch by batch, not through `Dataset.to_parquet`: the same table, schema and
+    metadata as `datasets` writes of those rows; a row group per batch of labels."""
+    built = build(session_factory, segments, [RatingCondition(n_classes=4, class_labels=CLASSES), PreferenceCondition()])
+    monkeypatch.setattr(export, "CHUNK_ROWS", 5)
+    with session_factory() as session:
+        write_dataset(session, experiment_id=built.experiment_id, out=tmp_path / "ds")
+    ours = tmp_path / "ds" / "feedback.parquet"
+    assert [g.num_rows for g in map(pyarrow.parquet.ParquetFile(ours).metadata.row_group, range(3))] == [5, 5, 2]
+    rows = datasets.load_dataset("parquet", data_files=str(ours), split="train", cache_dir=str(tmp_path / "cache"))
+    theirs = tmp_path / "theirs.parquet"
+    rows.to_parquet(str(theirs))
+    table, expected = pyarrow.parquet.read_table(ours), pyarrow.parquet.read_table(theirs)
+    assert table.equals(expected, check_metadata=True)
+    assert pyarrow.parquet.read_metadata(ours).metadata == pyarrow.parquet.read_metadata(theirs).metadata
+
+
 def test_the_card_and_a_choice_of_conditions(
     session_factory: sessionmaker[Session], segments: list[SegmentData], tmp_path: Path, minari_root: None
 ) -> None:
