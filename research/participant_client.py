@@ -72,8 +72,9 @@ class Waiting:
     """Why nothing was ready (the next endpoint's Wait-* headers, app.participants.admission)."""
 
     workers_alive: int | None
-    place: int | None  # the run's place in line for a worker; None: a worker trains it now
+    place: int | None  # the run's place in line for a worker; None: a worker trains it now (or it is paused)
     estimated_wait_s: float | None  # None: cannot be told
+    paused: bool = False  # a researcher paused the run (Wait-Paused): it waits until they resume it
 
     @classmethod
     def from_response(cls, response: httpx.Response) -> Waiting:
@@ -83,7 +84,8 @@ class Waiting:
 
         workers, place = number("Wait-Workers"), number("Wait-Place")
         return cls(
-            None if workers is None else int(workers), None if place is None else int(place), number("Wait-Estimate-S")
+            None if workers is None else int(workers), None if place is None else int(place), number("Wait-Estimate-S"),
+            paused=response.headers.get("Wait-Paused") == "1",
         )
 
 

@@ -16,7 +16,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.models import Assignment, EnrolmentLink, Label, Participant, Run, RunStatus
-from app.participants import capacity
+from app.participants import capacity, clock
 from app.vocabulary import current_end
 
 
@@ -32,6 +32,7 @@ class WaitInfo:
     workers_alive: int
     estimated_wait_s: float | None  # None: cannot be told (no worker alive, or untimed conditions)
     max_wait_s: float | None  # self-enrolled: turned away after this long; None: no limit
+    paused: bool = False  # a researcher paused their run: no place in line, no estimate, until resumed
 
 
 def _run_free_at(session: Session, run_id: int, needs: dict[int, capacity.RunNeed], now: datetime) -> datetime | None:
@@ -73,17 +74,22 @@ def wait_info(
     when those free them, the runs ahead of theirs in the claim order (app.participants.capacity),
     and the condition length each of those will hold a worker for. No estimate (None) when it
     cannot be told: no worker alive, or a worker busy with an untimed condition; and none while a
-    worker holds their own run (clips are coming)."""
+    worker holds their own run (clips are coming). A run a researcher paused (app.participants.clock.run_paused)
+    has no place in line and no estimate: no worker takes it until it is resumed, whenever that is
+    (`paused`); nor does it hold a place ahead of anyone else's."""
     state = capacity.capacity(session, now=now)
-    needs = capacity.run_needs(session, now=now)
     link = session.scalar(select(EnrolmentLink).where(EnrolmentLink.experiment_id == participant.experiment_id))
     max_wait_s = link.max_wait_minutes * 60 if link is not None and participant.external_id is not None else None
     live = [w.worker_id for w in state.workers if w.alive]
+    run = session.get(Run, run_id)
+    if run is not None and clock.run_paused(run):
+        return WaitInfo(since, None, len(live), None, max_wait_s, paused=True)
     held = _held_runs(session, live)
     if run_id in held.values():
         return WaitInfo(since, None, len(live), None, max_wait_s)
+    needs = capacity.run_needs(session, now=now)
     waiting_runs = sorted(
-        {p.run_id for p in state.waiting if p.run_id not in held.values()} | {run_id},
+        {p.run_id for p in state.waiting if p.run_id not in held.values() and not p.paused} | {run_id},
         key=lambda r: needs[r].key if r in needs else (capacity.NO_NEED, participant.id, r),
     )
     place = waiting_runs.index(run_id) + 1

@@ -24,7 +24,7 @@ from sqlalchemy.orm import Session, selectinload
 
 from app.errors import NotFound
 from app.models import Assignment, Experiment, Participant, Run, RunStatus, WorkerHeartbeat
-from app.participants.clock import has_clip
+from app.participants.clock import has_clip, run_paused
 from app.participants.flow import current_state
 from app.vocabulary import condition_name
 
@@ -64,6 +64,7 @@ class Labeller:
     condition: str
     practice: bool
     waiting: bool  # nothing to label: no clip served to them and none pending in the run
+    paused: bool = False  # their run is paused by a researcher (app.participants.clock.run_paused)
 
 
 def _started_participants(session: Session, experiment_id: int | None) -> list[Participant]:
@@ -171,6 +172,7 @@ def labellers(session: Session, *, now: datetime, experiment_id: int | None = No
                 condition=condition_name(run.feedback_kind, run.n_classes),
                 practice=practice,
                 waiting=not has_clip(session, participant_id=participant.id, run_id=run.id),
+                paused=run_paused(run),
             )
         )
     return out
@@ -222,11 +224,26 @@ class Capacity:
 
     @property
     def warning(self) -> str | None:
-        """What a researcher should know now, or None."""
+        """What a researcher should know now, or None. Who waits for a run a researcher paused is
+        said apart: no worker will take it, whatever the workers do, until it is resumed."""
         waiting = self.waiting
         if not waiting:
             return None
-        who = f"{len(waiting)} participant{'s' if len(waiting) != 1 else ''} wait{'s' if len(waiting) == 1 else ''} for clips"
+        paused = sorted({p.run_id for p in waiting if p.paused})
+        said = []
+        if paused:
+            n = sum(p.paused for p in waiting)
+            said.append(
+                f"{_who(n)}: run{'s' if len(paused) != 1 else ''} {', '.join(str(r) for r in paused)} "
+                f"paused (their time stands still: resume, or stop to end their condition)"
+            )
+        rest = [p for p in waiting if not p.paused]
+        if rest:
+            said.append(self._why_waiting(rest))
+        return "; ".join(said)
+
+    def _why_waiting(self, waiting: list[Labeller]) -> str:
+        who = _who(len(waiting))
         if self.alive == 0:
             return f"{who}: no trainer worker is alive (start one: python -m trainer)"
         untrained = sorted({p.run_id for p in waiting} - set(self.training))
@@ -237,6 +254,10 @@ class Capacity:
             busy = f"{free} free: taking one" if free else "all busy"
             return f"{who}: run{'s' if len(untrained) != 1 else ''} {runs} not being trained ({workers}, {busy})"
         return f"{who}: their runs are training but have no clips ready yet"
+
+
+def _who(n: int) -> str:
+    return f"{n} participant{'s' if n != 1 else ''} wait{'s' if n == 1 else ''} for clips"
 
 
 def capacity(session: Session, *, now: datetime, experiment_id: int | None = None) -> Capacity:

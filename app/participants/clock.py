@@ -9,10 +9,11 @@ the active minutes and labels per minute. Clips come only from a worker training
 "a clip on offer" is "a worker trains their run and clips are ready", with any clips left by a
 worker that stopped used up first.
 
-A condition ends before its time only when no clip can come (its run done, failed or stopped by a
-researcher, none left for them: `end_dry`) or its participant is turned away over capacity; each
-records why (`cut_short`, an app.vocabulary.EarlyEnd on Assignment.ended_early), for the dashboard
-and sessions.csv.
+A run a researcher paused (`run_paused`) is one more want of clips: once the clips left are used,
+the clock stands still until it is resumed, and nothing given is lost. A condition ends before its
+time only when no clip can come (its run done, failed or stopped by a researcher, none left for
+them: `end_dry`) or its participant is turned away over capacity; each records why (`cut_short`,
+an app.vocabulary.EarlyEnd on Assignment.ended_early), for the dashboard and sessions.csv.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from datetime import datetime
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.models import Assignment, Participant, Query, QueryStatus, Run, RunStatus
+from app.models import Assignment, Participant, Query, QueryStatus, Run, RunRequest, RunStatus
 from app.vocabulary import EarlyEnd, current_end
 
 
@@ -85,6 +86,16 @@ def run_end_cause(run: Run) -> EarlyEnd | None:
 
 def run_ended(run: Run) -> bool:
     return run_end_cause(run) is not None
+
+
+def run_paused(run: Run) -> bool:
+    """A researcher paused the run, or asked its worker to (app.runs.service): no clip comes until
+    they resume it. Its participants' conditions stand still meanwhile, as for any want of clips,
+    and are not ended (a stopped run ends them: run_end_cause); their page says the study is
+    paused, with no place in line and no estimate (app.participants.admission.wait_info)."""
+    return run.status == RunStatus.paused.value or (
+        run.status == RunStatus.running.value and run.requested == RunRequest.pause.value
+    )
 
 
 def cut_short(assignment: Assignment, cause: EarlyEnd, now: datetime) -> None:

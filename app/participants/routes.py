@@ -70,7 +70,8 @@ def participant_status(token: str, db: SessionDep) -> ParticipantOut:
             "description": "Nothing ready yet; ask again after Retry-After seconds. The condition's clock stands "
             "still meanwhile. Wait-Workers: trainer workers alive; Wait-Place: the participant's run's place in "
             "line for a worker (absent: a worker trains it now); Wait-Estimate-S: the estimated wait (absent: "
-            "cannot be told)."
+            "cannot be told); Wait-Paused: 1 while a researcher has paused the participant's run (then no place "
+            "and no estimate: it waits until they resume it, or stop it, which ends the condition)."
         }
     },
 )
@@ -82,6 +83,8 @@ def next_query(token: str, db: WriterSessionDep, key: ClipKeyDep) -> NextQueryOu
         headers = {"Retry-After": str(RETRY_AFTER_S), **NO_STORE}
         if result.wait is not None:  # why nothing is ready, for the waiting page
             headers["Wait-Workers"] = str(result.wait.workers_alive)
+            if result.wait.paused:
+                headers["Wait-Paused"] = "1"
             if result.wait.place is not None:
                 headers["Wait-Place"] = str(result.wait.place)
             if result.wait.estimated_wait_s is not None:

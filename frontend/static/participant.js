@@ -47,9 +47,15 @@ function waitWords(seconds) {
  * What the waiting page says while no clip is ready, from the server's Wait-* headers, which one
  * function computes (app.participants.admission.wait_info): the clock stands still, their place
  * in line, and the estimated wait when the server sends one. Without one the page names no
- * figure: it never makes up its own.
+ * figure: it never makes up its own. A run the researcher paused (Wait-Paused) has neither: the
+ * page says the study is paused.
  */
 function waitingText(response) {
+  if (response.headers.get("Wait-Paused") === "1") {
+    // A researcher paused their run: no place in line, no figure; it goes on when they resume it.
+    return "The study is paused by the researcher. Your time stands still and nothing you gave is lost: "
+      + "keep this page open, it goes on by itself when the study resumes.";
+  }
   const place = response.headers.get("Wait-Place");
   const estimate = response.headers.get("Wait-Estimate-S");
   const workers = response.headers.get("Wait-Workers");

@@ -16,8 +16,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.conditions import PreferenceCondition, dump_conditions
 from app.experiments.experiments import assign, create_participant, create_run
-from app.models import Experiment, Run, RunStatus, utcnow
+from app.models import Experiment, Participant, Run, RunStatus, utcnow
 from app.participants import flow
+from app.runs import service as runs
 from tests.app.conftest import PASSWORD, set_test_password
 from tests.browser.conftest import DESKTOP, PHONE, TIMEOUT_MS, open_page
 from tests.browser.test_study_page import PRACTICE, PRACTICE_QUERIES, go_to, make_participant
@@ -113,6 +114,32 @@ def test_the_waiting_message_is_shown_once_below_the_panes_with_the_apis_wait(
             assert "Wait-Estimate-S" not in http.get(f"/api/participant/{token}/next").headers
         _assert_said_once_below_the_panes(page, "Waiting for a trainer")
         assert "minute" not in page.inner_text("#status")
+
+
+def test_a_run_paused_by_the_researcher_is_said_to_be_paused_not_waiting_with_no_figure(
+    browser: Browser, live_server: str, session_factory: sessionmaker[Session], real_segment, real_clip  # type: ignore[no-untyped-def]
+) -> None:
+    token, _ = _waiting_pair(session_factory, real_segment, real_clip)
+    with session_factory() as session:
+        participant = session.scalars(select(Participant).where(Participant.token == token)).one()
+        run_id = participant.assignments[0].run_id
+        runs.pause(session, run=runs.get_run(session, run_id))  # a queued run: paused at once
+    with open_page(browser, live_server, token) as rater:
+        page = rater.open().page
+        rater.wait_playing()  # the pair queued before the pause is still theirs to answer
+        page.keyboard.press("ArrowLeft")
+        expect(page.locator("#rater")).to_have_attribute("data-state", "waiting")
+        paused = ("The study is paused by the researcher. Your time stands still and nothing you gave is lost: "
+                  "keep this page open, it goes on by itself when the study resumes.")  # fmt: skip
+        expect(page.locator("#status")).to_have_text(paused)
+        _assert_said_once_below_the_panes(page, "The study is paused")
+        assert "in line" not in page.inner_text("#rater") and "minute" not in page.inner_text("#status")
+        # Resumed, with a clip: the page goes on by itself.
+        with session_factory() as session:
+            runs.resume(session, run=runs.get_run(session, run_id))
+            add_preference_queries(session, run_id=run_id, segment=real_segment, clip=real_clip, n=1)
+        rater.wait_playing()
+        assert "paused" not in page.inner_text("#status")
 
 
 def test_the_practice_round_counts_practice_not_labels_given(
