@@ -130,7 +130,8 @@ class EarlyEnd(str, enum.Enum):
     """Why a timed condition ended before its time (Assignment.ended_early; None: it ran its time,
     or it is still going on). Set where it ends (app.participants.clock.cut_short): a `run_*` cause
     when its run had ended with no clip left for them (clock.end_dry, at their next request for
-    one), `turned_away` when they were sent away over capacity (app.enrolment.enrolment). A
+    one), `turned_away` when they were sent away over capacity (app.enrolment.enrolment),
+    `archived` when a researcher archived the experiment anyway while it went on (app.runs.service). A
     condition that stands still for want of clips (no worker yet, a worker lost, a run paused) has
     not ended: its clock waits, and it gets its time once clips come."""
 
@@ -138,6 +139,7 @@ class EarlyEnd(str, enum.Enum):
     run_failed = "run_failed"  # its run failed (its error is on the run's page and in runs.csv)
     run_stopped = "run_stopped"  # a researcher stopped its run
     turned_away = "turned_away"  # the participant waited too long for a first clip (app.participants.admission)
+    archived = "archived"  # a researcher archived the experiment anyway, with the condition going on (app.runs.service)
 
     @property
     def description(self) -> str:
@@ -150,6 +152,7 @@ _EARLY_END_DESCRIPTIONS: Final = {
     EarlyEnd.run_failed: "its run failed",
     EarlyEnd.run_stopped: "a researcher stopped its run",
     EarlyEnd.turned_away: "turned away, no clip within the longest wait",
+    EarlyEnd.archived: "the experiment was archived while it went on",
 }
 
 

@@ -466,10 +466,16 @@ def clone_experiment(
     return copy
 
 
-def set_archived(session: Session, *, experiment: Experiment, archived: bool) -> Experiment:
+def set_archived(
+    session: Session, *, experiment: Experiment, archived: bool, end_conditions: bool = False,
+    now: datetime | None = None,
+) -> Experiment:
     """Hide an experiment from the overview (or show it again); its data stays (commits).
-    Archiving pauses its runs, unarchiving resumes those it paused (app.runs.service)."""
+    Archiving pauses its runs, unarchiving resumes those it paused (app.runs.service). Archiving
+    is refused (Conflict, nothing changed) while participants are in a timed condition, unless
+    `end_conditions`: those then end now, flagged `archived` (app.runs.service.archive_conditions)."""
     if archived and not experiment.archived:
+        runs.archive_conditions(session, experiment=experiment, end_conditions=end_conditions, now=now)
         runs.pause_for_archive(session, experiment=experiment)
     elif not archived and experiment.archived:
         runs.resume_after_archive(session, experiment=experiment)

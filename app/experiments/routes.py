@@ -114,7 +114,7 @@ def create_experiment(request: Request, db: SessionDep, researcher: ResearcherCs
 
 def render_experiment_page(
     request: Request, db: SessionDep, experiment: Experiment, *, notice: str | None = None,
-    error: str | None = None, status_code: int = 200,
+    error: str | None = None, status_code: int = 200, archive_anyway: bool = False,
 ) -> HTMLResponse:
     now = utcnow()
     rows = service.participant_rows(db, experiment=experiment, now=now)
@@ -136,6 +136,7 @@ def render_experiment_page(
             "exports": accounts.export_history(db, experiment_id=experiment.id),
             "notice": NOTICES.get(notice or ""),
             "error": error,
+            "archive_anyway": archive_anyway,  # archiving was refused: offer to archive anyway
             "format_seconds": service.format_seconds,
             "max_sample_mb": uploads.MAX_SAMPLE_BYTES // (1024 * 1024),
             "max_participants": service.MAX_PARTICIPANTS_AT_ONCE,
@@ -196,8 +197,19 @@ def clone_experiment(experiment_id: int, db: SessionDep, researcher: ResearcherC
 
 
 @router.post("/experiments/{experiment_id}/archive", include_in_schema=False)
-def archive_experiment(experiment_id: int, db: SessionDep, researcher: ResearcherCsrfDep) -> Response:
-    service.set_archived(db, experiment=service.get_experiment(db, experiment_id), archived=True)
+def archive_experiment(
+    experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: pages.FormDep
+) -> Response:
+    """Archive; refused (409, the page saying why, with a button that archives anyway) while
+    participants are in a timed condition, unless the form says end_conditions=1."""
+    experiment = service.get_experiment(db, experiment_id)
+    try:
+        service.set_archived(db, experiment=experiment, archived=True, end_conditions=form.get("end_conditions") == "1")
+    except ServiceError as exc:
+        db.rollback()
+        return render_experiment_page(
+            request, db, experiment, error=exc.message, status_code=exc.status_code, archive_anyway=True
+        )
     return pages.redirect(f"/experiments/{experiment_id}?notice=archived")
 
 

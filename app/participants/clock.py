@@ -12,8 +12,10 @@ worker that stopped used up first.
 A run a researcher paused (`run_paused`) is one more want of clips: once the clips left are used,
 the clock stands still until it is resumed, and nothing given is lost. A condition ends before its
 time only when no clip can come (its run done, failed or stopped by a researcher, none left for
-them: `end_dry`) or its participant is turned away over capacity; each records why (`cut_short`,
-an app.vocabulary.EarlyEnd on Assignment.ended_early), for the dashboard and sessions.csv.
+them: `end_dry`), its participant is turned away over capacity, or a researcher archives the
+experiment anyway while it goes on (`end_now`; archiving is refused while any goes on: `going_on`,
+app.runs.service); each records why (`cut_short`, an app.vocabulary.EarlyEnd on
+Assignment.ended_early), for the dashboard and sessions.csv.
 """
 
 from __future__ import annotations
@@ -109,15 +111,39 @@ def cut_short(assignment: Assignment, cause: EarlyEnd, now: datetime) -> None:
         assignment.ended_early = cause.value
 
 
-def end_dry(assignment: Assignment, now: datetime, cause: EarlyEnd) -> None:
-    """Nothing on offer and the run has ended (`cause`, from run_end_cause): the timed condition ends
-    now instead of standing still for good, flagged with why. A pause going on is counted, so its
-    active time stops where that began: labels per minute are over the time clips were on offer."""
+def end_now(assignment: Assignment, now: datetime, cause: EarlyEnd) -> None:
+    """A started timed condition ends now, before its time, flagged with why (untimed and finished
+    ones are left as they are). A pause going on is counted, so its active time stops where that
+    began: labels per minute are over the time clips were on offer. The participant moves on at
+    their next request (time is up)."""
     if assignment.started_at is None or assignment.finished_at is not None or assignment.ends_at is None:
         return
     cut_short(assignment, cause, now)
     end_pause(assignment, now)
     assignment.ends_at = now
+
+
+def end_dry(assignment: Assignment, now: datetime, cause: EarlyEnd) -> None:
+    """Nothing on offer and the run has ended (`cause`, from run_end_cause): the timed condition ends
+    now instead of standing still for good (`end_now`)."""
+    end_now(assignment, now, cause)
+
+
+def going_on(session: Session, *, experiment_id: int, now: datetime) -> list[Assignment]:
+    """The experiment's timed conditions someone is in now with time left: started, not finished,
+    its end (a pause going on moves it on) still to come, its participant still in the study. A
+    clock that stands still for want of clips counts: it waits for them."""
+    rows = session.scalars(
+        select(Assignment)
+        .join(Participant, Participant.id == Assignment.participant_id)
+        .where(
+            Participant.experiment_id == experiment_id, Participant.declined_at.is_(None),
+            Participant.turned_away_at.is_(None), Assignment.started_at.is_not(None),
+            Assignment.finished_at.is_(None), Assignment.ends_at.is_not(None),
+        )
+        .order_by(Assignment.id)
+    )  # fmt: skip
+    return [a for a in rows if (end := current_end(a.ends_at, a.paused_since, now)) is not None and now < end]
 
 
 def update_clock(session: Session, *, participant: Participant, assignment: Assignment, now: datetime) -> None:

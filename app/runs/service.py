@@ -7,6 +7,9 @@
 - A stopped run is final, like a done one.
 - Archiving pauses every unfinished run of the experiment (`paused_by` "archive"): archiving
   can be undone and keeps the data, so its runs can go on too; unarchiving resumes those.
+- Archiving is refused while participants are in a timed condition (`archive_conditions`): their
+  page would close mid-condition, with no code, while their paid time ran out. Archiving anyway
+  is asked for in so many words, and ends those conditions now, flagged `archived`.
 - Workers claim only runs somebody still wants (`wanted`): not of an archived experiment, and
   not only of participants who declined or were turned away.
 - A run held by a dead worker (heartbeat stopped, app.participants.capacity.is_alive) or one
@@ -25,8 +28,9 @@ from sqlalchemy.orm import Session
 
 from app.errors import Conflict, NotFound
 from app.models import Assignment, Experiment, Participant, Run, RunRequest, RunStatus, WorkerHeartbeat, utcnow
+from app.participants import clock
 from app.participants.capacity import is_alive
-from app.vocabulary import condition_name
+from app.vocabulary import EarlyEnd, condition_name
 
 BY_RESEARCHER = "researcher"
 BY_ARCHIVE = "archive"
@@ -127,6 +131,29 @@ def stop(session: Session, *, run: Run, now: datetime | None = None) -> Run:
         run.finished_at = now or utcnow()
     session.commit()
     return run
+
+
+def archive_refusal(n: int) -> str:
+    """Why archiving is refused while `n` participants are in a timed condition, and what to do."""
+    who = f"{n} participant{'s are' if n != 1 else ' is'} in a timed condition now"
+    return (f"{who}: archiving would close their page (\u201cThis study is closed\u201d, with no code) while their "
+            "paid time runs out. Wait until they have finished (close the enrolment link so that nobody new "
+            "starts), or archive anyway: their conditions then end now, flagged \u201carchived\u201d in sessions.csv "
+            "(condition_N_ended_early); pay them for their time.")  # fmt: skip
+
+
+def archive_conditions(
+    session: Session, *, experiment: Experiment, end_conditions: bool, now: datetime | None = None
+) -> None:
+    """Before archiving: Conflict (archive_refusal) while participants are in a timed condition
+    (app.participants.clock.going_on), changing nothing; with `end_conditions` (the researcher
+    archives anyway), those conditions end now, flagged EarlyEnd.archived (no commit)."""
+    now = now or utcnow()
+    conditions = clock.going_on(session, experiment_id=experiment.id, now=now)
+    if conditions and not end_conditions:
+        raise Conflict(archive_refusal(len({a.participant_id for a in conditions})))
+    for assignment in conditions:
+        clock.end_now(assignment, now, EarlyEnd.archived)
 
 
 def pause_for_archive(session: Session, *, experiment: Experiment) -> None:
