@@ -47,6 +47,7 @@ class ErrorCode(StrEnum):
     last_stage = "last_stage"
     study_complete = "study_complete"
     left_study = "left_study"  # declined consent or turned away: the page shows the last page, with its code
+    decline_not_offered = "decline_not_offered"  # added by hand, not through an enrolment link: no decline, no code
     # Labelling.
     query_not_found = "query_not_found"
     label_not_found = "label_not_found"  # no label with this client id (e.g. it was never stored)

@@ -40,7 +40,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.enrolment.codes import EndingKind, current_ending, ending, record_ending
-from app.errors import Conflict, Invalid, NotFound, ServiceError, nothing_on_refusal
+from app.errors import Conflict, ErrorCode, Invalid, NotFound, ServiceError, nothing_on_refusal
 from app.experiments.researcher import add_balanced_participant
 from app.models import EnrolmentLink, Experiment, Participant, Run, RunStatus
 from app.participants import clock, flow
@@ -450,10 +450,21 @@ def enrol(
 
 def decline(session: Session, *, participant: Participant, from_stage: int, now: datetime) -> None:
     """The participant declines consent: they leave the study for its last page, where they see
-    the declined code, their runs go back to waiting, and a self-enrolled participant's place
-    is freed (commits). A retry changes nothing."""
+    the declined code, their runs go back to waiting, and their place is freed (commits). A retry
+    changes nothing.
+
+    Only who came through the enrolment link can: the consent page offers it to them alone, and
+    what it is for is theirs: the platform's declined code and redirect, the link's place. One the
+    researcher added by hand (a lab participant with a link of their own) has neither, and tells
+    the researcher instead: Conflict `decline_not_offered`, nothing changed."""
     if participant.declined_at is not None:
         return
+    if participant.external_id is None:
+        raise Conflict(
+            "declining consent here is for participants who came through the study's enrolment link: "
+            "a participant added by the researcher tells the researcher instead",
+            code=ErrorCode.decline_not_offered,
+        )
     state = flow.current_state(session, participant=participant)
     if state.stage.kind != "consent" or state.stage.index != from_stage:
         raise Conflict("consent can only be declined on the consent page, before the study begins")

@@ -9,6 +9,8 @@ POST /experiments/{id}/enrolment/close       and .../reopen
 
 from __future__ import annotations
 
+import re
+
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, Response
 
@@ -23,6 +25,8 @@ from app.models import utcnow
 from app.participants.labelling import get_participant
 
 router = APIRouter()
+
+_STAGE_INDEX = re.compile(r"[0-9]{1,6}")
 
 # Nothing on these answers may be cached: each one depends on the link's state at that moment.
 _NO_STORE = {"Cache-Control": "no-store"}
@@ -49,7 +53,7 @@ def join(slug: str, request: Request, db: WriterSessionDep) -> Response:
 @router.post("/p/{token}/decline", include_in_schema=False)
 def decline(token: str, db: WriterSessionDep, form: pages.FormDep) -> Response:
     raw = str(form.get("from_stage") or "")
-    if not raw.isdigit():
+    if not _STAGE_INDEX.fullmatch(raw):  # not str.isdigit: "²" is a digit that int() refuses
         raise Invalid("from_stage is the index of the consent stage")
     participant = get_participant(db, token=token)
     enrolment.decline(db, participant=participant, from_stage=int(raw), now=utcnow())

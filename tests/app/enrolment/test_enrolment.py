@@ -302,6 +302,59 @@ def test_declining_is_only_possible_at_consent(client: TestClient, session_facto
     assert client.post(f"/p/{token}/decline", data={"from_stage": "x"}).status_code == 422
 
 
+def _decline_state(session_factory: sessionmaker[Session], experiment_id: int) -> tuple:
+    """What a decline would change: each participant's ending and stage, the runs, the link's places."""
+    with session_factory() as session:
+        people = session.scalars(select(Participant).where(Participant.experiment_id == experiment_id)
+                                 .order_by(Participant.id)).all()  # fmt: skip
+        runs = session.scalars(select(Run).where(Run.experiment_id == experiment_id).order_by(Run.id)).all()
+        return (
+            [(p.declined_at, p.stage_index, p.stage_started_at, p.code_kind, p.code_shown) for p in people],
+            [r.status for r in runs],
+            session.scalar(select(EnrolmentLink.enrolled).where(EnrolmentLink.experiment_id == experiment_id)),
+            researcher_service.order_counts(session, experiment=session.get(Experiment, experiment_id)),  # type: ignore[arg-type]
+        )
+
+
+def test_a_participant_added_by_hand_cannot_decline_and_nothing_changes(
+    client: TestClient, session_factory: sessionmaker[Session]
+) -> None:
+    """Declining is offered to who came through the link (the platform's code, the link's place);
+    one added by hand has no button for it, and the endpoint refuses them too: 409
+    decline_not_offered, nothing changed; their consent page is as it was."""
+    experiment_id = make_experiment(session_factory)
+    open_link(session_factory, experiment_id)
+    with session_factory() as session:
+        experiment = session.get(Experiment, experiment_id)
+        (participant,) = researcher_service.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))  # type: ignore[arg-type]
+        token = participant.token
+    assert client.post(f"/api/participant/{token}/start").status_code == 200  # their page opened: runs queued
+    before = _decline_state(session_factory, experiment_id)
+    refused = client.post(f"/p/{token}/decline", data={"from_stage": "0"}, follow_redirects=False)
+    assert refused.status_code == 409 and refused.json()["code"] == "decline_not_offered", refused.text
+    assert "enrolment link" in refused.json()["detail"]
+    assert _decline_state(session_factory, experiment_id) == before
+    page = client.get(f"/p/{token}").text
+    assert 'id="consent-form"' in page and 'id="decline"' not in page
+    with session_factory() as session, pytest.raises(Conflict) as direct:
+        enrolment.decline(session, participant=session.get(Participant, participant.id), from_stage=0, now=utcnow())  # type: ignore[arg-type]
+    assert direct.value.code == "decline_not_offered"
+    assert _decline_state(session_factory, experiment_id) == before
+
+
+@pytest.mark.parametrize("from_stage", ["\u00b2", "-1", "0.0", " 0", "1" * 5000, ""])
+def test_a_decline_with_a_stage_that_is_not_an_index_is_a_422_and_changes_nothing(
+    client: TestClient, session_factory: sessionmaker[Session], from_stage: str
+) -> None:
+    experiment_id = make_experiment(session_factory)
+    link = open_link(session_factory, experiment_id)
+    token = token_of(arrive(client, link.slug, **PROLIFIC))
+    before = _decline_state(session_factory, experiment_id)
+    refused = client.post(f"/p/{token}/decline", data={"from_stage": from_stage}, follow_redirects=False)
+    assert refused.status_code == 422 and refused.json()["code"] == "validation_error", refused.text
+    assert _decline_state(session_factory, experiment_id) == before
+
+
 def test_the_thanks_page_shows_the_completion_code_and_redirects(
     client: TestClient, session_factory: sessionmaker[Session]
 ) -> None:

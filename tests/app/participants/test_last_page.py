@@ -82,9 +82,17 @@ def test_who_declined_or_was_turned_away_sees_no_step_count_with_a_link_or_witho
         researcher_service.add_participants(session, experiment=experiment, n=1, rng=random.Random(0))
         by_hand = session.query(Participant).filter_by(experiment_id=experiment.id, external_id=None).one()
         tokens = {"declined": declined.token, "away": away.token, "by_hand": by_hand.token}
-    # Added by hand, they have no decline button; should they decline through the API all the same,
-    # their last page says so, with neither a code nor a step count.
-    assert client.post(f"/p/{tokens['by_hand']}/decline", data={"from_stage": "0"}).status_code == 200
+    # Added by hand, they have no decline button, and the endpoint refuses them too
+    # (tests/app/enrolment/test_enrolment.py): their page is still the consent page.
+    refused = client.post(f"/p/{tokens['by_hand']}/decline", data={"from_stage": "0"})
+    assert (refused.status_code, refused.json()["code"]) == (409, "decline_not_offered")
+    assert 'id="consent-form"' in client.get(f"/p/{tokens['by_hand']}").text
+    # One who declined before the endpoint refused them: their last page says so, with neither a
+    # code nor a step count.
+    with session_factory() as session:
+        by_hand = session.query(Participant).filter_by(token=tokens["by_hand"]).one()
+        by_hand.declined_at, by_hand.stage_index = utcnow(), flow.stages_of(session, by_hand)[-1].index
+        session.commit()
     for name, heading, code in [("declined", "You chose not to take part", "NOPE2"),
                                 ("away", "The study is full right now", "FULL4"),
                                 ("by_hand", "You chose not to take part", None)]:  # fmt: skip
