@@ -39,8 +39,11 @@ from app.models import (
     Metric,
     Participant,
     Run,
+    RunStatus,
+    WorkerHeartbeat,
     utcnow,
 )
+from app.participants.capacity import MISSED_BEATS
 from app.settings import Settings
 from research.participant_client import (
     LabelResult,
@@ -249,12 +252,19 @@ def test_a_label_stored_as_the_server_dies_is_acknowledged_once_on_retry(
 
 N_STEPS = 512
 TOTAL_STEPS = 8 * 1024
-LEASE_S = 12.0  # longer than a rollout plus a retrain on a busy 2-core machine
+# Far longer than a rollout plus a retrain, even on a loaded 2-core host: a live worker renews its
+# lease between rollouts only, and at 12 s a second worker polling beside it took its run when one
+# rollout ran long under load. A dead worker's run is not waited for by its lease but taken over
+# once its heartbeat has stopped for MISSED_BEATS beats (app.runs.service), which this test waits for.
+LEASE_S = 300.0
+BEAT_S = 5.0  # the worker's default heartbeat: dead after MISSED_BEATS * BEAT_S = 30 s without a beat
 KILL_AT_CHECKPOINT = 2  # kill the first worker right after it wrote this many checkpoints
 MAX_TRAINER_LABELS = 60
 
 
-def make_trainer_experiment(session_factory: sessionmaker[Session]) -> tuple[int, str]:
+def make_trainer_experiment(session_factory: sessionmaker[Session], *, held: bool = False) -> tuple[int, str]:
+    """An open-flow experiment with one run and its participant. `held`: the run is paused, so no
+    worker takes it until `release_run` queues it."""
     condition = RatingCondition(n_classes=len(CLASSES), class_labels=tuple(CLASSES))
     with session_factory() as session:
         experiment = Experiment(
@@ -274,8 +284,16 @@ def make_trainer_experiment(session_factory: sessionmaker[Session]) -> tuple[int
         run = create_run(session, experiment=experiment, condition=condition)
         participant = create_participant(session, experiment=experiment)
         assign(session, participant=participant, run=run, position=0, started_at=utcnow())
+        if held:
+            run.status = RunStatus.paused.value
         session.commit()
         return run.id, participant.token
+
+
+def release_run(session_factory: sessionmaker[Session], run_id: int) -> None:
+    with session_factory() as session:
+        session.execute(sa.update(Run).where(Run.id == run_id).values(status=RunStatus.queued.value))
+        session.commit()
 
 
 @dataclass
@@ -286,6 +304,12 @@ class RunSample:
     env_steps: int
     lease_expires_at: datetime | None
     checkpoints: int
+
+
+def heartbeat_of(session_factory: sessionmaker[Session], worker_id: str) -> datetime | None:
+    """When this worker's heartbeat was last seen, or None: it has not beaten yet."""
+    with session_factory() as session:
+        return session.scalar(select(WorkerHeartbeat.seen_at).where(WorkerHeartbeat.worker_id == worker_id))
 
 
 def sample_run(session_factory: sessionmaker[Session], run_id: int) -> RunSample:
@@ -300,7 +324,7 @@ def sample_run(session_factory: sessionmaker[Session], run_id: int) -> RunSample
 def test_a_killed_workers_run_is_resumed_by_another_from_its_checkpoint(
     settings: Settings, session_factory: sessionmaker[Session], tmp_path: Path
 ) -> None:
-    run_id, token = make_trainer_experiment(session_factory)
+    run_id, token = make_trainer_experiment(session_factory, held=True)
     url, data_dir = settings.database_url, settings.data_dir
     samples: list[RunSample] = []
 
@@ -312,47 +336,59 @@ def test_a_killed_workers_run_is_resumed_by_another_from_its_checkpoint(
     try:
         server = start_server(database_url=url, data_dir=data_dir, port=free_port(), log_path=tmp_path / "server.log")
         procs.append(server)
-        first = start_worker(database_url=url, data_dir=data_dir, worker_id="w1", log_path=tmp_path / "w1.log")
-        procs.append(first)
-        rater = Rater(server.base_url, token, MAX_TRAINER_LABELS, deadline=time.monotonic() + 420,
+        # Both workers start, and both poll, before the run can be taken: which of them takes it is
+        # a race (`first`), and the other waits beside it (`second`), however slowly each started.
+        workers = {
+            worker_id: start_worker(database_url=url, data_dir=data_dir, worker_id=worker_id,
+                                    log_path=tmp_path / f"{worker_id}.log", heartbeat_s=BEAT_S)
+            for worker_id in ("w1", "w2")
+        }  # fmt: skip
+        procs += workers.values()
+        wait_for(lambda: all(heartbeat_of(session_factory, w) for w in workers), timeout_s=300,
+                 what="both workers to poll (their heartbeats start after their imports)")  # fmt: skip
+        release_run(session_factory, run_id)
+        rater = Rater(server.base_url, token, MAX_TRAINER_LABELS, deadline=time.monotonic() + 600,
                       undo_at=3, skip_at=5)
         thread = start_rater(rater)
-        wait_for(lambda: sample().worker_id == "w1", timeout_s=120, what="w1 to claim the run")
-        # The second worker waits beside the first: it must not take a run whose lease is live.
-        second = start_worker(database_url=url, data_dir=data_dir, worker_id="w2", log_path=tmp_path / "w2.log")
-        procs.append(second)
+        holder = wait_for(lambda: sample().worker_id, timeout_s=120, what="a worker to claim the run")
+        other = next(w for w in workers if w != holder)
+        first, second = workers[holder], workers[other]
 
         def ready_to_kill() -> bool:
             s = sample()
-            assert s.worker_id == "w1", f"w2 took the run from a live w1: {s}\n{first.output()}"
+            # The second worker must not take the run of a live one.
+            assert s.worker_id == holder, f"{other} took the run from a live {holder}: {s}\n{first.output()}"
             assert first.alive(), first.output()
             return s.checkpoints >= KILL_AT_CHECKPOINT
 
-        wait_for(ready_to_kill, timeout_s=240, interval_s=0.05, what=f"{KILL_AT_CHECKPOINT} checkpoints from w1")
+        wait_for(ready_to_kill, timeout_s=420, interval_s=0.05, what=f"{KILL_AT_CHECKPOINT} checkpoints from {holder}")
         first.kill9()
         killed = sample()
+        last_beat = heartbeat_of(session_factory, holder)  # none comes after the kill
+        assert last_beat is not None
+        dead_at = last_beat + timedelta(seconds=MISSED_BEATS * BEAT_S)  # when readers take it for dead
         with session_factory() as session:
             resume_from = session.scalars(
                 select(Checkpoint).where(Checkpoint.run_id == run_id).order_by(Checkpoint.version.desc()).limit(1)
             ).one()
-            w1_steps = list(session.scalars(
+            first_steps = list(session.scalars(
                 select(Metric.value).where(Metric.run_id == run_id, Metric.name == "env_steps").order_by(Metric.id)
             ))
         assert killed.status == "running" and killed.lease_expires_at is not None
         max_before = killed.env_steps
         assert resume_from.env_steps > 0
 
-        def claimed_by_second() -> bool:
-            s = sample()
-            if s.worker_id == "w2":
-                return True
-            assert s.at < killed.lease_expires_at + timedelta(seconds=60), "nobody reclaimed the run"
-            return False
-
-        wait_for(claimed_by_second, timeout_s=120, interval_s=0.05, what="w2 to reclaim the run")
-        claimed_at = next(s.at for s in samples if s.worker_id == "w2")
-        # ...and not before the dead worker's lease had expired (sampling is every 50 ms).
-        assert claimed_at >= killed.lease_expires_at - timedelta(seconds=0.5), (claimed_at, killed.lease_expires_at)
+        # The second takes the run over once the first's heartbeat has stopped for MISSED_BEATS beats:
+        # waited for with a deadline far past that (a loaded host), not timed.
+        wait_for(lambda: sample().worker_id == other, timeout_s=MISSED_BEATS * BEAT_S + 240, interval_s=0.05,
+                 what=f"{other} to take the dead worker's run over")  # fmt: skip
+        claimed_at = next(s.at for s in samples if s.worker_id == other)
+        # Not before the first counted as dead (each sample is read after the claim it shows, so this
+        # holds however late it came), and by its heartbeat, not at its lease's end.
+        assert claimed_at > dead_at, (claimed_at, dead_at)
+        assert claimed_at < killed.lease_expires_at, (claimed_at, killed.lease_expires_at)
+        print(f"{holder} killed at {killed.env_steps} of {TOTAL_STEPS} steps; {other} took the run over "
+              f"{(claimed_at - dead_at).total_seconds():.1f} s after {holder} counted as dead")
 
         # Label until the run is close to its end, so that no label can arrive after its final retrain.
         def near_the_end() -> bool:
@@ -372,7 +408,7 @@ def test_a_killed_workers_run_is_resumed_by_another_from_its_checkpoint(
         run = session.get(Run, run_id)
         assert run is not None
         assert run.status == "done", (run.status, run.error, second.output())
-        assert run.worker_id == "w2" and run.env_steps >= TOTAL_STEPS
+        assert run.worker_id == other and run.env_steps >= TOTAL_STEPS
         checkpoints = list(session.scalars(
             select(Checkpoint).where(Checkpoint.run_id == run_id).order_by(Checkpoint.version)
         ))
@@ -381,20 +417,20 @@ def test_a_killed_workers_run_is_resumed_by_another_from_its_checkpoint(
         ))
         labels = list(session.scalars(select(Label).where(Label.run_id == run_id).order_by(Label.id)))
 
-    # Every checkpoint version once, in order: w2 went on from w1's numbering, it did not start over.
+    # Every checkpoint version once, in order: the second went on from the first's numbering, it did not start over.
     assert [c.version for c in checkpoints] == list(range(1, len(checkpoints) + 1))
     assert len(checkpoints) > resume_from.version
 
     # The step count goes back at most to the checkpoint the run resumed from: never further
-    # back than the steps since w1's last checkpoint (one checkpoint interval).
+    # back than the steps since the first worker's last checkpoint (one checkpoint interval).
     since_checkpoint = max_before - resume_from.env_steps
-    after = steps[len(w1_steps):]
-    assert after, "w2 logged no progress"
+    after = steps[len(first_steps):]
+    assert after, f"{other} logged no progress"
     assert min(after) >= resume_from.env_steps, (resume_from.env_steps, after[:3])
     assert max_before - min(after) <= since_checkpoint
     after_samples = [s.env_steps for s in samples if s.at >= claimed_at]
     assert min(after_samples) >= resume_from.env_steps
-    for series in (w1_steps, after):  # each worker's own count only goes forward
+    for series in (first_steps, after):  # each worker's own count only goes forward
         assert series == sorted(series)
 
     # No label lost, none trained on twice: the final reward model saw exactly the trainable labels.
@@ -409,7 +445,7 @@ def test_a_killed_workers_run_is_resumed_by_another_from_its_checkpoint(
     assert final.n_labels == len(trainable)
     for checkpoint in checkpoints:
         assert len(set(checkpoint.label_ids)) == len(checkpoint.label_ids)
-    # w2 trained on labels given after the kill, as well as the ones w1 had seen.
+    # The second trained on labels given after the kill, as well as the ones the first had seen.
     assert set(resume_from.label_ids) < set(final.label_ids)
 
 
