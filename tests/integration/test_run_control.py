@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import time
+from datetime import datetime, timedelta
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,7 @@ from app.conditions import RatingCondition, dump_conditions
 from app.experiments import researcher
 from app.experiments.experiments import create_run
 from app.models import Checkpoint, Experiment, Run, WorkerHeartbeat, utcnow
+from app.participants.capacity import MISSED_BEATS
 from app.runs import service
 from app.settings import Settings
 from tests.conftest import CLASSES
@@ -26,7 +28,9 @@ from tests.integration.processes import ROOT, Process, start_worker, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite", "postgresql"], indirect=True)]
 
-BEAT_S = 0.5
+# Dead after MISSED_BEATS * BEAT_S = 12 s without a beat: within seconds, against a 300 s lease, and
+# far past the few seconds a loaded host has delayed a live worker's beats.
+BEAT_S = 2.0
 LEASE_S = 300.0  # far longer than the takeover may take: it must not wait for the lease
 
 
@@ -64,6 +68,13 @@ def _heartbeat_run(session_factory: sessionmaker[Session], worker_id: str) -> in
     with session_factory() as session:
         row = session.get(WorkerHeartbeat, worker_id)
         return None if row is None else row.run_id
+
+
+def _seen_at(session_factory: sessionmaker[Session], worker_id: str) -> datetime:
+    with session_factory() as session:
+        row = session.get(WorkerHeartbeat, worker_id)
+        assert row is not None
+        return row.seen_at
 
 
 def _cli(settings: Settings, *args: str) -> subprocess.CompletedProcess[str]:
@@ -159,18 +170,25 @@ def test_a_killed_workers_run_is_taken_over_within_seconds_not_at_its_lease_end(
         first.kill9()
         killed = _run(session_factory, run_id)
         assert killed.status == "running" and killed.lease_expires_at is not None
-        # w2, polling, takes the run as soon as w1 has missed three beats.
-        wait_for(lambda: _run(session_factory, run_id).worker_id == "w2", timeout_s=60, interval_s=0.1,
-                 what=f"w2 to take the run\n{workers[1].output()}")  # fmt: skip
+        # w2, polling, takes the run as soon as w1 has missed MISSED_BEATS beats (waited for, not timed).
+        wait_for(lambda: _run(session_factory, run_id).worker_id == "w2", timeout_s=MISSED_BEATS * BEAT_S + 120,
+                 interval_s=0.1, what=f"w2 to take the run\n{workers[1].output()}")  # fmt: skip
         assert utcnow() < killed.lease_expires_at
         _training(session_factory, run_id, workers[1], since=0)
         # Without a live worker to take it, the run does not read "running" once its worker is gone.
         workers[1].kill9()
-        time.sleep(3 * BEAT_S + 1)
-        status = _cli(settings, "runs", "list")
-        assert status.returncode == 0
-        header, row = (line.split("\t") for line in status.stdout.splitlines())
-        assert dict(zip(header, row))["status"] == "queued"
+        last_beat = _seen_at(session_factory, "w2")
+
+        def listed_status() -> str:
+            status = _cli(settings, "runs", "list")
+            assert status.returncode == 0, status.stderr
+            header, row = (line.split("\t") for line in status.stdout.splitlines())
+            return dict(zip(header, row))["status"]
+
+        # Once w2 counts as dead (MISSED_BEATS beats after its last), the list itself queues its run again.
+        wait_for(lambda: listed_status() == "queued", timeout_s=MISSED_BEATS * BEAT_S + 120, interval_s=0.5,
+                 what="runs list to show the dead worker's run queued")  # fmt: skip
+        assert utcnow() >= last_beat + timedelta(seconds=MISSED_BEATS * BEAT_S)  # not while w2 could be alive
         with session_factory() as session:
             assert service.held_runs(session) == []
     finally:
