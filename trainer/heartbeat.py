@@ -4,27 +4,44 @@ A thread rather than the feedback loop: between rollouts can be minutes apart on
 host, and a worker waiting for a run has no loop at all. A beat that fails (the database is
 briefly away) is only logged: the next one tries again, and readers see the worker as dead
 after app.participants.capacity.MISSED_BEATS missed beats.
+
+Each beat also renews the lease of the run the worker trains: a rollout and its PPO update can
+outlast the lease on a loaded host (a walker rollout under BPref's preset took minutes at a load
+of 15 on 2 cores), and a lease renewed only between rollouts then lapses while the worker is
+alive, so the run is queued again and taken from it. A worker that stops beating (killed, a
+paused VM, the database out of reach) still loses its run as before.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
-from datetime import datetime
+from datetime import datetime, timedelta
 
 from sqlalchemy import update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import session_scope
-from app.models import WorkerHeartbeat, utcnow
+from app.models import Run, RunStatus, WorkerHeartbeat, utcnow
 
 log = logging.getLogger(__name__)
 
 
-def beat(session: Session, *, worker_id: str, run_id: int | None, beat_s: float, now: datetime | None = None) -> None:
-    """Record that this worker is alive now and trains `run_id` (None: it polls)."""
+def beat(
+    session: Session, *, worker_id: str, run_id: int | None, beat_s: float, lease_s: float | None = None,
+    now: datetime | None = None,
+) -> None:
+    """Record that this worker is alive now and trains `run_id` (None: it polls); with `lease_s`,
+    extend its lease on that run, if the run is still its own and running."""
     now = now or utcnow()
+    if run_id is not None and lease_s is not None:
+        session.execute(
+            update(Run)
+            .where(Run.id == run_id, Run.worker_id == worker_id, Run.status == RunStatus.running.value)
+            .values(lease_expires_at=now + timedelta(seconds=lease_s))
+            .execution_options(synchronize_session=False)
+        )
     result = session.execute(
         update(WorkerHeartbeat)
         .where(WorkerHeartbeat.worker_id == worker_id)
@@ -45,12 +62,17 @@ def stopped(session: Session, *, worker_id: str, now: datetime | None = None) ->
 
 
 class Heartbeat:
-    """Beats every `beat_s` seconds in a daemon thread until `stop()`; `run_id` is what it reports."""
+    """Beats every `beat_s` seconds in a daemon thread until `stop()`; `run_id` is what it reports
+    (and, with `lease_s`, the run whose lease each beat extends)."""
 
-    def __init__(self, session_factory: sessionmaker[Session], *, worker_id: str, beat_s: float = 5.0) -> None:
+    def __init__(
+        self, session_factory: sessionmaker[Session], *, worker_id: str, beat_s: float = 5.0,
+        lease_s: float | None = None,
+    ) -> None:
         self.session_factory = session_factory
         self.worker_id = worker_id
         self.beat_s = beat_s
+        self.lease_s = lease_s
         self.run_id: int | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name=f"heartbeat-{worker_id}", daemon=True)
@@ -68,7 +90,7 @@ class Heartbeat:
     def beat_now(self) -> None:
         try:
             with session_scope(self.session_factory) as session:
-                beat(session, worker_id=self.worker_id, run_id=self.run_id, beat_s=self.beat_s)
+                beat(session, worker_id=self.worker_id, run_id=self.run_id, beat_s=self.beat_s, lease_s=self.lease_s)
         except OperationalError as error:  # busy or away: readers will see missed beats
             # Expected now and then (a writer held SQLite's lock past the busy timeout on a loaded
             # host): one line, not a traceback, which would bury the log.

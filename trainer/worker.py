@@ -661,7 +661,7 @@ def work(
     """
     worker_id = worker_id or default_worker_id()
     trained = 0
-    heartbeat = Heartbeat(session_factory, worker_id=worker_id, beat_s=heartbeat_s).start()
+    heartbeat = Heartbeat(session_factory, worker_id=worker_id, beat_s=heartbeat_s, lease_s=lease_s).start()
     try:
         while not stop.is_set() and (max_runs is None or trained < max_runs):
             with session_scope(session_factory) as session:

@@ -12,8 +12,10 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_engine, make_session_factory
 from app.migrate import upgrade
-from app.models import WorkerHeartbeat, utcnow
+from app.models import Run, WorkerHeartbeat, utcnow
 from app.participants import capacity
+from tests.conftest import Study
+from trainer import store
 from trainer.heartbeat import Heartbeat
 from trainer.worker import work
 
@@ -90,3 +92,28 @@ def test_a_beat_missed_on_a_locked_database_is_one_log_line_and_the_next_beat_la
     beat.beat_now()
     assert _row(factory, "w") is not None
     engine.dispose()
+
+
+def test_a_beating_worker_keeps_its_run_past_a_lease_its_loop_did_not_renew(
+    session_factory: sessionmaker[Session], study: Study
+) -> None:
+    """A rollout longer than the lease (a loaded host) must not lose a live worker its run; once the
+    worker stops beating, the run goes to the next worker as before."""
+    with session_factory() as session:
+        assert store.claim_run(session, worker_id="a", lease_s=1).id == study.run_id  # the loop's lease: 1 s
+    beat = Heartbeat(session_factory, worker_id="a", beat_s=0.1, lease_s=30).start()
+    beat.set_run(study.run_id)
+    time.sleep(1.5)  # the loop's 1 s lease is long past; the beats have renewed it
+    with session_factory() as session:
+        assert store.claim_run(session, worker_id="b", lease_s=60) is None
+        assert store.renew_lease(session, run_id=study.run_id, worker_id="a", lease_s=1, env_steps=10)
+    beat.stop()  # a clean stop: dead at once
+    with session_factory() as session:
+        taken = store.claim_run(session, worker_id="b", lease_s=60)
+        assert taken is not None and taken.id == study.run_id and taken.worker_id == "b"
+        # A beat of the old worker that comes late extends nothing that is not its own.
+        beat_row = Heartbeat(session_factory, worker_id="a", beat_s=0.1, lease_s=30)
+        beat_row.run_id = study.run_id
+        beat_row.beat_now()
+        assert session.get(Run, study.run_id, populate_existing=True).worker_id == "b"
+        assert not store.renew_lease(session, run_id=study.run_id, worker_id="a", lease_s=60, env_steps=10)
