@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, computed_field, model_validator
 
+from app.models import class_count
 from app.vocabulary import condition_name
 
 DEFAULT_CLASS_LABELS: dict[int, list[str]] = {
@@ -20,26 +21,46 @@ MAX_CLASS_LABEL = 200  # characters: a label is a word or two on a button
 
 
 class RatingCondition(BaseModel):
-    """Rate one clip on n ordered classes, worst first."""
+    """Rate one clip on n ordered classes, worst first: its labels are its classes."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     kind: Literal["rating"] = "rating"  # pydantic's discriminator needs the literal: FeedbackKind.rating
-    n_classes: int = Field(ge=2, le=MAX_CLASSES)
-    class_labels: tuple[str, ...] = ()
+    class_labels: tuple[str, ...]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _labels_from_count(cls, data: Any) -> Any:
+        """`n_classes` alone takes the default labels; beside labels it must count them."""
+        if not isinstance(data, dict) or "n_classes" not in data:
+            return data
+        data = dict(data)
+        n = data.pop("n_classes")
+        if not isinstance(n, int) or isinstance(n, bool) or not 2 <= n <= MAX_CLASSES:
+            raise ValueError(f"n_classes must be a whole number from 2 to {MAX_CLASSES}, not {n!r}")
+        labels = data.get("class_labels") or DEFAULT_CLASS_LABELS.get(n) or [f"class {i + 1}" for i in range(n)]
+        if len(labels) != n:
+            raise ValueError(f"{n} classes need {n} labels, got {len(labels)}")
+        data["class_labels"] = labels
+        return data
 
     @model_validator(mode="after")
     def _labels(self) -> RatingCondition:
-        if not self.class_labels:
-            labels = DEFAULT_CLASS_LABELS.get(self.n_classes) or [f"class {i + 1}" for i in range(self.n_classes)]
-            object.__setattr__(self, "class_labels", tuple(labels))
-        if len(self.class_labels) != self.n_classes:
-            raise ValueError(f"{self.n_classes} classes need {self.n_classes} labels, got {len(self.class_labels)}")
+        if not 2 <= len(self.class_labels) <= MAX_CLASSES:
+            raise ValueError(f"a rating needs 2 to {MAX_CLASSES} class labels, got {len(self.class_labels)}")
         if any(not label.strip() for label in self.class_labels):
             raise ValueError("class labels must not be empty")
         if any(len(label) > MAX_CLASS_LABEL for label in self.class_labels):
             raise ValueError(f"class labels must be at most {MAX_CLASS_LABEL} characters each")
         return self
+
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def n_classes(self) -> int:
+        """Shown beside the labels (`shown_conditions`), never stored (`dump_conditions`)."""
+        n = class_count(self.kind, self.class_labels)
+        assert n is not None
+        return n
 
     @property
     def name(self) -> str:
@@ -68,4 +89,11 @@ def parse_conditions(raw: list[dict]) -> list[RatingCondition | PreferenceCondit
 
 
 def dump_conditions(conditions: list[RatingCondition | PreferenceCondition]) -> list[dict]:
-    return [c.model_dump(mode="json") for c in conditions]
+    """The conditions as the experiment stores them: a rating's labels, not their count."""
+    return [c.model_dump(mode="json", exclude={"n_classes"}) for c in conditions]
+
+
+def shown_conditions(raw: list[dict]) -> list[dict]:
+    """An experiment's stored conditions as its readers get them (the API, the dataset card): a
+    rating's `n_classes` beside its labels."""
+    return [c.model_dump(mode="json") for c in parse_conditions(raw)]

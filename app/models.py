@@ -7,6 +7,7 @@ the web app serves queries and writes labels.
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 from datetime import datetime, timezone
 from typing import Any
 
@@ -32,6 +33,12 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 def utcnow() -> datetime:
     return datetime.now(timezone.utc)
+
+
+def class_count(feedback_kind: str, class_labels: Sequence[str]) -> int | None:
+    """A condition's number of classes: its labels, counted, for a rating; None for a preference.
+    The one rule: a run's, a condition's, the trainer's and the exports' counts all come from it."""
+    return len(class_labels) if feedback_kind == "rating" else None  # app.vocabulary.RATING
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -93,8 +100,8 @@ class Experiment(Base):
     # The researcher's own consent text (Markdown): ethics approval, pay, duration, contact. The
     # consent page shows it beside the summary the app writes from the settings.
     consent_text: Mapped[str] = mapped_column(Text, default="", server_default=text("''"))
-    # The conditions, e.g. [{"kind": "rating", "n_classes": 2, "class_labels": [...]},
-    # {"kind": "preference"}]; validated by app.conditions.Condition. Each run copies one.
+    # The conditions, e.g. [{"kind": "rating", "class_labels": ["bad", "good"]}, {"kind": "preference"}];
+    # validated by app.conditions.Condition. Each run copies one.
     conditions: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list)
     # Segment length: seconds of simulated time for people, or steps for synthetic runs.
     segment_seconds: Mapped[float | None] = mapped_column(Float, nullable=True, default=1.5)
@@ -160,9 +167,9 @@ class Run(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id"), index=True)
-    # The condition, copied from the experiment when the run is made.
+    # The condition, copied from the experiment when the run is made: a rating's classes are its
+    # labels, worst first (`n_classes` counts them); a preference has none.
     feedback_kind: Mapped[str] = mapped_column(String(20))
-    n_classes: Mapped[int | None] = mapped_column(Integer, nullable=True)
     class_labels: Mapped[list[str]] = mapped_column(JSON, default=list)
     status: Mapped[str] = mapped_column(String(20), default=RunStatus.queued.value, index=True)
     worker_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
@@ -180,6 +187,10 @@ class Run(Base):
     paused_by: Mapped[str | None] = mapped_column(String(20), nullable=True)
 
     experiment: Mapped[Experiment] = relationship(back_populates="runs")
+
+    @property
+    def n_classes(self) -> int | None:
+        return class_count(self.feedback_kind, self.class_labels or [])
 
 
 class Segment(Base):

@@ -28,7 +28,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
-from app.models import Clip, Query, Segment
+from app.models import Clip, Query, Segment, class_count
 from app.raters.agreement import Agreement, retest_agreement
 from research.participant_client import (
     InProcessParticipant,
@@ -511,7 +511,7 @@ def answer_query(
     if query.kind == "rating":
         if rater.rating is None:
             raise RuntimeError(f"query {query.query_id} is a rating query and no rating teacher is set")
-        n_classes = rater.n_classes or len(query.classes)
+        n_classes = rater.n_classes or class_count(query.kind, query.classes) or 0
         if n_classes < 2:
             raise RuntimeError("the API gave fewer than 2 classes; pass n_classes")
         (truth,) = truths

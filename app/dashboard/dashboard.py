@@ -30,6 +30,7 @@ from app.models import (
     Run,
     RunStatus,
     Segment,
+    class_count,
 )
 from app.models import Query as QueryRow
 from app.participants.capacity import Capacity, capacity
@@ -240,7 +241,7 @@ def labelling_rates(
     )
     rows = session.execute(
         select(
-            Assignment, Participant.code, Participant.stage_index, Run.feedback_kind, Run.n_classes,
+            Assignment, Participant.code, Participant.stage_index, Run.feedback_kind, Run.class_labels,
             Participant.external_id, Participant.declined_at, Participant.turned_away_at,
         )
         .join(Participant, Participant.id == Assignment.participant_id)
@@ -249,7 +250,7 @@ def labelling_rates(
         .order_by(Participant.id, Assignment.position)
     )
     rates = []
-    for assignment, code, stage_index, kind, n_classes, external_id, declined_at, turned_away_at in rows:
+    for assignment, code, stage_index, kind, class_labels, external_id, declined_at, turned_away_at in rows:
         labels, skipped = counts.get((assignment.participant_id, assignment.run_id), (0, 0))
         active = active_time(
             started_at=assignment.started_at, ends_at=assignment.ends_at, finished_at=assignment.finished_at, now=now,
@@ -262,7 +263,7 @@ def labelling_rates(
                 participant_code=code,
                 stage_index=stage_index,
                 run_id=assignment.run_id,
-                condition=condition_name(kind, n_classes),
+                condition=condition_name(kind, class_count(kind, class_labels)),
                 position=assignment.position,
                 started_at=assignment.started_at,
                 active_until=active.until,
@@ -325,9 +326,7 @@ def class_distributions(session: Session, runs: Sequence[Run]) -> dict[int, list
     counts = {(run_id, rating): n for run_id, rating, n in rows}
     result = {}
     for run in rating_runs:
-        n_classes = run.n_classes or len(run.class_labels)
-        labels = list(run.class_labels) + [f"class {i + 1}" for i in range(len(run.class_labels), n_classes)]
-        result[run.id] = [ClassCount(i, labels[i], counts.get((run.id, i), 0)) for i in range(n_classes)]
+        result[run.id] = [ClassCount(i, label, counts.get((run.id, i), 0)) for i, label in enumerate(run.class_labels)]
     return result
 
 

@@ -40,7 +40,6 @@ def create_run(
     run = Run(
         experiment_id=experiment.id,
         feedback_kind=condition.kind,
-        n_classes=condition.n_classes if isinstance(condition, RatingCondition) else None,
         class_labels=list(condition.class_labels) if isinstance(condition, RatingCondition) else [],
         status=RunStatus.queued.value,
         total_steps=experiment.total_steps,

@@ -16,7 +16,7 @@ from starlette.datastructures import UploadFile
 from app import pages
 from app.accounts import accounts
 from app.accounts.auth import ResearcherCsrfDep, ResearcherDep
-from app.conditions import MAX_CLASSES, parse_conditions
+from app.conditions import MAX_CLASSES, parse_conditions, shown_conditions
 from app.deps import SessionDep
 from app.enrolment import enrolment as enrolment_service
 from app.errors import Conflict, ErrorCode, Invalid, ServiceError
@@ -304,7 +304,7 @@ def api_experiments(db: SessionDep, researcher: ResearcherDep) -> list[dict[str,
     return [
         {
             "id": e.id, "name": e.name, "env_id": e.env_id, "flow": e.flow, "archived": e.archived,
-            "created_at": e.created_at, "started_at": e.started_at, "conditions": e.conditions,
+            "created_at": e.created_at, "started_at": e.started_at, "conditions": shown_conditions(e.conditions),
         }
         for e in experiments
     ]

@@ -39,6 +39,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session, aliased
 
+from app.conditions import RatingCondition, parse_conditions, shown_conditions
 from app.arrays import array_from_bytes
 from app.enrolment import enrolment
 from app.errors import ErrorCode, Invalid, ServiceError
@@ -331,11 +332,11 @@ def _card(experiment: Experiment, conditions: list[str], written: Written, now: 
 
     settings = {name: getattr(experiment, name) for name in _SETTINGS}
     classes = [
-        f"- `{condition_name(c['kind'], c.get('n_classes'))}`"
-        + (": " + ", ".join(f"{i} = {label}" for i, label in enumerate(c["class_labels"])) if c["kind"] == "rating" else
-           ": `preference` 0.0 = the first clip (a), 1.0 = the second (b), 0.5 = equal")
-        for c in experiment.conditions
-        if condition_name(c["kind"], c.get("n_classes")) in conditions
+        f"- `{c.name}`"
+        + (": " + ", ".join(f"{i} = {label}" for i, label in enumerate(c.class_labels)) if isinstance(c, RatingCondition)
+           else ": `preference` 0.0 = the first clip (a), 1.0 = the second (b), 0.5 = equal")
+        for c in parse_conditions(experiment.conditions)
+        if c.name in conditions
     ]  # fmt: skip
     return f"""---
 configs:
@@ -403,7 +404,7 @@ those states in `infos["qpos"]`, `infos["qvel"]`. Episode metadata names its `se
 ## Conditions
 
 ```json
-{json.dumps(experiment.conditions, indent=2, ensure_ascii=False)}
+{json.dumps(shown_conditions(experiment.conditions), indent=2, ensure_ascii=False)}
 ```
 
 ## Instructions shown to participants
@@ -426,7 +427,7 @@ def _pending_records(key: str) -> Iterator[dict[str, Any]]:
 
 def _chosen_runs(ctx: export._Context, conditions: Sequence[str] | None) -> tuple[list[str], set[int]]:
     names = {run_id: condition_name(r.feedback_kind, r.n_classes) for run_id, r in ctx.runs.items()}
-    known = [condition_name(c["kind"], c.get("n_classes")) for c in ctx.experiment.conditions]
+    known = [c.name for c in parse_conditions(ctx.experiment.conditions)]
     chosen = list(conditions) if conditions else known
     unknown = [c for c in chosen if c not in known]
     if unknown:

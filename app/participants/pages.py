@@ -13,7 +13,7 @@ from app.enrolment import enrolment
 from app.errors import Gone, NotFound
 from app.markdown import render_markdown
 from app.middleware import NO_STORE, no_store
-from app.models import utcnow
+from app.models import class_count, utcnow
 from app.participants import flow, study
 from app.participants.labelling import get_participant
 from app.raters import anchors
@@ -61,7 +61,8 @@ def participant_page(token: str, request: Request, db: SessionDep) -> HTMLRespon
         context["anchor_groups"] = anchors.for_samples(db, experiment=experiment)
     if stage.condition is not None:  # the rating page's key (?) shows them again
         context["anchors"] = anchors.for_condition(
-            db, experiment=experiment, kind=stage.condition.kind, n_classes=len(stage.condition.classes)
+            db, experiment=experiment, kind=stage.condition.kind,
+            n_classes=class_count(stage.condition.kind, stage.condition.classes),
         )
     left = flow.has_left(participant)  # the open flow has no thanks stage: who left gets the page anyway
     # Declined or turned away, through the link or not: the last page says so, with no "Step 11 of 11".

@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app import __main__ as app_main
 from app import cli
+from app.conditions import shown_conditions
 from app.export import export as export_service
 from app.models import Assignment, Experiment, Label, Participant, Run, utcnow
 from app.participants import flow
@@ -140,10 +141,11 @@ def test_the_example_study_loads_through_the_cli(
         experiment = session.get(Experiment, int(out[0][0]))
         assert experiment is not None
         for key, value in spec.items():  # every field as the file gives it (text stripped, as the form does)
-            assert getattr(experiment, key) == (value.strip() if isinstance(value, str) else value), key
-        assert experiment.conditions == [
-            {"kind": "rating", "n_classes": 2, "class_labels": ["bad", "good"]}, {"kind": "preference"},
-        ]  # fmt: skip
+            stored = getattr(experiment, key)
+            if key == "conditions":  # stored as their labels, a rating's count shown beside them
+                stored = shown_conditions(stored)
+            assert stored == (value.strip() if isinstance(value, str) else value), key
+        assert experiment.conditions == [{"kind": "rating", "class_labels": ["bad", "good"]}, {"kind": "preference"}]
 
 
 def test_yaml_and_json_files_make_the_same_experiment(

@@ -119,11 +119,11 @@ def build_study(session: Session, *, ground_truth: bool = True) -> Board:
     session.add(experiment)
     session.flush()
     rating = Run(
-        experiment_id=experiment.id, feedback_kind="rating", n_classes=3, class_labels=CLASSES, status="done",
+        experiment_id=experiment.id, feedback_kind="rating", class_labels=CLASSES, status="done",
         env_steps=10_000, total_steps=10_000, created_at=T0, started_at=T0, finished_at=minutes(60),
     )  # fmt: skip
     preference = Run(
-        experiment_id=experiment.id, feedback_kind="preference", n_classes=None, class_labels=[], status="running",
+        experiment_id=experiment.id, feedback_kind="preference", class_labels=[], status="running",
         env_steps=2_500, total_steps=10_000, created_at=T0, started_at=T0,
     )  # fmt: skip
     session.add_all([rating, preference])

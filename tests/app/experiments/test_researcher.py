@@ -97,7 +97,7 @@ def test_create_experiment_through_the_form(
     assert experiment.env_kwargs == {"terminate_when_unhealthy": False}
     assert experiment.instructions == "Make the hopper do a **backflip**."
     assert experiment.conditions == [
-        {"kind": "rating", "n_classes": 2, "class_labels": ["bad", "good"]},
+        {"kind": "rating", "class_labels": ["bad", "good"]},
         {"kind": "preference"},
     ]
     assert experiment.ground_truth_meaningful is False
@@ -251,7 +251,7 @@ def test_edit_experiment(researcher_client: TestClient, session_factory: session
     experiment = get(session_factory, experiment_id)
     assert (experiment.name, experiment.env_id, experiment.env_kwargs) == ("Swimmer", "Swimmer-v5", {})
     assert experiment.ground_truth_meaningful is True
-    assert experiment.conditions[0] == {"kind": "rating", "n_classes": 3, "class_labels": ["bad", "ok", "good"]}
+    assert experiment.conditions[0] == {"kind": "rating", "class_labels": ["bad", "ok", "good"]}  # counted, not stored
     assert experiment.condition_minutes == 20
 
 
@@ -292,7 +292,7 @@ def test_conditions_fixed_once_participants_exist(
         service.add_participants(session, experiment=session.get(Experiment, experiment_id), n=2, rng=random.Random(0))  # type: ignore[arg-type]
     response = edit(researcher_client, experiment_id, condition_0_n_classes="3", condition_0_class_labels="")
     assert response.status_code == 409 and "conditions can no longer change" in response.text
-    assert get(session_factory, experiment_id).conditions[0]["n_classes"] == 2
+    assert get(session_factory, experiment_id).conditions[0]["class_labels"] == ["bad", "good"]
     # Other settings may still change; waiting runs follow the new step budget.
     assert edit(researcher_client, experiment_id, name="renamed", total_steps="2000000").status_code == 303
     assert get(session_factory, experiment_id).name == "renamed"

@@ -75,7 +75,7 @@ def test_settings_from_the_form_are_stored_shown_and_built_by_the_trainer(
     page = html.unescape(researcher_client.get(f"/experiments/{experiment_id}").text)
     assert json.dumps(settings_, separators=(",", ":")) in page.replace(": ", ":").replace(", ", ",")
     assert "40 steps" in page
-    run = Run(id=1, feedback_kind="rating", n_classes=2, total_steps=10_000, seed=0)
+    run = Run(id=1, feedback_kind="rating", class_labels=["bad", "good"], total_steps=10_000, seed=0)
     built = run_config_from_experiment(experiment, run, segment_steps=40, data_dir=Path("/tmp"))
     assert (built.ppo.learning_rate, built.reward.n_members) == (0.0001, 5)
     edit_page = researcher_client.get(f"/experiments/{experiment_id}/edit").text

@@ -85,11 +85,11 @@ def build_export_study(
     session.add(experiment)
     session.flush()
     r1 = Run(
-        experiment_id=experiment.id, feedback_kind="rating", n_classes=2, class_labels=["nul", "très bien"],
+        experiment_id=experiment.id, feedback_kind="rating", class_labels=["nul", "très bien"],
         status="done", env_steps=4000, total_steps=4000, seed=7, created_at=T0, started_at=T0, finished_at=at(120),
     )  # fmt: skip
     r2 = Run(
-        experiment_id=experiment.id, feedback_kind="preference", n_classes=None, class_labels=[], status="running",
+        experiment_id=experiment.id, feedback_kind="preference", class_labels=[], status="running",
         env_steps=1000, total_steps=4000, seed=8, created_at=T0, started_at=at(1),
     )  # fmt: skip
     session.add_all([r1, r2])
