@@ -9,12 +9,13 @@ HTTP API of a web app served for the run (`via="http"`). The label schedule only
 many answers the teacher has given by each env step; which queries, and when the reward model
 retrains, is the worker's business, as with people.
 
-A "true-reward" run is plain PPO on the env's own reward with the same PPO settings: the
-ceiling the learned-reward runs are measured against.
+A "true-reward" run is PPO on the env's own reward with the same PPO settings, trained by the
+same worker (a run whose `reward_source` is "env": nothing is asked or trained but the policy):
+the ceiling the learned-reward runs are measured against.
 
-Every run is resumable: its folder holds the database and checkpoints (learned reward) or the
-policy, normalisation statistics and rows so far (true reward); running the same config on
-the same folder again goes on from there.
+Every run is resumable: its folder holds the database and checkpoints; running the same config
+on the same folder again goes on from there. (A true-reward folder of the driver before, its
+policy, statistics and rows.json, is brought into a database first, `_bring_in_old_folder`.)
 
     result = run_synthetic(SyntheticConfig("HalfCheetah-v5", feedback="rating", n_classes=4), Path("runs/a"))
 """
@@ -28,7 +29,7 @@ import math
 import threading
 import time
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -193,23 +194,18 @@ class SyntheticResult:
 def run_synthetic(config: SyntheticConfig, workdir: Path, *, stop: threading.Event | None = None) -> SyntheticResult:
     """Train one run to `config.total_steps` (or until `stop`), resuming from `workdir` if it holds one."""
     workdir.mkdir(parents=True, exist_ok=True)
-    stop = stop or threading.Event()
-    if config.feedback == TRUE_REWARD:
-        return _run_true_reward(config, workdir, stop)
-    return _run_with_teacher(config, workdir, stop)
+    return _run_in_worker(config, workdir, stop or threading.Event())
 
 
 def read_run(config: SyntheticConfig, workdir: Path) -> SyntheticResult | None:
     """What `workdir` holds of a run, without training: its rows and rounds so far (of a run
     stopped part-way, or still going in another process), or None where nothing is there. A
-    true-reward run's rows are those of its last checkpoint; a learned run's, all it logged."""
-    if config.feedback == TRUE_REWARD:
-        rows_path = workdir / "rows.json"
-        if not rows_path.exists():
-            return None
-        rows = [RolloutRow(**r) for r in json.loads(rows_path.read_text())]
-        return SyntheticResult(config=config, rows=rows, rounds=[], wall_s=rows[-1].wall_s if rows else 0.0)
+    true-reward folder of the driver before holds the rows of its last checkpoint; a run's
+    database, all it logged."""
     if not (workdir / "run.db").exists():
+        if config.feedback == TRUE_REWARD and (workdir / OLD_ROWS).exists():
+            rows = _old_rows(workdir)
+            return SyntheticResult(config=config, rows=rows, rounds=[], wall_s=rows[-1].wall_s if rows else 0.0)
         return None
     from sqlalchemy import select
 
@@ -230,92 +226,14 @@ def read_run(config: SyntheticConfig, workdir: Path) -> SyntheticResult | None:
 
 
 # ---------------------------------------------------------------------------------------------
-# PPO on the true reward
-
-
-def _run_true_reward(config: SyntheticConfig, workdir: Path, stop: threading.Event) -> SyntheticResult:
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    from run_settings.run import RunConfig
-    from run_settings.sections import ppo_config
-    from trainer.rl.envs import make_vec_env, route_mujoco_warnings
-    from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, require_finite, saved_n_envs, use_torch_settings
-
-    route_mujoco_warnings()
-    ppo = ppo_config(config.env_id, dict(config.ppo))
-    checkpoint_every = int(config.run.get("checkpoint_every", RunConfig.checkpoint_every))
-    use_torch_settings(ppo)
-    rows_path, model_path, stats_path = workdir / "rows.json", workdir / "ppo.zip", workdir / "vecnormalize.pkl"
-    if model_path.exists():
-        ppo = replace(ppo, n_envs=saved_n_envs(model_path))
-    venv = make_vec_env(config.env_id, dict(config.env_kwargs), seed=config.seed, n_envs=ppo.n_envs)
-    rows: list[RolloutRow] = []
-    if model_path.exists():
-        env = normalize_for_ppo(venv, ppo, learned_reward=False)
-        if isinstance(env, VecNormalize):
-            env = VecNormalize.load(str(stats_path), venv)
-        model = load_ppo(model_path, env, ppo)
-        rows = [RolloutRow(**r) for r in json.loads(rows_path.read_text()) if r["env_steps"] <= model.num_timesteps]
-    else:
-        env = normalize_for_ppo(venv, ppo, learned_reward=False)
-        model = make_ppo(env, ppo, seed=config.seed)
-    offset = rows[-1].wall_s if rows else 0.0
-    started = time.perf_counter()
-
-    class Rows(BaseCallback):
-        def __init__(self) -> None:
-            super().__init__()
-            self.returns: list[float] = []
-
-        def _on_step(self) -> bool:
-            for info in self.locals["infos"]:
-                if "episode" in info:  # Monitor, under VecNormalize: the env's own return
-                    self.returns.append(float(info["episode"]["r"]))
-            return not stop.is_set()
-
-        def _on_rollout_end(self) -> None:
-            require_finite(self.model)
-            buffer = list(self.model.ep_info_buffer or [])
-            rows.append(
-                RolloutRow(
-                    env_steps=int(self.model.num_timesteps),
-                    true_return=float(np.mean(self.returns)) if self.returns else math.nan,
-                    episodes=len(self.returns),
-                    true_return_last100=float(np.mean([e["r"] for e in buffer])) if buffer else math.nan,
-                    labels_used=0, queries_asked=0, reward_accuracy=math.nan, reward_spearman=math.nan,
-                    wall_s=offset + time.perf_counter() - started,
-                )
-            )
-            self.returns = []
-
-    callback = Rows()
-    while model.num_timesteps < config.total_steps and not stop.is_set():
-        chunk = min(checkpoint_every, config.total_steps - model.num_timesteps)
-        model.learn(total_timesteps=chunk, callback=callback, reset_num_timesteps=False)
-        # A checkpoint that resuming trusts: the model, its statistics, then the rows up to it.
-        model.save(model_path)
-        if isinstance(env, VecNormalize):
-            env.save(str(stats_path))
-        _write_json(rows_path, [asdict(r) for r in rows if r.env_steps <= model.num_timesteps])
-    env.close()
-    return SyntheticResult(config=config, rows=rows, rounds=[], wall_s=rows[-1].wall_s if rows else 0.0)
-
-
-def _write_json(path: Path, value: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(value))
-    tmp.replace(path)
-
-
-# ---------------------------------------------------------------------------------------------
-# A learned reward, taught through the worker's loop
+# Every run through the worker's loop; a learned reward taught by a teacher
 
 
 @dataclass(frozen=True)
 class _Study:
     run_id: int
-    token: str
+    token: str | None
+    """The teacher's participant token; None for a true-reward run, which nobody labels."""
 
 
 def _set_up(session: Any, config: SyntheticConfig) -> _Study:
@@ -325,9 +243,11 @@ def _set_up(session: Any, config: SyntheticConfig) -> _Study:
     from app.conditions import PreferenceCondition, RatingCondition, dump_conditions
     from app.experiments.experiments import assign, create_participant, create_run
     from app.models import Experiment, Participant, Run, utcnow
+    from run_settings.run import ENV_REWARD
 
     experiment = session.scalar(select(Experiment).limit(1))
     if experiment is None:
+        # A true-reward run asks nothing: its condition (preference) only fills the column.
         condition = (
             RatingCondition(n_classes=config.n_classes)
             if config.feedback == RATING
@@ -352,33 +272,36 @@ def _set_up(session: Any, config: SyntheticConfig) -> _Study:
                 # Retraining by env steps, not by the clock: on any machine the same.
                 "retrain_blocking": True,
                 "retrain_idle_s": 1e9,
+                **({"reward_source": ENV_REWARD} if config.feedback == TRUE_REWARD else {}),
                 **dict(config.run),
             },
         )
         session.add(experiment)
         session.flush()
         run = create_run(session, experiment=experiment, condition=condition, seed=config.seed)
+        if config.feedback == TRUE_REWARD:
+            return _Study(run.id, None)
         participant = create_participant(session, experiment=experiment)
         assign(session, participant=participant, run=run, position=0, started_at=utcnow())
         return _Study(run.id, participant.token)
     run = session.scalar(select(Run).where(Run.experiment_id == experiment.id))
     participant = session.scalar(select(Participant).where(Participant.experiment_id == experiment.id))
-    return _Study(run.id, participant.token)
+    return _Study(run.id, participant.token if participant is not None else None)
 
 
-def _run_with_teacher(config: SyntheticConfig, workdir: Path, stop: threading.Event) -> SyntheticResult:
+def _run_in_worker(config: SyntheticConfig, workdir: Path, stop: threading.Event) -> SyntheticResult:
     from sqlalchemy import update
 
     from app.db import make_engine, make_session_factory, session_scope
     from app.migrate import upgrade
     from app.models import Run, RunStatus
-    from research.participant_client import InProcessParticipant, ParticipantClient
     from trainer.rl.envs import route_mujoco_warnings
     from trainer.worker import work
 
     route_mujoco_warnings()
     database_url = f"sqlite:///{workdir / 'run.db'}"
     _start_afresh_unless_resumable(workdir)
+    brought_in = config.feedback == TRUE_REWARD and (workdir / OLD_POLICY).exists() and not (workdir / "run.db").exists()
     upgrade(database_url)
     engine = make_engine(database_url)
     factory = make_session_factory(engine)
@@ -390,75 +313,104 @@ def _run_with_teacher(config: SyntheticConfig, workdir: Path, stop: threading.Ev
             .where(Run.id == study.run_id, Run.status == RunStatus.running.value)
             .values(status=RunStatus.queued.value, worker_id=None, lease_expires_at=None)
         )
+        _lengthen(session, study.run_id, config.total_steps)
+    if brought_in:
+        _bring_in_old_folder(factory, study.run_id, workdir)
     started = time.perf_counter()
     teacher_stats: TeacherStats | None = None
     if _run_status(factory, study.run_id) != RunStatus.done.value:
-        server = _WebApp(database_url) if config.via == "http" else None
-        participant = (
-            ParticipantClient(f"{server.url}/p/{study.token}")
-            if server is not None
-            else InProcessParticipant(factory, study.token)
-        )
-        if isinstance(participant, ParticipantClient):
-            participant.start()
-        finished = threading.Event()
-        answered_before = _answers_given(factory, study.run_id)
-        teacher_rng = np.random.default_rng([config.seed, answered_before])
-        # Answers the teacher may have given by now: moved only by the gate, at a rollout end
-        # once every query asked is queued, so it answers the same queries on any machine.
-        opened = answered_before
-
-        def allowance() -> int:
-            return opened - answered_before
-
-        outcome: dict[str, TeacherStats] = {}
-
-        def teach() -> None:
-            outcome["stats"] = label_queries(
-                participant, factory, config.rater(), rng=teacher_rng, allowance=allowance,
-                done=lambda: finished.is_set() or stop.is_set(),
-            )
-
-        def gate(loop: Any, steps: int) -> None:
-            """Hold the learner at a rollout end until the teacher has given what is due by now,
-            or has nothing left to answer: labels come at the same env steps on any machine.
-            The teacher starts only once the clip process has queued every query asked: which
-            clips were ready when it looked would otherwise decide what it answered."""
-            nonlocal opened
-            due = config.labels_allowed(steps)
-            if _answers_given(factory, study.run_id) >= due:
-                return
-            while not stop.is_set() and loop.clips.in_flight > 0:
-                if not loop.clips.alive:
-                    raise RuntimeError("the clip process has stopped: no queries can come")
-                time.sleep(0.02)
-            opened = due
-            while not stop.is_set() and teacher.is_alive() and (given := _answers_given(factory, study.run_id)) < due:
-                if not loop.clips.alive:
-                    raise RuntimeError("the clip process has stopped: no queries can come")
-                # A round larger than the queue asks the rest at once; an empty pool ends it.
-                if loop.clips.in_flight == 0 and _open_queries(factory, study.run_id) == 0 and loop.ask(due - given) == 0:
-                    return
-                time.sleep(0.02)
-
-        teacher = threading.Thread(target=teach, name="synthetic-teacher", daemon=True)
-        teacher.start()
-        try:
-            work(session_factory=factory, data_dir=workdir, stop=stop, max_runs=1, poll_s=0.2, rollout_gate=gate)
-        finally:
-            finished.set()
-            teacher.join()
-            if isinstance(participant, ParticipantClient):
-                participant.close()
-            if server is not None:
-                server.close()
-        teacher_stats = outcome.get("stats")
+        if study.token is None:  # the env's reward: nobody to teach
+            work(session_factory=factory, data_dir=workdir, stop=stop, max_runs=1, poll_s=0.2)
+        else:
+            teacher_stats = _teach(config, workdir, factory, study.run_id, study.token, stop, database_url)
     rows, rounds = _history(factory, study.run_id, config)
     engine.dispose()
     return SyntheticResult(
         config=config, rows=rows, rounds=rounds, wall_s=rows[-1].wall_s if rows else time.perf_counter() - started,
         teacher=teacher_stats,
     )
+
+
+def _lengthen(session: Any, run_id: int, total_steps: int) -> None:
+    """The same run asked for more steps goes on from where it ended (its newest checkpoint)."""
+    from app.models import Run, RunStatus
+
+    run = session.get(Run, run_id)
+    if run.total_steps >= total_steps:
+        return
+    run.total_steps = run.experiment.total_steps = total_steps
+    if run.status == RunStatus.done.value:
+        run.status, run.finished_at, run.worker_id = RunStatus.queued.value, None, None
+
+
+def _teach(
+    config: SyntheticConfig, workdir: Path, factory: Any, run_id: int, token: str, stop: threading.Event,
+    database_url: str,
+) -> TeacherStats | None:
+    """Train the run with the worker while the teacher answers its queries as its participant."""
+    from research.participant_client import InProcessParticipant, ParticipantClient
+    from trainer.worker import work
+
+    server = _WebApp(database_url) if config.via == "http" else None
+    participant = (
+        ParticipantClient(f"{server.url}/p/{token}")
+        if server is not None
+        else InProcessParticipant(factory, token)
+    )
+    if isinstance(participant, ParticipantClient):
+        participant.start()
+    finished = threading.Event()
+    answered_before = _answers_given(factory, run_id)
+    teacher_rng = np.random.default_rng([config.seed, answered_before])
+    # Answers the teacher may have given by now: moved only by the gate, at a rollout end
+    # once every query asked is queued, so it answers the same queries on any machine.
+    opened = answered_before
+
+    def allowance() -> int:
+        return opened - answered_before
+
+    outcome: dict[str, TeacherStats] = {}
+
+    def teach() -> None:
+        outcome["stats"] = label_queries(
+            participant, factory, config.rater(), rng=teacher_rng, allowance=allowance,
+            done=lambda: finished.is_set() or stop.is_set(),
+        )
+
+    def gate(loop: Any, steps: int) -> None:
+        """Hold the learner at a rollout end until the teacher has given what is due by now,
+        or has nothing left to answer: labels come at the same env steps on any machine.
+        The teacher starts only once the clip process has queued every query asked: which
+        clips were ready when it looked would otherwise decide what it answered."""
+        nonlocal opened
+        due = config.labels_allowed(steps)
+        if _answers_given(factory, run_id) >= due:
+            return
+        while not stop.is_set() and loop.clips.in_flight > 0:
+            if not loop.clips.alive:
+                raise RuntimeError("the clip process has stopped: no queries can come")
+            time.sleep(0.02)
+        opened = due
+        while not stop.is_set() and teacher.is_alive() and (given := _answers_given(factory, run_id)) < due:
+            if not loop.clips.alive:
+                raise RuntimeError("the clip process has stopped: no queries can come")
+            # A round larger than the queue asks the rest at once; an empty pool ends it.
+            if loop.clips.in_flight == 0 and _open_queries(factory, run_id) == 0 and loop.ask(due - given) == 0:
+                return
+            time.sleep(0.02)
+
+    teacher = threading.Thread(target=teach, name="synthetic-teacher", daemon=True)
+    teacher.start()
+    try:
+        work(session_factory=factory, data_dir=workdir, stop=stop, max_runs=1, poll_s=0.2, rollout_gate=gate)
+    finally:
+        finished.set()
+        teacher.join()
+        if isinstance(participant, ParticipantClient):
+            participant.close()
+        if server is not None:
+            server.close()
+    return outcome.get("stats")
 
 
 def _start_afresh_unless_resumable(workdir: Path) -> None:
@@ -483,6 +435,101 @@ def _start_afresh_unless_resumable(workdir: Path) -> None:
     log.warning("%s: the run stopped before its first checkpoint; starting it afresh", workdir)
     for path in workdir.glob("run.db*"):
         path.unlink()
+
+
+# What a true-reward run of the driver before left in its folder: PPO (policy, optimizer, steps),
+# VecNormalize's statistics where it normalised, and its rows up to that checkpoint.
+OLD_POLICY, OLD_STATISTICS, OLD_ROWS = "ppo.zip", "vecnormalize.pkl", "rows.json"
+
+
+def _old_rows(workdir: Path) -> list[RolloutRow]:
+    """rows.json's rows up to the step its policy was saved at (the rows are written after it)."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    saved, _, _ = load_from_zip_file(workdir / OLD_POLICY, load_data=True, device="cpu")
+    rows = [RolloutRow(**r) for r in json.loads((workdir / OLD_ROWS).read_text())]
+    return [r for r in rows if r.env_steps <= int(saved["num_timesteps"])]
+
+
+def _bring_in_old_folder(factory: Any, run_id: int, workdir: Path) -> None:
+    """Make a true-reward folder of the driver before this database's run, so the worker goes on
+    where it stopped: its rows become the run's metrics (the same rows come back, wall times
+    included) and its policy and statistics the run's checkpoint v1, which resumes as the driver
+    before resumed it. The old files go once the database holds them."""
+    from datetime import timedelta
+
+    import torch
+    from stable_baselines3 import PPO
+
+    from app.db import session_scope
+    from app.models import Metric, utcnow
+    from trainer import checkpoints, store
+
+    rows = _old_rows(workdir)
+    steps = rows[-1].env_steps if rows else 0
+    worker_id = "synthetic:old-folder"
+    with session_scope(factory) as session:
+        run = store.claim_run(session, worker_id=worker_id, lease_s=600)
+        assert run is not None and run.id == run_id
+        seed = run.seed
+        # The rows' wall times count from the run's start: it started that long before now.
+        start = utcnow() - timedelta(seconds=rows[-1].wall_s if rows else 0.0)
+        metrics = [Metric(run_id=run_id, step=0, name=MetricName.ENV_STEPS, value=0.0, created_at=start)]
+        for row in rows:
+            at = start + timedelta(seconds=row.wall_s)
+            values = {MetricName.ENV_STEPS: float(row.env_steps)}
+            if math.isfinite(row.true_return_last100):
+                values[MetricName.TRUE_EPISODE_RETURN] = row.true_return_last100
+            if row.episodes:
+                values[MetricName.ROLLOUT_TRUE_RETURN] = row.true_return
+            values[MetricName.ROLLOUT_EPISODES] = float(row.episodes)  # last, as the worker logs them
+            metrics += [Metric(run_id=run_id, step=row.env_steps, name=k, value=v, created_at=at) for k, v in values.items()]
+        session.add_all(metrics)
+        session.flush()
+        folder = checkpoints.version_dir(workdir / "checkpoints" / f"run-{run_id}", 1)
+        folder.mkdir(parents=True, exist_ok=True)
+        for name in (OLD_POLICY, OLD_STATISTICS):
+            if (workdir / name).exists():
+                (folder / name).write_bytes((workdir / name).read_bytes())
+        (folder / "rng.json").write_text(json.dumps(np.random.default_rng(seed).bit_generator.state))
+        # Torch as the driver before went on: as PPO's load leaves it (reseeded, then the policy built).
+        PPO.load(workdir / OLD_POLICY, device="cpu")
+        torch.save(torch.get_rng_state(), folder / "torch_rng.pt")
+        checkpoints.save(
+            session, options=checkpoints.CheckpointOptions(), run_id=run_id, worker_id=worker_id, version=1,
+            directory=folder, env_steps=steps, label_ids=[],
+        )
+        store.release_run(session, run_id=run_id, worker_id=worker_id, env_steps=steps)
+    log.info("%s: the true-reward run's folder of the driver before is the run's checkpoint now, at %d steps",
+             workdir, steps)  # fmt: skip
+    for name in (OLD_POLICY, OLD_STATISTICS, OLD_ROWS):
+        (workdir / name).unlink(missing_ok=True)
+
+
+def policy_folder(workdir: Path) -> Path:
+    """The folder holding a run's newest policy (ppo.zip, and vecnormalize.pkl where it
+    normalised): its newest checkpoint, unpacked from its database; a true-reward folder of the
+    driver before is its own."""
+    from sqlalchemy import select
+
+    from app.db import make_engine, make_session_factory
+    from app.models import Run
+    from trainer import checkpoints, store
+
+    if not (workdir / "run.db").exists():
+        return workdir
+    engine = make_engine(f"sqlite:///{workdir / 'run.db'}")
+    try:
+        with make_session_factory(engine)() as session:
+            run_id = session.scalar(select(Run.id).limit(1))
+            checkpoint = store.latest_checkpoint(session, run_id=run_id) if run_id is not None else None
+            if checkpoint is None:
+                raise FileNotFoundError(f"{workdir}: the run has no checkpoint yet")
+            return checkpoints.unpack(
+                session, checkpoint, checkpoint_dir=workdir / "checkpoints" / f"run-{run_id}", needed=(OLD_POLICY,)
+            )
+    finally:
+        engine.dispose()
 
 
 def _run_status(factory: Any, run_id: int) -> str:

@@ -125,13 +125,16 @@ def train_ppo(env_id: str, env_kwargs: dict[str, Any], *, steps: int, seed: int)
 
 
 def load_expert(run_dir: Path, env_id: str, env_kwargs: dict[str, Any]) -> Policy:
-    """The policy a learning-benchmark true-reward run saved in `run_dir` (research.synthetic):
-    its PPO and, where it normalised observations, their statistics, frozen."""
+    """The policy a learning-benchmark true-reward run saved in `run_dir` (research.synthetic's
+    `policy_folder`): its PPO and, where it normalised observations, their statistics, frozen."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    model = PPO.load(run_dir / "ppo.zip", device="cpu")
-    stats = run_dir / "vecnormalize.pkl"
+    from research.synthetic import policy_folder
+
+    folder = policy_folder(run_dir)
+    model = PPO.load(folder / "ppo.zip", device="cpu")
+    stats = folder / "vecnormalize.pkl"
     normalize: VecNormalize | None = None
     if stats.exists():
         normalize = VecNormalize.load(str(stats), DummyVecEnv([lambda: make_env(env_id, env_kwargs)]))
@@ -230,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ppo-steps", type=int, default=150_000)
     parser.add_argument(
         "--expert", type=Path,
-        help="a learning-benchmark true-reward run folder (ppo.zip, vecnormalize.pkl): rate against what it earns "
+        help="a learning-benchmark true-reward run folder (its run.db, or ppo.zip and vecnormalize.pkl): rate against what it earns "
         "instead of training PPO here",
     )
     parser.add_argument("--eval-steps", type=int, default=10_000, help="env steps per policy to cut segments from")

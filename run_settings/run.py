@@ -19,6 +19,8 @@ from run_settings.sections import (
 )
 
 QUERY_SELECTIONS = ("disagreement", "entropy", "uniform", "balanced")
+LEARNED_REWARD, ENV_REWARD = "learned", "env"
+REWARD_SOURCES = (LEARNED_REWARD, ENV_REWARD)
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,10 @@ class RunConfig:
     """Steps per segment: from the experiment's seconds ÷ env dt, or given directly."""
     total_steps: int
     """PPO keeps learning after people stop, until this many env steps."""
+    reward_source: str = LEARNED_REWARD
+    """What PPO learns from: "learned", the reward model its labels train (every study's run), or
+    "env", the env's own reward with nothing asked or trained (the ceiling a benchmark measures
+    the learned runs against, research/synthetic.py)."""
     queue_size: int = 10
     """Unlabelled queries kept ready per run, so a participant never waits."""
     retrain_every: int = 10
@@ -71,6 +77,8 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         check_bounds(self, RUN_BOUNDS, above_zero=("final_video_seconds", "lease_s"))
+        if self.reward_source not in REWARD_SOURCES:
+            raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got {self.reward_source!r}")
 
 
 # RunConfig's own numbers a trainer_config may set; the experiment's fields have the form's bounds.

@@ -26,8 +26,11 @@ from sqlalchemy.orm import Session
 from app.models import Checkpoint, CheckpointStore
 from trainer import store
 
-FILES_NEEDED = ("reward_model.pt", "ppo.zip", "pool.npz", "rng.json", "torch_rng.pt")
-"""What every checkpoint folder holds (vecnormalize.pkl and reward_scale.json only when used)."""
+RUN_FILES = ("ppo.zip", "rng.json", "torch_rng.pt")
+"""What every checkpoint folder holds (vecnormalize.pkl only when used)."""
+FEEDBACK_FILES = ("reward_model.pt", "pool.npz")
+"""...and a learned-reward run's (reward_scale.json only when used)."""
+FILES_NEEDED = FEEDBACK_FILES + RUN_FILES
 
 
 class CheckpointUnavailable(RuntimeError):
@@ -89,15 +92,18 @@ def save(
     return row
 
 
-def unpack(session: Session, checkpoint: Checkpoint, *, checkpoint_dir: Path) -> Path:
+def unpack(
+    session: Session, checkpoint: Checkpoint, *, checkpoint_dir: Path, needed: tuple[str, ...] = FILES_NEEDED
+) -> Path:
     """The folder to resume `checkpoint` from: for the database store, freshly unpacked (and
-    checked against its size and SHA-256) into `checkpoint_dir`, this worker's cache."""
+    checked against its size and SHA-256) into `checkpoint_dir`, this worker's cache. It must
+    hold the files `needed` (RUN_FILES for a run on the env's reward)."""
     name = describe(checkpoint)
     if checkpoint.pruned_at is not None:
         raise CheckpointUnavailable(f"{name}: its bytes were pruned")
     if checkpoint.store == CheckpointStore.directory.value:
         folder = Path(checkpoint.path or "")
-        _check_files(folder, name, hint=f"{folder} is not on this host; CHECKPOINT_STORE=database lets any host resume")
+        _check_files(folder, name, needed, hint=f"{folder} is not on this host; CHECKPOINT_STORE=database lets any host resume")
         return folder
     folder = version_dir(checkpoint_dir, checkpoint.version)
     checkpoint_dir.mkdir(parents=True, exist_ok=True)
@@ -126,11 +132,11 @@ def unpack(session: Session, checkpoint: Checkpoint, *, checkpoint_dir: Path) ->
             staging.rename(folder)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
-    _check_files(folder, name, hint="the archive lacks them")
+    _check_files(folder, name, needed, hint="the archive lacks them")
     return folder
 
 
-def _check_files(folder: Path, name: str, *, hint: str) -> None:
-    missing = [f for f in FILES_NEEDED if not (folder / f).is_file()]
+def _check_files(folder: Path, name: str, needed: tuple[str, ...], *, hint: str) -> None:
+    missing = [f for f in needed if not (folder / f).is_file()]
     if missing:
         raise CheckpointUnavailable(f"{name}: {', '.join(missing)} missing in {folder} ({hint})")

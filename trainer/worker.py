@@ -1,4 +1,5 @@
-"""The trainer worker: claims runs and trains PPO on the learned reward, with people in the loop.
+"""The trainer worker: claims runs and trains PPO on the learned reward, with people in the loop
+(or, for a benchmark's ceiling, on the env's own reward: the same loop, asking nothing).
 
 Between PPO rollouts (and only then) the feedback loop:
   1. retrains the reward ensemble once enough new labels have arrived, and swaps it in;
@@ -23,19 +24,21 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from sqlalchemy.orm import Session, sessionmaker
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from app.db import session_scope
 from app.environments import make_env
 from app.models import Experiment, Run, RunStatus, utcnow
 from app.vocabulary import DEFAULT_SEGMENT_SECONDS, MetricName
-from run_settings.run import RunConfig, run_config_from_experiment
+from run_settings.run import LEARNED_REWARD, RunConfig, run_config_from_experiment
+from run_settings.sections import PPOConfig
 from trainer import checkpoints, store
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.heartbeat import Heartbeat
@@ -108,8 +111,10 @@ reward model retrains: a synthetic teacher answers there, so that its labels com
 env steps on any machine (research/synthetic.py). People never wait for it: none is set."""
 
 
-class FeedbackLoop:
-    """What happens between rollouts of one run: labels in, reward model out, queries out."""
+class RunLoop:
+    """What happens between the rollouts of any run: its lease, progress and checkpoints, and
+    letting it go when asked or needed elsewhere: all a run on the env's own reward needs
+    (RunConfig.reward_source "env"); FeedbackLoop adds the rest."""
 
     def __init__(
         self,
@@ -118,64 +123,31 @@ class FeedbackLoop:
         run_id: int,
         worker_id: str,
         config: RunConfig,
-        ensemble: RewardEnsemble,
-        recorder: SegmentRecorder,
-        reward_env: LearnedRewardVecEnv,
-        clips: ClipWriter,
         progress: _Progress,
         checkpoint_options: checkpoints.CheckpointOptions = checkpoints.CheckpointOptions(),
         stop: threading.Event,
-        rollout_gate: RolloutGate | None = None,
     ) -> None:
         self.session_factory = session_factory
-        self.rollout_gate = rollout_gate
         self.run_id = run_id
         self.worker_id = worker_id
         self.config = config
-        self.ensemble = ensemble
-        self.recorder = recorder
-        self.reward_env = reward_env
-        self.clips = clips
         self.progress = progress
         self.checkpoint_options = checkpoint_options
         self.stop = stop
         self.rng = np.random.default_rng(config.seed)
         self.lease_lost = False
         self.yield_run = False  # set when another run needs this worker more
-        # Retraining runs in one background thread, on a copy of the ensemble: torch releases
-        # the GIL in its kernels, so PPO keeps stepping while the reward model trains.
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{run_id}")
-        self._retraining: Future[_Retrained] | None = None
-        # The labels the current ensemble was trained on (entropy selection needs them).
-        self.labelled: store.RatingLabels | store.PreferenceLabels | None = None
         # The env's own returns of the episodes that ended in the current rollout.
         self.rollout_returns: list[float] = []
-
-    def learner_reward(self, steps: int) -> RewardFn:
-        """What the next rollout is rewarded by: the state-entropy reward while the run explores
-        (its first `unsupervised_steps`), the reward model's r̂ after."""
-        if steps < self.config.unsupervised_steps:
-            return state_entropy_reward
-        return RewardSnapshot.from_ensemble(self.ensemble)
 
     def between_rollouts(self, model: PPO) -> None:
         require_finite(model)
         steps = int(model.num_timesteps)
-        if self.reward_env.reward_fn is state_entropy_reward and steps >= self.config.unsupervised_steps:
-            log.info("run %s: explored for %d steps: the reward model's reward takes over", self.run_id, steps)
-            self.reward_env.set_reward_fn(self.learner_reward(steps))
         with session_scope(self.session_factory) as session:
             if not self._keep_lease(session, steps):
                 return
             self._log_progress(session, model, steps)
-            self._top_up_queries(session)
-            if self.rollout_gate is not None:
-                session.commit()
-                self.rollout_gate(self, steps)
-            self.finish_retrain(session, model, steps, wait=False)
-            if self._retraining is None and self._should_retrain(session) and self._start_retrain(session):
-                if self.config.retrain_blocking:
-                    self.finish_retrain(session, model, steps, wait=True)
+            self._feedback(session, model, steps)
             if steps - self.progress.checkpoint_steps >= self.config.checkpoint_every:
                 self.save_checkpoint(session, model, steps)
             self.yield_run = self._let_go(session)
@@ -185,6 +157,146 @@ class FeedbackLoop:
                     log.info("run %s: nobody labels it now and another run has people waiting: yielding", self.run_id)
         if not (self.yield_run or self.lease_lost):
             self._hold_for_people(steps)
+
+    def _feedback(self, session: Session, model: PPO, steps: int) -> None:
+        """Labels in, reward model and queries out (FeedbackLoop); on the env's reward, nothing."""
+
+    def _hold_for_people(self, steps: int) -> None:
+        """Wait for the run's people (FeedbackLoop); on the env's reward nobody comes."""
+
+    def finish_retrain(self, session: Session, model: PPO, steps: int, *, wait: bool) -> bool:
+        """Swap in a finished retraining round (FeedbackLoop); False: none was ready."""
+        return False
+
+    def retrain(self, session: Session, model: PPO, steps: int) -> bool:
+        """Train on every label given until now (FeedbackLoop); False: nothing new."""
+        return False
+
+    def close(self) -> None:
+        pass
+
+    def save_checkpoint(self, session: Session, model: PPO, steps: int) -> None:
+        """Save the policy, the reward model where it learns one, and what resuming needs, as the
+        run's next version.
+
+        A worker that finds the run taken by another (its lease ran out) saves nothing and
+        stops, as when a renewal fails: the run's newest version stays the new owner's.
+        """
+        if not self._keep_lease(session, steps):
+            return
+        self.progress.version += 1
+        self.progress.checkpoint_steps = steps
+        directory = checkpoints.version_dir(self.config.checkpoint_dir, self.progress.version)
+        shutil.rmtree(directory, ignore_errors=True)  # a version's folder holds this save only
+        directory.mkdir(parents=True)
+        self._save_files(directory, model)
+        try:
+            checkpoints.save(
+                session,
+                options=self.checkpoint_options,
+                run_id=self.run_id,
+                worker_id=self.worker_id,
+                version=self.progress.version,
+                directory=directory,
+                env_steps=steps,
+                label_ids=list(self.progress.trained_label_ids),
+            )
+        except store.LeaseLost:
+            # Taken while the files were written: the folder stays in this worker's cache only.
+            self._lose_lease()
+
+    def _save_files(self, directory: Path, model: PPO) -> None:
+        """checkpoints.RUN_FILES: the policy and what else a resumed run needs to go on as if never stopped."""
+        model.save(directory / "ppo.zip")  # policy, its optimizer and the step count
+        normalization = model.get_vec_normalize_env()
+        if normalization is not None:
+            normalization.save(str(directory / "vecnormalize.pkl"))  # running obs statistics
+        (directory / "rng.json").write_text(json.dumps(self.rng.bit_generator.state))
+        torch.save(torch.get_rng_state(), directory / "torch_rng.pt")
+
+    def _keep_lease(self, session: Session, steps: int) -> bool:
+        """Renew the lease, recording the step count; False, and the loop stops, if the run is no
+        longer this worker's."""
+        if store.renew_lease(
+            session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
+        ):
+            return True
+        self._lose_lease()
+        return False
+
+    def _let_go(self, session: Session) -> bool:
+        """True if the run is to be let go now: a pause or stop was asked, or nobody wants it."""
+        reason = store.let_go_reason(session, run_id=self.run_id)
+        if reason is not None:
+            log.info("run %s: %s: letting it go after a checkpoint", self.run_id, reason)
+        return reason is not None
+
+    def _lose_lease(self) -> None:
+        log.warning("run %s: lease lost, stopping", self.run_id)
+        self.lease_lost = True
+
+    # -- metrics ------------------------------------------------------------------------
+
+    def _log_progress(self, session: Session, model: PPO, steps: int) -> None:
+        values: dict[str, float] = {MetricName.ENV_STEPS: float(steps)}
+        episodes = list(model.ep_info_buffer or [])
+        if episodes:
+            # Monitor sits under the reward swap, so these are the env's own returns.
+            values[MetricName.TRUE_EPISODE_RETURN] = float(np.mean([e["r"] for e in episodes]))
+            values[MetricName.EPISODE_LENGTH] = float(np.mean([e["l"] for e in episodes]))
+        if self.rollout_returns:
+            values[MetricName.ROLLOUT_TRUE_RETURN] = float(np.mean(self.rollout_returns))
+        values[MetricName.ROLLOUT_EPISODES] = float(len(self.rollout_returns))  # last: closes the rollout's row
+        self.rollout_returns = []
+        store.log_metrics(session, run_id=self.run_id, step=steps, values=values)
+
+
+class FeedbackLoop(RunLoop):
+    """What happens between rollouts of a run on the learned reward: labels in, reward model
+    out, queries out."""
+
+    def __init__(
+        self,
+        *,
+        ensemble: RewardEnsemble,
+        recorder: SegmentRecorder,
+        reward_env: LearnedRewardVecEnv,
+        clips: ClipWriter,
+        rollout_gate: RolloutGate | None = None,
+        **run: Any,
+    ) -> None:
+        super().__init__(**run)
+        self.rollout_gate = rollout_gate
+        self.ensemble = ensemble
+        self.recorder = recorder
+        self.reward_env = reward_env
+        self.clips = clips
+        # Retraining runs in one background thread, on a copy of the ensemble: torch releases
+        # the GIL in its kernels, so PPO keeps stepping while the reward model trains.
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{self.run_id}")
+        self._retraining: Future[_Retrained] | None = None
+        # The labels the current ensemble was trained on (entropy selection needs them).
+        self.labelled: store.RatingLabels | store.PreferenceLabels | None = None
+
+    def learner_reward(self, steps: int) -> RewardFn:
+        """What the next rollout is rewarded by: the state-entropy reward while the run explores
+        (its first `unsupervised_steps`), the reward model's r̂ after."""
+        if steps < self.config.unsupervised_steps:
+            return state_entropy_reward
+        return RewardSnapshot.from_ensemble(self.ensemble)
+
+    def _feedback(self, session: Session, model: PPO, steps: int) -> None:
+        if self.reward_env.reward_fn is state_entropy_reward and steps >= self.config.unsupervised_steps:
+            log.info("run %s: explored for %d steps: the reward model's reward takes over", self.run_id, steps)
+            self.reward_env.set_reward_fn(self.learner_reward(steps))
+        self._top_up_queries(session)
+        if self.rollout_gate is not None:
+            session.commit()
+            self.rollout_gate(self, steps)
+        self.finish_retrain(session, model, steps, wait=False)
+        if self._retraining is None and self._should_retrain(session) and self._start_retrain(session):
+            if self.config.retrain_blocking:
+                self.finish_retrain(session, model, steps, wait=True)
 
     def _hold_for_people(self, steps: int) -> None:
         """Wait, instead of training, while the run's people have started the study but not
@@ -329,65 +441,12 @@ class FeedbackLoop:
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
 
-    def save_checkpoint(self, session: Session, model: PPO, steps: int) -> None:
-        """Save the policy, the reward model and what resuming needs, as the run's next version.
-
-        A worker that finds the run taken by another (its lease ran out) saves nothing and
-        stops, as when a renewal fails: the run's newest version stays the new owner's.
-        """
-        if not self._keep_lease(session, steps):
-            return
-        self.progress.version += 1
-        self.progress.checkpoint_steps = steps
-        directory = checkpoints.version_dir(self.config.checkpoint_dir, self.progress.version)
-        shutil.rmtree(directory, ignore_errors=True)  # a version's folder holds this save only
-        directory.mkdir(parents=True)
+    def _save_files(self, directory: Path, model: PPO) -> None:
+        super()._save_files(directory, model)
         torch.save(self.ensemble.checkpoint_state(), directory / "reward_model.pt")
-        model.save(directory / "ppo.zip")  # policy, its optimizer and the step count
-        # What else a resumed run needs to go on as if never stopped.
         save_pool(directory / "pool.npz", list(self.recorder.pool))
-        normalization = model.get_vec_normalize_env()
-        if normalization is not None:
-            normalization.save(str(directory / "vecnormalize.pkl"))  # running obs statistics
         if self.reward_env.scaler is not None:
             (directory / "reward_scale.json").write_text(json.dumps(self.reward_env.scaler.state_dict()))
-        (directory / "rng.json").write_text(json.dumps(self.rng.bit_generator.state))
-        torch.save(torch.get_rng_state(), directory / "torch_rng.pt")
-        try:
-            checkpoints.save(
-                session,
-                options=self.checkpoint_options,
-                run_id=self.run_id,
-                worker_id=self.worker_id,
-                version=self.progress.version,
-                directory=directory,
-                env_steps=steps,
-                label_ids=list(self.progress.trained_label_ids),
-            )
-        except store.LeaseLost:
-            # Taken while the files were written: the folder stays in this worker's cache only.
-            self._lose_lease()
-
-    def _keep_lease(self, session: Session, steps: int) -> bool:
-        """Renew the lease, recording the step count; False, and the loop stops, if the run is no
-        longer this worker's."""
-        if store.renew_lease(
-            session, run_id=self.run_id, worker_id=self.worker_id, lease_s=self.config.lease_s, env_steps=steps
-        ):
-            return True
-        self._lose_lease()
-        return False
-
-    def _let_go(self, session: Session) -> bool:
-        """True if the run is to be let go now: a pause or stop was asked, or nobody wants it."""
-        reason = store.let_go_reason(session, run_id=self.run_id)
-        if reason is not None:
-            log.info("run %s: %s: letting it go after a checkpoint", self.run_id, reason)
-        return reason is not None
-
-    def _lose_lease(self) -> None:
-        log.warning("run %s: lease lost, stopping", self.run_id)
-        self.lease_lost = True
 
     # -- queries ------------------------------------------------------------------------
 
@@ -462,24 +521,9 @@ class FeedbackLoop:
             self.clips.submit(ClipJob("preference", (segments[2 * k], segments[2 * k + 1]), float(score)))
         return len(chosen)
 
-    # -- metrics ------------------------------------------------------------------------
 
-    def _log_progress(self, session: Session, model: PPO, steps: int) -> None:
-        values: dict[str, float] = {MetricName.ENV_STEPS: float(steps)}
-        episodes = list(model.ep_info_buffer or [])
-        if episodes:
-            # Monitor sits under the reward swap, so these are the env's own returns.
-            values[MetricName.TRUE_EPISODE_RETURN] = float(np.mean([e["r"] for e in episodes]))
-            values[MetricName.EPISODE_LENGTH] = float(np.mean([e["l"] for e in episodes]))
-        if self.rollout_returns:
-            values[MetricName.ROLLOUT_TRUE_RETURN] = float(np.mean(self.rollout_returns))
-        values[MetricName.ROLLOUT_EPISODES] = float(len(self.rollout_returns))  # last: closes the rollout's row
-        self.rollout_returns = []
-        store.log_metrics(session, run_id=self.run_id, step=steps, values=values)
-
-
-class _FeedbackCallback(BaseCallback):
-    def __init__(self, loop: FeedbackLoop) -> None:
+class _LoopCallback(BaseCallback):
+    def __init__(self, loop: RunLoop) -> None:
         super().__init__()
         self.loop = loop
 
@@ -550,10 +594,14 @@ def train_run(
             experiment.segment_seconds or DEFAULT_SEGMENT_SECONDS, dt
         )
         config = run_config_from_experiment(experiment, run, segment_steps=steps_per_segment, data_dir=data_dir)
+        learned = config.reward_source == LEARNED_REWARD
         checkpoint = store.latest_checkpoint(session, run_id=run_id)
         # Any worker resumes: the newest version, unpacked into this worker's cache (or its folder).
         resume_from = (
-            checkpoints.unpack(session, checkpoint, checkpoint_dir=config.checkpoint_dir)
+            checkpoints.unpack(
+                session, checkpoint, checkpoint_dir=config.checkpoint_dir,
+                needed=checkpoints.FILES_NEEDED if learned else checkpoints.RUN_FILES,
+            )
             if checkpoint is not None
             else None
         )
@@ -570,6 +618,12 @@ def train_run(
     if resume_from is not None:
         ppo = replace(ppo, n_envs=saved_n_envs(resume_from / "ppo.zip"))
     venv = make_vec_env(config.env_id, config.env_kwargs, seed=config.seed, n_envs=ppo.n_envs)
+    run_loop: dict[str, Any] = dict(
+        session_factory=session_factory, run_id=run_id, worker_id=worker_id, config=config, progress=progress,
+        checkpoint_options=checkpoint_options, stop=stop,
+    )
+    if not learned:
+        return _train_on_env_reward(venv, ppo, resume_from, run_loop)
     obs_dim, act_dim = obs_act_dims(venv)
     recorder = SegmentRecorder(venv, segment_steps=config.segment_steps, pool_size=config.pool_size,
                                steps_seen=progress.checkpoint_steps)
@@ -588,7 +642,6 @@ def train_run(
         model = load_ppo(resume_from / "ppo.zip", policy_env, ppo, rollout_buffer_class=RelabellingRolloutBuffer)
         recorder.pool.extend(load_pool(resume_from / "pool.npz"))
         torch.set_rng_state(torch.load(resume_from / "torch_rng.pt"))
-        log.info("run %s: resumed from checkpoint v%d at %d steps", run_id, progress.version, model.num_timesteps)
     else:
         model = make_ppo(policy_env, ppo, seed=config.seed, rollout_buffer_class=RelabellingRolloutBuffer)
     reward_env.attach(model)
@@ -599,27 +652,37 @@ def train_run(
     )
     with clips:
         loop = FeedbackLoop(
-            session_factory=session_factory,
-            run_id=run_id,
-            worker_id=worker_id,
-            config=config,
-            ensemble=ensemble,
-            recorder=recorder,
-            reward_env=reward_env,
-            clips=clips,
-            progress=progress,
-            checkpoint_options=checkpoint_options,
-            stop=stop,
-            rollout_gate=rollout_gate,
+            ensemble=ensemble, recorder=recorder, reward_env=reward_env, clips=clips, rollout_gate=rollout_gate,
+            **run_loop,
         )
-        if resume_from is not None:
-            loop.rng.bit_generator.state = json.loads((resume_from / "rng.json").read_text())
         reward_env.set_reward_fn(loop.learner_reward(int(model.num_timesteps)))
-        try:
-            return _learn_and_finish(loop, model, config)
-        finally:
-            loop.close()
-            policy_env.close()  # and the envs under it
+        return _learn(loop, model, policy_env, resume_from)
+
+
+def _train_on_env_reward(venv: VecEnv, ppo: PPOConfig, resume_from: Path | None, run_loop: dict[str, Any]) -> RunStatus:
+    """PPO on the env's own reward (RunConfig.reward_source "env"): nothing asked, nothing but the
+    policy trained, the rest of the run as any run's."""
+    policy_env = normalize_for_ppo(venv, ppo, learned_reward=False)
+    if resume_from is not None:
+        if isinstance(policy_env, VecNormalize):
+            policy_env = VecNormalize.load(str(resume_from / "vecnormalize.pkl"), venv)
+        model = load_ppo(resume_from / "ppo.zip", policy_env, ppo)
+        torch.set_rng_state(torch.load(resume_from / "torch_rng.pt"))
+    else:
+        model = make_ppo(policy_env, ppo, seed=run_loop["config"].seed)
+    return _learn(RunLoop(**run_loop), model, policy_env, resume_from)
+
+
+def _learn(loop: RunLoop, model: PPO, policy_env: VecEnv, resume_from: Path | None) -> RunStatus:
+    if resume_from is not None:
+        loop.rng.bit_generator.state = json.loads((resume_from / "rng.json").read_text())
+        log.info("run %s: resumed from checkpoint v%d at %d steps", loop.run_id, loop.progress.version,
+                 model.num_timesteps)  # fmt: skip
+    try:
+        return _learn_and_finish(loop, model, loop.config)
+    finally:
+        loop.close()
+        policy_env.close()  # and the envs under it
 
 
 def serve_past_budget(loop: FeedbackLoop, model: PPO) -> None:
@@ -658,7 +721,7 @@ def serve_past_budget(loop: FeedbackLoop, model: PPO) -> None:
         loop.between_serving_rollouts(model)
 
 
-def _goes_on(session: Session, loop: FeedbackLoop, steps: int) -> bool:
+def _goes_on(session: Session, loop: RunLoop, steps: int) -> bool:
     """A run let go (its worker stops, yields, or a researcher asked) is given back, not done, while
     it has steps left, a researcher's pause or stop waits for it, or a participant still needs
     its clips (store.clips_needed): whichever worker takes it next serves them. Marked done, it
@@ -669,15 +732,15 @@ def _goes_on(session: Session, loop: FeedbackLoop, steps: int) -> bool:
     return (run is not None and run.requested is not None) or store.clips_needed(session, run_id=loop.run_id) is not None
 
 
-def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunStatus:
+def _learn_and_finish(loop: RunLoop, model: PPO, config: RunConfig) -> RunStatus:
     """Learn to the run's total steps, or until stopped, yielded or let go (a pause or stop asked,
     nobody wants it); serve its people past its steps (`serve_past_budget`); then checkpoint and
     hand the run on, or finish it once nobody needs its clips."""
     remaining = config.total_steps - int(model.num_timesteps)
     if remaining > 0:
-        model.learn(total_timesteps=remaining, callback=_FeedbackCallback(loop), reset_num_timesteps=False)
+        model.learn(total_timesteps=remaining, callback=_LoopCallback(loop), reset_num_timesteps=False)
     steps = int(model.num_timesteps)
-    if steps >= config.total_steps and not loop.yield_run:
+    if steps >= config.total_steps and not loop.yield_run and isinstance(loop, FeedbackLoop):
         serve_past_budget(loop, model)
     with session_scope(loop.session_factory) as session:
         if loop.lease_lost:
@@ -698,7 +761,8 @@ def _learn_and_finish(loop: FeedbackLoop, model: PPO, config: RunConfig) -> RunS
         store_final_video(session, run_id=loop.run_id, model=model, config=config, steps=steps)
         # Its last clips are queued before the run is done: a page that finds the run ended and
         # no clip on offer may end a participant's condition (app.participants.clock.end_dry).
-        loop.clips.close()
+        if isinstance(loop, FeedbackLoop):
+            loop.clips.close()
         store.finish_run(session, run_id=loop.run_id, worker_id=loop.worker_id, status=RunStatus.done, env_steps=steps)
     return RunStatus.done
 

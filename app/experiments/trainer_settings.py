@@ -26,6 +26,8 @@ SET_ELSEWHERE = (
     "env_id", "env_kwargs", "feedback_kind", "n_classes", "segment_steps", "total_steps", "queue_size",
     "retrain_every", "query_selection", "checkpoint_dir",
 )  # fmt: skip
+# RunConfig fields of benchmark runs alone (research/synthetic.py): a study's runs learn from its people.
+BENCHMARK_ONLY = ("reward_source",)
 
 
 # Levels of JSON objects and lists: trainer_config, a section, a list setting (net_arch), one spare.
@@ -94,6 +96,8 @@ def check_trainer_config(trainer_config: Any, *, env_id: str) -> dict[str, Any]:
     for key, value in trainer_config.items():
         if key in SET_ELSEWHERE:
             raise TrainerConfigError(key, "is set by the experiment's own fields, not in trainer_config")
+        if key in BENCHMARK_ONLY:
+            raise TrainerConfigError(key, "is for benchmark runs: a study's runs learn from its people's labels")
         if key in sections:
             if not isinstance(value, dict):
                 raise TrainerConfigError(key, "must be a JSON object of settings")
@@ -104,7 +108,7 @@ def check_trainer_config(trainer_config: Any, *, env_id: str) -> dict[str, Any]:
         elif key in top:
             _check_value(key, top[key], value)
         else:
-            known = sorted(k for k in top if k not in SET_ELSEWHERE)
+            known = sorted(k for k in top if k not in SET_ELSEWHERE + BENCHMARK_ONLY)
             raise TrainerConfigError(key, f"is not a trainer setting; settings: {', '.join(known)}")
     # The trainer's own assembly: unknown keys within a section, presets, the dataclasses' checks.
     problem = _assembly_problem(trainer_config, env_id)

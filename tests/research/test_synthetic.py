@@ -201,6 +201,32 @@ def test_true_reward_runs_resume_from_their_folder(tmp_path: Path) -> None:
     # The first two rollouts are read back, not rerun: the same steps at the same times.
     assert [(r.env_steps, r.wall_s) for r in longer.rows[:2]] == [(r.env_steps, r.wall_s) for r in first.rows]
     assert all(row.labels_used == 0 for row in longer.rows)
+    # The worker trained it as any run, asking nothing and training no reward model.
+    with sqlite3.connect(tmp_path / "run.db") as db:
+        assert db.execute("SELECT status, feedback_kind FROM run").fetchall() == [("done", "preference")]
+        assert db.execute("SELECT count(*) FROM query").fetchone() == (0,)
+        assert db.execute("SELECT count(*) FROM participant").fetchone() == (0,)
+        assert {p for (p,) in db.execute("SELECT purpose FROM segment")} == {"final"}  # at 1,024 steps and at 3,072
+    db.close()
+
+
+@pytest.mark.slow
+def test_a_true_reward_folder_of_the_driver_before_goes_on_where_it_stopped(tmp_path: Path) -> None:
+    from research.synthetic import policy_folder
+
+    short = SyntheticConfig(feedback="true-reward", **{**TINY, "total_steps": 1024})
+    first = run_synthetic(short, tmp_path / "new")
+    # The folder the driver before left at 1,024 steps: PPO, its statistics and rows.json.
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "ppo.zip").write_bytes((policy_folder(tmp_path / "new") / "ppo.zip").read_bytes())
+    (old / "rows.json").write_text(json.dumps([asdict(r) for r in first.rows]))
+    held = read_run(short, old)
+    assert held is not None and same(held.rows, first.rows)
+    longer = run_synthetic(SyntheticConfig(feedback="true-reward", **TINY), old)
+    assert [row.env_steps for row in longer.rows] == list(range(512, 3072 + 1, 512))
+    assert same(longer.rows[:2], first.rows)  # brought in, wall times and all, not rerun
+    assert not {"ppo.zip", "rows.json"} & {p.name for p in old.iterdir()}  # the database holds them now
 
 
 @pytest.mark.slow

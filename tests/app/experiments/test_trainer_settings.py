@@ -37,6 +37,7 @@ EXAMPLE = ROOT / "examples" / "paper-study.yaml"
         ({"render": "big"}, "render", "must be a JSON object"),
         ({"pool_siz": 10}, "pool_siz", "is not a trainer setting"),
         ({"total_steps": 10}, "total_steps", "experiment's own fields"),
+        ({"reward_source": "env"}, "reward_source", "for benchmark runs"),  # a study's runs learn from its people
     ],
 )
 def test_a_setting_the_trainer_refuses_is_named(settings_: dict, key: str, message: str) -> None:
