@@ -8,11 +8,13 @@ GET /clips/{ref}.mp4                            any clip, for a logged-in resear
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, FastAPI, Request, Response
 from fastapi.responses import StreamingResponse
 from sqlalchemy.exc import OperationalError, ProgrammingError
+from sqlalchemy.orm import Session
 
 from app.accounts import auth
 from app.accounts.auth import ResearcherDep
@@ -78,52 +80,55 @@ _CLIP_CACHE = "private, max-age=86400, immutable"
 _SAMPLE_CACHE = "private, max-age=3600"
 
 
+def _streamed(request: Request, db: Session, video: clip_service.Video, cache_control: str) -> Response:
+    db.close()  # nothing more to read with it: the body is read in chunks, each by its own session
+    return video_response(request, video, cache_control=cache_control)
+
+
 @router.get("/api/participant/{token}/clips/{ref}.mp4", response_class=Response)
 def participant_clip(token: str, ref: str, request: Request, db: SessionDep, key: ClipKeyDep) -> Response:
     participant = get_participant(db, token=token)
     clip_id = clip_service.clip_id_of(key, ref)
-    video = clip_service.clip_for_participant(db, participant=participant, clip_id=clip_id)
-    db.close()  # nothing more to read with it: the body is read in chunks, each by its own session
-    return video_response(request, video, cache_control=_CLIP_CACHE)
-
-
-@router.get("/api/participant/{token}/samples/{sample_id}.mp4", response_class=Response)
-def participant_sample(token: str, sample_id: int, request: Request, db: SessionDep) -> Response:
-    participant = get_participant(db, token=token)
-    video = clip_service.sample_for_experiment(db, experiment_id=participant.experiment_id, sample_id=sample_id)
-    db.close()
-    return video_response(request, video, cache_control=_SAMPLE_CACHE)
+    return _streamed(request, db, clip_service.clip_for_participant(db, participant=participant, clip_id=clip_id),
+                     _CLIP_CACHE)  # fmt: skip
 
 
 @router.get("/clips/{ref}.mp4", response_class=Response, include_in_schema=False)
 def researcher_clip(ref: str, request: Request, db: SessionDep, researcher: ResearcherDep, key: ClipKeyDep) -> Response:
-    video = clip_service.clip_for_researcher(db, clip_id=clip_service.clip_id_of(key, ref))
-    db.close()
-    return video_response(request, video, cache_control=_CLIP_CACHE)
+    return _streamed(request, db, clip_service.clip_for_researcher(db, clip_id=clip_service.clip_id_of(key, ref)),
+                     _CLIP_CACHE)  # fmt: skip
 
 
-@router.get("/experiments/{experiment_id}/samples/{sample_id}.mp4", response_class=Response, include_in_schema=False)
-def researcher_sample(
-    experiment_id: int, sample_id: int, request: Request, db: SessionDep, researcher: ResearcherDep
-) -> Response:
-    video = clip_service.sample_for_experiment(db, experiment_id=experiment_id, sample_id=sample_id)
-    db.close()
-    return video_response(request, video, cache_control=_SAMPLE_CACHE)
+ExperimentVideo = Callable[[Session, int, int], clip_service.Video]
+"""An experiment's video by its id (the experiment's id, then the video's), else NotFound."""
 
 
-@router.get("/api/participant/{token}/anchors/{anchor_id}.mp4", response_class=Response)
-def participant_anchor(token: str, anchor_id: int, request: Request, db: SessionDep) -> Response:
-    """An example clip of a rating class (app.raters.anchors) of the participant's experiment."""
-    participant = get_participant(db, token=token)
-    video = clip_service.anchor_for_experiment(db, experiment_id=participant.experiment_id, anchor_id=anchor_id)
-    db.close()
-    return video_response(request, video, cache_control=_SAMPLE_CACHE)
+def _experiment_video_routes(kind: str, load: ExperimentVideo, description: str) -> None:
+    """GET a video of an experiment's `kind` (samples, anchors): its participants' under their
+    token, its researchers' behind the login; the same lookup and headers for both."""
+
+    def for_participant(token: str, video_id: int, request: Request, db: SessionDep) -> Response:
+        experiment_id = get_participant(db, token=token).experiment_id
+        return _streamed(request, db, load(db, experiment_id, video_id), _SAMPLE_CACHE)
+
+    def for_researcher(
+        experiment_id: int, video_id: int, request: Request, db: SessionDep, researcher: ResearcherDep
+    ) -> Response:
+        return _streamed(request, db, load(db, experiment_id, video_id), _SAMPLE_CACHE)
+
+    router.add_api_route(f"/api/participant/{{token}}/{kind}/{{video_id}}.mp4", for_participant, methods=["GET"],
+                         response_class=Response, name=f"participant_{kind}", description=description)  # fmt: skip
+    router.add_api_route(f"/experiments/{{experiment_id}}/{kind}/{{video_id}}.mp4", for_researcher, methods=["GET"],
+                         response_class=Response, name=f"researcher_{kind}", include_in_schema=False)  # fmt: skip
 
 
-@router.get("/experiments/{experiment_id}/anchors/{anchor_id}.mp4", response_class=Response, include_in_schema=False)
-def researcher_anchor(
-    experiment_id: int, anchor_id: int, request: Request, db: SessionDep, researcher: ResearcherDep
-) -> Response:
-    video = clip_service.anchor_for_experiment(db, experiment_id=experiment_id, anchor_id=anchor_id)
-    db.close()
-    return video_response(request, video, cache_control=_SAMPLE_CACHE)
+_experiment_video_routes(
+    "samples", lambda db, experiment_id, video_id: clip_service.sample_for_experiment(
+        db, experiment_id=experiment_id, sample_id=video_id),
+    "A sample video of the participant's experiment.",
+)  # fmt: skip
+_experiment_video_routes(
+    "anchors", lambda db, experiment_id, video_id: clip_service.anchor_for_experiment(
+        db, experiment_id=experiment_id, anchor_id=video_id),
+    "An example clip of a rating class (app.raters.anchors) of the participant's experiment.",
+)  # fmt: skip

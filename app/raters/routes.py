@@ -87,17 +87,6 @@ def anchor_from_clip(
     return _act(request, db, experiment_id, add, "anchor-added", "anchors")
 
 
-@router.post("/experiments/{experiment_id}/anchors/{anchor_id}/delete", include_in_schema=False)
-def delete_anchor(
-    experiment_id: int, anchor_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep
-) -> Response:
-    return _act(
-        request, db, experiment_id,
-        lambda experiment: anchors.delete_anchor(db, experiment=experiment, anchor_id=anchor_id),
-        "anchor-deleted", "anchors",
-    )  # fmt: skip
-
-
 @router.post("/experiments/{experiment_id}/checks", include_in_schema=False)
 def add_check(
     experiment_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep, form: pages.FormDep
@@ -118,12 +107,20 @@ def add_check(
     return _act(request, db, experiment_id, add, "check-added", "checks")
 
 
-@router.post("/experiments/{experiment_id}/checks/{check_id}/delete", include_in_schema=False)
-def delete_check(
-    experiment_id: int, check_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep
-) -> Response:
-    return _act(
-        request, db, experiment_id,
-        lambda experiment: attention.delete_check(db, experiment=experiment, check_id=check_id),
-        "check-deleted", "checks",
-    )  # fmt: skip
+def _delete_route(kind: str, delete: Callable[..., object], notice: str) -> None:
+    """POST /experiments/{id}/{kind}/{item_id}/delete: `delete(db, experiment, item_id)`, then
+    back to the page's section of that kind."""
+
+    def endpoint(
+        experiment_id: int, item_id: int, request: Request, db: SessionDep, researcher: ResearcherCsrfDep
+    ) -> Response:
+        return _act(request, db, experiment_id, lambda experiment: delete(db, experiment, item_id), notice, kind)
+
+    router.add_api_route(f"/experiments/{{experiment_id}}/{kind}/{{item_id}}/delete", endpoint, methods=["POST"],
+                         name=f"delete_{kind}", include_in_schema=False)  # fmt: skip
+
+
+_delete_route("anchors", lambda db, experiment, item_id: anchors.delete_anchor(
+    db, experiment=experiment, anchor_id=item_id), "anchor-deleted")  # fmt: skip
+_delete_route("checks", lambda db, experiment, item_id: attention.delete_check(
+    db, experiment=experiment, check_id=item_id), "check-deleted")  # fmt: skip
