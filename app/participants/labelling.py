@@ -152,6 +152,24 @@ def served_queries(session: Session, *, participant: Participant, run_id: int) -
     return list(session.scalars(_SERVED_QUERIES, {"participant_id": participant.id, "run_id": run_id}))
 
 
+def _check_or_repeat(
+    session: Session, *, participant: Participant, run: Run, previous: Query | None, serve_order: int,
+    shown_at: datetime | None,
+) -> Query | None:
+    """Now and then a clip with a known answer (app.raters.attention), else, for rater
+    consistency, one they labelled before (app.raters.repeats); None when neither is due."""
+    experiment = participant.experiment
+    for share, make in ((experiment.attention_share, attention.make_check), (experiment.repeat_share, repeats.make_repeat)):
+        if share:
+            query = make(
+                session, experiment=experiment, participant=participant, run=run, previous=previous,
+                serve_order=serve_order, shown_at=shown_at,
+            )
+            if query is not None:
+                return query
+    return None
+
+
 def next_queries(session: Session, *, participant: Participant, now: datetime, ahead: int = 1) -> NextQueries:
     """Where labels go now, and the query on screen now, then up to `ahead` more for the page to preload.
 
@@ -165,23 +183,13 @@ def next_queries(session: Session, *, participant: Participant, now: datetime, a
     attempts = 0
     while len(served) < 1 + ahead and attempts < _CLAIM_ATTEMPTS:
         order, shown = ((served[-1].serve_order or 0) + 1 if served else 1), (None if served else now)
-        if not target.practice and participant.experiment.attention_share:
-            # Now and then, a clip with a known answer (app.raters.attention).
-            check = attention.make_check(
-                session, experiment=participant.experiment, participant=participant, run=target.run,
-                previous=served[-1] if served else None, serve_order=order, shown_at=shown,
+        if not target.practice:
+            rater_query = _check_or_repeat(
+                session, participant=participant, run=target.run, previous=served[-1] if served else None,
+                serve_order=order, shown_at=shown,
             )
-            if check is not None:
-                served.append(check)
-                continue
-        if not target.practice and participant.experiment.repeat_share:
-            # Rater consistency: now and then, a clip they labelled before (app.raters.repeats).
-            repeat = repeats.make_repeat(
-                session, experiment=participant.experiment, participant=participant, run=target.run,
-                previous=served[-1] if served else None, serve_order=order, shown_at=shown,
-            )
-            if repeat is not None:
-                served.append(repeat)
+            if rater_query is not None:
+                served.append(rater_query)
                 continue
         claimed = session.scalars(
             _CLAIM,

@@ -115,11 +115,7 @@ def test_every_label_reaches_the_reward_model(
 @pytest.mark.slow
 def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
     config = SyntheticConfig(feedback="rating", n_classes=2, **TINY)
-    stop = threading.Event()
-    watcher = threading.Thread(target=_stop_at, args=(tmp_path, 1536, stop), daemon=True)
-    watcher.start()
-    first = run_synthetic(config, tmp_path, stop=stop)
-    watcher.join()
+    first = _stopped_at(config, tmp_path, 1536)
     assert first.rows[-1].env_steps < config.total_steps
     assert first.teacher is not None
     # What the folder holds of the stopped run reads back without training: its rows and rounds.
@@ -139,11 +135,7 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_a_run_killed_before_its_first_checkpoint_starts_afresh(tmp_path: Path) -> None:
     config = SyntheticConfig(feedback="rating", n_classes=2, **TINY)
-    stop = threading.Event()
-    stopper = threading.Thread(target=_stop_at, args=(tmp_path, 1536, stop), daemon=True)
-    stopper.start()
-    first = run_synthetic(config, tmp_path, stop=stop)
-    stopper.join()
+    first = _stopped_at(config, tmp_path, 1536)
     assert first.teacher is not None and 0 < first.teacher.answered < 12
     # As if its process had been killed: labels stored, no checkpoint to resume the policy from.
     with sqlite3.connect(tmp_path / "run.db") as con:
@@ -169,6 +161,16 @@ def _steps_of_run_1(factory) -> int:  # type: ignore[no-untyped-def]
 
     with factory() as session:
         return int(session.scalar(select(Run.env_steps).where(Run.id == 1)) or 0)
+
+
+def _stopped_at(config: SyntheticConfig, folder: Path, steps: int) -> SyntheticResult:
+    """The run, stopped once its database says it has made `steps` env steps."""
+    stop = threading.Event()
+    watcher = threading.Thread(target=_stop_at, args=(folder, steps, stop), daemon=True)
+    watcher.start()
+    result = run_synthetic(config, folder, stop=stop)
+    watcher.join()
+    return result
 
 
 def _stop_at(folder: Path, steps: int, stop: threading.Event) -> None:
