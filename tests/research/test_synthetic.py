@@ -115,11 +115,7 @@ def test_every_label_reaches_the_reward_model(
 @pytest.mark.slow
 def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
     config = SyntheticConfig(feedback="rating", n_classes=2, **TINY)
-    stop = threading.Event()
-    watcher = threading.Thread(target=_stop_at, args=(tmp_path, 1536, stop), daemon=True)
-    watcher.start()
-    first = run_synthetic(config, tmp_path, stop=stop)
-    watcher.join()
+    first = _stopped_at(config, tmp_path, 1536)
     assert first.rows[-1].env_steps < config.total_steps
     assert first.teacher is not None
     # What the folder holds of the stopped run reads back without training: its rows and rounds.
@@ -139,11 +135,7 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_a_run_killed_before_its_first_checkpoint_starts_afresh(tmp_path: Path) -> None:
     config = SyntheticConfig(feedback="rating", n_classes=2, **TINY)
-    stop = threading.Event()
-    stopper = threading.Thread(target=_stop_at, args=(tmp_path, 1536, stop), daemon=True)
-    stopper.start()
-    first = run_synthetic(config, tmp_path, stop=stop)
-    stopper.join()
+    first = _stopped_at(config, tmp_path, 1536)
     assert first.teacher is not None and 0 < first.teacher.answered < 12
     # As if its process had been killed: labels stored, no checkpoint to resume the policy from.
     with sqlite3.connect(tmp_path / "run.db") as con:
@@ -169,6 +161,16 @@ def _steps_of_run_1(factory) -> int:  # type: ignore[no-untyped-def]
 
     with factory() as session:
         return int(session.scalar(select(Run.env_steps).where(Run.id == 1)) or 0)
+
+
+def _stopped_at(config: SyntheticConfig, folder: Path, steps: int) -> SyntheticResult:
+    """The run, stopped once its database says it has made `steps` env steps."""
+    stop = threading.Event()
+    watcher = threading.Thread(target=_stop_at, args=(folder, steps, stop), daemon=True)
+    watcher.start()
+    result = run_synthetic(config, folder, stop=stop)
+    watcher.join()
+    return result
 
 
 def _stop_at(folder: Path, steps: int, stop: threading.Event) -> None:
@@ -201,6 +203,32 @@ def test_true_reward_runs_resume_from_their_folder(tmp_path: Path) -> None:
     # The first two rollouts are read back, not rerun: the same steps at the same times.
     assert [(r.env_steps, r.wall_s) for r in longer.rows[:2]] == [(r.env_steps, r.wall_s) for r in first.rows]
     assert all(row.labels_used == 0 for row in longer.rows)
+    # The worker trained it as any run, asking nothing and training no reward model.
+    with sqlite3.connect(tmp_path / "run.db") as db:
+        assert db.execute("SELECT status, feedback_kind FROM run").fetchall() == [("done", "preference")]
+        assert db.execute("SELECT count(*) FROM query").fetchone() == (0,)
+        assert db.execute("SELECT count(*) FROM participant").fetchone() == (0,)
+        assert {p for (p,) in db.execute("SELECT purpose FROM segment")} == {"final"}  # at 1,024 steps and at 3,072
+    db.close()
+
+
+@pytest.mark.slow
+def test_a_true_reward_folder_of_the_driver_before_goes_on_where_it_stopped(tmp_path: Path) -> None:
+    from research.synthetic import policy_folder
+
+    short = SyntheticConfig(feedback="true-reward", **{**TINY, "total_steps": 1024})
+    first = run_synthetic(short, tmp_path / "new")
+    # The folder the driver before left at 1,024 steps: PPO, its statistics and rows.json.
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "ppo.zip").write_bytes((policy_folder(tmp_path / "new") / "ppo.zip").read_bytes())
+    (old / "rows.json").write_text(json.dumps([asdict(r) for r in first.rows]))
+    held = read_run(short, old)
+    assert held is not None and same(held.rows, first.rows)
+    longer = run_synthetic(SyntheticConfig(feedback="true-reward", **TINY), old)
+    assert [row.env_steps for row in longer.rows] == list(range(512, 3072 + 1, 512))
+    assert same(longer.rows[:2], first.rows)  # brought in, wall times and all, not rerun
+    assert not {"ppo.zip", "rows.json"} & {p.name for p in old.iterdir()}  # the database holds them now
 
 
 @pytest.mark.slow

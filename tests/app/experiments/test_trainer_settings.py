@@ -37,6 +37,7 @@ EXAMPLE = ROOT / "examples" / "paper-study.yaml"
         ({"render": "big"}, "render", "must be a JSON object"),
         ({"pool_siz": 10}, "pool_siz", "is not a trainer setting"),
         ({"total_steps": 10}, "total_steps", "experiment's own fields"),
+        ({"reward_source": "env"}, "reward_source", "for benchmark runs"),  # a study's runs learn from its people
     ],
 )
 def test_a_setting_the_trainer_refuses_is_named(settings_: dict, key: str, message: str) -> None:
@@ -75,7 +76,7 @@ def test_settings_from_the_form_are_stored_shown_and_built_by_the_trainer(
     page = html.unescape(researcher_client.get(f"/experiments/{experiment_id}").text)
     assert json.dumps(settings_, separators=(",", ":")) in page.replace(": ", ":").replace(", ", ",")
     assert "40 steps" in page
-    run = Run(id=1, feedback_kind="rating", n_classes=2, total_steps=10_000, seed=0)
+    run = Run(id=1, feedback_kind="rating", class_labels=["bad", "good"], total_steps=10_000, seed=0)
     built = run_config_from_experiment(experiment, run, segment_steps=40, data_dir=Path("/tmp"))
     assert (built.ppo.learning_rate, built.reward.n_members) == (0.0001, 5)
     edit_page = researcher_client.get(f"/experiments/{experiment_id}/edit").text
