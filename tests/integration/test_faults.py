@@ -445,8 +445,10 @@ def test_a_killed_workers_run_is_resumed_by_another_from_its_checkpoint(
     assert final.n_labels == len(trainable)
     for checkpoint in checkpoints:
         assert len(set(checkpoint.label_ids)) == len(checkpoint.label_ids)
-    # The second trained on labels given after the kill, as well as the ones the first had seen.
-    assert set(resume_from.label_ids) < set(final.label_ids)
+    # The second trained on labels given after the kill, as well as the ones the first had seen
+    # that still count (one undone after the first had trained on it is dropped, as it should be).
+    undone_ids = {label.id for label in labels if label.client_id in undone}
+    assert set(resume_from.label_ids) - undone_ids < set(final.label_ids)
 
 
 ORPHAN_GRACE_S = 60.0
