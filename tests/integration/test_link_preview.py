@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import httpx
+import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -29,6 +30,7 @@ def snapshot(session_factory: sessionmaker[Session]) -> dict[str, list[tuple]]: 
         }
 
 
+@pytest.mark.slow  # a real server process
 def test_a_link_preview_changes_nothing_and_the_page_script_starts_the_participant(
     settings: Settings, session_factory: sessionmaker[Session], real_segment, real_clip, tmp_path: Path
 ) -> None:

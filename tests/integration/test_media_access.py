@@ -37,6 +37,7 @@ def _sample(session_factory: sessionmaker[Session], experiment_id: int, video: b
         return sample.id
 
 
+@pytest.mark.slow  # a real server process
 def test_clips_and_samples_are_served_only_to_who_may_see_them(
     settings: Settings, session_factory: sessionmaker[Session], real_segment, real_clip, tmp_path: Path
 ) -> None:
