@@ -15,44 +15,17 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.conditions import RatingCondition, dump_conditions
 from app.errors import Conflict
-from app.experiments.records import assign, create_participant, create_run
 from app.export import tables
 from app.migrate import alembic_config, upgrade
-from app.models import Assignment, EnrolmentLink, Experiment, Participant, RunStatus, utcnow
-from app.participants import flow, labelling
+from app.models import EnrolmentLink, Participant, RunStatus, utcnow
+from app.participants import labelling
 from app.runs import service as runs
 from app.schemas import LabelIn
 from app.vocabulary import EarlyEnd
+from tests.app.conftest import TIMED_MINUTES, enter_condition, timed_study
 from tests.conftest import add_rating_queries
 from trainer import store
-
-MINUTES = 10
-
-
-def _arrive(session: Session, *, n: int) -> tuple[Experiment, list[Participant]]:
-    """A study of one rating condition of MINUTES, no practice, and `n` participants with a run each."""
-    experiment = Experiment(name="s", env_id="HalfCheetah-v5", env_kwargs={}, flow="study", practice_queries=0,
-                            condition_minutes=MINUTES, conditions=dump_conditions([RatingCondition(n_classes=2)]))  # fmt: skip
-    session.add(experiment)
-    session.flush()
-    people = []
-    for _ in range(n):
-        participant = create_participant(session, experiment=experiment)
-        run = create_run(session, experiment=experiment, condition=RatingCondition(n_classes=2))
-        assign(session, participant=participant, run=run, position=0)
-        people.append(participant)
-    session.commit()
-    return experiment, people
-
-
-def _enter_condition(session: Session, participant: Participant, now: datetime) -> Assignment:
-    flow.start(session, participant=participant, now=now)
-    index = next(s.index for s in flow.stages_of(session, participant) if s.kind == "condition")
-    flow.enter_stage(session, participant=participant, index=index, now=now)
-    return participant.assignments[0]
-
 
 def _label_one(session: Session, participant: Participant, *, served_at: datetime, answered_at: datetime) -> None:
     (query,) = labelling.next_queries(session, participant=participant, now=served_at).queries
@@ -91,13 +64,13 @@ def test_a_condition_whose_run_ended_is_cut_short_with_its_cause_in_the_database
     session_factory: sessionmaker[Session], researcher_client: TestClient, real_segment, real_clip, how: str,
     cause: EarlyEnd,
 ) -> None:
-    t0 = utcnow() - timedelta(minutes=2 * MINUTES)
+    t0 = utcnow() - timedelta(minutes=2 * TIMED_MINUTES)
     with session_factory() as session:
-        experiment, (cut, full) = _arrive(session, n=2)
+        experiment, (cut, full) = timed_study(session, n=2)
         for participant in (cut, full):  # a clip on offer from the start: the clock runs at once
             add_rating_queries(session, run_id=participant.assignments[0].run_id, segment=real_segment,
                                clip=real_clip, n=1)  # fmt: skip
-            _enter_condition(session, participant, t0)
+            enter_condition(session, participant, t0)
             _label_one(session, participant, served_at=t0, answered_at=t0 + timedelta(minutes=2))
         _end_run(session, cut.assignments[0].run_id, how)
         # Their page asks for the next clip at once: none is left and none will come.
@@ -126,12 +99,12 @@ def test_a_condition_ended_by_a_turn_away_says_so(
 ) -> None:
     t0 = utcnow() - timedelta(minutes=5)
     with session_factory() as session:
-        experiment, (participant,) = _arrive(session, n=1)
+        experiment, (participant,) = timed_study(session, n=1)
         participant.external_id = "prolific-1"
         session.add(EnrolmentLink(experiment_id=experiment.id, slug="s", cap=10, enrolled=1, parameters=["PROLIFIC_PID"],
                                   full_code="FULL", max_wait_minutes=3))  # fmt: skip
         session.commit()
-        _enter_condition(session, participant, t0)  # no clip: the clock stands still from the start
+        enter_condition(session, participant, t0)  # no clip: the clock stands still from the start
         with pytest.raises(Conflict) as refused:
             labelling.next_queries(session, participant=participant, now=t0 + timedelta(minutes=3))
         assert refused.value.code == "left_study"
@@ -149,15 +122,15 @@ def test_a_run_ended_after_the_condition_s_time_leaves_it_unflagged(
     session_factory: sessionmaker[Session], real_segment, real_clip
 ) -> None:
     """Its time was up before the run ended: the condition ran its time, whatever came after."""
-    t0 = utcnow() - timedelta(minutes=2 * MINUTES)
+    t0 = utcnow() - timedelta(minutes=2 * TIMED_MINUTES)
     with session_factory() as session:
-        experiment, (participant,) = _arrive(session, n=1)
+        experiment, (participant,) = timed_study(session, n=1)
         add_rating_queries(session, run_id=participant.assignments[0].run_id, segment=real_segment, clip=real_clip, n=1)
-        _enter_condition(session, participant, t0)
+        enter_condition(session, participant, t0)
         _label_one(session, participant, served_at=t0, answered_at=t0 + timedelta(minutes=1))
         _end_run(session, participant.assignments[0].run_id, "failed")
         with pytest.raises(Conflict, match="time is up"):
-            labelling.next_queries(session, participant=participant, now=t0 + timedelta(minutes=MINUTES + 1))
+            labelling.next_queries(session, participant=participant, now=t0 + timedelta(minutes=TIMED_MINUTES + 1))
         session.expire_all()
         assert participant.assignments[0].ended_early is None
         assert _sessions(session, experiment.id)[participant.code]["condition_1_ended_early"] == ""
@@ -197,7 +170,7 @@ def test_migration_0009_flags_the_conditions_that_ended_early_and_downgrades(
         ("running", None, _at(0), _at(10), None, 0.0, None),  # still going on
     ]
     with engine.begin() as db:
-        db.execute(experiment.insert(), [dict(base, id=1, name="study", env_id="Hopper-v5", flow="study", condition_minutes=MINUTES),
+        db.execute(experiment.insert(), [dict(base, id=1, name="study", env_id="Hopper-v5", flow="study", condition_minutes=TIMED_MINUTES),
                                          dict(base, id=2, name="demo", env_id="Hopper-v5", flow="open", condition_minutes=1)])  # fmt: skip
         for i, (status, turned_away_at, started, ends, finished, paused_s, _) in enumerate(cases, start=1):
             db.execute(run.insert().values(id=i, experiment_id=1, feedback_kind="preference", class_labels=[], status=status,

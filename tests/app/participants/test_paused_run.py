@@ -15,43 +15,16 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.conditions import RatingCondition, dump_conditions
 from app.errors import Conflict
-from app.experiments.records import assign, create_participant, create_run
 from app.export import tables
-from app.models import Assignment, Experiment, Label, Participant, RunStatus, utcnow
+from app.models import Label, Participant, RunStatus, utcnow
 from app.participants import admission, capacity, flow, labelling
 from app.runs import service as runs
 from app.schemas import LabelIn
 from app.vocabulary import EarlyEnd
+from tests.app.conftest import TIMED_MINUTES, enter_condition, timed_study
 from tests.conftest import add_rating_queries
 from trainer import heartbeat, store
-
-MINUTES = 10
-
-
-def _arrive(session: Session, *, n: int) -> tuple[Experiment, list[Participant]]:
-    """A study of one rating condition of MINUTES, no practice, and `n` participants with a run each."""
-    experiment = Experiment(name="s", env_id="HalfCheetah-v5", env_kwargs={}, flow="study", practice_queries=0,
-                            condition_minutes=MINUTES, conditions=dump_conditions([RatingCondition(n_classes=2)]))  # fmt: skip
-    session.add(experiment)
-    session.flush()
-    people = []
-    for _ in range(n):
-        participant = create_participant(session, experiment=experiment)
-        run = create_run(session, experiment=experiment, condition=RatingCondition(n_classes=2))
-        assign(session, participant=participant, run=run, position=0)
-        people.append(participant)
-    session.commit()
-    return experiment, people
-
-
-def _enter_condition(session: Session, participant: Participant, now: datetime) -> Assignment:
-    flow.start(session, participant=participant, now=now)
-    index = next(s.index for s in flow.stages_of(session, participant) if s.kind == "condition")
-    flow.enter_stage(session, participant=participant, index=index, now=now)
-    return participant.assignments[0]
-
 
 def _label_shown(session: Session, participant: Participant, now: datetime) -> None:
     """Answer the clip on screen (the page asks for it first, as it does)."""
@@ -68,12 +41,12 @@ def _paused_mid_condition(session: Session, real_segment, real_clip, t0: datetim
     """`paused` labels two clips of its run, which a live worker trains; a researcher pauses the run
     after the first (its worker lets it go at its rollout end); the second is answered at t0 + 2
     minutes and then nothing is on offer. `other` waits for their own run from t0."""
-    _, (paused, other) = _arrive(session, n=2)
+    _, (paused, other) = timed_study(session, n=2)
     heartbeat.beat(session, worker_id="w1", run_id=None, beat_s=3600, now=t0)
     run_id = paused.assignments[0].run_id
     add_rating_queries(session, run_id=run_id, segment=real_segment, clip=real_clip, n=2)
-    _enter_condition(session, paused, t0)
-    _enter_condition(session, other, t0)
+    enter_condition(session, paused, t0)
+    enter_condition(session, other, t0)
     claimed = store.claim_run(session, worker_id="w1", lease_s=3600, now=t0)
     assert claimed is not None and claimed.id == run_id  # the first arrival's run, in use now
     _label_shown(session, paused, t0 + timedelta(minutes=1))
@@ -101,7 +74,7 @@ def test_a_paused_run_stands_its_condition_still_says_paused_and_goes_on_when_re
         result = labelling.next_queries(session, participant=paused, now=later)
         assert result.queries == [] and _labels(session, paused) == 2
         state = flow.current_state(session, participant=paused, now=later)
-        assert (state.stage.kind, state.ends_at) == ("condition", later + timedelta(minutes=MINUTES - 2))
+        assert (state.stage.kind, state.ends_at) == ("condition", later + timedelta(minutes=TIMED_MINUTES - 2))
         # They are told it is paused: no place in line, and no estimate a paused run cannot keep.
         assert result.wait is not None
         assert (result.wait.paused, result.wait.place, result.wait.estimated_wait_s, result.wait.workers_alive) == (
@@ -134,7 +107,7 @@ def test_a_paused_run_stands_its_condition_still_says_paused_and_goes_on_when_re
         assignment = participant.assignments[0]
         assert assignment.paused_since is None and assignment.ended_early is None
         assert assignment.paused_s == pytest.approx((now - t2).total_seconds())
-        assert assignment.ends_at == t0 + timedelta(minutes=MINUTES) + (now - t2)
+        assert assignment.ends_at == t0 + timedelta(minutes=TIMED_MINUTES) + (now - t2)
         assert _labels(session, participant) == 2
 
 
@@ -143,8 +116,8 @@ def test_a_run_pausing_at_its_rollout_end_is_paused_to_its_participants_already(
 ) -> None:
     now = utcnow()
     with session_factory() as session:
-        _, (participant,) = _arrive(session, n=1)
-        run_id = _enter_condition(session, participant, now).run_id
+        _, (participant,) = timed_study(session, n=1)
+        run_id = enter_condition(session, participant, now).run_id
         heartbeat.beat(session, worker_id="w1", run_id=None, beat_s=3600, now=now)
         assert store.claim_run(session, worker_id="w1", lease_s=3600, now=now).id == run_id
         runs.pause(session, run=runs.get_run(session, run_id))  # its worker has yet to let it go

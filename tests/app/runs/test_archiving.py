@@ -16,59 +16,31 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.conditions import RatingCondition, dump_conditions
 from app.errors import Conflict
 from app.experiments import service as experiments
-from app.experiments.records import assign, create_participant, create_run
 from app.export import tables
 from app.models import Assignment, Experiment, Participant, Run, utcnow
-from app.participants import flow, labelling
+from app.participants import labelling
 from app.schemas import LabelIn
 from app.vocabulary import EarlyEnd
-from tests.app.conftest import page_csrf
+from tests.app.conftest import TIMED_MINUTES, enter_condition, page_csrf, timed_study
 from tests.conftest import add_rating_queries
-
-MINUTES = 10
-
-
-def _arrive(session: Session, *, n: int) -> tuple[Experiment, list[Participant]]:
-    """A study of one rating condition of MINUTES, no practice, and `n` participants with a run each."""
-    experiment = Experiment(name="s", env_id="HalfCheetah-v5", env_kwargs={}, flow="study", practice_queries=0,
-                            condition_minutes=MINUTES, conditions=dump_conditions([RatingCondition(n_classes=2)]))  # fmt: skip
-    session.add(experiment)
-    session.flush()
-    people = []
-    for _ in range(n):
-        participant = create_participant(session, experiment=experiment)
-        run = create_run(session, experiment=experiment, condition=RatingCondition(n_classes=2))
-        assign(session, participant=participant, run=run, position=0)
-        people.append(participant)
-    session.commit()
-    return experiment, people
-
-
-def _enter_condition(session: Session, participant: Participant, now: datetime) -> Assignment:
-    flow.start(session, participant=participant, now=now)
-    index = next(s.index for s in flow.stages_of(session, participant) if s.kind == "condition")
-    flow.enter_stage(session, participant=participant, index=index, now=now)
-    return participant.assignments[0]
-
 
 def _mid_study(session: Session, real_segment, real_clip, t0: datetime):  # type: ignore[no-untyped-def]
     """Four participants: `labelling` labels with a clip on offer from t0 (one label at t0 + 1 minute);
     `standing` has waited for clips since t0 (their clock stands still: still in their condition,
-    whether they are still there or left the tab open and went); `over` entered at t0 - MINUTES (time
+    whether they are still there or left the tab open and went); `over` entered at t0 - TIMED_MINUTES (time
     up); `fresh` has not started."""
-    experiment, (labelling_, standing, over, fresh) = _arrive(session, n=4)
+    experiment, (labelling_, standing, over, fresh) = timed_study(session, n=4)
     add_rating_queries(session, run_id=labelling_.assignments[0].run_id, segment=real_segment, clip=real_clip, n=2)
-    _enter_condition(session, labelling_, t0)
+    enter_condition(session, labelling_, t0)
     (query, *_) = labelling.next_queries(session, participant=labelling_, now=t0).queries
     labelling.submit_label(session, participant=labelling_, now=t0 + timedelta(minutes=1),
                            data=LabelIn(id=f"label-{query.id:06d}", query_id=query.id, rating=1))  # fmt: skip
-    _enter_condition(session, standing, t0)
+    enter_condition(session, standing, t0)
     add_rating_queries(session, run_id=over.assignments[0].run_id, segment=real_segment, clip=real_clip, n=1)
-    _enter_condition(session, over, t0 - timedelta(minutes=MINUTES + 1))
-    labelling.next_queries(session, participant=over, now=t0 - timedelta(minutes=MINUTES + 1))
+    enter_condition(session, over, t0 - timedelta(minutes=TIMED_MINUTES + 1))
+    labelling.next_queries(session, participant=over, now=t0 - timedelta(minutes=TIMED_MINUTES + 1))
     return experiment, labelling_, standing, over, fresh
 
 
@@ -165,7 +137,7 @@ def test_the_archive_button_says_why_it_refuses_and_archives_anyway_when_asked(
         assert ended == 2
     # Nobody in a timed condition: archiving is what it was, one press.
     with session_factory() as session:
-        empty, _ = _arrive(session, n=1)
+        empty, _ = timed_study(session, n=1)
         empty_id = empty.id
     done = researcher_client.post(f"/experiments/{empty_id}/archive", data={"csrf_token": csrf}, follow_redirects=False)
     assert done.status_code == 303
