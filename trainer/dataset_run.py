@@ -24,10 +24,8 @@ from __future__ import annotations
 import copy
 import logging
 import threading
-import time
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +51,7 @@ from trainer import retraining, store
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.rl.envs import env_dt, segment_steps_for
 from trainer.rl.queries import pick_pairs, pick_ratings
-from trainer.rl.reward_model import RewardEnsemble, TrainReport
+from trainer.rl.reward_model import RewardEnsemble
 from trainer.rl.segments import SegmentData
 
 log = logging.getLogger(__name__)
@@ -164,16 +162,6 @@ class DatasetSegments:
         self.env.close()
 
 
-@dataclass(frozen=True)
-class _Round:
-    """A finished retraining round: the trained copy, what it was trained on, how it went."""
-
-    ensemble: RewardEnsemble
-    labels: store.RatingLabels | store.PreferenceLabels
-    report: TrainReport
-    seconds: float
-
-
 class DatasetLoop:
     """One dataset run on this worker: the queue, the reward ensemble, the lease."""
 
@@ -196,7 +184,7 @@ class DatasetLoop:
         # Rounds train a copy in a thread of their own, as a live run's do: the queue is topped up
         # meanwhile with the ensemble it has, and the new one swapped in when done.
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{run_id}")
-        self._retraining: Future[_Round] | None = None
+        self._retraining: Future[retraining.Retrained] | None = None
 
     @property
     def steps(self) -> int:
@@ -306,10 +294,8 @@ class DatasetLoop:
         new = np.array([label_id not in trained for label_id in labels.label_ids], dtype=bool)
         ensemble, rng = copy.deepcopy(self.ensemble), self.rng.spawn(1)[0]
 
-        def train() -> _Round:
-            started = time.perf_counter()
-            report = retraining.train_on(ensemble, labels, n_classes=self.config.n_classes, rng=rng, new=new)
-            return _Round(ensemble, labels, report, time.perf_counter() - started)
+        def train() -> retraining.Retrained:
+            return retraining.train_round(ensemble, labels, n_classes=self.config.n_classes, rng=rng, new=new)
 
         self._retraining = self._executor.submit(train)
         return True

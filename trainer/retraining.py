@@ -5,7 +5,9 @@ what it logs. One rule for a live run (trainer.worker.FeedbackLoop) and a datase
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from sqlalchemy.orm import Session
@@ -47,6 +49,26 @@ def train_on(
         labels.observations_a, labels.actions_a, labels.observations_b, labels.actions_b, labels.preferences, rng,
         new=new,
     )
+
+
+@dataclass(frozen=True)
+class Retrained:
+    """A finished round: the trained copy of the ensemble, what it was trained on, how it went."""
+
+    ensemble: RewardEnsemble
+    labels: store.RatingLabels | store.PreferenceLabels
+    report: TrainReport
+    seconds: float
+
+
+def train_round(
+    ensemble: RewardEnsemble, labels: store.RatingLabels | store.PreferenceLabels, *, n_classes: int | None,
+    rng: np.random.Generator, new: np.ndarray,
+) -> Retrained:  # fmt: skip
+    """`train_on` a copy the caller made (in the retraining thread), timed."""
+    started = time.perf_counter()
+    report = train_on(ensemble, labels, n_classes=n_classes, rng=rng, new=new)
+    return Retrained(ensemble, labels, report, time.perf_counter() - started)
 
 
 def round_metrics(

@@ -18,7 +18,6 @@ import os
 import shutil
 import socket
 import threading
-import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -59,7 +58,7 @@ from trainer.rl.learned_reward import (
 from trainer.rl.exploration import state_entropy_reward
 from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, require_finite, saved_n_envs, use_torch_settings
 from trainer.rl.render import SegmentRenderer
-from trainer.rl.reward_model import RewardEnsemble, TrainReport
+from trainer.rl.reward_model import RewardEnsemble
 from trainer.rl.segments import (
     SegmentData,
     SegmentRecorder,
@@ -73,14 +72,6 @@ log = logging.getLogger(__name__)
 
 def default_worker_id() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
-
-
-@dataclass(frozen=True)
-class _Retrained:
-    ensemble: RewardEnsemble
-    labels: store.RatingLabels | store.PreferenceLabels
-    report: TrainReport
-    seconds: float
 
 
 @dataclass
@@ -263,7 +254,7 @@ class FeedbackLoop(RunLoop):
         # Retraining runs in one background thread, on a copy of the ensemble: torch releases
         # the GIL in its kernels, so PPO keeps stepping while the reward model trains.
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{self.run_id}")
-        self._retraining: Future[_Retrained] | None = None
+        self._retraining: Future[retraining.Retrained] | None = None
         # The labels the current ensemble was trained on (entropy selection needs them).
         self.labelled: store.RatingLabels | store.PreferenceLabels | None = None
 
@@ -346,13 +337,11 @@ class FeedbackLoop(RunLoop):
 
     def _train_copy(
         self, labels: store.RatingLabels | store.PreferenceLabels, new: np.ndarray, rng: np.random.Generator
-    ) -> _Retrained:
+    ) -> retraining.Retrained:
         """Train a copy of the ensemble on `labels`, `new` marking those it has not seen (runs in
         the retraining thread)."""
-        started = time.perf_counter()
         ensemble = copy.deepcopy(self.ensemble)
-        report = retraining.train_on(ensemble, labels, n_classes=self.config.n_classes, rng=rng, new=new)
-        return _Retrained(ensemble, labels, report, time.perf_counter() - started)
+        return retraining.train_round(ensemble, labels, n_classes=self.config.n_classes, rng=rng, new=new)
 
     def _start_retrain(self, session: Session) -> bool:
         """Start retraining on every trainable label in the background; False if nothing changed."""
