@@ -48,7 +48,8 @@ def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None) -> gymnasium
     import gymnasium
     from gymnasium.wrappers import FlattenObservation
 
-    register_envs()
+    if is_dm_control(env_id):
+        register_envs()  # not for the others: dm_control's import costs about a second
     env = gymnasium.make(env_id, **(env_kwargs or {}))
     if isinstance(env.observation_space, gymnasium.spaces.Dict):
         env = FlattenObservation(env)

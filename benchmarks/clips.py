@@ -68,7 +68,8 @@ from benchmarks.common import (
     versions,
 )
 from run_settings.sections import RenderConfig
-from trainer.rl.envs import PhysicsStateInfo, route_mujoco_warnings, segment_steps_for
+from app.environments import segment_steps_for
+from trainer.rl.envs import PhysicsStateInfo, route_mujoco_warnings
 from trainer.rl.render import X264_PRESET, SegmentRenderer, encode_mp4
 
 SECTION = "Clip pipeline"

@@ -182,7 +182,7 @@ def measure_ppo(
     from trainer.rl.envs import make_vec_env
     from trainer.rl.learned_reward import LearnedRewardVecEnv, RelabellingRolloutBuffer
     from trainer.rl.ppo import make_ppo
-    from trainer.rl.segments import SegmentRecorder
+    from trainer.rl.recorder import SegmentRecorder
 
     class Clock(BaseCallback):
         def __init__(self) -> None:

@@ -49,7 +49,8 @@ from app.vocabulary import DEFAULT_SEGMENT_SECONDS
 from run_settings.run import RunConfig, run_config_from_experiment
 from trainer import retraining, store
 from trainer.clip_writer import ClipJob, ClipWriter
-from trainer.rl.envs import env_dt, segment_steps_for
+from app.environments import segment_steps_for
+from trainer.rl.envs import env_dt
 from trainer.rl.queries import pick_pairs, pick_ratings
 from trainer.rl.reward_model import RewardEnsemble
 from trainer.rl.segments import SegmentData

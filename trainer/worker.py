@@ -59,12 +59,8 @@ from trainer.rl.exploration import state_entropy_reward
 from trainer.rl.ppo import load_ppo, make_ppo, normalize_for_ppo, require_finite, saved_n_envs, use_torch_settings
 from trainer.rl.render import SegmentRenderer
 from trainer.rl.reward_model import RewardEnsemble
-from trainer.rl.segments import (
-    SegmentData,
-    SegmentRecorder,
-    load_pool,
-    save_pool,
-)
+from trainer.rl.recorder import SegmentRecorder
+from trainer.rl.segments import SegmentData, load_pool, save_pool
 from trainer.rl.queries import pick_pairs, pick_ratings
 
 log = logging.getLogger(__name__)

@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import mujoco
 import numpy as np
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
 
 from app.environments import make_env, mujoco_model_data
-from app.environments import segment_steps_for  # noqa: F401  (the trainer's name for it; the experiment form's too)
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,9 @@ def make_vec_env(env_id: str, env_kwargs: dict[str, Any], *, seed: int, n_envs: 
 
     In-process (DummyVecEnv): the segment recorder reads each env's MuJoCo state directly.
     """
+    # Here, not at the top: the clip process uses this module and needs no SB3 (nor torch).
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     def make(rank: int):  # type: ignore[no-untyped-def]
         def _init() -> gym.Env:

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.environments import make_env, mujoco_model_data
+from app.environments import make_env, mujoco_model_data, segment_steps_for
 from research.harness import record_segment
 from run_settings.sections import RenderConfig, default_ppo_preset, ppo_config
-from trainer.rl.envs import env_dt, make_vec_env, segment_steps_for
+from trainer.rl.envs import env_dt, make_vec_env
+from trainer.rl.recorder import SegmentRecorder
 from trainer.rl.render import SegmentRenderer
-from trainer.rl.segments import SegmentRecorder
 
 WALKER = "dm_control/walker-walk-v0"
 

@@ -1,13 +1,15 @@
-"""Cutting experience into segments with the states to re-render them."""
+"""Cutting experience into segments with the states to re-render them (trainer.rl.recorder), and
+keeping a pool of them on disk (trainer.rl.segments)."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
 
-from trainer.rl.envs import env_dt, make_vec_env, segment_steps_for
 from app.arrays import array_from_bytes, array_to_bytes
-from trainer.rl.segments import SegmentRecorder
+from app.environments import segment_steps_for
+from trainer.rl.envs import env_dt, make_vec_env
+from trainer.rl.recorder import SegmentRecorder
 
 
 def test_segment_length_in_seconds_follows_the_env_dt() -> None:
