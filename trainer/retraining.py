@@ -1,12 +1,14 @@
-"""Retraining a run's reward ensemble on its labels: when a round is due, the round itself, and
-what it logs. One rule for a live run (trainer.worker.FeedbackLoop) and a dataset run
-(trainer.dataset_run)."""
+"""Retraining a run's reward ensemble on its labels: when a round is due, the round itself, what
+it logs, and the `Retrainer` that runs rounds in the background. One rule for a live run
+(trainer.worker.FeedbackLoop) and a dataset run (trainer.dataset_run)."""
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,3 +88,78 @@ def round_metrics(
     if math.isfinite(held_out):
         values[MetricName.REWARD_SPEARMAN] = held_out
     return values
+
+
+class Retrainer:
+    """A run's reward ensemble, the labels it was trained on, and its rounds: one at a time, in a
+    background thread, on a copy. torch releases the GIL in its kernels, so the run goes on (PPO
+    steps, the queue is topped up) with the ensemble it has until `finish` swaps the new one in.
+
+    `rng` is the run's own generator: each round spawns its child from it when it starts, so a
+    run's draws come in the same order on any machine. A resumed run passes its checkpoint's
+    ensemble and the label ids it was trained on."""
+
+    def __init__(
+        self, ensemble: RewardEnsemble, *, run_id: int, config: RunConfig, rng: np.random.Generator,
+        trained_label_ids: Sequence[int] = (),
+    ) -> None:  # fmt: skip
+        self.ensemble = ensemble
+        self.run_id = run_id
+        self.config = config
+        self.rng = rng
+        self.trained_label_ids: tuple[int, ...] = tuple(trained_label_ids)
+        # The labels the current ensemble was trained on (entropy selection needs them); None
+        # until a round on this worker finishes.
+        self.labelled: store.RatingLabels | store.PreferenceLabels | None = None
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{run_id}")
+        self._round: Future[Retrained] | None = None
+
+    @property
+    def busy(self) -> bool:
+        """A round is under way (or finished and not yet swapped in)."""
+        return self._round is not None
+
+    def due(self, session: Session) -> bool:
+        """No round is under way and one is due (`retrain_due`)."""
+        return not self.busy and retrain_due(
+            session, run_id=self.run_id, config=self.config, trained_label_ids=self.trained_label_ids
+        )
+
+    def start(self, session: Session) -> bool:
+        """Start a round on a copy of the ensemble, on every trainable label; False if one is under
+        way or the labels are those it was trained on."""
+        if self.busy:
+            return False
+        labels = store.load_labels(session, run_id=self.run_id, kind=self.config.feedback_kind)
+        if not labels.label_ids or tuple(labels.label_ids) == self.trained_label_ids:
+            return False
+        trained = set(self.trained_label_ids)
+        new = np.array([label_id not in trained for label_id in labels.label_ids], dtype=bool)
+        # Copied here: the caller's ensemble is never touched by the thread.
+        ensemble, rng = copy.deepcopy(self.ensemble), self.rng.spawn(1)[0]
+        n_classes = self.config.n_classes
+
+        def train() -> Retrained:
+            return train_round(ensemble, labels, n_classes=n_classes, rng=rng, new=new)
+
+        self._round = self._executor.submit(train)
+        return True
+
+    def finish(self, *, wait: bool) -> Retrained | None:
+        """Swap a finished round's ensemble, labels and ids in and return the round; None if none
+        is under way, or (not `wait`) it is still training. A round that failed raises here."""
+        if self._round is None or (not wait and not self._round.done()):
+            return None
+        done, self._round = self._round.result(), None
+        self.ensemble, self.labelled = done.ensemble, done.labels
+        self.trained_label_ids = tuple(done.labels.label_ids)
+        return done
+
+    def log_round(self, session: Session, done: Retrained, *, step: int, unlabelled: Sequence[SegmentData]) -> None:
+        """Log a finished round's `round_metrics` at `step`, held out on the caller's `unlabelled`."""
+        values = round_metrics(done.ensemble, done.report, done.seconds, unlabelled)
+        store.log_metrics(session, run_id=self.run_id, step=step, values=values)
+
+    def close(self) -> None:
+        """Wait for a round in flight (it is not swapped in); start no other."""
+        self._executor.shutdown(wait=True, cancel_futures=True)
