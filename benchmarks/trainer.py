@@ -215,7 +215,7 @@ def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset
     from app.migrate import upgrade
     from app.models import Clip, Experiment, Label, Metric, utcnow
     from research.harness import free_port
-    from trainer import store, worker
+    from trainer import retraining, store, worker
     from trainer.worker import FeedbackLoop, default_worker_id, train_run
 
     # The worker runs in this thread; mark each rollout end as it reaches the feedback loop.
@@ -264,7 +264,7 @@ def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset
             with ExitStack() as parts:
                 parts.enter_context(mock.patch.object(FeedbackLoop, "between_rollouts", marked))
                 if "retraining" in without:
-                    parts.enter_context(mock.patch.object(FeedbackLoop, "_should_retrain", lambda *_: False))
+                    parts.enter_context(mock.patch.object(retraining.Retrainer, "due", lambda *_: False))
                 if "clips" in without:  # nothing to label either
                     parts.enter_context(mock.patch.object(worker, "ClipWriter", _NoClipProcess))
                 train_run(session_factory=factory, run_id=run_id, worker_id=default_worker_id(),

@@ -11,7 +11,6 @@ Between PPO rollouts (and only then) the feedback loop:
 
 from __future__ import annotations
 
-import copy
 import json
 import logging
 import os
@@ -19,7 +18,6 @@ import shutil
 import socket
 import threading
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -247,16 +245,19 @@ class FeedbackLoop(RunLoop):
     ) -> None:
         super().__init__(**run)
         self.rollout_gate = rollout_gate
-        self.ensemble = ensemble
         self.recorder = recorder
         self.reward_env = reward_env
         self.clips = clips
-        # Retraining runs in one background thread, on a copy of the ensemble: torch releases
-        # the GIL in its kernels, so PPO keeps stepping while the reward model trains.
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{self.run_id}")
-        self._retraining: Future[retraining.Retrained] | None = None
-        # The labels the current ensemble was trained on (entropy selection needs them).
-        self.labelled: store.RatingLabels | store.PreferenceLabels | None = None
+        # PPO keeps stepping while a round trains; a resumed run goes on from its checkpoint's.
+        self.retrainer = retraining.Retrainer(
+            ensemble, run_id=self.run_id, config=self.config, rng=self.rng,
+            trained_label_ids=self.progress.trained_label_ids,
+        )  # fmt: skip
+
+    @property
+    def ensemble(self) -> RewardEnsemble:
+        """The reward ensemble swapped in last: what rewards PPO and picks the queries."""
+        return self.retrainer.ensemble
 
     def learner_reward(self, steps: int) -> RewardFn:
         """What the next rollout is rewarded by: the state-entropy reward while the run explores
@@ -274,7 +275,7 @@ class FeedbackLoop(RunLoop):
             session.commit()
             self.rollout_gate(self, steps)
         self.finish_retrain(session, model, steps, wait=False)
-        if self._retraining is None and self._should_retrain(session) and self._start_retrain(session):
+        if self.retrainer.due(session) and self.retrainer.start(session):
             if self.config.retrain_blocking:
                 self.finish_retrain(session, model, steps, wait=True)
 
@@ -288,7 +289,7 @@ class FeedbackLoop(RunLoop):
         worker more (it then yields)."""
         held = False
         while not (self.stop.is_set() or self.lease_lost):
-            if self.progress.trained_label_ids or self._retraining is not None:
+            if self.progress.trained_label_ids or self.retrainer.busy:
                 break  # labels have come: the common case, decided without a query
             with session_scope(self.session_factory) as session:
                 # On the first look between_rollouts has just renewed the lease, topped the
@@ -325,51 +326,22 @@ class FeedbackLoop(RunLoop):
                 return
             self._top_up_queries(session)
             self.finish_retrain(session, model, steps, wait=False)
-            if self._retraining is None and self._should_retrain(session):
-                self._start_retrain(session)
+            if self.retrainer.due(session):
+                self.retrainer.start(session)
 
     # -- reward model -------------------------------------------------------------------
 
-    def _should_retrain(self, session: Session) -> bool:
-        return retraining.retrain_due(
-            session, run_id=self.run_id, config=self.config, trained_label_ids=self.progress.trained_label_ids
-        )
-
-    def _train_copy(
-        self, labels: store.RatingLabels | store.PreferenceLabels, new: np.ndarray, rng: np.random.Generator
-    ) -> retraining.Retrained:
-        """Train a copy of the ensemble on `labels`, `new` marking those it has not seen (runs in
-        the retraining thread)."""
-        ensemble = copy.deepcopy(self.ensemble)
-        return retraining.train_round(ensemble, labels, n_classes=self.config.n_classes, rng=rng, new=new)
-
-    def _start_retrain(self, session: Session) -> bool:
-        """Start retraining on every trainable label in the background; False if nothing changed."""
-        if self._retraining is not None:
-            return False
-        labels = store.load_labels(session, run_id=self.run_id, kind=self.config.feedback_kind)
-        if not labels.label_ids or tuple(labels.label_ids) == self.progress.trained_label_ids:
-            return False
-        trained = set(self.progress.trained_label_ids)
-        new = np.array([label_id not in trained for label_id in labels.label_ids], dtype=bool)
-        # The learner goes on meanwhile; the new weights are swapped in at a later rollout end.
-        self._retraining = self._executor.submit(self._train_copy, labels, new, self.rng.spawn(1)[0])
-        return True
-
     def finish_retrain(self, session: Session, model: PPO, steps: int, *, wait: bool) -> bool:
         """Swap in a finished retraining round and checkpoint it; False if none was ready."""
-        if self._retraining is None or (not wait and not self._retraining.done()):
+        done = self.retrainer.finish(wait=wait)
+        if done is None:
             return False
-        done, self._retraining = self._retraining.result(), None
-        self.ensemble = done.ensemble
-        self.progress.trained_label_ids = tuple(done.labels.label_ids)
-        self.labelled = done.labels
+        self.progress.trained_label_ids = self.retrainer.trained_label_ids  # checkpoints save them
         # We are between rollouts: the new reward labels the next rollout.
         self.reward_env.set_reward_fn(self.learner_reward(steps))
         self.save_checkpoint(session, model, steps)
         # Candidates are unlabelled until taken: the held-out check of the new model.
-        values = retraining.round_metrics(self.ensemble, done.report, done.seconds, self.recorder.newest(500)[1])
-        store.log_metrics(session, run_id=self.run_id, step=steps, values=values)
+        self.retrainer.log_round(session, done, step=steps, unlabelled=self.recorder.newest(500)[1])
         log.info(
             "run %s: reward model v%d on %d labels: loss %.3f, accuracy %.2f (%.1f s)",
             self.run_id, self.progress.version, done.report.n_labels, done.report.loss, done.report.accuracy,
@@ -384,12 +356,12 @@ class FeedbackLoop(RunLoop):
         there was nothing new to train on.
         """
         changed = self.finish_retrain(session, model, steps, wait=True)
-        if self._start_retrain(session):
+        if self.retrainer.start(session):
             changed = self.finish_retrain(session, model, steps, wait=True)
         return changed
 
     def close(self) -> None:
-        self._executor.shutdown(wait=True, cancel_futures=True)
+        self.retrainer.close()
 
     def _save_files(self, directory: Path, model: PPO) -> None:
         super()._save_files(directory, model)
@@ -423,7 +395,7 @@ class FeedbackLoop(RunLoop):
         if needed == 0:
             return 0
         offset, candidates = self.recorder.newest(needed * self.config.candidates_multiple)
-        labelled = self.labelled
+        labelled = self.retrainer.labelled
         chosen, scores = pick_ratings(
             self.ensemble, candidates, needed, self.config.query_selection, self.rng,
             labelled=(labelled.observations, labelled.actions, labelled.ratings)
