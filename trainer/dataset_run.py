@@ -21,11 +21,9 @@ whose replay leaves its stored observations is left out, and the log says so.
 
 from __future__ import annotations
 
-import copy
 import logging
 import threading
 from collections import OrderedDict
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -178,13 +176,17 @@ class DatasetLoop:
         self.stop = stop
         self.poll_s = poll_s
         self.rng = np.random.default_rng(config.seed)
-        self.ensemble = RewardEnsemble(*segments.dims, config.reward, seed=config.seed)
-        self.trained_label_ids: tuple[int, ...] = ()
-        self.labelled: store.RatingLabels | store.PreferenceLabels | None = None
-        # Rounds train a copy in a thread of their own, as a live run's do: the queue is topped up
-        # meanwhile with the ensemble it has, and the new one swapped in when done.
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"retrain-run-{run_id}")
-        self._retraining: Future[retraining.Retrained] | None = None
+        # Rounds train in the background, as a live run's do: the queue is topped up meanwhile
+        # with the ensemble it has. A resumed run starts afresh and trains on the labels so far.
+        self.retrainer = retraining.Retrainer(
+            RewardEnsemble(*segments.dims, config.reward, seed=config.seed), run_id=run_id, config=config,
+            rng=self.rng,
+        )  # fmt: skip
+
+    @property
+    def ensemble(self) -> RewardEnsemble:
+        """The reward ensemble swapped in last: what picks the queries."""
+        return self.retrainer.ensemble
 
     @property
     def steps(self) -> int:
@@ -193,7 +195,7 @@ class DatasetLoop:
 
     def serve(self) -> RunStatus:
         with session_scope(self.session_factory) as session:
-            if self.start_retrain(session):  # resumed: the picks go by the labels given so far
+            if self.retrainer.start(session):  # resumed: the picks go by the labels given so far
                 self.finish_retrain(session, wait=True)
         while True:
             with session_scope(self.session_factory) as session:
@@ -215,10 +217,8 @@ class DatasetLoop:
                     return released or RunStatus.running
                 self.finish_retrain(session, wait=False)
                 self.top_up(session)
-                if self._retraining is None and retraining.retrain_due(
-                    session, run_id=self.run_id, config=self.config, trained_label_ids=self.trained_label_ids
-                ):
-                    self.start_retrain(session)
+                if self.retrainer.due(session):
+                    self.retrainer.start(session)
                 if not self.segments and self.clips.in_flight == 0:
                     # Every segment is queued (and written): its clips are served on, no more are made.
                     self.clips.close()
@@ -242,7 +242,7 @@ class DatasetLoop:
 
     def _selection(self) -> str:
         """Random until the reward ensemble has labels to go by; then the run's own rule."""
-        return self.config.query_selection if self.trained_label_ids else "uniform"
+        return self.config.query_selection if self.retrainer.trained_label_ids else "uniform"
 
     def top_up(self, session: Session) -> int:
         needed = self.config.queue_size - store.pending_query_count(session, run_id=self.run_id) - self.clips.in_flight
@@ -257,7 +257,7 @@ class DatasetLoop:
         if needed == 0:
             return 0
         refs, candidates = self.segments.draw(needed * self.config.candidates_multiple, self.rng)
-        labelled = self.labelled
+        labelled = self.retrainer.labelled
         chosen, scores = pick_ratings(
             self.ensemble, candidates, needed, self._selection(), self.rng,
             labelled=(labelled.observations, labelled.actions, labelled.ratings)
@@ -282,33 +282,12 @@ class DatasetLoop:
 
     # -- reward model -----------------------------------------------------------------------
 
-    def start_retrain(self, session: Session) -> bool:
-        """Start a round on a copy of the ensemble, on every trainable label; False if one is
-        under way or no label is new."""
-        if self._retraining is not None:
-            return False
-        labels = store.load_labels(session, run_id=self.run_id, kind=self.config.feedback_kind)
-        if not labels.label_ids or tuple(labels.label_ids) == self.trained_label_ids:
-            return False
-        trained = set(self.trained_label_ids)
-        new = np.array([label_id not in trained for label_id in labels.label_ids], dtype=bool)
-        ensemble, rng = copy.deepcopy(self.ensemble), self.rng.spawn(1)[0]
-
-        def train() -> retraining.Retrained:
-            return retraining.train_round(ensemble, labels, n_classes=self.config.n_classes, rng=rng, new=new)
-
-        self._retraining = self._executor.submit(train)
-        return True
-
     def finish_retrain(self, session: Session, *, wait: bool) -> bool:
         """Swap in a finished round and log its metrics; False if none was ready."""
-        if self._retraining is None or (not wait and not self._retraining.done()):
+        done = self.retrainer.finish(wait=wait)
+        if done is None:
             return False
-        done, self._retraining = self._retraining.result(), None
-        self.ensemble, self.labelled = done.ensemble, done.labels
-        self.trained_label_ids = tuple(done.labels.label_ids)
-        values = retraining.round_metrics(self.ensemble, done.report, done.seconds, self.segments.unlabelled())
-        store.log_metrics(session, run_id=self.run_id, step=self.steps, values=values)
+        self.retrainer.log_round(session, done, step=self.steps, unlabelled=self.segments.unlabelled())
         log.info(
             "run %s: reward model on %d labels: loss %.3f, accuracy %.2f (%.1f s)",
             self.run_id, done.report.n_labels, done.report.loss, done.report.accuracy, done.seconds,
@@ -316,7 +295,7 @@ class DatasetLoop:
         return True
 
     def close(self) -> None:
-        self._executor.shutdown(wait=True, cancel_futures=True)
+        self.retrainer.close()
 
 
 def serve_dataset_run(
