@@ -30,7 +30,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from app.db import session_scope
-from app.environments import make_env
+from app.environments import make_env, segment_steps_for
 from app.models import Experiment, Run, RunStatus
 from app.vocabulary import DEFAULT_SEGMENT_SECONDS, MetricName
 from run_settings.run import LEARNED_REWARD, RunConfig, run_config_from_experiment
@@ -39,13 +39,7 @@ from trainer import checkpoints, retraining, store
 from trainer.clip_writer import ClipJob, ClipWriter
 from trainer.dataset_run import serve_dataset_run
 from trainer.heartbeat import Heartbeat
-from trainer.rl.envs import (
-    PhysicsStateInfo,
-    env_dt,
-    make_vec_env,
-    obs_act_dims,
-    segment_steps_for,
-)
+from trainer.rl.envs import PhysicsStateInfo, env_dt, make_vec_env, obs_act_dims
 from trainer.rl.learned_reward import (
     LearnedRewardVecEnv,
     RelabellingRolloutBuffer,
