@@ -9,6 +9,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import functools  # noqa: E402
 import shutil  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -20,14 +21,17 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 import uvicorn  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
+from sqlalchemy import select  # noqa: E402
 from sqlalchemy.orm import Session, sessionmaker  # noqa: E402
 
 from app.conditions import PreferenceCondition, RatingCondition, dump_conditions  # noqa: E402
+from app.accounts.auth import USERNAME  # noqa: E402
+from app.accounts.passwords import hash_password  # noqa: E402
 from app.db import make_engine, make_session_factory  # noqa: E402
 from app.experiments.records import assign, create_participant, create_run  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.migrate import upgrade  # noqa: E402
-from app.models import Experiment, Participant, Run, utcnow  # noqa: E402
+from app.models import Experiment, Participant, ResearcherAccount, Run, utcnow  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from research.harness import free_port, record_segment  # noqa: E402,F401  (tests import them from here)
 from research.postgres import PostgresServer  # noqa: E402
@@ -38,6 +42,7 @@ from trainer.rl.render import EncodedClip, SegmentRenderer  # noqa: E402
 from trainer.rl.segments import SegmentData  # noqa: E402
 
 CLASSES = ["very bad", "bad", "good", "very good"]
+PASSWORD = "correct horse battery staple"
 
 route_mujoco_warnings()
 
@@ -100,8 +105,28 @@ def session_factory(settings: Settings) -> Iterator[sessionmaker[Session]]:
     engine.dispose()
 
 
+@functools.cache
+def _test_password_hash() -> str:
+    # Made once a process: scrypt costs tens of milliseconds by design, and most tests need it.
+    return hash_password(PASSWORD)
+
+
+def store_test_password(session: Session) -> None:
+    """The researcher account, with PASSWORD (commits). Its sessions are left as they are."""
+    account = session.scalar(select(ResearcherAccount).where(ResearcherAccount.username == USERNAME))
+    if account is None:
+        session.add(ResearcherAccount(username=USERNAME, password_hash=_test_password_hash()))
+    else:
+        account.password_hash = _test_password_hash()
+    session.commit()
+
+
 @pytest.fixture
-def client(settings: Settings) -> Iterator[TestClient]:
+def client(settings: Settings, session_factory: sessionmaker[Session]) -> Iterator[TestClient]:
+    """The app's TestClient, not logged in, on a database whose researcher account has PASSWORD
+    (so the app makes none with a generated password; the first start is tested on its own)."""
+    with session_factory() as session:
+        store_test_password(session)
     app = create_app(settings)
     with TestClient(app) as test_client:
         yield test_client

@@ -15,8 +15,8 @@ from app.conditions import RatingCondition, dump_conditions
 from app.experiments.records import assign, create_participant, create_run
 from app.models import Assignment, Experiment, Participant
 from app.participants import flow
+from tests.conftest import PASSWORD, store_test_password
 
-PASSWORD = "correct horse battery staple"
 _CSRF = re.compile(r'name="csrf_token" value="([^"]*)"')
 
 
@@ -41,8 +41,13 @@ def login(client: TestClient, password: str = PASSWORD, *, username: str = "rese
 
 
 def set_test_password(session_factory: sessionmaker[Session], password: str = PASSWORD) -> None:
+    """The researcher account's password, before a test logs in: PASSWORD as `store_test_password`
+    keeps it; another through `auth.set_password`, which also ends the account's sessions."""
     with session_factory() as session:
-        auth.set_password(session, password=password)
+        if password == PASSWORD:
+            store_test_password(session)
+        else:
+            auth.set_password(session, password=password)
 
 
 @pytest.fixture
