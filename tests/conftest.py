@@ -43,8 +43,17 @@ from trainer.rl.segments import SegmentData  # noqa: E402
 
 CLASSES = ["very bad", "bad", "good", "very good"]
 PASSWORD = "correct horse battery staple"
+# A run's clips in a test that does not look at them: the same pipeline as a study's, with fewer
+# pixels for llvmpipe to draw (256 x 256 clips were a tenth of a worker test's CPU).
+SMALL_CLIPS = {"width": 64, "height": 48}
 
 route_mujoco_warnings()
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The slow tests first (otherwise in their order): pytest-xdist hands tests out in this
+    order, and a minute-long test handed out last keeps one core busy after the other is done."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture(scope="session")

@@ -19,7 +19,7 @@ from app.experiments.records import assign, create_participant, create_run
 from app.models import Checkpoint, Clip, Experiment, Label, Metric, Run, Segment, utcnow
 from app.settings import Settings
 from research.participant_client import ParticipantClient, ServedQuery
-from tests.conftest import CLASSES
+from tests.conftest import CLASSES, SMALL_CLIPS
 from trainer import checkpoints as trainer_checkpoints
 from trainer.rl.reward_model import RewardEnsemble
 
@@ -46,6 +46,7 @@ def make_experiment(session_factory: sessionmaker[Session], kind: str) -> tuple[
                 "ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 2, "n_envs": 1},
                 "reward": {"epochs": 10},
                 "retrain_idle_s": 0.5,
+                "render": SMALL_CLIPS,
             },
         )
         session.add(experiment)

@@ -53,7 +53,7 @@ from research.participant_client import (
     Stage,
     new_client_id,
 )
-from tests.conftest import CLASSES, Study, add_rating_queries, free_port, make_study
+from tests.conftest import CLASSES, SMALL_CLIPS, Study, add_rating_queries, free_port, make_study
 from tests.integration.processes import (
     Process,
     RestartableServer,
@@ -277,6 +277,7 @@ def make_trainer_experiment(session_factory: sessionmaker[Session], *, held: boo
                 "reward": {"epochs": 5},
                 "retrain_idle_s": 0.5,
                 "lease_s": LEASE_S,
+                "render": SMALL_CLIPS,
             },
         )
         session.add(experiment)
