@@ -52,7 +52,8 @@ route_mujoco_warnings()
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """The slow tests first (otherwise in their order): pytest-xdist hands tests out in this
-    order, and a minute-long test handed out last keeps one core busy after the other is done."""
+    order, and a minute-long test handed out last keeps one core busy after the other is done.
+    The Makefile's `--dist worksteal` then gives an idle worker tests queued on a busy one."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
