@@ -50,13 +50,6 @@ SMALL_CLIPS = {"width": 64, "height": 48}
 route_mujoco_warnings()
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The slow tests first (otherwise in their order): pytest-xdist hands tests out in this
-    order, and a minute-long test handed out last keeps one core busy after the other is done.
-    The Makefile's `--dist worksteal` then gives an idle worker tests queued on a busy one."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
-
-
 @pytest.fixture(scope="session")
 def postgres_server() -> Iterator[PostgresServer]:
     server = PostgresServer(port=free_port())
