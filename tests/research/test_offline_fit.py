@@ -14,6 +14,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow
+import pyarrow.compute as pc
+import pyarrow.parquet as parquet
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
@@ -46,12 +49,6 @@ from trainer.rl.render import EncodedClip
 from trainer.rl.segments import SegmentData
 
 pytestmark = pytest.mark.slow
-
-pyarrow = pytest.importorskip("pyarrow")
-parquet = pytest.importorskip("pyarrow.parquet")
-pc = pytest.importorskip("pyarrow.compute")
-pytest.importorskip("datasets")
-pytest.importorskip("minari")
 
 # 100 segments of random behaviour, 30 steps each: 100 ratings, and the same segments paired
 # into 50 preferences. A fifth held out is 20 ratings and 10 pairs, and the study takes seconds.

@@ -36,8 +36,6 @@ from trainer.rl.render import decode_mp4
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 
-pytest.importorskip("minari")
-pytest.importorskip("datasets")
 
 STEPS = 20  # per segment: 1 s of HalfCheetah
 EPISODES, EPISODE_STEPS = 4, 100  # 20 segments

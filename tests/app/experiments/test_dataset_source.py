@@ -25,8 +25,6 @@ from tests.app.conftest import page_csrf
 from tests.app.experiments.test_forms import experiment_form
 from tests.minari_data import make_dataset
 
-pytest.importorskip("minari")
-pytest.importorskip("h5py")
 
 sqlite_only = pytest.mark.parametrize("backend", ["sqlite"], indirect=True)  # no query depends on the database
 

@@ -11,8 +11,12 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
+import datasets
 import gymnasium
+import minari
 import numpy as np
+import pyarrow
+import pyarrow.parquet
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
@@ -30,10 +34,6 @@ from trainer import store
 from app.arrays import array_from_bytes
 from trainer.rl.segments import SegmentData
 
-datasets = pytest.importorskip("datasets")
-minari = pytest.importorskip("minari")
-pyarrow = pytest.importorskip("pyarrow")
-pytest.importorskip("pyarrow.parquet")
 
 T0 = datetime(2024, 5, 1, 10, 0, tzinfo=timezone.utc)
 CLASSES = ("very bad", "bad", "good", "very good")
