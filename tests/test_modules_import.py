@@ -6,8 +6,6 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("app", "trainer", "research", "benchmarks", "run_settings")
 
@@ -24,11 +22,13 @@ def project_modules() -> list[str]:
     return names
 
 
-def test_the_packages_have_modules() -> None:
+def test_every_module_imports() -> None:
     names = project_modules()
     assert {"app.main", "trainer.worker", "research.synthetic", "benchmarks.learning.grid"} <= set(names)
-
-
-@pytest.mark.parametrize("name", project_modules())
-def test_the_module_imports(name: str) -> None:
-    importlib.import_module(name)
+    broken = {}
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except Exception as error:  # any failure, reported below with its module
+            broken[name] = f"{type(error).__name__}: {error}"
+    assert broken == {}
