@@ -34,13 +34,13 @@ run: $(STAMP) system-deps
 
 # The whole suite, spread over every core (pytest-xdist): before a push, and in CI.
 test: $(STAMP) system-deps test-deps
-	MUJOCO_GL=egl $(PY) -m pytest -n auto
+	MUJOCO_GL=egl $(PY) -m pytest -n auto --dist loadgroup
 
 # The inner loop, before each commit: lint, then the tests that run neither the trainer nor a
 # browser, on SQLite only (docs/layout.md, "Tests").
 check: $(STAMP) system-deps
 	$(PY) -m ruff check .
-	MUJOCO_GL=egl $(PY) -m pytest -n auto -q -m "not slow" -k "not postgresql"
+	MUJOCO_GL=egl $(PY) -m pytest -n auto --dist loadgroup -q -m "not slow" -k "not postgresql"
 
 # Benchmarks print each figure beside its baseline, measured in the same run.
 bench: $(STAMP) system-deps

@@ -50,6 +50,17 @@ SMALL_CLIPS = {"width": 64, "height": 48}
 route_mujoco_warnings()
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A module whose tests share a module-scoped fixture (a quick grid, a labelled study, a
+    browser) runs on one xdist worker (`--dist loadgroup`): split over two, each built it."""
+    for item in items:
+        definitions = getattr(item, "_fixtureinfo", None)
+        if definitions is None:
+            continue
+        if any(d.scope == "module" for defs in definitions.name2fixturedefs.values() for d in defs):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
 @pytest.fixture(scope="session")
 def postgres_server() -> Iterator[PostgresServer]:
     server = PostgresServer(port=free_port())
