@@ -40,7 +40,7 @@ test: $(STAMP) system-deps test-deps
 # browser, on SQLite only (docs/layout.md, "Tests").
 check: $(STAMP) system-deps
 	$(PY) -m ruff check .
-	MUJOCO_GL=egl $(PY) -m pytest -n auto --dist loadgroup -q -m "not slow" -k "not postgresql"
+	MUJOCO_GL=egl $(PY) -m pytest -n auto -q -m "not slow" -k "not postgresql"
 
 # Benchmarks print each figure beside its baseline, measured in the same run.
 bench: $(STAMP) system-deps
