@@ -31,7 +31,7 @@ import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import session_scope
-from app.environments import make_env
+from app.environments import make_env, segment_steps_for
 from app.experiments.dataset_source import (
     DatasetRefused,
     SegmentRef,
@@ -47,7 +47,6 @@ from app.vocabulary import DEFAULT_SEGMENT_SECONDS
 from run_settings.run import RunConfig, run_config_from_experiment
 from trainer import retraining, store
 from trainer.clip_writer import ClipJob, ClipWriter
-from app.environments import segment_steps_for
 from trainer.rl.envs import env_dt
 from trainer.rl.queries import pick_pairs, pick_ratings
 from trainer.rl.reward_model import RewardEnsemble
