@@ -65,7 +65,6 @@ def default_worker_id() -> str:
 @dataclass
 class _Progress:
     version: int = 0
-    trained_label_ids: tuple[int, ...] = ()
     checkpoint_steps: int = 0
     """Env steps at the newest checkpoint."""
 
@@ -167,11 +166,17 @@ class RunLoop:
                 version=self.progress.version,
                 directory=directory,
                 env_steps=steps,
-                label_ids=list(self.progress.trained_label_ids),
+                label_ids=list(self.trained_label_ids),
             )
         except store.LeaseLost:
             # Taken while the files were written: the folder stays in this worker's cache only.
             self._lose_lease()
+
+    @property
+    def trained_label_ids(self) -> tuple[int, ...]:
+        """The labels the run's reward model was trained on, as a checkpoint records them: none
+        for a run on the env's own reward."""
+        return ()
 
     def _save_files(self, directory: Path, model: PPO) -> None:
         """checkpoints.RUN_FILES: the policy and what else a resumed run needs to go on as if never stopped."""
@@ -231,6 +236,7 @@ class FeedbackLoop(RunLoop):
         reward_env: LearnedRewardVecEnv,
         clips: ClipWriter,
         rollout_gate: RolloutGate | None = None,
+        trained_label_ids: tuple[int, ...] = (),
         **run: Any,
     ) -> None:
         super().__init__(**run)
@@ -241,13 +247,17 @@ class FeedbackLoop(RunLoop):
         # PPO keeps stepping while a round trains; a resumed run goes on from its checkpoint's.
         self.retrainer = retraining.Retrainer(
             ensemble, run_id=self.run_id, config=self.config, rng=self.rng,
-            trained_label_ids=self.progress.trained_label_ids,
+            trained_label_ids=trained_label_ids,
         )  # fmt: skip
 
     @property
     def ensemble(self) -> RewardEnsemble:
         """The reward ensemble swapped in last: what rewards PPO and picks the queries."""
         return self.retrainer.ensemble
+
+    @property
+    def trained_label_ids(self) -> tuple[int, ...]:
+        return self.retrainer.trained_label_ids
 
     def learner_reward(self, steps: int) -> RewardFn:
         """What the next rollout is rewarded by: the state-entropy reward while the run explores
@@ -279,7 +289,7 @@ class FeedbackLoop(RunLoop):
         worker more (it then yields)."""
         held = False
         while not (self.stop.is_set() or self.lease_lost):
-            if self.progress.trained_label_ids or self.retrainer.busy:
+            if self.trained_label_ids or self.retrainer.busy:
                 break  # labels have come: the common case, decided without a query
             with session_scope(self.session_factory) as session:
                 # On the first look between_rollouts has just renewed the lease, topped the
@@ -326,7 +336,6 @@ class FeedbackLoop(RunLoop):
         done = self.retrainer.finish(wait=wait)
         if done is None:
             return False
-        self.progress.trained_label_ids = self.retrainer.trained_label_ids  # checkpoints save them
         # We are between rollouts: the new reward labels the next rollout.
         self.reward_env.set_reward_fn(self.learner_reward(steps))
         self.save_checkpoint(session, model, steps)
@@ -493,12 +502,10 @@ def train_run(
             else None
         )
         progress = _Progress()
+        trained_label_ids: tuple[int, ...] = ()
         if checkpoint is not None:
-            progress = _Progress(
-                version=checkpoint.version,
-                trained_label_ids=tuple(checkpoint.label_ids),
-                checkpoint_steps=checkpoint.env_steps,
-            )
+            progress = _Progress(version=checkpoint.version, checkpoint_steps=checkpoint.env_steps)
+            trained_label_ids = tuple(checkpoint.label_ids)
 
     use_torch_settings(config.ppo)
     ppo = config.ppo
@@ -540,7 +547,7 @@ def train_run(
     with clips:
         loop = FeedbackLoop(
             ensemble=ensemble, recorder=recorder, reward_env=reward_env, clips=clips, rollout_gate=rollout_gate,
-            **run_loop,
+            trained_label_ids=trained_label_ids, **run_loop,
         )
         reward_env.set_reward_fn(loop.learner_reward(int(model.num_timesteps)))
         return _learn(loop, model, policy_env, resume_from)

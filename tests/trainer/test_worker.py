@@ -418,7 +418,7 @@ def test_a_run_explores_for_its_unsupervised_steps_then_learns_from_the_reward_m
     def recording(loop: worker.FeedbackLoop, model) -> None:  # type: ignore[no-untyped-def]
         used = model.rollout_buffer._reward_fn  # the reward the rollout just ended was labelled by
         kind = "entropy" if used is state_entropy_reward else type(used).__name__
-        rewarded_by.append((int(model.num_timesteps), kind, len(loop.progress.trained_label_ids)))
+        rewarded_by.append((int(model.num_timesteps), kind, len(loop.trained_label_ids)))
         original(loop, model)
 
     monkeypatch.setattr(worker.FeedbackLoop, "between_rollouts", recording)
