@@ -74,6 +74,9 @@ QUICK_TRAINER = {
     "ppo": {"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1},
     "reward": {"hidden_size": 32, "n_hidden_layers": 2, "epochs": 5},
     "retrain_idle_s": 0.5,
+    # Small clips: the quick size checks the wiring, and llvmpipe drawing 256 x 256 frames was
+    # most of its CPU.
+    "render": {"width": 64, "height": 48},
 }
 
 

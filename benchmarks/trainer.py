@@ -177,6 +177,8 @@ class LearnedRun:
 SIDES = ("plain 1 env", "plain N envs", "learned")
 """The sides of a repeat, in the order of the even repeats (the odd ones run them in reverse)."""
 
+# --quick checks the wiring: small clips, since llvmpipe drawing full-size ones was most of its CPU.
+QUICK_RENDER = {"width": 64, "height": 48}
 WITHOUT = ("labels", "retraining", "clips", "compiled-loss")
 """Parts `--without` can leave out of the learned run, to see what each costs or gives."""
 
@@ -202,8 +204,10 @@ class _NoClipProcess:
         pass
 
 
-def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset[str] = frozenset()) -> LearnedRun:
-    """The real worker on a learned reward, with what it did; `without` leaves parts out."""
+def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset[str] = frozenset(),
+             render: dict[str, int] | None = None) -> LearnedRun:
+    """The real worker on a learned reward, with what it did; `without` leaves parts out, `render`
+    overrides the clips' settings."""
     from contextlib import ExitStack
     from unittest import mock
 
@@ -236,7 +240,8 @@ def _learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset
             experiment = Experiment(name="bench", env_id="HalfCheetah-v5", flow="open",
                                     conditions=dump_conditions([condition]), total_steps=steps,
                                     trainer_config={"ppo": {"n_envs": n_envs,
-                                                            "compile_loss": "compiled-loss" not in without}})
+                                                            "compile_loss": "compiled-loss" not in without},
+                                                    **({"render": render} if render else {})})
             session.add(experiment)
             session.flush()
             run = create_run(session, experiment=experiment, condition=condition, seed=seed)
@@ -300,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="instead: time N PPO updates of SB3 as it is, with fused Adam, also without "
                              "distribution checks, and as the worker runs them (those and the compiled loss), "
                              "interleaved")
-    parser.add_argument("--quick", action="store_true", help="a smoke-test size: 6144 steps, 1 repeat")
+    parser.add_argument("--quick", action="store_true", help="a smoke-test size: 6144 steps, 1 repeat, 64 x 48 clips")
     parser.add_argument("--without", choices=WITHOUT, action="append", default=[],
                         help="leave a part out of the learned run, to see what it costs (repeatable): labels (no "
                              "rater), retraining (labels never retrain the model), clips (no clip process, so "
@@ -333,7 +338,8 @@ def main(argv: list[str] | None = None) -> int:
         run: LearnedRun | None = None
         for side in SIDES if i % 2 == 0 else SIDES[::-1]:
             if side == "learned":
-                run = _learned(args.steps, seed=i, pace=args.pace, n_envs=n, without=frozenset(args.without))
+                run = _learned(args.steps, seed=i, pace=args.pace, n_envs=n, without=frozenset(args.without),
+                               render=QUICK_RENDER if args.quick else None)
             elif side == "plain 1 env":
                 rates[side] = _plain_ppo(args.steps, seed=i, n_envs=1)
             elif n > 1:  # with one env, the plain 1-env run is this side too

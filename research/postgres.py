@@ -22,6 +22,14 @@ def _bindir() -> Path | None:
     return Path(initdb).parent if initdb else None
 
 
+def _scratch_dir() -> str | None:
+    """Where the throwaway cluster lives: in memory (/dev/shm) where there is one. A test run
+    copies its template database hundreds of times, and deleting those files from a disk mounted
+    with `discard` took minutes (docs/layout.md)."""
+    shm = Path("/dev/shm")
+    return str(shm) if shm.is_dir() and os.access(shm, os.W_OK) else None
+
+
 class PostgresServer:
     """initdb + pg_ctl in a temporary directory; fsync off, it is thrown away after the run."""
 
@@ -31,7 +39,7 @@ class PostgresServer:
             raise RuntimeError("PostgreSQL is not installed: `make test` installs Debian's postgresql")
         self.bindir = bindir
         self.port = port
-        self.root = Path(tempfile.mkdtemp(prefix="rbrl-pg-"))
+        self.root = Path(tempfile.mkdtemp(prefix="rbrl-pg-", dir=_scratch_dir()))
         self.data = self.root / "data"
         # initdb refuses to run as root; the Debian package creates the postgres user.
         self.user = "postgres" if os.geteuid() == 0 else None
@@ -65,8 +73,19 @@ class PostgresServer:
     def create_database(self, template: str = "template0") -> str:
         """A new database, a copy of `template`; returns its URL."""
         name = f"test_{uuid.uuid4().hex[:12]}"
-        engine = sa.create_engine(self.url(), isolation_level="AUTOCOMMIT")
-        with engine.connect() as connection:
-            connection.execute(sa.text(f'CREATE DATABASE "{name}" TEMPLATE "{template}"'))
-        engine.dispose()
+        # FILE_COPY: for a small template, copying its files is faster than WAL-logging every block.
+        self._admin(f'CREATE DATABASE "{name}" TEMPLATE "{template}" STRATEGY FILE_COPY')
         return self.url(name)
+
+    def drop_database(self, url: str) -> None:
+        """Drop a database made by `create_database`, closing any connection still open to it."""
+        name = sa.make_url(url).database
+        self._admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+    def _admin(self, statement: str) -> None:
+        engine = sa.create_engine(self.url(), isolation_level="AUTOCOMMIT")
+        try:
+            with engine.connect() as connection:
+                connection.execute(sa.text(statement))
+        finally:
+            engine.dispose()

@@ -46,6 +46,11 @@ PASSWORD = "correct horse battery staple"
 # A run's clips in a test that does not look at them: the same pipeline as a study's, with fewer
 # pixels for llvmpipe to draw (256 x 256 clips were a tenth of a worker test's CPU).
 SMALL_CLIPS = {"width": 64, "height": 48}
+# PPO's update in a run under test whose subject is not the update: SB3's own, eager. The compiled
+# update is the worker's default, tested in tests/trainer/rl/test_ppo_update.py and end to end in
+# tests/integration/test_core_loop.py; compiling it cost each worker process seconds here, and
+# about 20 s more for each new shape on a cold cache.
+EAGER_PPO = {"compile_loss": False}
 
 route_mujoco_warnings()
 
@@ -94,22 +99,28 @@ def backend(request: pytest.FixtureRequest) -> str:
 
 
 @pytest.fixture
-def unmigrated_database_url(tmp_path: Path, backend: str, request: pytest.FixtureRequest) -> str:
+def unmigrated_database_url(tmp_path: Path, backend: str, request: pytest.FixtureRequest) -> Iterator[str]:
     """An empty database of the test's backend, for a migration test to upgrade step by step."""
     if backend == "sqlite":
-        return f"sqlite:///{tmp_path / 'm.db'}"
-    return str(request.getfixturevalue("postgres_server").create_database())
+        yield f"sqlite:///{tmp_path / 'm.db'}"
+        return
+    server: PostgresServer = request.getfixturevalue("postgres_server")
+    url = server.create_database()
+    yield url
+    server.drop_database(url)
 
 
 @pytest.fixture
-def settings(tmp_path: Path, backend: str, request: pytest.FixtureRequest) -> Settings:
+def settings(tmp_path: Path, backend: str, request: pytest.FixtureRequest) -> Iterator[Settings]:
     if backend == "sqlite":
         shutil.copyfile(request.getfixturevalue("sqlite_template"), tmp_path / "rbrl.db")
-        database_url = f"sqlite:///{tmp_path / 'rbrl.db'}"
-    else:
-        template = request.getfixturevalue("postgres_template")
-        database_url = request.getfixturevalue("postgres_server").create_database(template)
-    return Settings(database_url=database_url, data_dir=tmp_path / "data")
+        yield Settings(database_url=f"sqlite:///{tmp_path / 'rbrl.db'}", data_dir=tmp_path / "data")
+        return
+    # Each test's copy is dropped after it: hundreds of them would fill the cluster's disk.
+    server: PostgresServer = request.getfixturevalue("postgres_server")
+    database_url = server.create_database(request.getfixturevalue("postgres_template"))
+    yield Settings(database_url=database_url, data_dir=tmp_path / "data")
+    server.drop_database(database_url)
 
 
 @pytest.fixture

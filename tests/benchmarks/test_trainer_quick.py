@@ -50,6 +50,8 @@ def test_the_learned_run_trains_with_the_envs_and_the_update_it_was_given(capsys
 
     monkeypatch.setattr(worker, "make_vec_env", counting)
     monkeypatch.setattr(worker, "make_ppo", recording)
+    # Only the learned run is under test (the quick test above runs the baselines for real).
+    monkeypatch.setattr(trainer, "_plain_ppo", lambda steps, seed, n_envs: trainer.Rate(100.0, 1000.0))
     assert trainer.main(["--quick", "--without", "clips", "--without", "compiled-loss", "--n-envs", "2"]) == 0
     out = capsys.readouterr().out
     assert seen == [2]
@@ -96,7 +98,8 @@ def test_every_other_repeat_runs_the_sides_in_reverse_so_drift_favours_none(caps
         calls.append(f"plain {n_envs}")
         return trainer.Rate(100.0 * (seed + 1) * (1 if n_envs == 1 else 2), 1000.0)
 
-    def learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset[str]) -> trainer.LearnedRun:
+    def learned(steps: int, seed: int, pace: float, n_envs: int, without: frozenset[str],
+                render: dict[str, int] | None) -> trainer.LearnedRun:
         calls.append("learned")
         return trainer.LearnedRun(trainer.Rate(300.0 * (seed + 1), 900.0), labels=1, clips=1, rounds=0, waits=0)
 

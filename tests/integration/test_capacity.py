@@ -20,7 +20,7 @@ from app.models import Assignment, Experiment, Participant, utcnow
 from app.participants import capacity
 from app.settings import Settings
 from research.participant_client import ParticipantClient
-from tests.conftest import CLASSES, SMALL_CLIPS, free_port
+from tests.conftest import CLASSES, EAGER_PPO, SMALL_CLIPS, free_port
 from tests.integration.processes import start_server, start_worker, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite", "postgresql"], indirect=True)]
@@ -39,7 +39,7 @@ def _study(session_factory: sessionmaker[Session], n: int) -> tuple[list[str], l
             flow="study", practice_queries=0, condition_minutes=MINUTES, break_minutes=0,
             questionnaire_after_condition=None, questionnaire_final=None,
             segment_seconds=1.5, total_steps=1_000_000, queue_size=2, retrain_every=50,
-            trainer_config={"ppo": {"n_steps": 256, "batch_size": 64, "n_epochs": 1}, "lease_s": 6.0,
+            trainer_config={"ppo": {"n_steps": 256, "batch_size": 64, "n_epochs": 1, **EAGER_PPO}, "lease_s": 6.0,
                             "render": SMALL_CLIPS},
         )  # fmt: skip
         session.add(experiment)

@@ -75,7 +75,10 @@ def answer(kind: str, i: int) -> int | float:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["rating", "preference"])
+# Each kind and each database once (pairwise, not all four): the loop's SQL is the same for
+# both kinds, and each kind's SQL runs on both databases in the participant API's tests.
+@pytest.mark.parametrize(("backend", "kind"), [("sqlite", "rating"), ("postgresql", "preference")],
+                         indirect=["backend"])
 def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
     settings: Settings, session_factory: sessionmaker[Session], live_server: str, kind: str, tmp_path: Path
 ) -> None:

@@ -30,7 +30,7 @@ from app.export import tables
 from app.models import Checkpoint, Experiment, Participant, Run, utcnow
 from app.settings import Settings
 from research.participant_client import Answer, ParticipantApiError, ParticipantClient, ServedQuery, Stage
-from tests.conftest import SMALL_CLIPS, free_port
+from tests.conftest import EAGER_PPO, SMALL_CLIPS, free_port
 from tests.integration.processes import start_server, start_worker
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
@@ -50,7 +50,7 @@ WATCH_S = 1.5  # a clip's length: a rater who answers at once drains the queue a
 def _experiments(session_factory: sessionmaker[Session]) -> tuple[int, int, dict[int, str]]:
     """The live study and, beside it, an archived one whose runs nobody wants any more. Returns
     the study's id, the link's slug and the archived runs with the status they have after archiving."""
-    trainer_config = {"ppo": {"n_steps": 256, "batch_size": 64, "n_epochs": 1, "n_envs": 1}, "lease_s": 10.0,
+    trainer_config = {"ppo": {"n_steps": 256, "batch_size": 64, "n_epochs": 1, "n_envs": 1, **EAGER_PPO}, "lease_s": 10.0,
                       "render": SMALL_CLIPS}
     with session_factory() as session:
         study = Experiment(

@@ -53,7 +53,7 @@ from research.participant_client import (
     Stage,
     new_client_id,
 )
-from tests.conftest import CLASSES, SMALL_CLIPS, Study, add_rating_queries, free_port, make_study
+from tests.conftest import CLASSES, EAGER_PPO, SMALL_CLIPS, Study, add_rating_queries, free_port, make_study
 from tests.integration.processes import (
     Process,
     RestartableServer,
@@ -273,7 +273,7 @@ def make_trainer_experiment(session_factory: sessionmaker[Session], *, held: boo
             trainer_config={
                 # One env: at the default 8 the run ends before the rater's labels have made the
                 # checkpoints this kill waits for.
-                "ppo": {"n_steps": N_STEPS, "batch_size": 128, "n_epochs": 2, "n_envs": 1},
+                "ppo": {"n_steps": N_STEPS, "batch_size": 128, "n_epochs": 2, "n_envs": 1, **EAGER_PPO},
                 "reward": {"epochs": 5},
                 "retrain_idle_s": 0.5,
                 "lease_s": LEASE_S,

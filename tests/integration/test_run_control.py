@@ -23,7 +23,7 @@ from app.models import Checkpoint, Experiment, Run, WorkerHeartbeat, utcnow
 from app.participants.capacity import MISSED_BEATS
 from app.runs import service
 from app.settings import Settings
-from tests.conftest import CLASSES, SMALL_CLIPS
+from tests.conftest import CLASSES, EAGER_PPO, SMALL_CLIPS
 from tests.integration.processes import ROOT, Process, start_worker, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite", "postgresql"], indirect=True)]
@@ -40,7 +40,7 @@ def _experiment(session_factory: sessionmaker[Session]) -> tuple[int, int]:
         experiment = Experiment(
             name="run control", env_id="HalfCheetah-v5", env_kwargs={}, conditions=dump_conditions([condition]),
             flow="open", segment_seconds=1.5, total_steps=1_000_000, queue_size=2, retrain_every=50,
-            trainer_config={"ppo": {"n_steps": 256, "batch_size": 64, "n_epochs": 1, "n_envs": 1}, "lease_s": LEASE_S,
+            trainer_config={"ppo": {"n_steps": 256, "batch_size": 64, "n_epochs": 1, "n_envs": 1, **EAGER_PPO}, "lease_s": LEASE_S,
                             "render": SMALL_CLIPS},
         )  # fmt: skip
         session.add(experiment)

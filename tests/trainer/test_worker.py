@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.conditions import RatingCondition
 from app.models import Checkpoint, CheckpointChunk, CheckpointStore, Experiment, Metric, Participant, Run, Segment
 from run_settings.sections import PPOConfig
-from tests.conftest import SMALL_CLIPS, make_study
+from tests.conftest import EAGER_PPO, SMALL_CLIPS, make_study
 from trainer import checkpoints, store, worker
 from trainer.checkpoints import CheckpointOptions
 from trainer.rl.envs import make_vec_env
@@ -43,7 +43,7 @@ def make_labelled_run(
         assert experiment is not None and run is not None
         experiment.total_steps = run.total_steps = total_steps
         experiment.queue_size, experiment.retrain_every = 2, 5
-        experiment.trainer_config = {"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}, "render": SMALL_CLIPS}
+        experiment.trainer_config = {"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1, **EAGER_PPO}, "render": SMALL_CLIPS}
         session.commit()
     for rating in (0, 1, 1, 0, 1):
         query_id = client.get(f"/api/participant/{study.token}/next").json()["query_id"]
@@ -351,7 +351,7 @@ def test_a_run_holds_once_its_queue_is_full_until_its_participant_reaches_it(
             flow="study", practice_queries=0, condition_minutes=30, break_minutes=0,
             questionnaire_after_condition=None, questionnaire_final=None, segment_seconds=1.5,
             total_steps=20_480, queue_size=2,
-            trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}, "render": SMALL_CLIPS},
+            trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1, **EAGER_PPO}, "render": SMALL_CLIPS},
         )  # fmt: skip
         session.add(experiment)
         session.flush()
@@ -445,7 +445,7 @@ def _started_one_condition_study(session: Session, *, name: str, practice_querie
         flow="study", practice_queries=practice_queries, condition_minutes=30, break_minutes=0,
         questionnaire_after_condition=None, questionnaire_final=None, segment_seconds=1.5,
         total_steps=1024, queue_size=2, retrain_every=1,
-        trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1}, "retrain_idle_s": 0.1,
+        trainer_config={"ppo": {"n_steps": 512, "batch_size": 128, "n_epochs": 1, **EAGER_PPO}, "retrain_idle_s": 0.1,
                         "render": SMALL_CLIPS},
     )  # fmt: skip
     session.add(experiment)
