@@ -257,7 +257,9 @@ TOTAL_STEPS = 8 * 1024
 # rollout ran long under load. A dead worker's run is not waited for by its lease but taken over
 # once its heartbeat has stopped for MISSED_BEATS beats (app.runs.service), which this test waits for.
 LEASE_S = 300.0
-BEAT_S = 5.0  # the worker's default heartbeat: dead after MISSED_BEATS * BEAT_S = 30 s without a beat
+# Dead after MISSED_BEATS * BEAT_S = 12 s without a beat (the default beat, 5 s, waits 30 s):
+# far past the few seconds a loaded host has delayed a live worker's beats.
+BEAT_S = 2.0
 KILL_AT_CHECKPOINT = 2  # kill the first worker right after it wrote this many checkpoints
 MAX_TRAINER_LABELS = 60
 

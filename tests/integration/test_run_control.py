@@ -1,6 +1,6 @@
 """Run control on real processes: `python -m app runs pause|resume|stop` and archiving reach a
 real `python -m trainer` worker, which checkpoints and lets its run go at the next rollout end;
-a killed worker's run is taken over within seconds of its heartbeat stopping, long before its
+a killed worker's run is queued again within seconds of its heartbeat stopping, long before its
 lease runs out. On SQLite and on PostgreSQL."""
 
 from __future__ import annotations
@@ -149,36 +149,20 @@ def test_pause_resume_archive_and_stop_reach_a_real_worker_at_its_next_rollout_e
         worker.cleanup()
 
 
-def test_a_killed_workers_run_is_taken_over_within_seconds_not_at_its_lease_end(
+def test_a_killed_workers_run_reads_queued_once_its_worker_counts_as_dead_not_at_its_lease_end(
     settings: Settings, session_factory: sessionmaker[Session], tmp_path: Path
 ) -> None:
+    """With no live worker to take it over (tests/integration/test_faults.py has one that does),
+    the run does not read "running" once its worker is gone: the list itself queues it again."""
     _, run_id = _experiment(session_factory)
-    url, data_dir = settings.database_url, settings.data_dir
-    first = start_worker(database_url=url, data_dir=data_dir, worker_id="w1", max_runs=None, heartbeat_s=BEAT_S,
-                         log_path=tmp_path / "w1.log")  # fmt: skip
-    workers = [first]
+    worker = start_worker(database_url=settings.database_url, data_dir=settings.data_dir, worker_id="w1",
+                          max_runs=None, heartbeat_s=BEAT_S, log_path=tmp_path / "w1.log")  # fmt: skip
     try:
-        _training(session_factory, run_id, first)
-        workers.append(start_worker(database_url=url, data_dir=data_dir, worker_id="w2", max_runs=None,
-                                    heartbeat_s=BEAT_S, log_path=tmp_path / "w2.log"))  # fmt: skip
-        def w2_polls() -> bool:
-            with session_factory() as session:
-                row = session.get(WorkerHeartbeat, "w2")
-                return row is not None and row.run_id is None
-
-        wait_for(w2_polls, timeout_s=120, what=f"w2 to poll\n{workers[1].output()}")
-        assert _run(session_factory, run_id).worker_id == "w1"  # a live worker's run is not taken
-        first.kill9()
+        _training(session_factory, run_id, worker)
+        worker.kill9()
         killed = _run(session_factory, run_id)
         assert killed.status == "running" and killed.lease_expires_at is not None
-        # w2, polling, takes the run as soon as w1 has missed MISSED_BEATS beats (waited for, not timed).
-        wait_for(lambda: _run(session_factory, run_id).worker_id == "w2", timeout_s=MISSED_BEATS * BEAT_S + 120,
-                 interval_s=0.1, what=f"w2 to take the run\n{workers[1].output()}")  # fmt: skip
-        assert utcnow() < killed.lease_expires_at
-        _training(session_factory, run_id, workers[1], since=0)
-        # Without a live worker to take it, the run does not read "running" once its worker is gone.
-        workers[1].kill9()
-        last_beat = _seen_at(session_factory, "w2")
+        last_beat = _seen_at(session_factory, "w1")
 
         def listed_status() -> str:
             status = _cli(settings, "runs", "list")
@@ -186,12 +170,11 @@ def test_a_killed_workers_run_is_taken_over_within_seconds_not_at_its_lease_end(
             header, row = (line.split("\t") for line in status.stdout.splitlines())
             return dict(zip(header, row))["status"]
 
-        # Once w2 counts as dead (MISSED_BEATS beats after its last), the list itself queues its run again.
+        # Once w1 counts as dead (MISSED_BEATS beats after its last), and long before its lease ends.
         wait_for(lambda: listed_status() == "queued", timeout_s=MISSED_BEATS * BEAT_S + 120, interval_s=0.5,
                  what="runs list to show the dead worker's run queued")  # fmt: skip
-        assert utcnow() >= last_beat + timedelta(seconds=MISSED_BEATS * BEAT_S)  # not while w2 could be alive
+        assert last_beat + timedelta(seconds=MISSED_BEATS * BEAT_S) <= utcnow() < killed.lease_expires_at
         with session_factory() as session:
             assert service.held_runs(session) == []
     finally:
-        for worker in workers:
-            worker.cleanup()
+        worker.cleanup()
