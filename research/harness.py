@@ -1,13 +1,26 @@
 """Set-up that the test suite and the benchmarks share (neither imports the other's): a free
-loopback port, and a real segment of random behaviour to render clips from."""
+loopback port, scratch space in memory, and a real segment of random behaviour to render clips from."""
 
 from __future__ import annotations
 
+import os
+import shutil
 import socket
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # the trainer's imports (torch, stable-baselines3) only for who records a segment
     from trainer.rl.segments import SegmentData
+
+
+def memory_dir(min_free_bytes: int = 4 << 30) -> str | None:
+    """/dev/shm where it exists, is writable and has room, else None (the system's temp dir).
+    Throwaway databases and test files written there cost no disk I/O: on this machine's disk,
+    mounted with `discard`, deleting a test run's files took minutes (docs/layout.md)."""
+    shm = Path("/dev/shm")
+    if not (shm.is_dir() and os.access(shm, os.W_OK)):
+        return None
+    return str(shm) if shutil.disk_usage(shm).free >= min_free_bytes else None
 
 
 def free_port() -> int:

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import sqlalchemy as sa
 
+from research.harness import memory_dir
+
 
 def _bindir() -> Path | None:
     found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
@@ -20,14 +22,6 @@ def _bindir() -> Path | None:
         return Path(found[-1]).parent
     initdb = shutil.which("initdb")
     return Path(initdb).parent if initdb else None
-
-
-def _scratch_dir() -> str | None:
-    """Where the throwaway cluster lives: in memory (/dev/shm) where there is one. A test run
-    copies its template database hundreds of times, and deleting those files from a disk mounted
-    with `discard` took minutes (docs/layout.md)."""
-    shm = Path("/dev/shm")
-    return str(shm) if shm.is_dir() and os.access(shm, os.W_OK) else None
 
 
 class PostgresServer:
@@ -39,7 +33,8 @@ class PostgresServer:
             raise RuntimeError("PostgreSQL is not installed: `make test` installs Debian's postgresql")
         self.bindir = bindir
         self.port = port
-        self.root = Path(tempfile.mkdtemp(prefix="rbrl-pg-", dir=_scratch_dir()))
+        # In memory where there is room: a test run copies its template database hundreds of times.
+        self.root = Path(tempfile.mkdtemp(prefix="rbrl-pg-", dir=memory_dir()))
         self.data = self.root / "data"
         # initdb refuses to run as root; the Debian package creates the postgres user.
         self.user = "postgres" if os.geteuid() == 0 else None

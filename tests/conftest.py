@@ -33,7 +33,7 @@ from app.main import create_app  # noqa: E402
 from app.migrate import upgrade  # noqa: E402
 from app.models import Experiment, Participant, ResearcherAccount, Run, utcnow  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from research.harness import free_port, record_segment  # noqa: E402,F401  (tests import them from here)
+from research.harness import free_port, memory_dir, record_segment  # noqa: E402,F401  (tests import them from here)
 from research.postgres import PostgresServer  # noqa: E402
 from run_settings.sections import RenderConfig  # noqa: E402
 from trainer import store  # noqa: E402
@@ -53,6 +53,13 @@ SMALL_CLIPS = {"width": 64, "height": 48}
 EAGER_PPO = {"compile_loss": False}
 
 route_mujoco_warnings()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The tests' temporary files in memory where there is room (`memory_dir`); each passed
+    test's are deleted after it (`tmp_path_retention_policy` in pyproject.toml), a failed one's kept."""
+    if "PYTEST_DEBUG_TEMPROOT" not in os.environ and (root := memory_dir()) is not None:
+        os.environ["PYTEST_DEBUG_TEMPROOT"] = root
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
