@@ -25,6 +25,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs" / "benchmarks.md"
+# The clips of a --quick run, which checks the wiring: llvmpipe drawing full-size ones was most
+# of its CPU.
+QUICK_RENDER = {"width": 64, "height": 48}
 
 # Thread pools that read their size from the environment when the library loads. Set by the
 # benchmarks' entry points before numpy / torch / Mesa are imported (see ``single_thread_env``).

@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import Any
 
 import trainer  # noqa: F401  (sets MUJOCO_GL before anything loads mujoco)
-from benchmarks.common import command_line, update_marked_section, wait_for_web_app
+from benchmarks.common import QUICK_RENDER, command_line, update_marked_section, wait_for_web_app
 from benchmarks.learning.analysis import final_return, mean_se
 from benchmarks.learning.report import format_number, format_pm, machine_info
 from benchmarks.learning.results import read_runs
@@ -74,9 +74,7 @@ QUICK_TRAINER = {
     "ppo": {"preset": "sb3", "n_steps": 512, "batch_size": 256, "n_epochs": 1},
     "reward": {"hidden_size": 32, "n_hidden_layers": 2, "epochs": 5},
     "retrain_idle_s": 0.5,
-    # Small clips: the quick size checks the wiring, and llvmpipe drawing 256 x 256 frames was
-    # most of its CPU.
-    "render": {"width": 64, "height": 48},
+    "render": QUICK_RENDER,
 }
 
 

@@ -41,7 +41,7 @@ from typing import Self
 
 import numpy as np
 
-from benchmarks.common import wait_for_web_app
+from benchmarks.common import QUICK_RENDER, wait_for_web_app
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -177,8 +177,6 @@ class LearnedRun:
 SIDES = ("plain 1 env", "plain N envs", "learned")
 """The sides of a repeat, in the order of the even repeats (the odd ones run them in reverse)."""
 
-# --quick checks the wiring: small clips, since llvmpipe drawing full-size ones was most of its CPU.
-QUICK_RENDER = {"width": 64, "height": 48}
 WITHOUT = ("labels", "retraining", "clips", "compiled-loss")
 """Parts `--without` can leave out of the learned run, to see what each costs or gives."""
 
