@@ -75,8 +75,9 @@ def answer(kind: str, i: int) -> int | float:
 
 
 @pytest.mark.slow
-# Each kind and each database once (pairwise, not all four): the loop's SQL is the same for
-# both kinds, and each kind's SQL runs on both databases in the participant API's tests.
+# Each kind and each database once (pairwise, not all four pairs): each kind's queries and labels
+# also run on both databases in tests/app/participants, and the worker's on both in
+# tests/trainer and the other integration tests.
 @pytest.mark.parametrize(("backend", "kind"), [("sqlite", "rating"), ("postgresql", "preference")],
                          indirect=["backend"])
 def test_trainer_learns_from_exactly_the_labels_given_through_the_api(
