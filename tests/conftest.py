@@ -123,7 +123,7 @@ def settings(tmp_path: Path, backend: str, request: pytest.FixtureRequest) -> It
         shutil.copyfile(request.getfixturevalue("sqlite_template"), tmp_path / "rbrl.db")
         yield Settings(database_url=f"sqlite:///{tmp_path / 'rbrl.db'}", data_dir=tmp_path / "data")
         return
-    # Each test's copy is dropped after it: hundreds of them would fill the cluster's disk.
+    # Each test's copy is dropped after it: hundreds of them would fill the memory the cluster lives in.
     server: PostgresServer = request.getfixturevalue("postgres_server")
     database_url = server.create_database(request.getfixturevalue("postgres_template"))
     yield Settings(database_url=database_url, data_dir=tmp_path / "data")
